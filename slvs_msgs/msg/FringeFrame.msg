@@ -1,0 +1,11 @@
+# One camera exposure of one projected fringe pattern, with the pattern's metadata.
+# A sequence is complete when frames index = 0 .. count-1 of one sequence_id arrived in order.
+
+std_msgs/Header header      # stamp = exposure time (camera clock); frame_id = camera optical frame
+uint32 sequence_id          # increments for every capture sequence; frames of one sequence share it
+uint16 index                # 0-based frame index within the sequence
+uint16 count                # number of frames in the whole sequence
+FringePattern pattern       # the pattern that lit this exposure
+float64[] group_periods_px  # fringe period of every group of the set, projector pixels (group order)
+uint16[] group_steps        # phase steps N of every group of the set (group order)
+sensor_msgs/Image image     # the exposure: mono8 or mono16, same header as above

@@ -1,0 +1,30 @@
+"""The trigger_driver node (placeholder until its issue lands): starts, spins, exits cleanly."""
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+
+class TriggerDriver(Node):
+    """trigger_driver: see the package README for its topics and parameters."""
+
+    def __init__(self, **kwargs):
+        super().__init__('trigger_driver', namespace='slvs', **kwargs)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = TriggerDriver()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,28 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'slvs_servo'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='SLVS developers',
+    maintainer_email='slvs@example.com',
+    description='Interaction matrix and IBVS control law; nodes servo_controller and egm_bridge.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'servo_controller = slvs_servo.nodes.servo_controller:main',
+            'egm_bridge = slvs_servo.nodes.egm_bridge:main',
+        ],
+    },
+)
