@@ -228,3 +228,57 @@ def atomic_write_text(path, text):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def camera_info_fields(intr, R=None, P=None, frame_id=''):
+    """sensor_msgs/CameraInfo fields (lower-case ROS 2 names) for intrinsics.
+
+    R and P default to the identity and K [I | 0].
+    """
+    R = np.eye(3) if R is None else np.asarray(R, dtype=np.float64)
+    P = np.hstack([intr.K, np.zeros((3, 1))]) if P is None else np.asarray(P, np.float64)
+    return {'width': int(intr.width), 'height': int(intr.height),
+            'distortion_model': 'plumb_bob', 'd': [float(v) for v in intr.dist],
+            'k': [float(v) for v in intr.K.ravel()], 'r': [float(v) for v in R.ravel()],
+            'p': [float(v) for v in P.ravel()], 'frame_id': frame_id}
+
+
+def rig_to_camera_info_fields(rig):
+    """The rig as two CameraInfo field dicts: (camera, projector).
+
+    Convention for the projector, "the second camera of a stereo pair": k is the
+    projector's intrinsics, r the rotation of p_T_c and p = K_p [R | t] with (R, t) = p_T_c,
+    i.e. p projects camera-frame points (homogeneous, m) to projector pixels. Both share
+    the camera's frame_id, the frame whose points p takes.
+    """
+    cam = camera_info_fields(rig.camera, frame_id=rig.camera_frame)
+    Rt = rig.p_T_c[:3, :]
+    proj = camera_info_fields(rig.projector, R=rig.p_T_c[:3, :3], P=rig.projector.K @ Rt,
+                              frame_id=rig.camera_frame)
+    return cam, proj
+
+
+def rig_from_camera_info_fields(cam, proj, e_T_c=None, e_T_t=None):
+    """Inverse of `rig_to_camera_info_fields`; raises ValueError on inconsistent input."""
+    def intr(d, name):
+        try:
+            K = np.asarray(d['k'], dtype=np.float64).reshape(3, 3)
+            return Intrinsics(int(d['width']), int(d['height']), float(K[0, 0]),
+                              float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                              np.asarray(d.get('d') or [0.0] * 5, dtype=np.float64), name)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f'{name} camera_info: needs width, height and a 9-element k; '
+                             f'{exc}') from exc
+    camera, projector = intr(cam, 'camera'), intr(proj, 'projector')
+    P = np.asarray(proj.get('p', ()), dtype=np.float64)
+    if P.size != 12 or not np.any(P):
+        raise ValueError('projector camera_info: p must hold K_p [R | t] (12 numbers) that '
+                         'maps camera-frame points to projector pixels')
+    Rt = np.linalg.solve(projector.K, P.reshape(3, 4))
+    R, t = Rt[:, :3], Rt[:, 3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        raise ValueError('projector camera_info: K_p^-1 p is not [R | t] with R a rotation; '
+                         'check that p uses the convention of rig_to_camera_info_fields')
+    return Rig(camera, projector, make_pose(R, t),
+               np.eye(4) if e_T_c is None else e_T_c, np.eye(4) if e_T_t is None else e_T_t,
+               camera_frame=str(cam.get('frame_id') or 'camera_optical_frame'))
