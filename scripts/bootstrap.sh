@@ -36,7 +36,7 @@ if [ -n "$ROS_SYSTEM" ]; then
 else
     REQ=("$ROOT/requirements-venv.txt")
 fi
-req_hash="$(hash_of "${REQ[@]}")-${ROS_SYSTEM:-wheels}"
+req_hash="$(hash_of "${REQ[@]}" "$ROOT/requirements-python.txt")-${ROS_SYSTEM:-wheels}"
 if [ "$(cat "$VENV/.slvs-req" 2>/dev/null)" != "$req_hash" ]; then
     PY=$(pick_python)
     say "creating $VENV with $("$PY" --version)"
