@@ -17,7 +17,9 @@ setup(
     zip_safe=True,
     maintainer='SLVS developers',
     maintainer_email='slvs@example.com',
-    description='Start scripts, parameters, path optimizer, recording, reports and integration tests of SLVS.',
+    description=(
+        'Start scripts, parameters, path optimizer, recording, reports and integration '
+        'tests of SLVS.'),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -17,7 +17,9 @@ setup(
     zip_safe=True,
     maintainer='SLVS developers',
     maintainer_email='slvs@example.com',
-    description='Fringe patterns, phase decoding, cylinder axis and seam extraction; nodes trigger_driver, phase_decoder, feature_extractor.',
+    description=(
+        'Fringe patterns, phase decoding, cylinder axis and seam extraction; nodes '
+        'trigger_driver, phase_decoder, feature_extractor.'),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

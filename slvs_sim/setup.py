@@ -17,7 +17,9 @@ setup(
     zip_safe=True,
     maintainer='SLVS developers',
     maintainer_email='slvs@example.com',
-    description='Rig and pipe model, fringe image renderer, robot motion; nodes sim_camera and sim_egm_robot.',
+    description=(
+        'Rig and pipe model, fringe image renderer, robot motion; nodes sim_camera and '
+        'sim_egm_robot.'),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -1,1 +1,1 @@
-"""{'desc': 'Start scripts, parameters, path optimizer, recording, reports and integration tests of SLVS.', 'deps': ['rclpy', 'slvs_msgs', 'slvs_phase', 'slvs_servo', 'slvs_sim', 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'python3-numpy', 'python3-yaml', 'python3-matplotlib'], 'nodes': []}"""
+"""SLVS bringup: start scripts, project command, path optimizer, recording, reports."""

@@ -1,1 +1,4 @@
-"""{'desc': 'Fringe patterns, phase decoding, cylinder axis and seam extraction; nodes trigger_driver, phase_decoder, feature_extractor.', 'deps': ['rclpy', 'slvs_msgs', 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'visualization_msgs', 'diagnostic_msgs', 'builtin_interfaces', 'python3-numpy', 'python3-scipy', 'python3-opencv', 'python3-yaml'], 'nodes': ['trigger_driver', 'phase_decoder', 'feature_extractor']}"""
+"""SLVS phase: fringe patterns, phase decoding, cylinder axis and seam extraction.
+
+Nodes: trigger_driver, phase_decoder, feature_extractor (slvs_phase.nodes).
+"""

@@ -134,8 +134,11 @@ def go5000m_16mm():
 
 
 def lightcrafter4500():
-    """DLP LightCrafter 4500 (912 x 1140): the diamond array makes rows half as tall as
-    columns are wide, so fy = 2 fx. Throw chosen to cover the camera's field at 0.45 m."""
+    """DLP LightCrafter 4500 (912 x 1140) intrinsics.
+
+    The diamond array makes rows half as tall as columns are wide, so fy = 2 fx. The
+    throw is chosen to cover the camera's field at 0.45 m.
+    """
     return Intrinsics(912, 1140, 1140.0, 2280.0, 455.5, 569.5, name='lightcrafter4500')
 
 

@@ -71,5 +71,5 @@ def array_to_image_fields(array, encoding=None):
             raise ValueError(f'no image encoding for dtype {a.dtype}')
     dtype, _ = ENCODINGS[encoding]
     a = np.ascontiguousarray(a, dtype=dtype)
-    return dict(height=a.shape[0], width=a.shape[1], encoding=encoding,
-                is_bigendian=0, step=a.shape[1] * a.itemsize, data=a.tobytes())
+    return {'height': a.shape[0], 'width': a.shape[1], 'encoding': encoding,
+            'is_bigendian': 0, 'step': a.shape[1] * a.itemsize, 'data': a.tobytes()}

@@ -1,1 +1,4 @@
-"""{'desc': 'Interaction matrix and IBVS control law; nodes servo_controller and egm_bridge.', 'deps': ['rclpy', 'slvs_msgs', 'geometry_msgs', 'sensor_msgs', 'std_msgs', 'action_msgs', 'builtin_interfaces', 'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-protobuf'], 'nodes': ['servo_controller', 'egm_bridge']}"""
+"""SLVS servo: interaction matrix and IBVS control law, EGM link.
+
+Nodes: servo_controller, egm_bridge (slvs_servo.nodes).
+"""

@@ -1,1 +1,4 @@
-"""{'desc': 'Rig and pipe model, fringe image renderer, robot motion; nodes sim_camera and sim_egm_robot.', 'deps': ['rclpy', 'slvs_msgs', 'slvs_phase', 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'builtin_interfaces', 'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-protobuf'], 'nodes': ['sim_camera', 'sim_egm_robot']}"""
+"""SLVS simulator: rig and pipe model, fringe renderer, robot motion, EGM emulator.
+
+Nodes: sim_camera, sim_egm_robot (slvs_sim.nodes).
+"""

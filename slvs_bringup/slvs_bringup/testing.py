@@ -1,0 +1,286 @@
+"""Helpers for process-level tests: start nodes as `ros2 run` would, probe topics, bounded waits.
+
+- `NodeProcess(pkg, exe, params={...})`: the installed executable in its own process,
+  parameters through a temporary --params-file, output captured to a log file.
+- `TopicProbe(msg_type, topic)`: a private rclpy Context spun in a background thread that
+  collects messages; `wait_for(predicate, timeout)` returns the first match.
+- `RosPeer()`: a private Context + node + executor thread for publishing, calling
+  services and actions from a test.
+- `wait_until(predicate, timeout)`: poll a condition with a bound.
+
+Every process inherits os.environ (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE), so a
+test run stays in its own DDS domain on loopback.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import yaml
+
+
+class WaitTimeout(AssertionError):
+    """A bounded wait ran out; the message says what was awaited."""
+
+
+def wait_until(predicate, timeout, interval=0.02, what='condition'):
+    """Poll `predicate()` until it returns a truthy value (returned) or `timeout` s pass."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise WaitTimeout(f'timed out after {timeout} s waiting for {what}')
+        time.sleep(interval)
+
+
+def executable_path(pkg, exe):
+    """Path of `exe` of package `pkg` in the ament index (what `ros2 run` would start)."""
+    from ament_index_python.packages import get_package_prefix
+    path = os.path.join(get_package_prefix(pkg), 'lib', pkg, exe)
+    if not os.access(path, os.X_OK):
+        raise FileNotFoundError(f'no executable {exe!r} in package {pkg!r} ({path})')
+    return path
+
+
+def write_params_file(params, directory=None, node='/**'):
+    """A --params-file YAML for `params` (dict) applying to `node` (default: all nodes)."""
+    fd, path = tempfile.mkstemp(prefix='slvs-params-', suffix='.yaml', dir=directory)
+    with os.fdopen(fd, 'w') as f:
+        yaml.safe_dump({node: {'ros__parameters': params}}, f)
+    return path
+
+
+class NodeProcess:
+    """A node in its own process, started the way `ros2 run pkg exe --ros-args ...` does.
+
+    Parameters
+    ----------
+    pkg, exe : str
+        Package and executable name.
+    params : dict, optional
+        Parameters, passed through a temporary --params-file.
+    args : list of str, optional
+        Extra arguments after --ros-args (e.g. ['-r', '__ns:=/test']).
+    env : dict, optional
+        Extra environment variables.
+    """
+
+    def __init__(self, pkg, exe, params=None, args=None, env=None, start=True):
+        self.pkg, self.exe = pkg, exe
+        self._params_file = write_params_file(params) if params else None
+        cmd = [executable_path(pkg, exe), '--ros-args']
+        if self._params_file:
+            cmd += ['--params-file', self._params_file]
+        cmd += list(args or [])
+        self.cmd = cmd
+        self.env = dict(os.environ, PYTHONUNBUFFERED='1', **(env or {}))
+        self._log = tempfile.NamedTemporaryFile(prefix=f'slvs-{exe}-', suffix='.log',
+                                                delete=False)
+        self.proc = None
+        if start:
+            self.start()
+
+    def start(self):
+        self.proc = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=self.env, start_new_session=True)
+        return self
+
+    @property
+    def pid(self):
+        return self.proc.pid
+
+    def alive(self):
+        return self.proc is not None and self.proc.poll() is None
+
+    def output(self):
+        """Everything the process printed so far."""
+        with open(self._log.name, errors='replace') as f:
+            return f.read()
+
+    def kill(self):
+        """SIGKILL: the node dies without cleanup (for fault-injection tests)."""
+        if self.alive():
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def stop(self, timeout=10.0):
+        """Ctrl-C (SIGINT) the node; returns its exit code (SIGKILL after `timeout`)."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+    def close(self):
+        code = self.stop()
+        if self._params_file and os.path.exists(self._params_file):
+            os.unlink(self._params_file)
+        return code
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class RosPeer:
+    """A private rclpy Context with one node spun in a background thread.
+
+    Use `peer.node` to create publishers, clients and subscriptions from a test without
+    touching the global context. Close with `close()` (or use as a context manager).
+    """
+
+    def __init__(self, name='slvs_test_peer', namespace='slvs'):
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, args=['--ros-args', '--disable-rosout-logs'])
+        self.node = rclpy.create_node(name, namespace=namespace, context=self.context,
+                                      start_parameter_services=False)
+        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def wait_for_subscribers(self, publisher, count=1, timeout=10.0):
+        """Wait until `publisher` has at least `count` matched subscriptions."""
+        return wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
+                          what=f'{count} subscriber(s) on {publisher.topic_name}')
+
+    def wait_for_publishers(self, topic, count=1, timeout=10.0):
+        return wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,
+                          what=f'{count} publisher(s) on {topic}')
+
+    def call(self, client, request, timeout=10.0):
+        """Call a service and wait for the response (raises WaitTimeout)."""
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise WaitTimeout(f'service {client.srv_name} not available after {timeout} s')
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            raise WaitTimeout(f'no response from {client.srv_name} within {timeout} s')
+        return future.result()
+
+    def wait_future(self, future, timeout=10.0, what='future'):
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            raise WaitTimeout(f'timed out after {timeout} s waiting for {what}')
+        return future.result()
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._thread.join(5.0)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class TopicProbe:
+    """Collect messages of one topic in the background (private Context and thread).
+
+    Parameters
+    ----------
+    msg_type : type
+        The message class.
+    topic : str
+        Topic name (relative names resolve in `namespace`).
+    qos : rclpy.qos.QoSProfile or int, optional
+        Subscription QoS (default: reliable, keep last 100).
+    peer : RosPeer, optional
+        Share an existing peer's node instead of creating one.
+    """
+
+    def __init__(self, msg_type, topic, qos=100, namespace='slvs', peer=None, raw=False):
+        self._own_peer = peer is None
+        self.peer = RosPeer('slvs_test_probe', namespace) if peer is None else peer
+        self.messages = []
+        self.stamps = []
+        self._cond = threading.Condition()
+        self.sub = self.peer.node.create_subscription(msg_type, topic, self._on_msg, qos,
+                                                      raw=raw)
+        self.topic = self.sub.topic_name
+
+    def _on_msg(self, msg):
+        with self._cond:
+            self.messages.append(msg)
+            self.stamps.append(time.monotonic())
+            self._cond.notify_all()
+
+    def wait_for(self, predicate=None, timeout=10.0, start=0, what=None):
+        """The first message (from index `start`) satisfying `predicate` (default: any)."""
+        predicate = predicate or (lambda m: True)
+        deadline = time.monotonic() + timeout
+        i = start
+        with self._cond:
+            while True:
+                while i < len(self.messages):
+                    if predicate(self.messages[i]):
+                        return self.messages[i]
+                    i += 1
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise WaitTimeout(f'timed out after {timeout} s waiting for '
+                                      f'{what or "a matching message"} on {self.topic} '
+                                      f'({len(self.messages)} received)')
+                self._cond.wait(left)
+
+    def wait_count(self, n, timeout=10.0):
+        """Wait until at least `n` messages arrived; returns them."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self.messages) < n:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise WaitTimeout(f'timed out after {timeout} s waiting for {n} messages '
+                                      f'on {self.topic} ({len(self.messages)} received)')
+                self._cond.wait(left)
+            return list(self.messages)
+
+    def clear(self):
+        with self._cond:
+            self.messages.clear()
+            self.stamps.clear()
+
+    def close(self):
+        if self._own_peer:
+            self.peer.close()
+        else:
+            self.peer.node.destroy_subscription(self.sub)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def python_node_command(module, *ros_args):
+    """Command line running a node module with this interpreter (python -m module ...)."""
+    return [sys.executable, '-m', module, '--ros-args', *ros_args]
