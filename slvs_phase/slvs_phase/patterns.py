@@ -167,3 +167,67 @@ def triple_frequency(steps=(6, 6, 8), fringes=(4, 24), width=PROJECTOR_WIDTH,
 def default_pattern_set():
     """The default configuration: dual frequency, 10 + 10 steps, 912 x 1140."""
     return dual_frequency()
+
+
+def from_metadata(group_periods_px, group_steps, width, height):
+    """The pattern set described by a frame's metadata (FringeFrame fields).
+
+    Parameters
+    ----------
+    group_periods_px : sequence of float
+        Fringe period of every group, projector pixels, group order.
+    group_steps : sequence of int
+        Phase steps N of every group, group order.
+    width, height : int
+        Projector resolution, pixels (FringePattern.width_px, height_px).
+
+    Raises
+    ------
+    ValueError
+        Different numbers of periods and step counts, or a set `PatternSet` refuses.
+    """
+    periods = [float(p) for p in group_periods_px]
+    steps = [int(n) for n in group_steps]
+    if len(periods) != len(steps):
+        raise ValueError(f'pattern metadata lists {len(periods)} group periods but '
+                         f'{len(steps)} step counts')
+    return PatternSet(tuple(PatternGroup(p, n) for p, n in zip(periods, steps)),
+                      int(width), int(height))
+
+
+def render_frames(pattern_set, up, offset_dn, amplitude_dn, noise_dn=0.0, rng=None,
+                  dtype=np.uint8):
+    """Camera frames of a scene whose pixels see the projector columns `up`.
+
+    A test and simulation helper: frame n of the set is offset + amplitude cos(2 pi up / T -
+    2 pi n / N) plus Gaussian noise, rounded and clipped to the dtype's range.
+
+    Parameters
+    ----------
+    pattern_set : PatternSet
+    up : array_like, (H, W)
+        Projector column seen by each camera pixel, projector pixels.
+    offset_dn, amplitude_dn : float or array_like (H, W)
+        Camera-side A and B of the fringes, DN.
+    noise_dn : float
+        Standard deviation of additive Gaussian noise, DN (needs `rng` when > 0).
+    rng : numpy.random.Generator, optional
+    dtype : uint8, uint16 or a float dtype (float: no rounding or clipping)
+
+    Returns
+    -------
+    ndarray, (count, H, W) of `dtype`
+    """
+    up = np.asarray(up, dtype=np.float64)
+    dtype = np.dtype(dtype)
+    if noise_dn > 0 and rng is None:
+        raise ValueError('render_frames needs an rng for noise_dn > 0')
+    out = np.empty((pattern_set.count,) + up.shape, dtype)
+    for p in pattern_set.patterns():
+        f = offset_dn + amplitude_dn * np.cos(2.0 * np.pi * up / p.period_px - p.phase_shift)
+        if noise_dn > 0:
+            f = f + rng.normal(0.0, noise_dn, up.shape)
+        if dtype.kind == 'u':
+            f = np.clip(np.round(f), 0, np.iinfo(dtype).max)
+        out[p.index] = f
+    return out
