@@ -165,8 +165,8 @@ def build_parser():
     tsub = t.add_subparsers(dest='action', required=True)
     tl = tsub.add_parser('list')
     tl.add_argument('-t', '--show-types', action='store_true')
-    tl.add_argument('--spin-time', type=float, default=1.5,
-                    help='seconds to wait for discovery (default 1.5)')
+    tl.add_argument('--spin-time', type=float, default=3.0,
+                    help='seconds to wait for discovery (default 3)')
     for action in ('echo', 'hz'):
         te = tsub.add_parser(action)
         te.add_argument('topic')
@@ -182,7 +182,8 @@ def build_parser():
     n = sub.add_parser('node', help='list nodes')
     nsub = n.add_subparsers(dest='action', required=True)
     nl = nsub.add_parser('list')
-    nl.add_argument('--spin-time', type=float, default=1.5)
+    nl.add_argument('--spin-time', type=float, default=3.0,
+                    help='seconds to wait for discovery (default 3)')
 
     b = sub.add_parser('bench', help='run benchmarks under bench/')
     b.add_argument('names', nargs='*')

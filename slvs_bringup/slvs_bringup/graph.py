@@ -19,6 +19,9 @@ def message_type(name):
     pkg, kind, cls = parts
     try:
         module = importlib.import_module(f'{pkg}.{kind}')
+        if not hasattr(module, cls) and '_' in cls:  # srv / action parts: ServoTo_Goal
+            outer, part = cls.rsplit('_', 1)
+            return getattr(getattr(module, outer), part)
         return getattr(module, cls)
     except (ImportError, AttributeError) as exc:
         raise ValueError(f'unknown message type {name!r}: {exc}') from exc
@@ -78,3 +81,70 @@ def qos_for_topic(node, topic, depth=10):
         if all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos):
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
     return qos
+
+
+def example_message(cls, seed=1):
+    """A message of type `cls` with every field set to a distinctive, deterministic value.
+
+    Used to check that each interface crosses processes intact: two processes that call
+    this with the same seed build equal messages.
+    """
+    msg = cls()
+    for i, (name, ftype) in enumerate(cls.get_fields_and_field_types().items()):
+        v = seed + i
+        cur = getattr(msg, name)
+        base = ftype.split('[')[0].split('<')[0]
+        if hasattr(cur, 'get_fields_and_field_types'):
+            setattr(msg, name, example_message(type(cur), v))
+        elif ftype.startswith('sequence<') or ftype.endswith(']'):
+            n = 3
+            if ftype.endswith(']') and not ftype.endswith('[]'):
+                n = int(ftype[ftype.rindex('[') + 1:-1])
+            inner = ftype[len('sequence<'):-1] if ftype.startswith('sequence<') else base
+            if '/' in inner:
+                pkg, typ = inner.split('/')[0], inner.split('/')[-1]
+                sub = getattr(importlib.import_module(f'{pkg}.msg'), typ)
+                setattr(msg, name, [example_message(sub, v + k) for k in range(n)])
+            else:
+                setattr(msg, name, [_example_scalar(inner, v + k) for k in range(n)])
+        else:
+            setattr(msg, name, _example_scalar(base, v))
+    return msg
+
+
+def _example_scalar(ftype, v):
+    if ftype == 'boolean':
+        return v % 2 == 1
+    if ftype in ('float', 'double'):
+        return v + 0.25
+    if ftype == 'string':
+        return f'text {v}'
+    if ftype in ('octet', 'char'):
+        return bytes([v % 256]) if ftype == 'octet' else v % 128
+    if 'int' in ftype:
+        return v % 100
+    raise ValueError(f'no example value for field type {ftype!r}')
+
+
+def interface_types(package):
+    """All message types of a package, with srv requests/responses and action parts."""
+    import os
+
+    from ament_index_python.packages import get_package_share_directory
+    share = get_package_share_directory(package)
+    out = []
+    for kind, parts in (('msg', ('',)), ('srv', ('_Request', '_Response')),
+                        ('action', ('_Goal', '_Result', '_Feedback'))):
+        folder = os.path.join(share, kind)
+        if not os.path.isdir(folder):
+            continue
+        module = importlib.import_module(f'{package}.{kind}')
+        for f in sorted(os.listdir(folder)):
+            if f.endswith('.' + kind):
+                base = f[:-len(kind) - 1]
+                for part in parts:
+                    if kind == 'msg':
+                        out.append(getattr(module, base))
+                    else:
+                        out.append(getattr(getattr(module, base), part.lstrip('_')))
+    return out

@@ -190,10 +190,12 @@ class RosPeer:
 
     def close(self):
         import rclpy
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
+        # Shut the context down first: the spinning executor then leaves spin() through
+        # ExternalShutdownException before any handle it waits on is destroyed.
         rclpy.try_shutdown(context=self.context)
         self._thread.join(5.0)
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
 
     def __enter__(self):
         return self
