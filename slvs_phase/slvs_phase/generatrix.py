@@ -1,0 +1,389 @@
+"""The cylinder axis from a phase map by the paper's generatrix route, with refinements.
+
+Per camera row the point of largest inverse depth q = 1 / Z (the paper's Q = u_p - u_c in
+the parallel rig, exact triangulation otherwise; see `triangulation`) is the surface point
+of least depth in that row's plane. These points D = (Z u_c, Z v_c, Z) lie on the one
+generatrix whose outward normal is (0, w, -1) / sqrt(1 + w^2); a line fit x = u y + x_D,
+z = w y + z_D and the offsets of `cylinder.generatrix_offsets` give the axis
+(docs/feature_extraction.md derives both).
+
+Refinements over the paper, each switchable (`GeneratrixParams`):
+
+- sub-pixel vertex: a polynomial fit of q along the row over a window around the pipe's
+  centre line (never near the noisy silhouette edges), instead of the integer maximum;
+- model debiasing: the polynomial is not the exact row profile, so its vertex is biased
+  by the profile's asymmetry; the bias is computed on the current cylinder estimate
+  (same window, same mask) and removed, one or more times;
+- robust line fit: least squares with iterative rejection of rows beyond k robust sigmas.
+
+Arrays: phase maps are (H, W) projector columns (px), NaN invalid; rows and columns are
+integer pixel indices; points are camera-frame metres.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from slvs_phase.cylinder import Axis, generatrix_offsets, ray_cylinder_depth
+
+
+@dataclass(frozen=True)
+class GeneratrixParams:
+    """Parameters of the generatrix route (fractions are of the pipe's half-width in px).
+
+    Attributes
+    ----------
+    subpixel : bool
+        Polynomial vertex per row (True) or the integer maximum (the paper).
+    degree : int
+        Degree of the row polynomial (2 .. 4).
+    window : float
+        Half-width of the vertex-fit window, fraction of the half-width.
+    search : float
+        Half-width of the integer-maximum search around the run centre, fraction.
+    edge_margin : float
+        Part of the lit run at each edge that the window must not touch, fraction.
+    min_window_valid : float
+        Least fraction of valid pixels in a row's window for the row to count.
+    debias_iterations : int
+        Model debiasing passes (0: none). Needs `subpixel`.
+    robust : bool
+        Reject outlier rows in the line fit (False: plain least squares).
+    outlier_sigma : float
+        Rejection threshold, robust sigmas (1.4826 MAD).
+    min_rows : int
+        Least number of rows (generatrix points) for a valid axis.
+    row_step : int
+        Use every row_step-th row.
+    close_px : int
+        Invalid runs up to this many pixels inside the pipe are bridged when finding the
+        pipe's extent per row (the seam gap, dropouts).
+    """
+
+    subpixel: bool = True
+    degree: int = 2
+    window: float = 0.5
+    search: float = 0.5
+    edge_margin: float = 0.08
+    min_window_valid: float = 0.9
+    debias_iterations: int = 2
+    robust: bool = True
+    outlier_sigma: float = 3.5
+    min_rows: int = 30
+    row_step: int = 1
+    close_px: int = 48
+
+    def __post_init__(self):
+        if self.degree not in (2, 3, 4):
+            raise ValueError(f'generatrix degree must be 2, 3 or 4, got {self.degree!r}')
+        for name, lo, hi in (('window', 0.02, 0.9), ('search', 0.05, 0.95),
+                             ('edge_margin', 0.0, 0.5), ('min_window_valid', 0.1, 1.0),
+                             ('outlier_sigma', 1.5, 100.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and lo <= v <= hi):
+                raise ValueError(f'generatrix {name} must be in [{lo}, {hi}], got {v!r}')
+        for name, lo in (('debias_iterations', 0), ('min_rows', 3), ('row_step', 1),
+                         ('close_px', 0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= lo):
+                raise ValueError(f'generatrix {name} must be an integer >= {lo}, got {v!r}')
+
+    @classmethod
+    def paper(cls):
+        """The paper as printed: integer maximum, plain least squares, no debiasing."""
+        return cls(subpixel=False, debias_iterations=0, robust=False)
+
+
+@dataclass
+class PipeRuns:
+    """The pipe's lit extent in each row that shows it (full-resolution columns)."""
+
+    rows: np.ndarray        # (n,) int row indices
+    left: np.ndarray        # (n,) int first lit column
+    right: np.ndarray       # (n,) int last lit column
+    cut: np.ndarray         # (n,) bool: the run touches the left or right image border
+    valid_fraction: float   # fraction of valid pixels in the (subsampled) map
+
+
+def pipe_runs(up, row_step=1, close_px=48, min_run_px=None):
+    """The longest lit run per row (after bridging short invalid runs): the pipe's extent.
+
+    Columns are sampled every `col_step` = max(1, W // 640) pixels, so run ends are known to
+    that step. Rows whose longest run is shorter than `min_run_px` (default W / 50) are
+    left out.
+    """
+    H, W = up.shape
+    cs = max(1, W // 640)
+    rows = np.arange(0, H, row_step)
+    M = np.isfinite(up[rows][:, ::cs])
+    Wc = M.shape[1]
+    valid_fraction = float(M.mean())
+    g = max(1, int(close_px) // cs)
+    if g > 0:
+        C = np.zeros((M.shape[0], Wc + 1), dtype=np.int32)
+        np.cumsum(M, axis=1, out=C[:, 1:])
+        j = np.arange(Wc)
+        left_cnt = C[:, j] - C[:, np.maximum(j - g, 0)]
+        right_cnt = C[:, np.minimum(j + g + 1, Wc)] - C[:, j + 1]
+        M = M | ((left_cnt > 0) & (right_cnt > 0))
+    P = np.zeros((M.shape[0], Wc + 2), dtype=np.int8)
+    P[:, 1:-1] = M
+    d = np.diff(P, axis=1)
+    rs, s = np.nonzero(d == 1)
+    _, e = np.nonzero(d == -1)
+    if rs.size == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return PipeRuns(empty, empty, empty, np.zeros(0, bool), valid_fraction)
+    length = e - s
+    order = np.lexsort((-length, rs))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = rs[order][1:] != rs[order][:-1]
+    pick = order[first]
+    min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
+    pick = pick[length[pick] >= min_run]
+    r, s0, e0 = rs[pick], s[pick], e[pick] - 1
+    cut = (s0 == 0) | (e0 == Wc - 1)
+    return PipeRuns(rows[r], s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut,
+                    valid_fraction)
+
+
+@dataclass
+class RowVertices:
+    """Per-row vertices of q: the generatrix points before the line fit."""
+
+    rows: np.ndarray      # (n,) int
+    centre: np.ndarray    # (n,) int window centre column
+    t: np.ndarray         # (n,) vertex offset from the centre, px (float)
+    q: np.ndarray         # (n,) inverse depth at the vertex, 1/m
+    mask: np.ndarray      # (n, 2k+1) bool, window pixels that entered the fit
+    k: int                # window half-width, px
+
+
+def _poly_vertex(qw, mask, k, degree):
+    """Vertex (t px, q) of a least-squares polynomial in each row of qw (n, 2k+1)."""
+    n = qw.shape[0]
+    tt = np.arange(-k, k + 1) / k
+    V = tt[:, None] ** np.arange(degree + 1)[None, :]
+    d = degree + 1
+    m = mask.astype(np.float64)
+    cnt = m.sum(axis=1)
+    qmean = np.where(mask, qw, 0.0).sum(axis=1) / np.maximum(cnt, 1)
+    y = np.where(mask, qw - qmean[:, None], 0.0)
+    G = (m @ (V[:, :, None] * V[:, None, :]).reshape(-1, d * d)).reshape(n, d, d)
+    b = y @ V
+    c = np.linalg.solve(G, b[..., None])[..., 0]
+    t = -c[:, 1] / (2.0 * c[:, 2])
+    if degree > 2:
+        for _ in range(4):
+            d1 = c[:, 1] + 2 * c[:, 2] * t + 3 * c[:, 3] * t ** 2
+            d2 = 2 * c[:, 2] + 6 * c[:, 3] * t
+            if degree == 4:
+                d1 = d1 + 4 * c[:, 4] * t ** 3
+                d2 = d2 + 12 * c[:, 4] * t ** 2
+            t = t - d1 / d2
+    else:
+        d2 = 2 * c[:, 2]
+    qv = qmean + (c * t[:, None] ** np.arange(d)[None, :]).sum(axis=1)
+    ok = np.isfinite(t) & (d2 < 0)
+    t = np.where(ok, t, 0.0)
+    return t * k, qv, ok
+
+
+def _gather(up, rows, cols):
+    """up[rows[:, None], cols] for windows that may leave the image (NaN outside)."""
+    H, W = up.shape
+    inside = (cols >= 0) & (cols < W)
+    vals = up[rows[:, None], np.clip(cols, 0, W - 1)].astype(np.float64)
+    vals[~inside] = np.nan
+    return vals
+
+
+def row_vertices(up, geom, runs, params):
+    """Vertices of q per usable row. Returns (RowVertices, reason) (reason '' when fine)."""
+    keep = ~runs.cut
+    if not np.any(keep):
+        return None, 'the pipe is cut by the left or right image border in every row'
+    rows, left, right = runs.rows[keep], runs.left[keep], runs.right[keep]
+    half = 0.5 * (right - left)
+    h_med = float(np.median(half))
+    centre = np.round(0.5 * (left + right)).astype(np.intp)
+    if params.subpixel:
+        k = max(3, int(round(params.window * h_med)))
+        ok = np.ones(rows.size, dtype=bool)
+        for it in range(3):
+            cols = centre[:, None] + np.arange(-k, k + 1)[None, :]
+            upw = _gather(up, rows, cols)
+            qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
+            mask = np.isfinite(qw)
+            mask[:, 1:-1] &= mask[:, :-2] & mask[:, 2:]  # drop pixels beside a hole
+            enough = mask.mean(axis=1) >= params.min_window_valid
+            t = np.zeros(rows.size)
+            qv = np.full(rows.size, np.nan)
+            if np.any(enough):
+                t[enough], qv[enough], ok_e = _poly_vertex(qw[enough], mask[enough], k,
+                                                           params.degree)
+                ok = enough.copy()
+                ok[enough] = ok_e
+            else:
+                ok = enough
+            shift = np.where(ok, np.clip(np.round(t), -k, k), 0).astype(np.intp)
+            if it == 2 or not np.any(shift):
+                break
+            centre = centre + shift  # re-centre the window on the vertex and fit again
+        ok &= np.abs(t) <= 0.5 * k
+        margin = params.edge_margin * half
+        inside = (centre - k >= left + margin) & (centre + k <= right - margin)
+        ok &= inside
+        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k), ''
+    a = max(1, int(round(params.search * h_med)))
+    cols = centre[:, None] + np.arange(-a, a + 1)[None, :]
+    upw = _gather(up, rows, cols)
+    qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
+    has = np.any(np.isfinite(qw), axis=1)
+    j = np.argmax(np.where(np.isfinite(qw), qw, -np.inf), axis=1)
+    qv = qw[np.arange(rows.size), j]
+    c = centre + j - a
+    margin = params.edge_margin * half
+    ok = has & (c >= left + margin) & (c <= right - margin)
+    return RowVertices(rows[ok], c[ok], np.zeros(int(ok.sum())), qv[ok],
+                       np.isfinite(qw[ok]), 0), ''
+
+
+def vertex_points(geom, rv, t=None, q=None):
+    """Generatrix points D (n, 3), m, from row vertices (optionally corrected t, q)."""
+    t = rv.t if t is None else t
+    q = rv.q if q is None else q
+    uc = (rv.centre + t - geom.cx) / geom.fx
+    vc = geom.v_row[rv.rows]
+    Z = 1.0 / q
+    return np.stack([uc * Z, vc * Z, Z], axis=-1)
+
+
+def model_vertex_bias(geom, rv, axis, radius, degree):
+    """The fitted-minus-true vertex (dt px, dq 1/m) of the model cylinder in each row.
+
+    The model's q profile is sampled on the rows' own windows and masks and fitted as the
+    data were; the true vertex is the model's generatrix point in the row plane.
+    """
+    k = rv.k
+    cols = rv.centre[:, None] + np.arange(-k, k + 1)[None, :]
+    uc = (cols - geom.cx) / geom.fx
+    vc = geom.v_row[rv.rows]
+    Zm = ray_cylinder_depth(uc, vc[:, None], axis, radius)
+    qm = 1.0 / Zm
+    mask = rv.mask & np.isfinite(qm)
+    good = mask.mean(axis=1) >= 0.5
+    dt = np.zeros(rv.rows.size)
+    dq = np.zeros(rv.rows.size)
+    if not np.any(good):
+        return dt, dq, good
+    tf, qf, okf = _poly_vertex(qm[good], mask[good], k, degree)
+    # the model's true generatrix point in the plane y = v z (docs/feature_extraction.md)
+    s = math.sqrt(1.0 + axis.w ** 2)
+    v = vc[good]
+    y = (v * axis.z_o - v * radius / s - radius * axis.w / s) / (1.0 - v * axis.w)
+    Gx = axis.x_o + axis.u * y
+    Gz = axis.z_o + axis.w * y - radius / s
+    t_true = Gx / Gz * geom.fx + geom.cx - rv.centre[good]
+    dt[good] = tf - t_true
+    dq[good] = qf - 1.0 / Gz
+    good[good] = okf
+    return dt, dq, good
+
+
+@dataclass
+class LineFit:
+    """x = u y + x_D, z = w y + z_D fitted to generatrix points."""
+
+    u: float
+    x_d: float
+    w: float
+    z_d: float
+    inliers: np.ndarray   # (n,) bool
+    rms: float            # RMS distance of the inliers from the line, m
+
+
+def fit_line(D, robust=True, k_sigma=3.5, max_iter=10):
+    """Fit the generatrix line to points D (n, 3); rows beyond k_sigma robust sigmas out."""
+    Y = D[:, 1]
+    A = np.stack([Y, np.ones_like(Y)], axis=1)
+    inl = np.ones(D.shape[0], dtype=bool)
+    for _ in range(max_iter if robust else 1):
+        sol, *_ = np.linalg.lstsq(A[inl], D[inl][:, [0, 2]], rcond=None)
+        r = D[:, [0, 2]] - A @ sol
+        if not robust:
+            break
+        med = np.median(r[inl], axis=0)
+        mad = 1.4826 * np.median(np.abs(r[inl] - med), axis=0)
+        mad = np.maximum(mad, 1e-9)
+        new = np.all(np.abs(r - med) <= k_sigma * mad, axis=1)
+        if new.sum() < 3 or np.array_equal(new, inl):
+            break
+        inl = new
+    (u, w), (x_d, z_d) = sol[0], sol[1]
+    # distance from the line ~ residuals scaled by the direction's tilt
+    rms = float(np.sqrt(np.mean(np.sum(r[inl] ** 2, axis=1)))) if np.any(inl) else math.nan
+    return LineFit(float(u), float(x_d), float(w), float(z_d), inl, rms)
+
+
+def axis_from_line(line, radius):
+    dx, dz = generatrix_offsets(line.u, line.w, radius)
+    return Axis(line.x_d + dx, line.z_d + dz, line.u, line.w)
+
+
+@dataclass
+class GeneratrixResult:
+    axis: Axis            # None when invalid
+    valid: bool
+    reason: str
+    points: np.ndarray    # (n, 3) generatrix points used (inliers), m
+    rms: float            # RMS residual of the line fit, m
+    vertices: RowVertices
+
+
+def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None):
+    """The axis of a cylinder of `radius` (m) from the phase map `up` by the generatrix route.
+
+    Returns a `GeneratrixResult`; `valid` False with a `reason` (never raises on the map's
+    content).
+    """
+    if runs is None:
+        runs = pipe_runs(up, params.row_step, params.close_px)
+    if runs.rows.size < params.min_rows:
+        return _invalid(f'no pipe: only {runs.rows.size} rows show a lit run '
+                        f'(need {params.min_rows})')
+    cut = int(runs.cut.sum())
+    if cut > 0.5 * runs.rows.size:
+        return _invalid(f'the pipe is cut by the left or right image border in {cut} of '
+                        f'{runs.rows.size} rows')
+    rv, reason = row_vertices(up, geom, runs, params)
+    if rv is None:
+        return _invalid(reason)
+    if rv.rows.size < params.min_rows:
+        return _invalid(f'too few valid rows: {rv.rows.size} rows gave a vertex inside the '
+                        f'pipe (need {params.min_rows})', rv)
+    D = vertex_points(geom, rv)
+    line = fit_line(D, params.robust, params.outlier_sigma)
+    axis = axis_from_line(line, radius)
+    if params.subpixel:
+        for _ in range(params.debias_iterations):
+            dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree)
+            D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
+            line = fit_line(D[good], params.robust, params.outlier_sigma)
+            full = np.zeros(good.size, dtype=bool)
+            full[np.flatnonzero(good)[line.inliers]] = True
+            line.inliers = full
+            axis = axis_from_line(line, radius)
+    inl = line.inliers
+    if inl.sum() < params.min_rows:
+        return _invalid(f'too few valid rows: {int(inl.sum())} generatrix points survived '
+                        f'the outlier rejection (need {params.min_rows})', rv)
+    vals = axis.as_array()
+    if not np.all(np.isfinite(vals)) or axis.z_o <= 0:
+        return _invalid('the fitted axis is not in front of the camera', rv)
+    return GeneratrixResult(axis, True, '', D[inl], line.rms, rv)
+
+
+def _invalid(reason, rv=None):
+    return GeneratrixResult(None, False, reason, np.zeros((0, 3)), math.nan, rv)
