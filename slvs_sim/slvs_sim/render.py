@@ -281,12 +281,15 @@ class Renderer:
         x, y, z = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
         nx, ny, nz = x / R, y / R, np.zeros_like(x)
         if sc.roughness > 0.0:
-            theta = np.arctan2(y, x)
-            h, h_s, h_z = sc.surface_deviation(theta, z)
-            # the radius grows at rate (d_perp . n) < 0 along the ray: bumps come nearer
+            # the radius grows at rate (d_perp . n) < 0 along the ray: bumps come nearer;
+            # two fixed-point steps solve radius(t) = R + h(theta(t), z(t)) to second order
             rate = np.minimum(dx * nx + dy * ny, -1e-6)
-            t = t + h / rate
-            x, y, z = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
+            t0 = t
+            for _ in range(2):
+                theta = np.arctan2(y, x)
+                h, h_s, h_z = sc.surface_deviation(theta, z)
+                t = t0 + h / rate
+                x, y, z = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
             # n = radial - grad h (tangent s = (-sin, cos, 0), axial e_z), normalised
             nx, ny, nz = nx + h_s * ny, ny - h_s * nx, -h_z
             nn = np.sqrt(nx * nx + ny * ny + nz * nz)

@@ -32,9 +32,8 @@ def test_roll_zero_points_pipe_x_at_camera():
     to_cam -= np.dot(to_cam, T[:3, 2]) * T[:3, 2]
     np.testing.assert_allclose(T[:3, 0], to_cam / np.linalg.norm(to_cam), atol=1e-12)
     T2 = gt.camera_pose_for_features(S_DESIRED, 0.3)
-    np.testing.assert_allclose(T2, T @ make_pose([[np.cos(.3), -np.sin(.3), 0],
-                                                   [np.sin(.3), np.cos(.3), 0], [0, 0, 1]]),
-                               atol=1e-12)
+    Rz = [[np.cos(.3), -np.sin(.3), 0], [np.sin(.3), np.cos(.3), 0], [0, 0, 1]]
+    np.testing.assert_allclose(T2, T @ make_pose(Rz), atol=1e-12)
 
 
 def test_features_describe_the_axis_and_seam():
