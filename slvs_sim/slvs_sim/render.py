@@ -244,7 +244,7 @@ class Renderer:
 
     @property
     def shape(self):
-        """Image shape (H, W)."""
+        """Image size as a tuple (H, W)."""
         return self.rig.camera.height, self.rig.camera.width
 
     # -- geometry --------------------------------------------------------------------------
@@ -376,7 +376,7 @@ class Renderer:
         return v
 
     def signal(self, geom, pattern):
-        """The noise-free signal (DN, 8-bit scale, float32 (H, W)) under one pattern."""
+        """The noise-free image under one pattern: DN on the 8-bit scale, float32, (H, W)."""
         if not isinstance(pattern, Pattern):
             raise TypeError(f'pattern must be a slvs_phase.patterns.Pattern, got {type(pattern)}')
         if geom.shape != self.shape:
