@@ -1,0 +1,286 @@
+"""trigger_driver in-process: sim backend against a fake sim_camera, files backend, faults,
+parameter checks, free running. Each test has a private rclpy Context."""
+
+import threading
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from slvs_msgs.msg import FringeFrame, PatternRequest
+from slvs_msgs.srv import Capture
+
+from slvs_phase.acquisition.base import Frame
+from slvs_phase.acquisition.files_backend import write_recording
+from slvs_phase.image_conversions import array_to_image_fields, image_to_array
+from slvs_phase.nodes.trigger_driver import build_pattern_set, TriggerDriver
+from slvs_phase.patterns import dual_frequency, Pattern
+
+QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.steps': [3],
+         'pattern.fringes': [4.0], 'timing.frame_timeout': 0.5, 'timing.max_retries': 1}
+PSET = dual_frequency(steps=3, fringes=4.0, width=64, height=8)
+
+
+class FakeSimCamera:
+    """Answers pattern requests with the pattern's row, 6 rows high, the request's stamp."""
+
+    def __init__(self, node):
+        self.behaviour = 'ok'
+        self.requests = []
+        self.pub = node.create_publisher(Image, 'camera/image_raw', QOS)
+        node.create_subscription(PatternRequest, 'projector/pattern', self.on_request, QOS)
+
+    def image(self, req):
+        p = req.pattern
+        pattern = Pattern(req.index, p.group, p.period_px, p.steps, p.step)
+        row = PSET.image(pattern)[0]
+        return np.broadcast_to(row, (6, row.size)).copy()
+
+    def on_request(self, req):
+        self.requests.append(req)
+        if self.behaviour == 'silent':
+            return
+        a = self.image(req)
+        if self.behaviour == 'wrong_size':
+            a = a[:, :50]
+        f = array_to_image_fields(a)
+        msg = Image(height=f['height'], width=f['width'], encoding=f['encoding'],
+                    step=f['step'], data=f['data'])
+        msg.header.stamp = req.header.stamp
+        if self.behaviour == 'rgb':
+            msg.encoding = 'rgb8'
+        self.pub.publish(msg)
+
+
+class Graph:
+    def __init__(self, params, fake_camera=True):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, args=['--ros-args', '--disable-rosout-logs'])
+        overrides = [Parameter(k, value=v) for k, v in params.items()]
+        self.driver = TriggerDriver(context=self.context, parameter_overrides=overrides)
+        self.peer = rclpy.create_node('peer', namespace='slvs', context=self.context)
+        self.camera = FakeSimCamera(self.peer) if fake_camera else None
+        self.frames = []
+        self.cv = threading.Condition()
+        self.peer.create_subscription(FringeFrame, 'fringe/frames', self.on_frame, QOS)
+        self.client = self.peer.create_client(Capture, 'capture')
+        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor.add_node(self.driver)
+        self.executor.add_node(self.peer)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+        assert self.client.wait_for_service(timeout_sec=10)
+
+    def on_frame(self, msg):
+        with self.cv:
+            self.frames.append(msg)
+            self.cv.notify_all()
+
+    def wait_frames(self, n, timeout=10):
+        with self.cv:
+            assert self.cv.wait_for(lambda: len(self.frames) >= n, timeout), \
+                f'{len(self.frames)} of {n} frames'
+            return list(self.frames)
+
+    def capture(self, timeout=0.0, wait=30):
+        fut = self.client.call_async(Capture.Request(timeout=timeout))
+        done = threading.Event()
+        fut.add_done_callback(lambda _: done.set())
+        assert done.wait(wait), 'no capture response'
+        return fut.result()
+
+    def close(self):
+        self.executor.shutdown(timeout_sec=2)
+        self.driver.destroy_node()
+        self.peer.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(5)
+
+
+@pytest.fixture
+def graph_factory():
+    graphs = []
+
+    def make(params=None, **kw):
+        g = Graph(dict(SMALL, **(params or {})), **kw)
+        graphs.append(g)
+        return g
+
+    yield make
+    for g in graphs:
+        g.close()
+
+
+def wait_subscribed(g):
+    pub = g.driver._pattern_pub
+    with g.cv:
+        assert g.cv.wait_for(lambda: pub.get_subscription_count() > 0, 10)
+
+
+def test_sim_capture_publishes_the_sequence_with_metadata(graph_factory):
+    g = graph_factory()
+    wait_subscribed(g)
+    r1 = g.capture()
+    assert r1.success, r1.message
+    assert r1.frames == PSET.count and r1.message == ''
+    frames = g.wait_frames(PSET.count)
+    assert [f.index for f in frames] == list(range(PSET.count))
+    reqs = g.camera.requests
+    for f, p, req in zip(frames, PSET.patterns(), reqs):
+        assert f.sequence_id == r1.sequence_id and f.count == PSET.count
+        assert (f.pattern.group, f.pattern.step, f.pattern.steps) == (p.group, p.step, p.steps)
+        assert f.pattern.period_px == p.period_px and f.pattern.width_px == 64
+        assert f.pattern.phase_shift == pytest.approx(p.phase_shift)
+        assert list(f.group_periods_px) == [64.0, 16.0] and list(f.group_steps) == [3, 3]
+        assert f.header.stamp == req.header.stamp == f.image.header.stamp
+        assert f.header.frame_id == 'camera_optical_frame' and f.image.encoding == 'mono8'
+        img = image_to_array(f.image.height, f.image.width, f.image.encoding,
+                             f.image.is_bigendian, f.image.step, f.image.data)
+        np.testing.assert_array_equal(img[0], PSET.image(p)[0])
+        assert req.sequence_id == r1.sequence_id and req.count == PSET.count
+    r2 = g.capture()
+    assert r2.success and r2.sequence_id == r1.sequence_id + 1
+    assert len(g.wait_frames(2 * PSET.count)) == 2 * PSET.count
+
+
+@pytest.mark.parametrize('behaviour, params, match', [
+    ('silent', {}, 'no image from the simulated camera on camera/image_raw'),
+    ('wrong_size', {'camera.width': 64, 'camera.height': 6}, '50 x 6 px, expected 64 x 6 px'),
+    ('rgb', {}, "encoding 'rgb8' is not accepted"),
+])
+def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
+        graph_factory, behaviour, params, match):
+    g = graph_factory(dict({'timing.frame_timeout': 0.2}, **params))
+    wait_subscribed(g)
+    g.camera.behaviour = behaviour
+    r = g.capture()
+    assert not r.success and r.frames == 0
+    assert match in r.message and 'frame 1 of 6' in r.message and '2 attempts' in r.message
+    assert g.frames == []  # an aborted sequence is never published
+    g.camera.behaviour = 'ok'
+    r = g.capture()
+    assert r.success, r.message
+    frames = g.wait_frames(PSET.count)
+    assert {f.sequence_id for f in frames} == {r.sequence_id}
+
+
+def test_no_sim_camera_and_capture_deadline(graph_factory):
+    g = graph_factory(fake_camera=False)
+    r = g.capture()
+    assert not r.success and 'is sim_camera running' in r.message
+    g.camera = FakeSimCamera(g.peer)
+    wait_subscribed(g)
+    g.camera.behaviour = 'silent'
+    r = g.capture(timeout=0.3)
+    assert not r.success and 'deadline' in r.message
+
+
+def test_files_backend_replays_bit_exact_through_the_node(graph_factory, tmp_path):
+    pset = build_pattern_set(3, [3, 3, 4], [2.0, 6.0], 48, 10)
+    rng = np.random.default_rng(7)
+    seq = [(p, Frame(rng.integers(0, 65535, (12, 20), dtype=np.uint16, endpoint=True),
+                     1_700_000_000_123_456_789 + p.index)) for p in pset.patterns()]
+    write_recording(str(tmp_path), pset, [seq])
+    g = graph_factory({'backend': 'files', 'files.path': str(tmp_path)}, fake_camera=False)
+    r = g.capture()
+    assert r.success, r.message
+    frames = g.wait_frames(pset.count)
+    for msg, (p, fr) in zip(frames, seq):
+        img = image_to_array(msg.image.height, msg.image.width, msg.image.encoding,
+                             msg.image.is_bigendian, msg.image.step, msg.image.data)
+        assert msg.image.encoding == 'mono16'
+        np.testing.assert_array_equal(img, fr.image)
+        assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == fr.stamp_ns
+        assert (msg.pattern.group, msg.pattern.step) == (p.group, p.step)
+    assert list(frames[0].group_steps) == [3, 3, 4]
+    assert list(frames[0].group_periods_px) == [48.0, 24.0, 8.0]
+
+
+def test_files_backend_bad_folder_fails_and_keeps_serving(graph_factory, tmp_path):
+    g = graph_factory({'backend': 'files', 'files.path': str(tmp_path)}, fake_camera=False)
+    r = g.capture()
+    assert not r.success and 'has no manifest.yaml' in r.message
+    seq = [(p, Frame(np.zeros((4, 4), np.uint8), 1)) for p in PSET.patterns()]
+    write_recording(str(tmp_path), PSET, [seq])
+    assert g.capture().success  # the recording appeared: the next request opens it
+
+
+def test_genicam_backend_with_the_simulator_producer(graph_factory):
+    from slvs_phase.acquisition.genicam_backend import simulator_cti_path
+    if simulator_cti_path() is None:
+        pytest.skip('no viky.cti')
+    g = graph_factory({'backend': 'genicam', 'genicam.cti': simulator_cti_path(),
+                       'genicam.device': '2', 'camera.width': 400, 'camera.height': 400,
+                       'timing.frame_timeout': 2.0}, fake_camera=False)
+    r = g.capture()
+    assert r.success, r.message
+    frames = g.wait_frames(PSET.count)
+    assert all(f.image.width == 400 and f.image.height == 400 for f in frames)
+
+
+def test_window_projector_that_fails_to_open(graph_factory):
+    from slvs_phase.acquisition.genicam_backend import simulator_cti_path
+    pytest.importorskip('pygame')
+    if simulator_cti_path() is None:
+        pytest.skip('no viky.cti')
+    g = graph_factory({'backend': 'genicam', 'genicam.cti': simulator_cti_path(),
+                       'projector': 'window', 'window.display': 4,
+                       'window.video_driver': 'dummy'}, fake_camera=False)
+    r = g.capture()
+    assert not r.success and 'projector display 4 does not exist' in r.message
+    r = g.capture()  # still serving, and still saying why
+    assert not r.success and 'display 4' in r.message
+
+
+def test_parameter_changes_are_checked(graph_factory):
+    g = graph_factory()
+    d = g.driver
+    res = d.set_parameters([Parameter('pattern.fringes', value=[4.0, 8.0])])
+    assert not res[0].successful and 'pattern.fringes needs 1 value' in res[0].reason
+    res = d.set_parameters_atomically([Parameter('pattern.frequencies', value=3),
+                                       Parameter('pattern.fringes', value=[2.0, 4.0])])
+    assert res.successful
+    res = d.set_parameters([Parameter('camera.width', value=10)])
+    assert not res[0].successful and 'both' in res[0].reason
+    res = d.set_parameters([Parameter('pattern.steps', value=[40])])
+    assert not res[0].successful and 'queue depth 50' in res[0].reason
+    res = d.set_parameters([Parameter('timing.settle', value=-1.0)])
+    assert not res[0].successful
+    res = d.set_parameters([Parameter('backend', value='files')])
+    assert not res[0].successful  # read-only
+    wait_subscribed(g)
+    r = g.capture()
+    assert r.success and r.frames == 9  # the new triple-frequency set: 3 + 3 + 3
+
+
+@pytest.mark.parametrize('params, match', [
+    ({'backend': 'camera'}, 'backend must be one of sim, files, genicam'),
+    ({'projector': 'window'}, 'works with the genicam backend only'),
+    ({'backend': 'files'}, 'needs files.path'),
+    ({'pattern.steps': [2]}, 'at least 3 phase steps'),
+    ({'genicam.features': ['Gain']}, 'Name=value'),
+])
+def test_bad_start_up_parameters_are_refused(params, match):
+    context = rclpy.Context()
+    rclpy.init(context=context, args=['--ros-args', '--disable-rosout-logs'])
+    try:
+        with pytest.raises(ValueError, match=match):
+            TriggerDriver(context=context, parameter_overrides=[
+                Parameter(k, value=v) for k, v in params.items()])
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_free_running_publishes_without_requests(graph_factory):
+    g = graph_factory({'mode': 'free_running'})
+    frames = g.wait_frames(3 * PSET.count, timeout=20)
+    ids = [f.sequence_id for f in frames]
+    assert ids == sorted(ids)
+    for sid in set(ids[:2 * PSET.count]):
+        assert [f.index for f in frames if f.sequence_id == sid][:PSET.count] == \
+            list(range(PSET.count))
+    assert g.capture().success
