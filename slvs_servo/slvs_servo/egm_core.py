@@ -95,13 +95,61 @@ def twist_transform(b_T_a):
 
 
 def rotation_exp(rotvec):
-    """The rotation matrix of a rotation vector (rad)."""
-    return Rotation.from_rotvec(rotvec).as_matrix()
+    """The rotation matrix of a rotation vector (rad), by Rodrigues' formula."""
+    r = np.asarray(rotvec, dtype=np.float64)
+    th = math.sqrt(float(r @ r))
+    if th < 1e-12:
+        return np.eye(3) + hat(r)
+    K = hat(r / th)
+    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
 
 
 def rotation_log(R):
     """The rotation vector (rad, |.| <= pi) of a rotation matrix."""
-    return Rotation.from_matrix(R).as_rotvec()
+    R = np.asarray(R, dtype=np.float64)
+    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
+    th = math.acos(c)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return 0.5 * axis
+    if math.pi - th < 1e-3:  # near pi the antisymmetric part vanishes
+        return Rotation.from_matrix(R).as_rotvec()
+    return (th / (2.0 * math.sin(th))) * axis
+
+
+def quaternion_to_matrix(q_xyzw):
+    """The rotation matrix of a quaternion [x, y, z, w] (normalised here)."""
+    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / np.linalg.norm(q_xyzw)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def matrix_to_quaternion(R):
+    """The unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def orthonormalise(R):
+    """The rotation nearest to R (one Gram-Schmidt-free polar step, for drift removal)."""
+    return 1.5 * R - 0.5 * (R @ R.T @ R)
 
 
 @dataclass(frozen=True)
@@ -175,7 +223,7 @@ class EgmCommand:
 
         The speed is [vx, vy, vz] in mm/s then [wx, wy, wz] in deg/s (speedRef.cartesians).
         """
-        q = Rotation.from_matrix(self.base_T_tool[:3, :3]).as_quat()
+        q = matrix_to_quaternion(self.base_T_tool[:3, :3])
         speed = np.concatenate([self.linear_velocity * 1000.0,
                                 np.degrees(self.angular_velocity)])
         return self.base_T_tool[:3, 3] * 1000.0, np.array([q[3], q[0], q[1], q[2]]), speed
@@ -293,7 +341,9 @@ class EgmBridgeCore:
         EgmCommand
             The reference to send. Unanchored cores anchor at the feedback first.
         """
-        fb = check_pose(base_T_tool_fb, 'base_T_tool_fb')
+        fb = np.asarray(base_T_tool_fb, dtype=np.float64)
+        if fb.shape != (4, 4) or not np.isfinite(fb).all():
+            raise ValueError('base_T_tool_fb must be a finite 4 x 4 pose')
         if self._ref is None:
             self.anchor(fb)
         lim = self.limits
@@ -336,8 +386,7 @@ class EgmBridgeCore:
         if angle > lim.max_rotation:
             R_new = rotation_exp(r * (lim.max_rotation / angle)) @ R_a
             reasons.append('orientation')
-        u, _, vt = np.linalg.svd(R_new)
-        R_new = u @ vt
+        R_new = orthonormalise(R_new)
         self._ref[:3, 3] = p_clip
         self._ref[:3, :3] = R_new
         self._v = (p_clip - p_old) / dt

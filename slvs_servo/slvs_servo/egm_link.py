@@ -20,9 +20,8 @@ import time
 from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from slvs_servo.egm_core import EgmCommand
+from slvs_servo.egm_core import EgmCommand, matrix_to_quaternion, quaternion_to_matrix
 
 MCI_UNDEFINED, MCI_ERROR, MCI_STOPPED, MCI_RUNNING = 0, 1, 2, 3
 
@@ -45,7 +44,7 @@ def egm_pose_to_matrix(pose, what='pose'):
         raise ValueError(f'{what}: position must be finite and the quaternion of unit length '
                          f'(|q| = {n:.4g})')
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q / n).as_matrix()
+    T[:3, :3] = quaternion_to_matrix(q)
     T[:3, 3] = p
     return T
 
@@ -53,9 +52,7 @@ def egm_pose_to_matrix(pose, what='pose'):
 def fill_egm_pose(pose, T):
     """Write a 4 x 4 pose (m) into an egm_pb2.EgmPose (mm, quaternion u0 = w)."""
     T = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    if q[3] < 0:  # one hemisphere, so a reader comparing numbers sees no sign flips
-        q = -q
+    q = matrix_to_quaternion(T[:3, :3])  # w >= 0: a reader comparing numbers sees no flips
     pose.pos.x, pose.pos.y, pose.pos.z = (float(v) for v in T[:3, 3] * 1000.0)
     pose.orient.u0, pose.orient.u1 = float(q[3]), float(q[0])
     pose.orient.u2, pose.orient.u3 = float(q[1]), float(q[2])

@@ -38,12 +38,55 @@ from scipy.spatial.transform import Rotation, Slerp
 RUNNING, STOPPED, MOVING = 'running', 'stopped', 'moving'
 
 
-def _rotvec(R):
-    return Rotation.from_matrix(R).as_rotvec()
+def _hat(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
 def _exp(r):
-    return Rotation.from_rotvec(r).as_matrix()
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = math.sqrt(float(r @ r))
+    if th < 1e-12:
+        return np.eye(3) + _hat(r)
+    K = _hat(r / th)
+    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+
+
+def _rotvec(R):
+    """Rotation vector of a rotation matrix."""
+    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
+    th = math.acos(c)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return 0.5 * axis
+    if math.pi - th < 1e-3:
+        return Rotation.from_matrix(R).as_rotvec()
+    return (th / (2.0 * math.sin(th))) * axis
+
+
+def _quat_to_matrix(x, y, z, w):
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _matrix_to_quat(R):
+    """[x, y, z, w] with w >= 0 (Shepperd)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.array(q) / math.sqrt(sum(v * v for v in q))
+    return -q if q[3] < 0 else q
 
 
 def _pose(T, what):
@@ -158,7 +201,7 @@ def parse_egm_sensor(data):
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and abs(n - 1.0) < 1e-2):
             raise ValueError('planned.cartesian: finite position and unit quaternion needed')
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(q / n).as_matrix()
+        T[:3, :3] = _quat_to_matrix(*(q / n))
         T[:3, 3] = p
         out.base_T_tool = T
     if msg.HasField('speedRef') and msg.speedRef.HasField('cartesians'):
@@ -207,6 +250,7 @@ class EgmControllerCore:
         self._restart_at = None
         self._move = None
         self.events = deque(maxlen=50)
+        self.event_count = 0
         if start:
             self.start_session(now)
 
@@ -235,6 +279,7 @@ class EgmControllerCore:
 
     def _event(self, text):
         self.events.append((self._t, text))
+        self.event_count += 1
 
     # -- RAPID ---------------------------------------------------------------------------
     def start_session(self, now):
@@ -365,8 +410,7 @@ class EgmControllerCore:
                 w = w * (cfg.max_angular_speed / wn)
             self._T[:3, 3] += v * dt
             R = _exp(w * dt) @ self._T[:3, :3]
-            u, _, vt = np.linalg.svd(R)
-            self._T[:3, :3] = u @ vt
+            self._T[:3, :3] = 1.5 * R - 0.5 * (R @ R.T @ R)
             e_p = T_ref[:3, 3] - self._T[:3, 3]
             e_r = _rotvec(T_ref[:3, :3] @ self._T[:3, :3].T)
             self.converged = bool(np.all(np.abs(e_p) <= cfg.convergence_linear)
@@ -412,9 +456,7 @@ class EgmControllerCore:
 
 
 def _fill_pose(pose, T):
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    if q[3] < 0:
-        q = -q
+    q = _matrix_to_quat(T[:3, :3])
     pose.pos.x, pose.pos.y, pose.pos.z = (float(v) for v in T[:3, 3] * 1000.0)
     pose.orient.u0, pose.orient.u1 = float(q[3]), float(q[0])
     pose.orient.u2, pose.orient.u3 = float(q[1]), float(q[2])

@@ -1,15 +1,180 @@
-"""The sim_egm_robot node (placeholder until its issue lands): starts, spins, exits cleanly."""
+"""The sim_egm_robot node: an ABB controller emulator speaking EGM over UDP on 127.0.0.1.
 
+Sends EgmRobot at the EGM rate to the bridge's port, applies the EgmSensor answers with a
+lag (slvs_sim.egm_controller, slvs_sim.egm_server), and publishes the flange pose on
+`sim/flange_pose` (geometry_msgs/PoseStamped, flange in world, m) for sim_camera.
+`sim/move_flange` (PoseStamped, flange in world) emulates RAPID's MoveL to a path point
+before an EGM session: the running session ends, the flange moves there (at once or at
+`move_linear_speed` / `move_angular_speed`) and a new session starts from there. See the
+package README, section "EGM controller emulator".
+"""
+
+import math
+import time
+
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from scipy.spatial.transform import Rotation
+
+from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
+from slvs_sim.egm_server import EgmControllerServer
+
+IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+
+
+def pose_from_vector(values, what):
+    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
+        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
+                         f'non-zero quaternion), got {list(values)!r}')
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
+
+
+def _range(lo, hi):
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
 
 
 class SimEgmRobot(Node):
-    """sim_egm_robot: see the package README for its topics and parameters."""
+    """sim_egm_robot: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
         super().__init__('sim_egm_robot', namespace='slvs', **kwargs)
+        d = EgmControllerConfig()
+        ro = {'read_only': True}
+        port_range = [IntegerRange(from_value=0, to_value=65535, step=1)]
+        self._declare('bridge_address', '127.0.0.1', 'where egm_bridge listens (UdpUc remote '
+                      'address)', **ro)
+        self._declare('bridge_port', 6511, 'egm_bridge UDP port (UdpUc remote port)',
+                      integer_range=port_range, **ro)
+        self._declare('local_address', '127.0.0.1', "the controller's own address", **ro)
+        self._declare('local_port', 0, "the controller's own UDP port (0: any free one)",
+                      integer_range=port_range, **ro)
+        self._declare('initial_flange_pose', [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                      'flange in world at start, [x, y, z, qx, qy, qz, qw] (m)', **ro)
+        self._declare('e_T_tool', IDENTITY_POSE, 'the EGM tool in the flange, [x, y, z, qx, '
+                      'qy, qz, qw] (m); identity for tool0', **ro)
+        self._declare('frame_id', 'world', 'frame_id of sim/flange_pose', **ro)
+        self._declare('cycle', d.cycle, 'EGM sample time, s', **ro,
+                      floating_point_range=_range(0.004, 0.1))
+        self._declare('lag', d.lag, 'delay before a received reference acts, s', **ro,
+                      floating_point_range=_range(0.0, 1.0))
+        self._declare('position_gain', d.position_gain, 'position correction gain, 1/s', **ro,
+                      floating_point_range=_range(0.1, 200.0))
+        self._declare('pos_corr_gain', d.pos_corr_gain, '\\PosCorrGain (0: speed only)', **ro,
+                      floating_point_range=_range(0.0, 1.0))
+        self._declare('comm_timeout', d.comm_timeout, '\\CommTimeout, s', **ro,
+                      floating_point_range=_range(0.01, 60.0))
+        self._declare('cond_time', d.cond_time, '\\CondTime, s (0: sessions never end on '
+                      'convergence)', **ro, floating_point_range=_range(0.0, 1e6))
+        self._declare('convergence_linear', d.convergence_linear, 'convergence bound per '
+                      'axis, m', **ro, floating_point_range=_range(1e-7, 1.0))
+        self._declare('convergence_angular', d.convergence_angular, 'convergence bound per '
+                      'rotation-vector component, rad', **ro,
+                      floating_point_range=_range(1e-7, 1.0))
+        self._declare('restart_delay', d.restart_delay, 'pause before an ended session '
+                      'restarts, s', **ro, floating_point_range=_range(0.0, 60.0))
+        self._declare('auto_restart', d.auto_restart, 'restart ended sessions', **ro)
+        self._declare('stream', True, 'send EgmRobot between sessions too (EGMStreamStart)',
+                      **ro)
+        self._declare('joints_deg', list(d.joints_deg), 'placeholder joint positions sent in '
+                      'feedBack.joints, deg', **ro)
+        self._declare('loss', 0.0, 'test impairment: probability of losing a packet', **ro,
+                      floating_point_range=_range(0.0, 0.9))
+        self._declare('jitter', 0.0, 'test impairment: max extra delay of sent packets, s',
+                      **ro, floating_point_range=_range(0.0, 1.0))
+        self._declare('seed', -1, 'impairment random seed (-1: from the clock)', **ro)
+        self._declare('publish_rate', 100.0, 'rate of sim/flange_pose, Hz', **ro,
+                      floating_point_range=_range(1.0, 250.0))
+        self._declare('move_linear_speed', 0.0, 'MoveL speed for sim/move_flange, m/s (0: '
+                      'jump there)', floating_point_range=_range(0.0, 2.0))
+        self._declare('move_angular_speed', 0.0, 'MoveL angular speed, rad/s (0: jump)',
+                      floating_point_range=_range(0.0, 10.0))
+
+        config = EgmControllerConfig(
+            cycle=self._p('cycle'), lag=self._p('lag'), position_gain=self._p('position_gain'),
+            pos_corr_gain=self._p('pos_corr_gain'), comm_timeout=self._p('comm_timeout'),
+            cond_time=self._p('cond_time'), convergence_linear=self._p('convergence_linear'),
+            convergence_angular=self._p('convergence_angular'),
+            restart_delay=self._p('restart_delay'), auto_restart=self._p('auto_restart'),
+            joints_deg=tuple(self._p('joints_deg')),
+            e_T_tool=pose_from_vector(self._p('e_T_tool'), 'e_T_tool'))
+        start = pose_from_vector(self._p('initial_flange_pose'), 'initial_flange_pose')
+        self._core = EgmControllerCore(start, config, now=time.monotonic())
+        seed = self._p('seed')
+        self._server = EgmControllerServer(
+            self._core, self._p('bridge_address'), self._p('bridge_port'),
+            self._p('local_address'), self._p('local_port'), stream=self._p('stream'),
+            loss=self._p('loss'), jitter=self._p('jitter'), seed=None if seed < 0 else seed)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._pose_pub = self.create_publisher(PoseStamped, 'sim/flange_pose', qos)
+        self.create_subscription(PoseStamped, 'sim/move_flange', self._on_move, qos)
+        self._n_events = 0
+        self.create_timer(1.0 / self._p('publish_rate'), self._publish)
+        self._server.start()
+        self.get_logger().info(
+            f'EGM controller emulator on UDP {self._server.address[0]}:{self._server.port} '
+            f'-> {self._p("bridge_address")}:{self._p("bridge_port")}')
+
+    def _declare(self, name, default, description, read_only=False, **ranges):
+        self.declare_parameter(name, default, ParameterDescriptor(
+            description=description, read_only=read_only, **ranges))
+
+    def _p(self, name):
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, params):
+        for p in params:
+            if p.name in ('move_linear_speed', 'move_angular_speed') and \
+                    not (isinstance(p.value, float) and math.isfinite(p.value) and p.value >= 0):
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} must be a number >= 0')
+        return SetParametersResult(successful=True)
+
+    def _on_move(self, msg):
+        p, o = msg.pose.position, msg.pose.orientation
+        try:
+            target = pose_from_vector([p.x, p.y, p.z, o.x, o.y, o.z, o.w], 'sim/move_flange')
+            self._core.move_to(target, time.monotonic(), self._p('move_linear_speed'),
+                               self._p('move_angular_speed'))
+        except ValueError as exc:
+            self.get_logger().warning(f'sim/move_flange ignored: {exc}')
+
+    def _publish(self):
+        count = self._core.event_count
+        if count != self._n_events:
+            new = list(self._core.events)[-min(count - self._n_events, 50):]
+            self._n_events = count
+            for _, text in new:
+                if '41822' in text:
+                    self.get_logger().warning(f'controller: {text}')
+                else:
+                    self.get_logger().info(f'controller: {text}')
+        T = self._core.base_T_flange
+        msg = PoseStamped()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.header.frame_id = self._p('frame_id')
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (
+            float(v) for v in T[:3, 3])
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        o = msg.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in q)
+        self._pose_pub.publish(msg)
+
+    def destroy_node(self):
+        self._server.stop()
+        return super().destroy_node()
 
 
 def main(args=None):
