@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from slvs_phase.calibration import default_rig, make_pose
 from slvs_sim import ground_truth as gt
-from slvs_sim.motion import integrate_twist, se3_exp
+from slvs_sim.motion import integrate_twist, se3_exp, TwistIntegrator
 
 S_DESIRED = np.array([0.05, 0.0, 0.45, 0.8, 1.0])
 S_INITIAL = np.array([0.03, 0.0, 0.5, 0.5, -0.2])
@@ -155,3 +155,26 @@ def test_integrate_twist_rejects_bad_input():
         integrate_twist(np.eye(4), [1, 2, 3], 0.1)
     with pytest.raises(ValueError, match='non-negative'):
         integrate_twist(np.eye(4), np.zeros(6), -1.0)
+
+
+def test_twist_integrator_applies_each_command_for_its_timeout():
+    T0 = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(S_INITIAL))
+    ig = TwistIntegrator(T0, timeout=0.1, now=10.0)
+    xi = np.array([0.01, 0.0, -0.02, 0.0, 0.1, 0.0])
+    ig.command(xi, 10.0)
+    assert ig.moving(10.05)
+    for t in np.arange(10.0, 10.5, 0.013):       # any tick times give the same motion
+        ig.advance(t)
+    assert not ig.moving(10.5)
+    np.testing.assert_allclose(ig.pose, integrate_twist(T0, xi, 0.1), atol=1e-12)
+    # a newer command supersedes the old one at its arrival
+    ig.command(xi, 11.0)
+    ig.command(-xi, 11.04)
+    ig.advance(12.0)
+    expect = integrate_twist(integrate_twist(integrate_twist(T0, xi, 0.1), xi, 0.04), -xi, 0.1)
+    np.testing.assert_allclose(ig.pose, expect, atol=1e-12)
+    ig.command(xi, 13.0)
+    ig.set_pose(T0, 13.02)
+    np.testing.assert_allclose(ig.advance(14.0), T0, atol=1e-12)
+    with pytest.raises(ValueError, match='timeout'):
+        ig.timeout = 0.0

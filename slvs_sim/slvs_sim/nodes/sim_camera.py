@@ -1,15 +1,414 @@
-"""The sim_camera node (placeholder until its issue lands): starts, spins, exits cleanly."""
+"""The sim_camera node: a simulated camera + projector rig looking at the pipe joint.
 
+Holds the camera pose in the world, answers every slvs_msgs/PatternRequest on
+`projector/pattern` with a rendered sensor_msgs/Image on `camera/image_raw` whose
+header.stamp equals the request's, and publishes the rig as `camera/camera_info` and
+`projector/camera_info` (reliable, transient local; projector p = K_p [R | t] with
+(R, t) = p_T_c). The pose moves by either
+
+- `motion_source: twist`: geometry_msgs/Twist on `cmd_vel` (camera velocity in the camera
+  optical frame), each command valid for `cmd_timeout` s, integrated exactly and published
+  at `integration_rate`;
+- `motion_source: flange_pose`: geometry_msgs/PoseStamped on `sim/flange_pose` (flange in
+  world, from sim_egm_robot); camera = flange e_T_c.
+
+`sim/set_camera_pose` (PoseStamped, camera in world) places the camera. Ground truth:
+`sim/camera_pose` (PoseStamped, camera in world) and `sim/ground_truth`
+(slvs_msgs/ServoFeatures, the exact features). Rendering runs on a worker thread; the
+geometry is ray-traced once per pose and cached. See the package README.
+"""
+
+from collections import deque
+import math
+import threading
+import time
+
+from geometry_msgs.msg import PoseStamped, Twist
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, Image
+from slvs_msgs.msg import PatternRequest, ServoFeatures
+from slvs_phase.calibration import default_rig, load_rig, rig_to_camera_info_fields
+from slvs_phase.image_conversions import array_to_image_fields
+from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
+
+from slvs_sim import ground_truth
+from slvs_sim.motion import TwistIntegrator
+from slvs_sim.render import Noise, Radiometry, Renderer
+from slvs_sim.scene import load_scene, PipeScene
+
+PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
+IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+MOTION_SOURCES = ('twist', 'flange_pose')
+QUEUE_DEPTH = 64
+
+
+def pose_from_vector(values, what):
+    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
+        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
+                         f'non-zero quaternion), got {list(values)!r}')
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
+
+
+def pose_from_msg(pose, what):
+    p, o = pose.position, pose.orientation
+    return pose_from_vector([p.x, p.y, p.z, o.x, o.y, o.z, o.w], what)
+
+
+def pose_to_msg(T, msg):
+    msg.position.x, msg.position.y, msg.position.z = (float(v) for v in T[:3, 3])
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    o = msg.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in q)
+    return msg
+
+
+def _range(lo, hi):
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
 
 
 class SimCamera(Node):
-    """sim_camera: see the package README for its topics and parameters."""
+    """sim_camera: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
         super().__init__('sim_camera', namespace='slvs', **kwargs)
+        ro = {'read_only': True}
+        rd, nd, sd = Radiometry(), Noise(), PipeScene()
+        self._declare('rig_file', '', 'rig calibration YAML (empty: default_rig(binning))',
+                      **ro)
+        self._declare('binning', 2, 'default rig: 2 = 1280 x 1024, 1 = 2560 x 2048', **ro,
+                      integer_range=[IntegerRange(from_value=1, to_value=2, step=1)])
+        self._declare('scene_file', '', 'pipe scene YAML (empty: the scene parameters below)',
+                      **ro)
+        self._declare('radius', sd.radius, 'pipe outer radius, m', **ro,
+                      floating_point_range=_range(0.005, 1.0))
+        self._declare('gap', sd.gap, 'I-groove gap, m', **ro,
+                      floating_point_range=_range(0.0, 0.05))
+        self._declare('length', sd.length, 'length of each pipe, m', **ro,
+                      floating_point_range=_range(0.01, 10.0))
+        self._declare('roughness', sd.roughness, 'RMS radial surface deviation, m', **ro,
+                      floating_point_range=_range(0.0, 1e-3))
+        self._declare('roughness_length', sd.roughness_length, 'roughness correlation '
+                      'length, m', **ro, floating_point_range=_range(1e-5, 1.0))
+        self._declare('roughness_seed', 0, 'seed of the roughness field', **ro)
+        self._declare('pipe_pose', IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, '
+                      'qw] (m); origin at the seam centre, z along the axis', **ro)
+        self._declare('initial_pose_from', 'features', "'features' (initial_features + "
+                      "initial_roll) or 'camera_pose' (initial_camera_pose)", **ro)
+        self._declare('initial_features', PAPER_INITIAL_FEATURES, 'initial [x_o, y_s, z_o, u, '
+                      'w] (m, m, m, -, -)', **ro)
+        self._declare('initial_roll', 0.0, 'initial roll about the pipe axis, rad', **ro)
+        self._declare('initial_camera_pose', IDENTITY_POSE, 'initial camera in world [x, y, z, '
+                      'qx, qy, qz, qw] (m)', **ro)
+        self._declare('amplitude_offset', 0.5, 'pattern offset A, fraction of full scale', **ro,
+                      floating_point_range=_range(0.0, 1.0))
+        self._declare('amplitude', 0.5, 'pattern amplitude B, fraction of full scale', **ro,
+                      floating_point_range=_range(0.0, 1.0))
+        self._declare('projector_dn', rd.projector_dn, 'signal of a white projector pixel at '
+                      'normal incidence, DN (8-bit scale)', **ro,
+                      floating_point_range=_range(0.0, 1e4))
+        self._declare('ambient_dn', rd.ambient_dn, 'ambient signal on the pipe, DN', **ro,
+                      floating_point_range=_range(0.0, 1e4))
+        self._declare('reference_distance', rd.reference_distance, 'inverse-square fall-off '
+                      'reference distance, m (0: off)', **ro,
+                      floating_point_range=_range(0.0, 10.0))
+        self._declare('gamma', rd.gamma, 'projector gamma', **ro,
+                      floating_point_range=_range(0.1, 5.0))
+        self._declare('gain', rd.gain, 'camera gain', **ro,
+                      floating_point_range=_range(0.01, 100.0))
+        self._declare('black_level_dn', rd.black_level_dn, 'dark offset, DN', **ro,
+                      floating_point_range=_range(0.0, 255.0))
+        self._declare('bit_depth', rd.bit_depth, '8 (mono8) or 12 (mono16, 0 .. 4095)', **ro,
+                      integer_range=[IntegerRange(from_value=8, to_value=12, step=4)])
+        self._declare('noise', True, 'add read and shot noise', **ro)
+        self._declare('read_noise_dn', nd.read_noise_dn, 'read noise std, DN', **ro,
+                      floating_point_range=_range(0.0, 100.0))
+        self._declare('electrons_per_dn', nd.electrons_per_dn, 'e-/DN at gain 1 (0: no shot '
+                      'noise)', **ro, floating_point_range=_range(0.0, 1e6))
+        self._declare('seed', -1, 'noise seed (-1: from the OS)', **ro)
+        self._declare('motion_source', 'twist', "'twist' (cmd_vel) or 'flange_pose' "
+                      '(sim/flange_pose)', **ro)
+        self._declare('cmd_timeout', 0.1, 'a cmd_vel command holds this long, s',
+                      floating_point_range=_range(0.001, 10.0))
+        self._declare('integration_rate', 100.0, 'pose update and ground-truth publish rate, '
+                      'Hz', **ro, floating_point_range=_range(1.0, 1000.0))
+        self._declare('freeze_pose_per_sequence', True, 'render all frames of a sequence at '
+                      'the pose of its first request (one ray trace per sequence)')
+        self._declare('world_frame', 'world', 'frame_id of poses in the world', **ro)
+
+        self._rig = self._load_rig()
+        self._scene = self._load_scene()
+        self._radiometry = Radiometry(
+            projector_dn=self._p('projector_dn'), ambient_dn=self._p('ambient_dn'),
+            reference_distance=self._p('reference_distance'), gamma=self._p('gamma'),
+            gain=self._p('gain'), black_level_dn=self._p('black_level_dn'),
+            bit_depth=self._p('bit_depth'))
+        noise = Noise(self._p('read_noise_dn'), self._p('electrons_per_dn')) \
+            if self._p('noise') else None
+        self._motion_source = self._p('motion_source')
+        if self._motion_source not in MOTION_SOURCES:
+            raise ValueError(f'motion_source must be one of {", ".join(MOTION_SOURCES)}, '
+                             f'got {self._motion_source!r}')
+        # the amplitudes matter; the set's groups are only a placeholder for the renderer
+        pw = self._rig.projector.width
+        self._pattern_set = PatternSet((PatternGroup(float(pw), 3),), pw,
+                                       self._rig.projector.height,
+                                       self._p('amplitude_offset'), self._p('amplitude'))
+        self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
+                                  radiometry=self._radiometry)
+        seed = self._p('seed')
+        self._rng = np.random.default_rng(None if seed < 0 else seed)
+
+        self._lock = threading.Lock()
+        self._integrator = TwistIntegrator(self._initial_pose(), self._p('cmd_timeout'),
+                                           time.monotonic())
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        stream = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        self._image_pub = self.create_publisher(Image, 'camera/image_raw', stream)
+        self._cam_info_pub = self.create_publisher(CameraInfo, 'camera/camera_info', latched)
+        self._proj_info_pub = self.create_publisher(CameraInfo, 'projector/camera_info',
+                                                    latched)
+        self._pose_pub = self.create_publisher(PoseStamped, 'sim/camera_pose', reliable)
+        self._gt_pub = self.create_publisher(ServoFeatures, 'sim/ground_truth', reliable)
+        self.create_subscription(PatternRequest, 'projector/pattern', self._on_request, stream)
+        self.create_subscription(PoseStamped, 'sim/set_camera_pose', self._on_set_pose,
+                                 reliable)
+        if self._motion_source == 'twist':
+            self.create_subscription(Twist, 'cmd_vel', self._on_twist, reliable)
+        else:
+            self.create_subscription(PoseStamped, 'sim/flange_pose', self._on_flange,
+                                     reliable)
+        self._publish_camera_info()
+
+        self._queue = deque()
+        self._queue_cond = threading.Condition()
+        self._stopping = False
+        self._sequence_pose = {}            # sequence_id -> pose of its first request
+        self._geometry_cache = deque(maxlen=2)
+        self._warned = set()
+        self._worker = threading.Thread(target=self._work, name='sim_camera_render',
+                                        daemon=True)
+        self._worker.start()
+        self.create_timer(1.0 / self._p('integration_rate'), self._tick)
+        cam = self._rig.camera
+        self.get_logger().info(
+            f'sim_camera: {cam.width} x {cam.height}, {self._radiometry.bit_depth}-bit, '
+            f'motion from {self._motion_source}, initial features '
+            f'{np.round(self._features_of(self._integrator.pose)[0], 4).tolist()}')
+
+    # -- parameters ------------------------------------------------------------------------
+
+    def _declare(self, name, default, description, read_only=False, **ranges):
+        self.declare_parameter(name, default, ParameterDescriptor(
+            description=description, read_only=read_only, **ranges))
+
+    def _p(self, name):
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, params):
+        for p in params:
+            if p.name == 'cmd_timeout':
+                if not (isinstance(p.value, float) and math.isfinite(p.value)
+                        and p.value > 0):
+                    return SetParametersResult(successful=False,
+                                               reason='cmd_timeout must be a number > 0 s')
+                with self._lock:
+                    self._integrator.timeout = p.value
+        return SetParametersResult(successful=True)
+
+    def _load_rig(self):
+        path = self._p('rig_file')
+        return load_rig(path) if path else default_rig(self._p('binning'))
+
+    def _load_scene(self):
+        path = self._p('scene_file')
+        if path:
+            return load_scene(path)
+        return PipeScene(radius=self._p('radius'), gap=self._p('gap'),
+                         length=self._p('length'), roughness=self._p('roughness'),
+                         roughness_length=self._p('roughness_length'),
+                         roughness_seed=self._p('roughness_seed'),
+                         w_T_pipe=pose_from_vector(self._p('pipe_pose'), 'pipe_pose'))
+
+    def _initial_pose(self):
+        mode = self._p('initial_pose_from')
+        if mode == 'features':
+            c_T_pipe = ground_truth.camera_pose_for_features(self._p('initial_features'),
+                                                             self._p('initial_roll'))
+            return ground_truth.world_camera_pose(self._scene.w_T_pipe, c_T_pipe)
+        if mode == 'camera_pose':
+            return pose_from_vector(self._p('initial_camera_pose'), 'initial_camera_pose')
+        raise ValueError(f"initial_pose_from must be 'features' or 'camera_pose', "
+                         f'got {mode!r}')
+
+    # -- motion ----------------------------------------------------------------------------
+
+    def _on_twist(self, msg):
+        xi = [msg.linear.x, msg.linear.y, msg.linear.z,
+              msg.angular.x, msg.angular.y, msg.angular.z]
+        try:
+            with self._lock:
+                self._integrator.command(xi, time.monotonic())
+        except ValueError as exc:
+            self.get_logger().warning(f'cmd_vel ignored: {exc}')
+
+    def _on_flange(self, msg):
+        try:
+            w_T_e = pose_from_msg(msg.pose, 'sim/flange_pose')
+        except ValueError as exc:
+            self.get_logger().warning(f'sim/flange_pose ignored: {exc}')
+            return
+        with self._lock:
+            self._integrator.set_pose(w_T_e @ self._rig.e_T_c, time.monotonic())
+
+    def _on_set_pose(self, msg):
+        try:
+            w_T_c = pose_from_msg(msg.pose, 'sim/set_camera_pose')
+        except ValueError as exc:
+            self.get_logger().warning(f'sim/set_camera_pose ignored: {exc}')
+            return
+        if self._motion_source == 'flange_pose':
+            self.get_logger().warning('sim/set_camera_pose: the next sim/flange_pose will '
+                                      'override this pose (motion_source is flange_pose)')
+        with self._lock:
+            self._integrator.set_pose(w_T_c, time.monotonic())
+        self._tick()
+
+    def _current_pose(self):
+        with self._lock:
+            return self._integrator.advance(time.monotonic())
+
+    def _features_of(self, w_T_c):
+        c_T_pipe = ground_truth.camera_pipe_pose(w_T_c, self._scene.w_T_pipe)
+        try:
+            return ground_truth.features(c_T_pipe), ''
+        except ValueError as exc:
+            return np.full(5, np.nan), str(exc)
+
+    def _tick(self):
+        w_T_c = self._current_pose()
+        stamp = self.get_clock().now().to_msg()
+        pose = PoseStamped()
+        pose.header.stamp = stamp
+        pose.header.frame_id = self._p('world_frame')
+        pose_to_msg(w_T_c, pose.pose)
+        self._pose_pub.publish(pose)
+        s, reason = self._features_of(w_T_c)
+        gt = ServoFeatures()
+        gt.header.stamp = stamp
+        gt.header.frame_id = self._rig.camera_frame
+        if not reason:
+            gt.x_o, gt.y_s, gt.z_o, gt.u, gt.w = (float(v) for v in s)
+        gt.valid = not reason
+        gt.reason = reason
+        gt.axis_stamp = stamp
+        gt.seam_stamp = stamp
+        self._gt_pub.publish(gt)
+
+    # -- camera ----------------------------------------------------------------------------
+
+    def _publish_camera_info(self):
+        for fields, pub in zip(rig_to_camera_info_fields(self._rig),
+                               (self._cam_info_pub, self._proj_info_pub)):
+            msg = CameraInfo()
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.header.frame_id = fields['frame_id']
+            msg.width, msg.height = fields['width'], fields['height']
+            msg.distortion_model = fields['distortion_model']
+            msg.d = fields['d']
+            msg.k, msg.r, msg.p = fields['k'], fields['r'], fields['p']
+            pub.publish(msg)
+
+    def _pattern_of(self, msg):
+        fp = msg.pattern
+        if not (math.isfinite(fp.period_px) and fp.period_px > 0 and fp.steps >= 3
+                and fp.step < fp.steps):
+            raise ValueError(f'pattern period {fp.period_px} px, step {fp.step} of '
+                             f'{fp.steps} is not a valid phase-shift pattern')
+        if fp.width_px and fp.width_px != self._rig.projector.width \
+                and 'width' not in self._warned:
+            self._warned.add('width')
+            self.get_logger().warning(
+                f'pattern requests are for a {fp.width_px} px wide projector but the rig '
+                f'projector has {self._rig.projector.width} columns; rendering the period '
+                f'in rig projector pixels')
+        return Pattern(int(msg.index), int(fp.group), float(fp.period_px), int(fp.steps),
+                       int(fp.step))
+
+    def _on_request(self, msg):
+        try:
+            pattern = self._pattern_of(msg)
+        except ValueError as exc:
+            self.get_logger().warning(f'projector/pattern ignored: {exc}')
+            return
+        w_T_c = self._current_pose()
+        if self._p('freeze_pose_per_sequence'):
+            seq = int(msg.sequence_id)
+            if msg.index == 0 or seq not in self._sequence_pose:
+                self._sequence_pose = {seq: w_T_c}
+            w_T_c = self._sequence_pose[seq]
+        with self._queue_cond:
+            if len(self._queue) >= QUEUE_DEPTH:
+                self._queue.popleft()
+                self.get_logger().warning('render queue full: dropped the oldest request')
+            self._queue.append((msg.header.stamp, pattern, w_T_c))
+            self._queue_cond.notify()
+
+    def _geometry(self, w_T_c):
+        key = w_T_c.tobytes()
+        for k, g in self._geometry_cache:
+            if k == key:
+                return g
+        g = self._renderer.geometry(ground_truth.camera_pipe_pose(w_T_c, self._scene.w_T_pipe))
+        self._geometry_cache.append((key, g))
+        return g
+
+    def _work(self):
+        while True:
+            with self._queue_cond:
+                while not self._queue and not self._stopping:
+                    self._queue_cond.wait()
+                if self._stopping:
+                    return
+                stamp, pattern, w_T_c = self._queue.popleft()
+            try:
+                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng)
+            except ValueError as exc:
+                self.get_logger().warning(f'cannot render this pose: {exc}')
+                continue
+            msg = Image()
+            msg.header.stamp = stamp
+            msg.header.frame_id = self._rig.camera_frame
+            f = array_to_image_fields(img)
+            msg.height, msg.width, msg.encoding = f['height'], f['width'], f['encoding']
+            msg.is_bigendian, msg.step, msg.data = f['is_bigendian'], f['step'], f['data']
+            try:
+                self._image_pub.publish(msg)
+            except Exception as exc:           # the context may be shutting down
+                if not self._stopping:
+                    self.get_logger().warning(f'image publish failed: {exc}')
+
+    def destroy_node(self):
+        with self._queue_cond:
+            self._stopping = True
+            self._queue_cond.notify_all()
+        self._worker.join(5.0)
+        return super().destroy_node()
 
 
 def main(args=None):
