@@ -1,0 +1,285 @@
+"""egm_link over UDP on 127.0.0.1 against slvs_sim's EGM controller emulator (threads).
+
+Real sockets and real time: bounds are stated with the EGM cycle (4 ms), the emulator's
+lag (30 ms) and a margin for a loaded machine.
+"""
+
+import math
+import select
+import socket
+import time
+
+from abb_robot_client._egm_protobuf import egm_pb2
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.spatial.transform import Rotation
+from slvs_bringup.testing import wait_until
+from slvs_servo.egm_core import EgmBridgeCore, EgmCommand, EgmLimits, rotation_log
+from slvs_servo.egm_link import build_egm_sensor, EgmBridgeLink, MCI_RUNNING, MCI_STOPPED
+from slvs_servo.egm_link import PacketTracker, parse_egm_robot, RobotSample
+from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore, parse_egm_sensor
+from slvs_sim.egm_server import EgmControllerServer
+
+
+def _pose(rotvec, t):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+E_T_C = _pose([0.4, -0.6, 0.9], [0.05, -0.02, 0.12])
+W_T_E0 = _pose([2.5, 0.3, -0.4], [0.6, -0.1, 0.35])
+
+
+def _xi_hat(xi):
+    v, w = xi[:3], xi[3:]
+    M = np.zeros((4, 4))
+    M[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    M[:3, 3] = v
+    return M
+
+
+def _se3_log(T):
+    from scipy.linalg import logm
+    M = np.real(logm(T))
+    return np.array([M[0, 3], M[1, 3], M[2, 3], M[2, 1], M[0, 2], M[1, 0]])
+
+
+class Rig:
+    """A bridge link and an emulator server wired to each other over 127.0.0.1."""
+
+    def __init__(self, limits=None, ctl_config=None, w_T_e0=W_T_E0, loss=0.0, jitter=0.0,
+                 controller_port=None, ctl_port=0):
+        self.core = EgmBridgeCore(E_T_C, limits=limits)
+        self.log = []
+        self.link = EgmBridgeLink(self.core, port=0, on_sample=self._record)
+        self.ctl = None
+        self.server = None
+        self.start_controller(w_T_e0, ctl_config, loss, jitter, ctl_port)
+        if controller_port == 'server':
+            self.link.controller_port = self.server.port
+        self.link.start()
+
+    def _record(self, sample, command):
+        self.log.append((time.monotonic(), sample, command))
+
+    def start_controller(self, w_T_e0, ctl_config=None, loss=0.0, jitter=0.0, port=0):
+        self.ctl = EgmControllerCore(w_T_e0, ctl_config, now=time.monotonic())
+        self.server = EgmControllerServer(self.ctl, remote_port=self.link.port, local_port=port,
+                                          loss=loss, jitter=jitter, seed=7).start()
+
+    def send_twist(self, xi, duration, period=0.02):
+        """Publish-like: refresh the twist every `period` s for `duration` s."""
+        t_end = time.monotonic() + duration
+        while time.monotonic() < t_end:
+            self.core.set_twist(xi, time.monotonic())
+            time.sleep(period)
+        return time.monotonic()
+
+    def settle(self, timeout=3.0):
+        """Wait until the bridge holds (stale) and the robot rests at the reference."""
+        def rested():
+            ref = self.core.reference
+            return (ref is not None and self.link.stats().stale
+                    and np.allclose(self.ctl.base_T_tool, ref, atol=2e-6))
+        wait_until(rested, timeout, what='the robot at rest on the held reference')
+
+    def close(self):
+        self.server.stop()
+        self.link.stop()
+
+
+@pytest.fixture
+def rig_factory():
+    rigs = []
+
+    def make(**kwargs):
+        rigs.append(Rig(**kwargs))
+        return rigs[-1]
+    yield make
+    for r in rigs:
+        r.close()
+
+
+def _check_camera_motion(w_T_c0, w_T_c1, xi, duration, tol_mm, tol_time):
+    """The camera moved by exp(tau [xi]) for some tau near `duration` (fitted)."""
+    log = _se3_log(np.linalg.inv(w_T_c0) @ w_T_c1)
+    tau = float(log @ xi / (xi @ xi))
+    assert tau == pytest.approx(duration, abs=tol_time)
+    expected = w_T_c0 @ expm(_xi_hat(xi) * tau)
+    assert np.linalg.norm(w_T_c1[:3, 3] - expected[:3, 3]) * 1000 < tol_mm
+    angle = np.linalg.norm(rotation_log(expected[:3, :3].T @ w_T_c1[:3, :3]))
+    assert math.degrees(angle) < 0.02
+    return tau
+
+
+# -- pure parts of the link --------------------------------------------------------------
+def test_messages_round_trip_in_wire_units():
+    ctl = EgmControllerCore(W_T_E0, now=0.0)
+    sample = parse_egm_robot(ctl.robot_message(0.004))
+    np.testing.assert_allclose(sample.base_T_tool, W_T_E0, atol=1e-12)
+    np.testing.assert_allclose(sample.joints, np.radians([0, 0, 0, 0, 30, 0]))
+    assert sample.mci_state == MCI_RUNNING and sample.rapid_running and sample.motors_on
+    cmd = EgmCommand(W_T_E0, np.array([0.01, -0.02, 0.003]), np.array([0.1, 0.0, -0.2]))
+    raw = egm_pb2.EgmSensor()
+    raw.ParseFromString(build_egm_sensor(5, 20, cmd))
+    assert raw.header.mtype == egm_pb2.EgmHeader.MSGTYPE_CORRECTION and raw.header.seqno == 5
+    assert raw.planned.cartesian.pos.x == pytest.approx(600.0)       # mm
+    np.testing.assert_allclose(raw.speedRef.cartesians.value,
+                               [10.0, -20.0, 3.0, math.degrees(0.1), 0.0, math.degrees(-0.2)])
+    back = parse_egm_sensor(build_egm_sensor(5, 20, cmd))
+    np.testing.assert_allclose(back.base_T_tool, W_T_E0, atol=1e-12)
+
+
+@pytest.mark.parametrize('junk', [b'', b'\x00' * 40, b'hello, robot', b'\xff' * 7,
+                                  egm_pb2.EgmSensor().SerializeToString()])
+def test_junk_is_not_an_egm_robot(junk):
+    with pytest.raises(ValueError):
+        parse_egm_robot(junk)
+
+
+def test_packet_tracker_counts_loss_reorder_and_sessions():
+    def s(seqno, tm, mci=MCI_RUNNING):
+        return RobotSample(seqno, tm, np.eye(4), mci_state=mci)
+    tr = PacketTracker(session_timeout=0.5)
+    assert tr.update(s(1, 4), 0.0) == (True, True, 0.0)
+    assert tr.update(s(2, 8), 0.004) == (False, True, pytest.approx(0.004))
+    assert tr.update(s(5, 20), 0.016) == (False, True, pytest.approx(0.012))   # 2 lost
+    assert tr.lost == 2
+    assert tr.update(s(4, 16), 0.017)[:2] == (False, False)                      # late
+    assert tr.update(s(6, 24, MCI_STOPPED), 0.02)[0] is False
+    assert tr.update(s(7, 28), 0.024)[0] is True                                 # restarted
+    assert tr.update(s(8, 32), 1.0)[0] is True                                   # silence
+    assert tr.update(s(1, 4), 1.004)[0] is False      # small jump back: late, not restart
+    assert tr.update(s(2000, 8000), 1.008)[1] is True
+    assert tr.update(s(1, 4), 1.012)[0] is True       # large jump back: controller restart
+
+
+# -- over UDP ----------------------------------------------------------------------------
+def test_twist_moves_the_emulated_robot(rig_factory):
+    rig = rig_factory()
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    w_T_c0 = rig.ctl.base_T_flange @ E_T_C
+    xi = np.array([0.01, -0.004, 0.006, 0.03, -0.02, 0.05])
+    t0 = time.monotonic()
+    rig.send_twist(xi, 0.6)
+    duration = time.monotonic() - t0 + rig.core.limits.command_timeout
+    rig.settle()
+    w_T_c1 = rig.ctl.base_T_flange @ E_T_C
+    # the accel ramp costs v / (2 a) = 10 ms; scheduling noise a few cycles
+    _check_camera_motion(w_T_c0, w_T_c1, xi, duration - 0.01, tol_mm=0.05, tol_time=0.03)
+    st = rig.link.stats()
+    assert st.packets_sent == st.packets_received > 100 and st.sessions == 1
+    assert st.packets_foreign == st.packets_malformed == 0
+    assert 0.003 < st.cycle_time < 0.006
+
+
+def test_timeout_stops_the_robot_within_the_bound(rig_factory):
+    rig = rig_factory()
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    v = 0.02
+    t_last = rig.send_twist([v, 0.0, 0.0, 0.0, 0.0, 0.0], 0.3)
+    p_last = rig.ctl.base_T_flange[:3, 3].copy()
+    rig.settle()
+    timeout = rig.core.limits.command_timeout
+    late = [c for t, _, c in rig.log if t > t_last + timeout + 3 * 0.004]
+    assert late and all(c.stale and not np.any(c.linear_velocity) for c in late)
+    first_stale = min(t for t, _, c in rig.log if t > t_last and c.stale)
+    assert first_stale - t_last <= timeout + 3 * 0.004 + 0.005
+    # after the last twist: the timeout, <= 3 cycles, the controller's lag, its 1/k
+    travel = np.linalg.norm(rig.ctl.base_T_flange[:3, 3] - p_last)
+    assert travel <= v * (timeout + 3 * 0.004 + 0.03 + 1 / 20.0) + 0.5e-3
+
+
+def test_limits_and_workspace_hold_under_random_twists_over_udp(rig_factory):
+    lim = EgmLimits(workspace_half_extent=(0.01, 0.01, 0.01), max_rotation=math.radians(3))
+    rig = rig_factory(limits=lim)
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    anchor = rig.core.anchor_pose
+    rng = np.random.default_rng(11)
+    worst = [0.0, 0.0]
+    for _ in range(8):
+        rig.send_twist(rng.uniform(-0.2, 0.2, 6), rng.uniform(0.05, 0.2))
+        T = rig.ctl.base_T_tool
+        worst[0] = max(worst[0], np.max(np.abs(T[:3, 3] - anchor[:3, 3])))
+        worst[1] = max(worst[1], np.linalg.norm(rotation_log(T[:3, :3] @ anchor[:3, :3].T)))
+    rig.settle()
+    commands = [c for _, _, c in rig.log if c is not None]
+    assert max(np.linalg.norm(c.linear_velocity) for c in commands) <= lim.max_linear_speed * 1.0001
+    assert max(np.linalg.norm(c.angular_velocity) for c in commands) <= \
+        lim.max_angular_speed * 1.0001
+    assert any('workspace' in c.reasons for c in commands)
+    assert worst[0] <= 0.01 + 1e-3                      # box + tracking overshoot
+    assert worst[1] <= math.radians(3) + math.radians(0.2)
+
+
+def test_loss_and_jitter_keep_the_session_running(rig_factory):
+    rig = rig_factory(loss=0.2, jitter=0.05)
+    wait_until(lambda: rig.link.stats().packets_sent > 50, 5.0, what='EGM packets')
+    w_T_c0 = rig.ctl.base_T_flange @ E_T_C
+    xi = np.array([0.0, 0.01, -0.005, 0.0, 0.03, 0.0])
+    t0 = time.monotonic()
+    rig.send_twist(xi, 1.0)
+    duration = time.monotonic() - t0 + rig.core.limits.command_timeout
+    rig.settle(timeout=5.0)
+    w_T_c1 = rig.ctl.base_T_flange @ E_T_C
+    _check_camera_motion(w_T_c0, w_T_c1, xi, duration - 0.01, tol_mm=0.1, tol_time=0.08)
+    st = rig.link.stats()
+    assert rig.ctl.sessions == 1 and rig.ctl.comm_timeouts == 0 and rig.ctl.running
+    assert st.sessions == 1
+    assert st.packets_lost > 0 and st.packets_sent == st.packets_received
+
+
+def test_controller_restart_is_survived(rig_factory):
+    rig = rig_factory()
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    rig.send_twist([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 0.2)
+    rig.server.stop()                                   # the controller goes away ...
+    wait_until(lambda: not rig.link.connected(), 3.0, what='the link to time out')
+    moved = _pose([0.1, 0.2, -0.3], [0.2, 0.3, 0.4]) @ W_T_E0
+    rig.start_controller(moved)                         # ... and comes back elsewhere
+    wait_until(lambda: rig.link.stats().sessions == 2, 5.0, what='a second session')
+    np.testing.assert_allclose(rig.core.anchor_pose, moved, atol=1e-9)
+    w_T_c0 = rig.ctl.base_T_flange @ E_T_C
+    xi = np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0])
+    t0 = time.monotonic()
+    rig.send_twist(xi, 0.4)
+    duration = time.monotonic() - t0 + rig.core.limits.command_timeout
+    rig.settle()
+    _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, duration - 0.01,
+                         tol_mm=0.05, tol_time=0.03)
+
+
+def test_foreign_sender_and_junk_are_ignored(rig_factory):
+    rig = rig_factory(controller_port='server')
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    intruder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    intruder.bind(('127.0.0.1', 0))
+    try:
+        other = EgmControllerCore(np.eye(4), now=0.0)
+        for i in range(20):
+            intruder.sendto(other.robot_message(0.004 * i), ('127.0.0.1', rig.link.port))
+            intruder.sendto(b'\x08\x01junk' * i, ('127.0.0.1', rig.link.port))
+        wait_until(lambda: rig.link.stats().packets_foreign >= 40, 3.0,
+                   what='40 foreign packets counted')
+        ready, _, _ = select.select([intruder], [], [], 0.2)
+        assert not ready, 'the bridge answered a foreign sender'
+        # junk from the controller's own address and port is counted as malformed
+        rig.link.controller_port = 0
+        for i in range(10):
+            intruder.sendto(b'\xff\x00' * (i + 1), ('127.0.0.1', rig.link.port))
+        wait_until(lambda: rig.link.stats().packets_malformed >= 10, 3.0,
+                   what='10 malformed packets counted')
+    finally:
+        intruder.close()
+    # the session went on undisturbed and still servos
+    x0 = rig.ctl.base_T_tool[0, 3]
+    rig.send_twist([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 0.05)
+    assert rig.link.stats().sessions == 1 and rig.ctl.sessions == 1
+    assert rig.ctl.base_T_tool[0, 3] == pytest.approx(x0, abs=1e-6)
+    base_x = rig.ctl.base_T_tool[:3, 3].copy()
+    rig.send_twist([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 0.2)
+    rig.settle()
+    assert np.linalg.norm(rig.ctl.base_T_tool[:3, 3] - base_x) > 0.002
