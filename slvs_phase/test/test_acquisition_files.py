@@ -4,14 +4,13 @@ import os
 
 import numpy as np
 import pytest
-import yaml
-
 from slvs_phase.acquisition.base import DeviceError, Frame
 from slvs_phase.acquisition.files_backend import (
     FilesSource, pattern_set_from_dict, pattern_set_to_dict, read_manifest, write_recording)
 from slvs_phase.acquisition.sequencer import AbortReason, Sequencer, SequencerConfig
 from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.patterns import dual_frequency, triple_frequency
+import yaml
 
 
 def load_yaml(path):
@@ -90,7 +89,8 @@ def _break(tmp_path, edit):
 @pytest.mark.parametrize('edit, match', [
     (lambda m, d: m.update(format='other'), 'not an SLVS fringe recording'),
     (lambda m, d: m.update(version=9), 'version 9'),
-    (lambda m, d: m['sequences'][0]['frames'].pop(), r'lacks the frames of group/step \[\(1, 2\)\]'),
+    (lambda m, d: m['sequences'][0]['frames'].pop(),
+     r'lacks the frames of group/step \[\(1, 2\)\]'),
     (lambda m, d: m['sequences'][0]['frames'].append(dict(m['sequences'][0]['frames'][0])),
      'twice'),
     (lambda m, d: m['sequences'][0]['frames'][0].update(group=5), 'does not have'),

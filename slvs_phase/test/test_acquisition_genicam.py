@@ -73,14 +73,14 @@ def test_wrong_frame_size_is_reported(camera):
 
 
 @pytest.mark.parametrize('kwargs, match', [
-    (dict(device='nope'), r"no camera 'nope'; found: Viky serial 0"),
-    (dict(trigger_mode='software'), 'has no TriggerMode feature'),
-    (dict(pixel_format='Mono12'), r'refused PixelFormat = .Mono12.; it accepts RGBa8, Mono8'),
-    (dict(features=['NoSuchThing=1']), 'has no GenICam feature NoSuchThing'),
-    (dict(cti_path='/nonexistent/x.cti'), 'does not exist'),
+    ({'device': 'nope'}, r"no camera 'nope'; found: Viky serial 0"),
+    ({'trigger_mode': 'software'}, 'has no TriggerMode feature'),
+    ({'pixel_format': 'Mono12'}, r'refused PixelFormat = .Mono12.; it accepts RGBa8, Mono8'),
+    ({'features': ['NoSuchThing=1']}, 'has no GenICam feature NoSuchThing'),
+    ({'cti_path': '/nonexistent/x.cti'}, 'does not exist'),
 ])
 def test_bad_configuration_gives_clear_device_errors(kwargs, match):
-    cam = GenICamCamera(**dict(dict(cti_path=CTI), **kwargs))
+    cam = GenICamCamera(**{'cti_path': CTI, **kwargs})
     with pytest.raises(DeviceError, match=match):
         cam.open()
     cam.close()

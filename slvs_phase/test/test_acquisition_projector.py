@@ -1,5 +1,4 @@
-"""Projector backends: the pygame window (SDL dummy driver) and the LightCrafter 4500 USB
-protocol with a fake USB device."""
+"""Projector backends: pygame window (SDL dummy driver), LightCrafter 4500 over a fake USB."""
 
 import sys
 
@@ -30,8 +29,8 @@ def test_window_shows_each_pattern_pixel_exact(window):
 
 
 @pytest.mark.parametrize('kwargs, match', [
-    (dict(display=3, fullscreen=False), 'display 3 does not exist: SDL sees 1 display'),
-    (dict(display=0, fullscreen=True), r'is 1024 x 768 px but the patterns are 96 x 40 px'),
+    ({'display': 3, 'fullscreen': False}, 'display 3 does not exist: SDL sees 1 display'),
+    ({'display': 0, 'fullscreen': True}, r'is 1024 x 768 px but the patterns are 96 x 40 px'),
 ])
 def test_window_that_cannot_open_says_why(kwargs, match):
     w = WindowProjector(video_driver='dummy', **kwargs)

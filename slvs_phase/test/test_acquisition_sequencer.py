@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from slvs_phase.acquisition.base import (
-    BadFrame, DeviceError, Frame, FrameSource, FrameTimeout, Projector)
+    DeviceError, Frame, FrameSource, FrameTimeout, Projector)
 from slvs_phase.acquisition.sequencer import (
     AbortReason, Sequencer, SequencerConfig, State)
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
@@ -18,8 +18,10 @@ PSET = dual_frequency(steps=4, fringes=8, width=64, height=8)
 
 
 class FakeRig(Projector, FrameSource):
-    """Renders the shown pattern's row as the frame; `faults` maps (index, attempt) to an
-    exception or a replacement image."""
+    """Renders the shown pattern's row as the frame.
+
+    `faults` maps (index, attempt) to an exception or a replacement image.
+    """
 
     def __init__(self, faults=None, shape=(6, 64)):
         self.faults = dict(faults or {})
@@ -30,7 +32,7 @@ class FakeRig(Projector, FrameSource):
         self.closed = 0
         self.opened = 0
 
-    def open(self, pattern_set=None):
+    def open(self, pattern_set=None):  # noqa: A003 (the backend interface)
         self.opened += 1
 
     def begin(self, sequence_id, count):
@@ -152,9 +154,9 @@ def test_deadline_and_cancel():
 
 
 @pytest.mark.parametrize('kwargs, match', [
-    (dict(settle_s=-1.0), 'settle_s'), (dict(frame_timeout_s=0.0), 'frame_timeout_s'),
-    (dict(max_retries=-1), 'max_retries'), (dict(max_retries=1.5), 'max_retries'),
-    (dict(frame_shape=(0, 3)), 'frame_shape'), (dict(settle_s=float('nan')), 'settle_s')])
+    ({'settle_s': -1.0}, 'settle_s'), ({'frame_timeout_s': 0.0}, 'frame_timeout_s'),
+    ({'max_retries': -1}, 'max_retries'), ({'max_retries': 1.5}, 'max_retries'),
+    ({'frame_shape': (0, 3)}, 'frame_shape'), ({'settle_s': float('nan')}, 'settle_s')])
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SequencerConfig(**kwargs)

@@ -1,5 +1,7 @@
-"""trigger_driver in-process: sim backend against a fake sim_camera, files backend, faults,
-parameter checks, free running. Each test has a private rclpy Context."""
+"""trigger_driver in-process: sim, files and genicam backends, faults, parameters, free run.
+
+The sim backend runs against a fake sim_camera; each test has a private rclpy Context.
+"""
 
 import threading
 

@@ -78,7 +78,7 @@ def check_image(image, what='camera frame'):
 class Projector(abc.ABC):
     """Something that displays fringe patterns: a window, a LightCrafter, a simulator."""
 
-    def open(self, pattern_set):
+    def open(self, pattern_set):  # noqa: A003 (the backend interface)
         """Acquire the device and prepare to show the patterns of `pattern_set`.
 
         Raises DeviceError when the device cannot be used.
@@ -101,15 +101,18 @@ class FrameSource(abc.ABC):
     #: a backend that dictates the pattern set (a recording) sets this to a PatternSet
     pattern_set = None
 
-    def open(self):
+    def open(self):  # noqa: A003 (the backend interface)
         """Acquire the device. Raises DeviceError when it cannot be used."""
 
     def begin(self, sequence_id, count):
         """A sequence of `count` frames with id `sequence_id` starts. Default: nothing."""
 
     def trigger(self):
-        """Start the exposure of the next frame (software trigger); drop frames exposed
-        before this call where the device streams continuously. Default: nothing."""
+        """Start the exposure of the next frame (software trigger).
+
+        Where the device streams continuously, drop the frames exposed before this call.
+        Default: nothing.
+        """
 
     @abc.abstractmethod
     def grab(self, timeout):

@@ -32,11 +32,10 @@ import time
 
 import cv2
 import numpy as np
-import yaml
-
 from slvs_phase.acquisition.base import (
-    CLOCK_HOST, CLOCK_RECORDED, check_image, DeviceError, Frame, FrameSource, Projector)
+    check_image, CLOCK_HOST, CLOCK_RECORDED, DeviceError, Frame, FrameSource, Projector)
 from slvs_phase.patterns import PatternGroup, PatternSet
+import yaml
 
 MANIFEST = 'manifest.yaml'
 FORMAT = 'slvs-fringe-recording'
@@ -225,7 +224,7 @@ class FilesSource(Projector, FrameSource):
         self._current = None
         self._pattern = None
 
-    def open(self, pattern_set=None):
+    def open(self, pattern_set=None):  # noqa: A003 (the backend interface)
         try:
             self.pattern_set, self._sequences = read_manifest(self.folder)
         except (ValueError, OSError) as exc:

@@ -140,7 +140,7 @@ class GenICamCamera(FrameSource):
 
     # -- open / configure -------------------------------------------------------------
 
-    def open(self):
+    def open(self):  # noqa: A003 (the backend interface)
         try:
             from harvesters.core import Harvester
         except ImportError as exc:
@@ -149,7 +149,7 @@ class GenICamCamera(FrameSource):
         ctis = [self.cti_path] if self.cti_path else producers_from_environment()
         if not ctis:
             raise DeviceError('no GenTL producer: set the genicam.cti parameter to the '
-                              'camera vendor\'s .cti file (or GENICAM_GENTL64_PATH)')
+                              "camera vendor's .cti file (or GENICAM_GENTL64_PATH)")
         for cti in ctis:
             if not os.path.isfile(cti):
                 raise DeviceError(f'GenTL producer {cti} does not exist')

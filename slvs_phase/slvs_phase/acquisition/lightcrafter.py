@@ -45,7 +45,7 @@ class LightCrafter4500:
         self._dev = None
         self._lcr = None
 
-    def open(self):
+    def open(self):  # noqa: A003 (the backend interface)
         try:
             import pycrafter4500
             if self._find is None:
@@ -164,7 +164,7 @@ class LightCrafterProjector(Projector):
         self.lcr = lightcrafter or LightCrafter4500()
         self.standby_on_close = bool(standby_on_close)
 
-    def open(self, pattern_set):
+    def open(self, pattern_set):  # noqa: A003 (the backend interface)
         self.lcr.open()
         try:
             self.lcr.power_up()

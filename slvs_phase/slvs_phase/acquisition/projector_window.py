@@ -55,7 +55,7 @@ class WindowProjector(Projector):
         self.pattern_set = None
         self.shown = None
 
-    def open(self, pattern_set):
+    def open(self, pattern_set):  # noqa: A003 (the backend interface)
         pg = _import_pygame()
         if self.video_driver:
             os.environ['SDL_VIDEODRIVER'] = self.video_driver
@@ -75,7 +75,7 @@ class WindowProjector(Projector):
             if self.fullscreen and desktop != size:
                 raise DeviceError(f'projector display {self.display} is {desktop[0]} x '
                                   f'{desktop[1]} px but the patterns are {size[0]} x '
-                                  f'{size[1]} px; set the display to the projector\'s '
+                                  f"{size[1]} px; set the display to the projector's "
                                   f'native mode or use a windowed projector')
             flags = (pg.FULLSCREEN | pg.NOFRAME) if self.fullscreen else 0
             self._surface = pg.display.set_mode(size, flags, display=self.display)

@@ -13,7 +13,7 @@ No ROS here: the node converts messages to (stamp_ns, array) and back.
 import threading
 
 from slvs_phase.acquisition.base import (
-    BadFrame, CLOCK_CAMERA, check_image, DeviceError, Frame, FrameSource, FrameTimeout,
+    BadFrame, check_image, CLOCK_CAMERA, DeviceError, Frame, FrameSource, FrameTimeout,
     Projector)
 
 
@@ -43,7 +43,7 @@ class SimRig(Projector, FrameSource):
         self._open = False
         self.dropped = 0
 
-    def open(self, pattern_set=None):
+    def open(self, pattern_set=None):  # noqa: A003 (the backend interface)
         if pattern_set is not None:
             self._pattern_set = pattern_set
         self._open = True

@@ -97,8 +97,10 @@ class CaptureWorker:
             self._thread.start()
 
     def stop(self, timeout_s=5.0):
-        """Stop the thread (cancelling a running sequence), close the devices, fail any
-        waiting request. Returns True when the thread ended within `timeout_s`."""
+        """Stop the thread (cancelling a running sequence) and close the devices.
+
+        Waiting requests fail. Returns True when the thread ended within `timeout_s`.
+        """
         self._stop.set()
         with self._cv:
             self._cv.notify_all()
@@ -115,8 +117,9 @@ class CaptureWorker:
         return ended
 
     def capture(self, timeout_s=0.0, wait_s=None):
-        """Capture one sequence and return its SequenceResult once it is published (or
-        failed). Thread-safe; requests are served in order.
+        """Capture one sequence; return its SequenceResult once published (or failed).
+
+        Thread-safe; requests are served in order.
 
         Parameters
         ----------

@@ -39,8 +39,7 @@ from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
 from slvs_phase.image_conversions import array_to_image_fields, image_to_array
 from slvs_phase.patterns import (
-    dual_frequency, PatternGroup, PatternSet, PROJECTOR_HEIGHT, PROJECTOR_WIDTH,
-    triple_frequency)
+    dual_frequency, PROJECTOR_HEIGHT, PROJECTOR_WIDTH, triple_frequency)
 
 BACKENDS = ('sim', 'files', 'genicam')
 PROJECTORS = ('none', 'window', 'lightcrafter')
@@ -95,76 +94,68 @@ def _desc(text, read_only=False, lo=None, hi=None, integer=False):
     return d
 
 
-#: name -> (default, descriptor arguments); read-only ones configure devices at start-up
+#: name -> (default, descriptor); read-only ones configure devices at start-up
 PARAMETERS = {
-    'backend': ('sim', dict(text='camera/projector backend: sim, files or genicam',
-                            read_only=True)),
-    'projector': ('none', dict(text='projector with the genicam backend: none, window or '
-                                    'lightcrafter', read_only=True)),
-    'mode': ('on_demand', dict(text='on_demand (capture service) or free_running',
-                               read_only=True)),
-    'free_running.period': (0.0, dict(text='free running: shortest time between sequence '
-                                           'starts, s', lo=0.0, hi=3600.0)),
-    'frame_id': ('camera_optical_frame', dict(text='frame_id of the fringe frames')),
-    'projector_frame_id': ('projector_optical_frame',
-                           dict(text='frame_id of the pattern requests (sim)')),
-    'pattern.frequencies': (2, dict(text='frequency groups: 2 (dual) or 3 (triple)',
-                                    lo=2, hi=3, integer=True)),
-    'pattern.steps': ([10], dict(text='phase steps per group (one value for all groups, or '
-                                      'one per group)')),
-    'pattern.fringes': ([16.0], dict(text='fringes across the projector width of each '
-                                          'non-unit group (frequencies - 1 values)')),
-    'pattern.width': (PROJECTOR_WIDTH, dict(text='projector width, px', lo=1, hi=16384,
-                                            integer=True)),
-    'pattern.height': (PROJECTOR_HEIGHT, dict(text='projector height, px', lo=1, hi=16384,
-                                              integer=True)),
-    'timing.settle': (0.0, dict(text='delay between showing a pattern and triggering, s',
-                                lo=0.0, hi=10.0)),
-    'timing.frame_timeout': (2.0, dict(text='longest wait for one frame, s', lo=1e-3,
-                                       hi=60.0)),
-    'timing.max_retries': (2, dict(text='extra attempts per frame', lo=0, hi=100,
-                                   integer=True)),
-    'timing.sequence_timeout': (0.0, dict(text='default deadline of a sequence, s; 0: none',
-                                          lo=0.0, hi=3600.0)),
-    'camera.width': (0, dict(text='required frame width, px; 0: any', lo=0, hi=65535,
-                             integer=True)),
-    'camera.height': (0, dict(text='required frame height, px; 0: any', lo=0, hi=65535,
-                              integer=True)),
-    'files.path': ('', dict(text='recording folder (manifest.yaml)', read_only=True)),
-    'files.loop': (True, dict(text='replay the recording again after its last sequence',
-                              read_only=True)),
-    'files.stamps': ('recorded', dict(text="stamps: 'recorded' or 'now'", read_only=True)),
-    'genicam.cti': ('', dict(text='GenTL producer .cti; empty: GENICAM_GENTL64_PATH',
-                             read_only=True)),
-    'genicam.device': ('', dict(text='serial, id, user name or model; empty: first',
-                                read_only=True)),
-    'genicam.pixel_format': ('Mono8', dict(text='Mono8, Mono10, Mono12 or Mono16',
-                                           read_only=True)),
-    'genicam.trigger_mode': ('off', dict(text='off, software or hardware', read_only=True)),
-    'genicam.trigger_source': ('Line0', dict(text='hardware trigger input', read_only=True)),
-    'genicam.trigger_selector': ('FrameStart', dict(text='TriggerSelector', read_only=True)),
-    'genicam.trigger_activation': ('RisingEdge', dict(text='TriggerActivation',
-                                                      read_only=True)),
-    'genicam.trigger_delay': (0.0, dict(text='TriggerDelay, s; 0: leave', read_only=True,
-                                        lo=0.0, hi=10.0)),
-    'genicam.exposure_time': (0.0, dict(text='ExposureTime, s; 0: leave', read_only=True,
-                                        lo=0.0, hi=10.0)),
-    'genicam.features': (['', ], dict(text="further GenICam features, 'Name=value'",
-                                      read_only=True)),
-    'genicam.skip_frames': (0, dict(text='frames dropped after each trigger when streaming',
-                                    read_only=True, lo=0, hi=100, integer=True)),
-    'genicam.timestamps': ('aligned', dict(text="'aligned' (device clock on host epoch) or "
-                                                "'camera' (raw device clock)", read_only=True)),
-    'window.display': (1, dict(text='SDL display index of the projector', read_only=True,
-                               lo=0, hi=16, integer=True)),
-    'window.fullscreen': (True, dict(text='full-screen window (must match the pattern size)',
-                                     read_only=True)),
-    'window.video_driver': ('', dict(text="SDL video driver; '' default, 'dummy' headless",
-                                     read_only=True)),
-    'lightcrafter.mode': ('video', dict(text="'video' or 'pattern' (hardware trigger out)",
-                                        read_only=True)),
-    'lightcrafter.exposure': (1 / 60, dict(text='pattern-mode exposure, s', read_only=True,
-                                           lo=100e-6, hi=1.0)),
+    'backend': ('sim', _desc('camera/projector backend: sim, files or genicam', read_only=True)),
+    'projector': ('none', _desc(
+        'projector with the genicam backend: none, window or lightcrafter', read_only=True)),
+    'mode': ('on_demand', _desc('on_demand (capture service) or free_running', read_only=True)),
+    'free_running.period': (0.0, _desc(
+        'free running: shortest time between sequence starts, s', lo=0.0, hi=3600.0)),
+    'frame_id': ('camera_optical_frame', _desc('frame_id of the fringe frames')),
+    'projector_frame_id': ('projector_optical_frame', _desc(
+        'frame_id of the pattern requests (sim)')),
+    'pattern.frequencies': (2, _desc(
+        'frequency groups: 2 (dual) or 3 (triple)', lo=2, hi=3, integer=True)),
+    'pattern.steps': ([10], _desc(
+        'phase steps per group (one value for all groups, or one per group)')),
+    'pattern.fringes': ([16.0], _desc(
+        'fringes across the projector width of each non-unit group (frequencies - 1 values)')),
+    'pattern.width': (PROJECTOR_WIDTH, _desc(
+        'projector width, px', lo=1, hi=16384, integer=True)),
+    'pattern.height': (PROJECTOR_HEIGHT, _desc(
+        'projector height, px', lo=1, hi=16384, integer=True)),
+    'timing.settle': (0.0, _desc(
+        'delay between showing a pattern and triggering, s', lo=0.0, hi=10.0)),
+    'timing.frame_timeout': (2.0, _desc('longest wait for one frame, s', lo=0.001, hi=60.0)),
+    'timing.max_retries': (2, _desc('extra attempts per frame', lo=0, hi=100, integer=True)),
+    'timing.sequence_timeout': (0.0, _desc(
+        'default deadline of a sequence, s; 0: none', lo=0.0, hi=3600.0)),
+    'camera.width': (0, _desc('required frame width, px; 0: any', lo=0, hi=65535, integer=True)),
+    'camera.height': (0, _desc(
+        'required frame height, px; 0: any', lo=0, hi=65535, integer=True)),
+    'files.path': ('', _desc('recording folder (manifest.yaml)', read_only=True)),
+    'files.loop': (True, _desc(
+        'replay the recording again after its last sequence', read_only=True)),
+    'files.stamps': ('recorded', _desc("stamps: 'recorded' or 'now'", read_only=True)),
+    'genicam.cti': ('', _desc(
+        'GenTL producer .cti; empty: GENICAM_GENTL64_PATH', read_only=True)),
+    'genicam.device': ('', _desc('serial, id, user name or model; empty: first', read_only=True)),
+    'genicam.pixel_format': ('Mono8', _desc('Mono8, Mono10, Mono12 or Mono16', read_only=True)),
+    'genicam.trigger_mode': ('off', _desc('off, software or hardware', read_only=True)),
+    'genicam.trigger_source': ('Line0', _desc('hardware trigger input', read_only=True)),
+    'genicam.trigger_selector': ('FrameStart', _desc('TriggerSelector', read_only=True)),
+    'genicam.trigger_activation': ('RisingEdge', _desc('TriggerActivation', read_only=True)),
+    'genicam.trigger_delay': (0.0, _desc(
+        'TriggerDelay, s; 0: leave', read_only=True, lo=0.0, hi=10.0)),
+    'genicam.exposure_time': (0.0, _desc(
+        'ExposureTime, s; 0: leave', read_only=True, lo=0.0, hi=10.0)),
+    'genicam.features': ([''], _desc("further GenICam features, 'Name=value'", read_only=True)),
+    'genicam.skip_frames': (0, _desc(
+        'frames dropped after each trigger when streaming',
+        read_only=True, lo=0, hi=100, integer=True)),
+    'genicam.timestamps': ('aligned', _desc(
+        "'aligned' (device clock on host epoch) or 'camera' (raw device clock)", read_only=True)),
+    'window.display': (1, _desc(
+        'SDL display index of the projector', read_only=True, lo=0, hi=16, integer=True)),
+    'window.fullscreen': (True, _desc(
+        'full-screen window (must match the pattern size)', read_only=True)),
+    'window.video_driver': ('', _desc(
+        "SDL video driver; '' default, 'dummy' headless", read_only=True)),
+    'lightcrafter.mode': ('video', _desc(
+        "'video' or 'pattern' (hardware trigger out)", read_only=True)),
+    'lightcrafter.exposure': (1 / 60, _desc(
+        'pattern-mode exposure, s', read_only=True, lo=0.0001, hi=1.0)),
 }
 
 _CHOICES = {'backend': BACKENDS, 'projector': PROJECTORS, 'mode': MODES,
@@ -182,7 +173,7 @@ class TriggerDriver(Node):
         self._values = {}
         self.add_on_set_parameters_callback(self._on_set_parameters)
         for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, _desc(**desc))
+            self.declare_parameter(name, default, desc)
         self._values = {n: self.get_parameter(n).value for n in PARAMETERS}
         self._check(self._values)
         p = self._values
