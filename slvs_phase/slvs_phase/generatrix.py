@@ -47,7 +47,9 @@ class GeneratrixParams:
     min_window_valid : float
         Least fraction of valid pixels in a row's window for the row to count.
     debias_iterations : int
-        Model debiasing passes (0: none). Needs `subpixel`.
+        Most model debiasing passes (0: none). Needs `subpixel`.
+    debias_tolerance : float
+        Stop debiasing when no feature moved by more than this (m, or - for u, w).
     robust : bool
         Reject outlier rows in the line fit (False: plain least squares).
     outlier_sigma : float
@@ -67,7 +69,8 @@ class GeneratrixParams:
     search: float = 0.5
     edge_margin: float = 0.08
     min_window_valid: float = 0.9
-    debias_iterations: int = 2
+    debias_iterations: int = 10
+    debias_tolerance: float = 1e-9
     robust: bool = True
     outlier_sigma: float = 3.5
     min_rows: int = 30
@@ -374,7 +377,9 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None):
             full = np.zeros(good.size, dtype=bool)
             full[np.flatnonzero(good)[line.inliers]] = True
             line.inliers = full
-            axis = axis_from_line(line, radius)
+            previous, axis = axis, axis_from_line(line, radius)
+            if np.max(np.abs(axis.as_array() - previous.as_array())) < params.debias_tolerance:
+                break
     inl = line.inliers
     if inl.sum() < params.min_rows:
         return _invalid(f'too few valid rows: {int(inl.sum())} generatrix points survived '

@@ -1,0 +1,194 @@
+"""Features from a phase map: the top level of axis and seam extraction.
+
+`extract(up_map, rig, params)` runs, on one U_p map (H, W, projector columns, NaN invalid):
+
+1. the pipe's lit run in every row (`generatrix.pipe_runs`);
+2. the axis, by the generatrix route (`generatrix`, default) or by the full-surface
+   cylinder fit started from it (`cylinder_fit`);
+3. the seam centre along that axis (`seam`);
+4. the servo features s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md).
+
+It never raises on the map's content: a map of the wrong dtype, shape or size, no pipe,
+too few usable rows, a pipe cut by the image border or no seam give an invalid result
+with a reason, and s is NaN. Bad parameters or rig objects raise ValueError / TypeError.
+"""
+
+from dataclasses import dataclass, field
+import math
+import time
+
+import numpy as np
+
+from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
+from slvs_phase.generatrix import GeneratrixParams, generatrix_axis, pipe_runs
+from slvs_phase.seam import find_seam, SeamParams
+from slvs_phase.triangulation import RigGeometry, undistort_phase_map
+
+METHODS = ('generatrix', 'cylinder_fit')
+
+
+@dataclass(frozen=True)
+class ExtractionParams:
+    """Parameters of `extract`.
+
+    Attributes
+    ----------
+    radius : float
+        Pipe outer radius, m.
+    method : str
+        'generatrix' (default) or 'cylinder_fit'.
+    generatrix, cylinder, seam
+        The parameters of each stage.
+    """
+
+    radius: float = 0.051
+    method: str = 'generatrix'
+    generatrix: GeneratrixParams = field(default_factory=GeneratrixParams)
+    cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
+    seam: SeamParams = field(default_factory=SeamParams)
+
+    def __post_init__(self):
+        if not (isinstance(self.radius, (int, float)) and math.isfinite(self.radius)
+                and 0.001 <= self.radius <= 2.0):
+            raise ValueError(f'pipe radius must be between 0.001 and 2 m, got {self.radius!r}')
+        if self.method not in METHODS:
+            raise ValueError(f'extraction method must be one of {", ".join(METHODS)}, '
+                             f'got {self.method!r}')
+
+
+@dataclass
+class ExtractionResult:
+    """Everything `extract` found. Numbers carry no meaning where the flag is False.
+
+    Attributes
+    ----------
+    s : ndarray (5,)
+        [x_o, y_s, z_o, u, w] (m, m, m, -, -); NaN unless `valid`.
+    valid, reason : bool, str
+        Features usable for servoing (axis and seam valid), else why not.
+    axis : Axis or None
+    axis_valid, axis_reason
+    radius : float
+        Radius used or fitted, m.
+    fit_residual : float
+        RMS residual of the axis fit, m.
+    points_used : int
+        Generatrix points (or surface points) in the axis fit.
+    method : str
+    generatrix_points : ndarray (n, 3)
+        The generatrix points used, m (for display).
+    seam_point : ndarray (3,)
+        Seam centre S, m.
+    seam_width : float
+        Gap width, m.
+    seam_valid, seam_reason, seam_points_used
+    timings : dict
+        Stage durations, s.
+    """
+
+    s: np.ndarray
+    valid: bool
+    reason: str
+    axis: object = None
+    axis_valid: bool = False
+    axis_reason: str = ''
+    radius: float = math.nan
+    fit_residual: float = math.nan
+    points_used: int = 0
+    method: str = ''
+    generatrix_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    seam_point: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    seam_width: float = math.nan
+    seam_valid: bool = False
+    seam_reason: str = ''
+    seam_points_used: int = 0
+    timings: dict = field(default_factory=dict)
+
+
+def _invalid(reason, method, radius, **kw):
+    return ExtractionResult(np.full(5, np.nan), False, reason, axis_reason=reason,
+                            seam_reason=kw.pop('seam_reason', 'no axis'), method=method,
+                            radius=radius, **kw)
+
+
+_GEOMETRY_CACHE = {}
+
+
+def rig_geometry(rig):
+    """A cached `RigGeometry` for `rig` (keyed by its calibration values)."""
+    key = (rig.camera.width, rig.camera.height, rig.camera.fx, rig.camera.fy,
+           rig.camera.cx, rig.camera.cy, rig.projector.fx, rig.projector.cx,
+           rig.projector.width, tuple(np.asarray(rig.p_T_c, float).ravel()),
+           tuple(rig.projector.dist))
+    g = _GEOMETRY_CACHE.get(key)
+    if g is None:
+        g = RigGeometry(rig)
+        if len(_GEOMETRY_CACHE) > 8:
+            _GEOMETRY_CACHE.clear()
+        _GEOMETRY_CACHE[key] = g
+    return g
+
+
+def extract(up_map, rig, params=ExtractionParams()):
+    """Axis, seam and servo features from a U_p phase map.
+
+    Parameters
+    ----------
+    up_map : ndarray (H, W) float32 or float64
+        Projector column per camera pixel (px), NaN where invalid; (H, W) must be the
+        rig camera's size.
+    rig : slvs_phase.calibration.Rig
+    params : ExtractionParams
+
+    Returns
+    -------
+    ExtractionResult
+    """
+    if not isinstance(params, ExtractionParams):
+        raise TypeError(f'params must be an ExtractionParams, got {type(params).__name__}')
+    geom = rig_geometry(rig)
+    method, radius = params.method, params.radius
+    t0 = time.perf_counter()
+    up = up_map
+    if not isinstance(up, np.ndarray) or up.dtype.kind != 'f':
+        what = up.dtype if isinstance(up, np.ndarray) else type(up).__name__
+        return _invalid(f'the phase map must be a float array (32FC1), got {what}',
+                        method, radius)
+    if up.shape != (geom.height, geom.width):
+        return _invalid(f'the phase map is {up.shape[::-1] if up.ndim == 2 else up.shape} '
+                        f'but the camera calibration is {geom.width} x {geom.height}',
+                        method, radius)
+    if rig.camera.has_distortion:
+        up = undistort_phase_map(up, rig.camera)
+    gp = params.generatrix
+    runs = pipe_runs(up, gp.row_step, gp.close_px)
+    timings = {'runs': time.perf_counter() - t0}
+    gen = generatrix_axis(up, geom, radius, gp, runs=runs)
+    timings['generatrix'] = time.perf_counter() - t0 - timings['runs']
+    if not gen.valid:
+        return _invalid(gen.reason, method, radius, timings=timings)
+    axis, rms, used, r_used = gen.axis, gen.rms, int(gen.points.shape[0]), radius
+    if method == 'cylinder_fit':
+        t1 = time.perf_counter()
+        P = surface_points(up, geom, runs, params.cylinder)
+        fit = fit_cylinder(P, gen.axis, radius, params.cylinder)
+        timings['cylinder_fit'] = time.perf_counter() - t1
+        if not fit.valid:
+            return _invalid(fit.reason, method, radius, timings=timings,
+                            generatrix_points=gen.points)
+        axis, rms, used, r_used = fit.axis, fit.rms, fit.points_used, fit.radius
+    t2 = time.perf_counter()
+    keep = ~runs.cut
+    half = float(np.median(0.5 * (runs.right[keep] - runs.left[keep])))
+    seam = find_seam(up, geom, axis, r_used, half, params.seam)
+    timings['seam'] = time.perf_counter() - t2
+    timings['total'] = time.perf_counter() - t0
+    res = ExtractionResult(np.full(5, np.nan), False, '', axis, True, '', r_used, rms, used,
+                           method, gen.points, seam.point, seam.width, seam.valid,
+                           seam.reason, seam.points_used, timings)
+    if seam.valid:
+        res.s = np.array([axis.x_o, seam.point[1], axis.z_o, axis.u, axis.w])
+        res.valid = True
+    else:
+        res.reason = f'seam: {seam.reason}'
+    return res

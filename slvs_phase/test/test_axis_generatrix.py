@@ -1,0 +1,132 @@
+"""Axis extraction on exact (noise-free) phase maps: offsets, parallel and rotated rigs.
+
+The maps come from `slvs_phase.cylinder.render_phase_map` (pixel-centre ray tracing of an
+ideal cylinder) and, for an independent check, from the simulator's true U_p.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slvs_phase.calibration import default_rig, make_pose, Rig
+from slvs_phase.cylinder import (Axis, axis_from_pose, generatrix_offsets,
+                                 ray_cylinder_depth, render_phase_map)
+from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.generatrix import GeneratrixParams
+
+R_PIPE = 0.051
+DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
+INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
+SQUARE = (0.0, 0.004, 0.42, 0.0, 0.0)
+
+
+def pose_for(s, roll=0.3):
+    """c_T_pipe with features s (pipe z along (u, 1, w)), rolled about the axis."""
+    x, ys, z, u, w = s
+    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
+    a = np.cross(d, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
+    return make_pose(R, [x + u * ys, ys, z + w * ys])
+
+
+def rotated_rig(angle_deg, axis, binning=2):
+    """The default rig with the projector turned about `axis` (camera frame) through its
+    own centre (the projector keeps its place 0.1 m left of the camera)."""
+    rig = default_rig(binning)
+    ax = np.asarray(axis, float) / np.linalg.norm(axis)
+    c_R_p = Rotation.from_rotvec(np.radians(angle_deg) * ax).as_matrix()
+    p_R_c = c_R_p.T
+    C_p = np.array([-0.1, 0.0, 0.0])
+    return Rig(rig.camera, rig.projector, make_pose(p_R_c, -p_R_c @ C_p), rig.e_T_c, rig.e_T_t)
+
+
+def truth(T):
+    axis, S = axis_from_pose(T)
+    return np.array([axis.x_o, S[1], axis.z_o, axis.u, axis.w])
+
+
+def test_offsets_exact_and_finite_at_square_pose():
+    assert generatrix_offsets(0.0, 0.0, R_PIPE) == (0.0, R_PIPE)
+    dx, dz = generatrix_offsets(0.0, 1.0, R_PIPE)
+    assert dx == 0.0 and dz == pytest.approx(R_PIPE * math.sqrt(2.0), abs=1e-15)
+
+
+@pytest.mark.parametrize('s', [DESIRED, INITIAL, SQUARE, (-0.02, 0.0, 0.6, -0.3, 0.4)])
+def test_offsets_map_least_depth_points_onto_the_axis(s):
+    """Brute force: the least-depth point of each row plane lies on the offset line."""
+    axis = Axis(s[0], s[2], s[3], s[4])
+    dx, dz = generatrix_offsets(axis.u, axis.w, R_PIPE)
+    uc = np.linspace(-0.6, 0.6, 400001)
+    for v in (-0.25, 0.0, 0.2):
+        Z = ray_cylinder_depth(uc, v, axis, R_PIPE)
+        i = np.nanargmin(Z)
+        # refine with a parabola through the neighbours (the grid step is 3e-6)
+        z0, z1, z2 = Z[i - 1:i + 2]
+        t = 0.5 * (z0 - z2) / (z0 - 2 * z1 + z2)
+        du = uc[1] - uc[0]
+        Zv = z1 - 0.25 * (z0 - z2) * t
+        D = np.array([(uc[i] + t * du) * Zv, v * Zv, Zv])
+        y = D[1]
+        assert D[0] + dx == pytest.approx(axis.x_o + axis.u * y, abs=1e-8)
+        assert D[2] + dz == pytest.approx(axis.z_o + axis.w * y, abs=1e-8)
+
+
+@pytest.mark.parametrize('method', ['generatrix', 'cylinder_fit'])
+@pytest.mark.parametrize('s', [DESIRED, INITIAL, SQUARE])
+def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method):
+    rig = default_rig(2)
+    T = pose_for(s)
+    res = extract(render_phase_map(rig, T, R_PIPE), rig, ExtractionParams(method=method))
+    assert res.axis_valid, res.axis_reason
+    e = res.s - truth(T) if res.valid else None
+    ax = res.axis.as_array() - axis_from_pose(T)[0].as_array()
+    assert np.max(np.abs(ax[:2])) < 1e-6       # x_o, z_o: < 1 um
+    assert np.max(np.abs(ax[2:])) < 1e-6       # u, w: < 1e-6 (0.06 mdeg)
+    assert res.valid, res.reason
+    assert abs(e[1]) < 0.05e-3                 # seam y on a point-sampled map: < 50 um
+
+
+@pytest.mark.parametrize('angle', [5.0, 10.0])
+@pytest.mark.parametrize('rot_axis', [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0.4, 1.0, -0.3)])
+def test_rotated_projector_same_accuracy(angle, rot_axis):
+    rig = rotated_rig(angle, rot_axis)
+    for s in (DESIRED, INITIAL):
+        T = pose_for(s)
+        up = render_phase_map(rig, T, R_PIPE)
+        res = extract(up, rig)
+        assert res.axis_valid, res.axis_reason
+        ax = res.axis.as_array() - axis_from_pose(T)[0].as_array()
+        assert np.max(np.abs(ax)) < 1e-6, (s, ax)
+
+
+def test_paper_variant_is_the_coarse_baseline():
+    """Integer maxima and plain least squares: the quantisation shows (~0.1 mm or worse)."""
+    rig = default_rig(2)
+    T = pose_for(DESIRED)
+    up = render_phase_map(rig, T, R_PIPE)
+    paper = extract(up, rig, ExtractionParams(generatrix=GeneratrixParams.paper()))
+    fine = extract(up, rig)
+    assert paper.axis_valid and fine.axis_valid
+    e_paper = np.abs(paper.axis.as_array() - axis_from_pose(T)[0].as_array())
+    e_fine = np.abs(fine.axis.as_array() - axis_from_pose(T)[0].as_array())
+    assert e_paper[0] > 100 * e_fine[0]
+
+
+def test_simulator_truth_map_agrees():
+    """The simulator's own ray tracer (independent code) gives the same sub-um result."""
+    render = pytest.importorskip('slvs_sim.render')
+    scene = pytest.importorskip('slvs_sim.scene')
+    gt = pytest.importorskip('slvs_sim.ground_truth')
+    from slvs_phase.patterns import default_pattern_set
+    rig = default_rig(2)
+    ren = render.Renderer(rig, scene.PipeScene(radius=R_PIPE), default_pattern_set(),
+                          noise=None)
+    for s in (DESIRED, INITIAL):
+        T = gt.camera_pose_for_features(s, roll=0.2)
+        res = extract(ren.geometry(T).U_p, rig)
+        assert res.valid, res.reason
+        e = res.s - gt.features(T)
+        assert np.max(np.abs(e[[0, 2]])) < 1e-6 and np.max(np.abs(e[3:])) < 1e-6, e
