@@ -9,10 +9,9 @@ import subprocess
 import sys
 
 import pytest
-import yaml
-
 from slvs_bringup import graph
 from slvs_bringup.testing import NodeProcess, TopicProbe, wait_until
+import yaml
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
