@@ -23,7 +23,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-
+            'bringup = slvs_bringup.bringup:main',
+            'path_optimizer = slvs_bringup.path_optimizer:main',
         ],
     },
 )

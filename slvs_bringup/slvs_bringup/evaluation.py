@@ -21,7 +21,9 @@ from slvs_phase.calibration import default_rig, make_pose, pose_from_dict, pose_
 
 
 def features_from_c_T_pipe(c_T_pipe):
-    """s = [x_o, y_s, z_o, u, w] of the pipe pose in the camera frame (CONVENTIONS.md).
+    """Features s = [x_o, y_s, z_o, u, w] of the pipe pose in the camera frame.
+
+    See docs/CONVENTIONS.md.
 
     Raises ValueError when the pipe axis is parallel to the camera plane y = 0 (d_y = 0),
     where the parametrisation has no meaning.
@@ -83,8 +85,10 @@ def improvement(before, after):
 
 
 def random_vector(rng, length, perpendicular_to=None):
-    """A vector of exactly `length` in a uniformly random direction (optionally in the
-    plane perpendicular to a unit vector)."""
+    """A vector of exactly `length` in a uniformly random direction.
+
+    With `perpendicular_to`, the direction lies in the plane perpendicular to that vector.
+    """
     v = rng.normal(size=3)
     if perpendicular_to is not None:
         n = np.asarray(perpendicular_to, float) / np.linalg.norm(perpendicular_to)
@@ -93,8 +97,9 @@ def random_vector(rng, length, perpendicular_to=None):
 
 
 def perturb_pose(T, rng, position, angle, keep_z=False):
-    """T with a translation error of `position` m and a rotation error of `angle` rad, both
-    in random directions (the rotation about the frame's own origin).
+    """T with a translation error of `position` m and a rotation error of `angle` rad.
+
+    Both errors point in random directions; the rotation is about the frame's own origin.
 
     With `keep_z` both errors are perpendicular to the frame's z axis: for the pipe frame a
     shift along or a turn about the pipe axis moves nothing that the torch measures (the
@@ -110,8 +115,10 @@ def perturb_pose(T, rng, position, angle, keep_z=False):
 
 
 def default_world_T_pipe():
-    """Pipe axis along world +y at (0.6, 0, 0.4) m; pipe x up, so the path point at angle 0
-    has the torch pointing straight down (world -z)."""
+    """Pose of the default pipe: axis along world +y through (0.6, 0, 0.4) m, pipe x up.
+
+    The path point at angle 0 then has the torch pointing straight down (world -z).
+    """
     R = np.column_stack([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     return make_pose(R, (0.6, 0.0, 0.4))
 
@@ -175,8 +182,9 @@ def inject_errors(nominal, magnitudes, seed):
 
     The nominal pipe pose, radius and rig stay what the offline program and the perception
     use; the true ones (what the simulator renders) differ by exactly the given magnitudes
-    in random directions drawn from `seed` (the pipe's perpendicular to its axis). Intrinsics errors scale the true focal lengths
-    by (1 +- focal_relative) and shift the principal point by principal_point_px.
+    in random directions drawn from `seed` (the pipe's perpendicular to its axis).
+    Intrinsics errors scale the true focal lengths by (1 +- focal_relative) and shift the
+    principal point by principal_point_px.
     """
     rng = np.random.default_rng(seed)
     m = magnitudes

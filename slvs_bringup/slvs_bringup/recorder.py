@@ -30,7 +30,7 @@ _MAGIC = b'\x89MCAP0\r\n'
 
 
 def slvs_msg_dirs():
-    """msg folders of the SLVS interface packages found in the ament index."""
+    """Folders of .msg files of the SLVS interface packages in the ament index."""
     from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
     out = []
     for pkg in ('slvs_msgs',):
@@ -44,7 +44,7 @@ def slvs_msg_dirs():
 
 
 def build_typestore():
-    """rosbags' Jazzy type store plus every slvs_msgs message from its .msg file."""
+    """Build the Jazzy type store of rosbags plus every slvs_msgs message (.msg files)."""
     from rosbags.typesys import get_types_from_msg, get_typestore, Stores
     store = get_typestore(Stores.ROS2_JAZZY)
     add = {}
@@ -265,7 +265,7 @@ def repair_bag(bag_path, typestore=None):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.rosbag2.metadata import parse_qos
     bag_path = os.path.abspath(os.fspath(bag_path))
-    files = [f for f in glob.glob(os.path.join(bag_path, '*.mcap'))]
+    files = glob.glob(os.path.join(bag_path, '*.mcap'))
     if len(files) != 1:
         raise ValueError(f'{bag_path}: expected one .mcap file to repair, found {len(files)}')
     schemas, channels, messages = scan_mcap(files[0])

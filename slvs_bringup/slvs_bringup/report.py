@@ -1,5 +1,7 @@
-"""Report folder of a path run: per-point table, bar plot (paper Fig. 15), convergence plots
-of one point (paper Fig. 13), JSON and a short Markdown summary.
+"""Report folder of a path run: table, plots, JSON and a short Markdown summary.
+
+The per-point table, a bar plot like the paper's Fig. 15, convergence plots of one point
+like its Fig. 13.
 
 Inputs are the rows and summary of `slvs_bringup.evaluation` (m, rad); the report shows
 millimetres and degrees. Plots use matplotlib's Agg backend (no display needed).
@@ -176,7 +178,7 @@ def write_report(folder, names, rows, summary, trace=None, trace_name='', meta=N
         if isinstance(v, (str, int, float)):
             md.append(f'- {k}: {v}')
     md += ['', format_table(names, rows, summary, markdown=True),
-           f'Beats the paper\'s mean improvements (73.5 % distance, 82.5 % angle): '
+           f"Beats the paper's mean improvements (73.5 % distance, 82.5 % angle): "
            f'{"yes" if beats else "no"}.', '', '![errors per point](fig15_errors.png)', '']
     if trace:
         md += [f'![convergence at {trace_name}](fig13_point.png)', '']

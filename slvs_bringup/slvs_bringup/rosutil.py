@@ -1,0 +1,99 @@
+"""Small rclpy helpers of the bringup package.
+
+A private-context peer node, pose conversions, bounded waits on futures.
+"""
+
+import threading
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def pose_to_vector(T):
+    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose (the layout of the sim parameters)."""
+    T = np.asarray(T, dtype=np.float64)
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return [float(v) for v in T[:3, 3]] + [float(v) for v in q]
+
+
+def pose_from_vector(v):
+    v = np.asarray(v, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(v[3:7] / np.linalg.norm(v[3:7])).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
+
+
+def pose_msg_to_matrix(pose):
+    """geometry_msgs/Pose -> 4 x 4."""
+    p, q = pose.position, pose.orientation
+    return pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+
+
+def matrix_to_pose_msg(T, pose=None):
+    """4 x 4 -> geometry_msgs/Pose (filled in place when given)."""
+    from geometry_msgs.msg import Pose
+    pose = Pose() if pose is None else pose
+    v = pose_to_vector(T)
+    pose.position.x, pose.position.y, pose.position.z = v[:3]
+    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
+     pose.orientation.w) = v[3:]
+    return pose
+
+
+class GraphPeer:
+    """A node on a private Context, spun by a background thread (close() when done)."""
+
+    def __init__(self, name, namespace='slvs', threads=2):
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, args=['--ros-args', '--disable-rosout-logs'])
+        self.node = rclpy.create_node(name, namespace=namespace, context=self.context,
+                                      start_parameter_services=False)
+        self.executor = MultiThreadedExecutor(num_threads=threads, context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def close(self):
+        import rclpy
+        rclpy.try_shutdown(context=self.context)
+        self._thread.join(5.0)
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def wait_future(future, timeout):
+    """Block until an rclpy future (spun elsewhere) is done; None after `timeout` s."""
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())
+    if not done.wait(timeout):
+        return None
+    return future.result()
+
+
+def wait_until(predicate, timeout, interval=0.02):
+    """Poll `predicate()` until truthy (returned) or `timeout` s pass (returns None)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = predicate()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            return None
+        time.sleep(interval)

@@ -1,0 +1,340 @@
+"""Start a set of nodes and watch them: each in its own process, or all composed in one.
+
+- Processes: every node runs as `ros2 run` would start it, the installed executable
+  install/<pkg>/lib/<pkg>/<exe> with `--ros-args --params-file <yaml>` (one generated
+  params file per node in the run folder), its output prefixed with the node name on the
+  terminal and kept in <run>/logs/<name>.log.
+- Composed: the node classes are imported and added to one MultiThreadedExecutor with
+  `parameter_overrides`, in this process (no inter-process copies of large images).
+
+A node that exits while the graph should run is reported; the supervisor then stops the
+robot (a zero Twist on cmd_vel, repeated for `stop_time` s, on a private context) and, by
+default, shuts the rest of the graph down. Ctrl-C stops every node with SIGINT (then
+SIGTERM / SIGKILL after a grace time) and reports the exit codes.
+"""
+
+from dataclasses import dataclass, field
+import importlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import yaml
+
+
+@dataclass
+class NodeSpec:
+    """How to start one node.
+
+    Attributes
+    ----------
+    package, executable : str
+        As for `ros2 run`.
+    node_class : str
+        'module:Class' of the node, for composition.
+    name : str
+        The node's name (its parameter section is /<namespace>/<name>).
+    params : dict
+        Parameters (nested dicts allowed; flattened with '.').
+    ros_args : list of str
+        Extra arguments after --ros-args (remappings).
+    """
+
+    package: str
+    executable: str
+    node_class: str
+    name: str
+    params: dict = field(default_factory=dict)
+    ros_args: list = field(default_factory=list)
+
+
+def flatten_params(d, prefix=''):
+    """{'a': {'b': 1}} -> {'a.b': 1} (ROS parameter names)."""
+    out = {}
+    for k, v in d.items():
+        key = f'{prefix}{k}'
+        if isinstance(v, dict):
+            out.update(flatten_params(v, key + '.'))
+        else:
+            out[key] = v
+    return out
+
+
+def params_for_node(yaml_docs, name, namespace='slvs'):
+    """The parameters a node named `name` in `namespace` takes from ROS params-file dicts.
+
+    Sections apply in the order '/**', '/<ns>/**', '<name>', '/<ns>/<name>' (later wins),
+    as rcl does for one file; later documents override earlier ones.
+    """
+    keys = ['/**', f'/{namespace}/**', name, f'{namespace}/{name}', f'/{namespace}/{name}']
+    out = {}
+    for doc in yaml_docs:
+        if not doc:
+            continue
+        if not isinstance(doc, dict):
+            raise ValueError('a parameters file must be a mapping of node names')
+        for k in keys:
+            sec = doc.get(k)
+            if isinstance(sec, dict):
+                out.update(flatten_params(sec.get('ros__parameters', {}) or {}))
+    return out
+
+
+def load_params_files(paths):
+    docs = []
+    for p in paths:
+        try:
+            with open(p) as f:
+                docs.append(yaml.safe_load(f))
+        except (OSError, yaml.YAMLError) as exc:
+            raise ValueError(f'cannot read parameters file {p}: {exc}') from exc
+    return docs
+
+
+def executable_path(pkg, exe):
+    from ament_index_python.packages import get_package_prefix
+    path = os.path.join(get_package_prefix(pkg), 'lib', pkg, exe)
+    if not os.access(path, os.X_OK):
+        raise FileNotFoundError(f'no executable {exe!r} in package {pkg!r} ({path}); run '
+                                f'scripts/bootstrap.sh')
+    return path
+
+
+class _Child:
+    def __init__(self, spec, cmd, env, log_path, echo):
+        self.spec = spec
+        self.log = open(log_path, 'wb')
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     env=env, start_new_session=True)
+        self.echo = echo
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+        self.thread.start()
+
+    def _pump(self):
+        prefix = f'[{self.spec.name}] '.encode()
+        for line in iter(self.proc.stdout.readline, b''):
+            self.log.write(line)
+            self.log.flush()
+            if self.echo:
+                sys.stdout.buffer.write(prefix + line)
+                sys.stdout.flush()
+        self.proc.stdout.close()
+
+    def close(self):
+        self.thread.join(5.0)
+        self.log.close()
+
+
+class Supervisor:
+    """Run `specs` as processes (`composed=False`) or composed in this process.
+
+    Parameters
+    ----------
+    specs : list of NodeSpec
+    run_dir : str
+        Where params files and logs go.
+    composed : bool
+        One process with a MultiThreadedExecutor instead of one process per node.
+    echo : bool
+        Print the children's output with a [name] prefix.
+    on_death : {'shutdown', 'keep'}
+        After a node died and the robot was stopped: stop the others, or keep them.
+    stop_time : float
+        Seconds of zero Twist on cmd_vel after a death.
+    """
+
+    def __init__(self, specs, run_dir, composed=False, echo=True, on_death='shutdown',
+                 stop_time=0.5, namespace='slvs', log=print):
+        if on_death not in ('shutdown', 'keep'):
+            raise ValueError(f"on_death must be 'shutdown' or 'keep', got {on_death!r}")
+        names = [s.name for s in specs]
+        if len(set(names)) != len(names):
+            raise ValueError(f'node names must be unique, got {names}')
+        self.specs = list(specs)
+        self.run_dir = os.path.abspath(run_dir)
+        self.composed = composed
+        self.echo = echo
+        self.on_death = on_death
+        self.stop_time = stop_time
+        self.namespace = namespace
+        self.log = log
+        self.children = {}
+        self.dead = []
+        self._stopping = False
+        self._executor = None
+        self._nodes = []
+        self._context = None
+        self._spin_thread = None
+        self._spin_error = None
+        os.makedirs(os.path.join(self.run_dir, 'logs'), exist_ok=True)
+        os.makedirs(os.path.join(self.run_dir, 'params'), exist_ok=True)
+
+    # -- start -------------------------------------------------------------------------
+    def params_file(self, spec):
+        path = os.path.join(self.run_dir, 'params', f'{spec.name}.yaml')
+        with open(path, 'w') as f:
+            section = {'ros__parameters': dict(spec.params)}
+            yaml.safe_dump({f'/{self.namespace}/{spec.name}': section}, f)
+        return path
+
+    def start(self):
+        if self.composed:
+            self._start_composed()
+        else:
+            env = dict(os.environ, PYTHONUNBUFFERED='1')
+            for spec in self.specs:
+                cmd = [executable_path(spec.package, spec.executable), '--ros-args',
+                       '--params-file', self.params_file(spec), *spec.ros_args]
+                log_path = os.path.join(self.run_dir, 'logs', f'{spec.name}.log')
+                self.children[spec.name] = _Child(spec, cmd, env, log_path, self.echo)
+        return self
+
+    def _start_composed(self):
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.parameter import Parameter
+        self._context = rclpy.Context()
+        rclpy.init(context=self._context)
+        self._executor = MultiThreadedExecutor(num_threads=max(4, len(self.specs) + 1),
+                                               context=self._context)
+        for spec in self.specs:
+            module, _, cls_name = spec.node_class.partition(':')
+            cls = getattr(importlib.import_module(module), cls_name)
+            overrides = [Parameter(k, value=v) for k, v in flatten_params(spec.params).items()]
+            kwargs = {'context': self._context, 'parameter_overrides': overrides}
+            if spec.ros_args:
+                kwargs['cli_args'] = ['--ros-args', *spec.ros_args]
+            node = cls(**kwargs)
+            self._nodes.append(node)
+            self._executor.add_node(node)
+        self._spin_thread = threading.Thread(target=self._spin, daemon=True)
+        self._spin_thread.start()
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self._executor.spin()
+        except ExternalShutdownException:
+            pass
+        except Exception as exc:  # a node raised out of a callback: that node is dead
+            self._spin_error = exc
+
+    # -- watch ---------------------------------------------------------------------------
+    def poll(self):
+        """Report the nodes that died since the last poll; returns their names."""
+        died = []
+        if self.composed:
+            if self._spin_error is not None and 'composed' not in self.dead:
+                died.append('composed')
+                self.log(f'[supervisor] the composed process failed: {self._spin_error!r}')
+        else:
+            for name, ch in self.children.items():
+                code = ch.proc.poll()
+                if code is not None and name not in self.dead:
+                    died.append(name)
+                    self.log(f'[supervisor] node {name} exited with code {code}; last output '
+                             f'in {ch.log.name}')
+        self.dead.extend(died)
+        return died
+
+    def alive(self):
+        if self.composed:
+            return self._spin_thread is not None and self._spin_thread.is_alive()
+        return {n: ch.proc.poll() is None for n, ch in self.children.items()}
+
+    def wait_for_nodes(self, timeout=30.0):
+        """Wait until every node is on the ROS graph; raises TimeoutError naming the missing."""
+        from slvs_bringup import rosutil
+        want = {f'/{self.namespace}/{s.name}' for s in self.specs}
+        with rosutil.GraphPeer('slvs_supervisor_probe') as peer:
+            deadline = time.monotonic() + timeout
+            while True:
+                have = {f'{ns.rstrip("/")}/{n}'
+                        for n, ns in peer.node.get_node_names_and_namespaces()}
+                missing = want - have
+                if not missing:
+                    return
+                if self.poll():
+                    raise RuntimeError(f'node(s) {self.dead} died during start-up')
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f'nodes not on the graph after {timeout} s: '
+                                       f'{sorted(missing)}')
+                time.sleep(0.1)
+
+    def stop_robot(self):
+        """Publish a zero Twist on cmd_vel for `stop_time` s from a private context."""
+        from geometry_msgs.msg import Twist
+        from slvs_bringup import rosutil
+        with rosutil.GraphPeer('slvs_supervisor_stop') as peer:
+            pub = peer.node.create_publisher(Twist, 'cmd_vel', 10)
+            end = time.monotonic() + self.stop_time
+            while time.monotonic() < end:
+                pub.publish(Twist())
+                time.sleep(0.02)
+        self.log('[supervisor] robot stopped: zero Twist sent on cmd_vel')
+
+    def run(self, should_stop=None, interval=0.1):
+        """Watch until Ctrl-C, `should_stop()` or a death (with on_death='shutdown').
+
+        Returns 0 after a clean run, 1 when a node died.
+        """
+        try:
+            while True:
+                died = self.poll()
+                if died:
+                    self.stop_robot()
+                    if self.on_death == 'shutdown':
+                        return 1
+                if should_stop is not None and should_stop():
+                    return 1 if self.dead else 0
+                if not self.composed and self.dead and all(
+                        ch.proc.poll() is not None for ch in self.children.values()):
+                    return 1
+                time.sleep(interval)
+        except KeyboardInterrupt:
+            return 1 if self.dead else 0
+
+    # -- stop ----------------------------------------------------------------------------
+    def shutdown(self, timeout=10.0):
+        """SIGINT every node (SIGTERM, SIGKILL after `timeout`); returns {name: exit code}."""
+        if self._stopping:
+            return {}
+        self._stopping = True
+        codes = {}
+        if self.composed:
+            import rclpy
+            if self._context is not None:
+                rclpy.try_shutdown(context=self._context)
+                if self._spin_thread is not None:
+                    self._spin_thread.join(timeout)
+                self._executor.shutdown(timeout_sec=2.0)
+                for node in self._nodes:
+                    node.destroy_node()
+            return {'composed': 1 if self._spin_error else 0}
+        for ch in self.children.values():
+            if ch.proc.poll() is None:
+                ch.proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + timeout
+        for name, ch in self.children.items():
+            for sig in (None, signal.SIGTERM, signal.SIGKILL):
+                if sig is not None and ch.proc.poll() is None:
+                    self.log(f'[supervisor] {name} ignored the previous signal; sending '
+                             f'{signal.Signals(sig).name}')
+                    ch.proc.send_signal(sig)
+                try:
+                    ch.proc.wait(max(0.1, deadline - time.monotonic()) if sig is None else 5)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            codes[name] = ch.proc.returncode
+            ch.close()
+        return codes
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.shutdown()
