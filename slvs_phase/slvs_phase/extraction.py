@@ -155,9 +155,9 @@ def extract(up_map, rig, params=ExtractionParams()):
         return _invalid(f'the phase map must be a float array (32FC1), got {what}',
                         method, radius)
     if up.shape != (geom.height, geom.width):
-        return _invalid(f'the phase map is {up.shape[::-1] if up.ndim == 2 else up.shape} '
-                        f'but the camera calibration is {geom.width} x {geom.height}',
-                        method, radius)
+        size = f'{up.shape[1]} x {up.shape[0]}' if up.ndim == 2 else f'of shape {up.shape}'
+        return _invalid(f'the phase map is {size} but the camera calibration is '
+                        f'{geom.width} x {geom.height}', method, radius)
     if rig.camera.has_distortion:
         up = undistort_phase_map(up, rig.camera)
     gp = params.generatrix

@@ -68,7 +68,7 @@ class GeneratrixParams:
     window: float = 0.5
     search: float = 0.5
     edge_margin: float = 0.08
-    min_window_valid: float = 0.9
+    min_window_valid: float = 0.7
     debias_iterations: int = 10
     debias_tolerance: float = 1e-9
     robust: bool = True
@@ -119,13 +119,13 @@ def pipe_runs(up, row_step=1, close_px=48, min_run_px=None):
     H, W = up.shape
     cs = max(1, W // 640)
     rows = np.arange(0, H, row_step)
-    M = np.isfinite(up[rows][:, ::cs])
+    M = np.isfinite(up[::row_step, ::cs])
     Wc = M.shape[1]
     valid_fraction = float(M.mean())
     g = max(1, int(close_px) // cs)
+    C = np.zeros((M.shape[0], Wc + 1), dtype=np.int32)
+    np.cumsum(M, axis=1, out=C[:, 1:])
     if g > 0:
-        C = np.zeros((M.shape[0], Wc + 1), dtype=np.int32)
-        np.cumsum(M, axis=1, out=C[:, 1:])
         j = np.arange(Wc)
         left_cnt = C[:, j] - C[:, np.maximum(j - g, 0)]
         right_cnt = C[:, np.minimum(j + g + 1, Wc)] - C[:, j + 1]
@@ -144,7 +144,9 @@ def pipe_runs(up, row_step=1, close_px=48, min_run_px=None):
     first[1:] = rs[order][1:] != rs[order][:-1]
     pick = order[first]
     min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
-    pick = pick[length[pick] >= min_run]
+    filled = C[rs[pick], e[pick]] - C[rs[pick], s[pick]]
+    # a pipe's run is mostly lit; bridged speckle is not
+    pick = pick[(length[pick] >= min_run) & (filled >= 0.5 * length[pick])]
     r, s0, e0 = rs[pick], s[pick], e[pick] - 1
     cut = (s0 == 0) | (e0 == Wc - 1)
     return PipeRuns(rows[r], s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut,
