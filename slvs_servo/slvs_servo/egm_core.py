@@ -1,4 +1,4 @@
-"""Pure core of the egm_bridge: camera twist -> EGM pose reference, with the safety limits.
+r"""Pure core of the egm_bridge: camera twist -> EGM pose reference, with the safety limits.
 
 No sockets, no rclpy: the UDP side is `slvs_servo.egm_link`, the node `nodes/egm_bridge`.
 
@@ -6,7 +6,7 @@ Frames and units (SI here; the wire's mm and deg live in `egm_link`):
 
 - `base`: the frame EGM poses are expressed in (the robot base or work object of
   EGMActPose; `world` in the simulation).
-- `tool`: the frame whose pose EGM commands and reports (the \\Tool of EGMActPose; tool0,
+- `tool`: the frame whose pose EGM commands and reports (the \Tool of EGMActPose; tool0,
   the flange, by default). `e_T_tool` places it in the flange frame `e`.
 - `c`: the camera optical frame; `e_T_c` is the hand-eye transform.
 
@@ -267,7 +267,7 @@ class EgmBridgeCore:
 
     # -- command input (any thread) ------------------------------------------------------
     def set_twist(self, twist6, now):
-        """Store the latest camera twist [vx, vy, vz, wx, wy, wz] (m/s, rad/s) received at `now` (s).
+        """Store the latest camera twist [vx, vy, vz, wx, wy, wz] (m/s, rad/s), got at `now` s.
 
         Raises
         ------
@@ -300,7 +300,7 @@ class EgmBridgeCore:
 
     @property
     def reference(self):
-        """The current tool pose reference (4 x 4), or None."""
+        """The current pose reference of the tool as a 4 x 4 matrix, or None."""
         return None if self._ref is None else self._ref.copy()
 
     def anchor(self, base_T_tool):

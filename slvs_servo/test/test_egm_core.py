@@ -234,7 +234,7 @@ def test_limits_and_workspace_hold_under_random_twists(segments):
 
 
 def test_pure_velocity_controller_is_stopped_by_zero_speed():
-    """With \\PosCorrGain 0 only speedRef moves the robot: the stale hold must zero it."""
+    r"""With \PosCorrGain 0 only speedRef moves the robot: the stale hold must zero it."""
     cfg = EgmControllerConfig(pos_corr_gain=0.0)
     loop = Loop(EgmBridgeCore(np.eye(4)), cfg, w_T_e0=np.eye(4))
     loop.run(0.2, [0.01, 0.0, 0.0, 0.0, 0.0, 0.0])

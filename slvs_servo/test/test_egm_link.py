@@ -18,7 +18,7 @@ from slvs_bringup.testing import wait_until
 from slvs_servo.egm_core import EgmBridgeCore, EgmCommand, EgmLimits, rotation_log
 from slvs_servo.egm_link import build_egm_sensor, EgmBridgeLink, MCI_RUNNING, MCI_STOPPED
 from slvs_servo.egm_link import PacketTracker, parse_egm_robot, RobotSample
-from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore, parse_egm_sensor
+from slvs_sim.egm_controller import EgmControllerCore, parse_egm_sensor
 from slvs_sim.egm_server import EgmControllerServer
 
 
@@ -207,7 +207,8 @@ def test_limits_and_workspace_hold_under_random_twists_over_udp(rig_factory):
         worst[1] = max(worst[1], np.linalg.norm(rotation_log(T[:3, :3] @ anchor[:3, :3].T)))
     rig.settle()
     commands = [c for _, _, c in rig.log if c is not None]
-    assert max(np.linalg.norm(c.linear_velocity) for c in commands) <= lim.max_linear_speed * 1.0001
+    assert max(np.linalg.norm(c.linear_velocity) for c in commands) <= \
+        lim.max_linear_speed * 1.0001
     assert max(np.linalg.norm(c.angular_velocity) for c in commands) <= \
         lim.max_angular_speed * 1.0001
     assert any('workspace' in c.reasons for c in commands)

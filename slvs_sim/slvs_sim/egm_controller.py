@@ -1,4 +1,4 @@
-"""An ABB robot controller as EGM sees it (pure core: no sockets, no rclpy).
+r"""An ABB robot controller as EGM sees it (pure core: no sockets, no rclpy).
 
 The emulated controller runs EGMRunPose sessions on one EGM tool:
 
@@ -13,7 +13,7 @@ The emulated controller runs EGMRunPose sessions on one EGM tool:
 - Session: `start_session` (RAPID reaches EGMRunPose) -> 'running'. It ends
   ('stopped', EGM_STOP_HOLD: the robot stays where it is) on comm timeout (no EgmSensor
   for `comm_timeout` s: ERR_UDPUC_COMM, pendant warning 41822), when the error to the
-  reference stayed within the convergence bounds for `cond_time` s (\\CondTime; 0 never
+  reference stayed within the convergence bounds for `cond_time` s (\CondTime; 0 never
   ends a session on convergence), or on `stop_session`. With `auto_restart` a new session
   starts `restart_delay` s later (the RAPID loop retrying).
 - MoveL: `move_to` ends any session, moves the flange to a pose (at once or at a set
@@ -99,22 +99,22 @@ def _pose(T, what):
 
 @dataclass(frozen=True)
 class EgmControllerConfig:
-    """Behaviour of the emulated controller (SI).
+    r"""Behaviour of the emulated controller (SI).
 
     Attributes
     ----------
     cycle : float
-        EGM sample time, s (\\SampleRate: 4 ms = 250 Hz).
+        EGM sample time, s (\SampleRate: 4 ms = 250 Hz).
     lag : float
         Delay before a received reference acts, s.
     position_gain : float
         Proportional gain of the position correction, 1/s.
     pos_corr_gain : float
-        \\PosCorrGain (0: pure speed control, 1: full position correction).
+        \PosCorrGain (0: pure speed control, 1: full position correction).
     comm_timeout : float
-        \\CommTimeout of EGMSetupUC, s.
+        \CommTimeout of EGMSetupUC, s.
     cond_time : float
-        \\CondTime, s; 0 disables ending a session on convergence.
+        \CondTime, s; 0 disables ending a session on convergence.
     convergence_linear, convergence_angular : float
         Convergence bounds (egm_minmax) on each position (m) and rotation-vector (rad)
         component of the error between reference and robot.
@@ -269,7 +269,7 @@ class EgmControllerCore:
 
     @property
     def reference(self):
-        """The active tool pose reference (4 x 4) or None."""
+        """The active pose reference of the tool as a 4 x 4 matrix, or None."""
         with self._lock:
             return None if self._ref is None else self._ref[0].copy()
 
@@ -283,7 +283,7 @@ class EgmControllerCore:
 
     # -- RAPID ---------------------------------------------------------------------------
     def start_session(self, now):
-        """EGMRunPose starts: references from now on move the robot."""
+        """Start a session (RAPID reaches EGMRunPose): references now move the robot."""
         with self._lock:
             self._t = max(self._t, float(now))
             self.session = RUNNING
@@ -317,7 +317,7 @@ class EgmControllerCore:
             self._event(f'session ended: {reason}')
 
     def move_to(self, base_T_flange, now, linear_speed=0.0, angular_speed=0.0):
-        """MoveL the flange to `base_T_flange` (at once if a speed is 0), then a new session.
+        """Emulate MoveL of the flange to `base_T_flange` (a jump if a speed is 0), then a session.
 
         Parameters
         ----------

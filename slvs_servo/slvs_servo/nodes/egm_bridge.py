@@ -80,7 +80,8 @@ class EgmBridge(Node):
         self._declare('max_linear_speed', d.max_linear_speed, 'tool linear speed limit, m/s',
                       floating_point_range=_float_range(1e-4, 0.5))
         self._declare('max_angular_speed', d.max_angular_speed,
-                      'tool angular speed limit, rad/s', floating_point_range=_float_range(1e-4, 2))
+                      'tool angular speed limit, rad/s',
+                      floating_point_range=_float_range(1e-4, 2))
         self._declare('max_linear_acceleration', d.max_linear_acceleration,
                       'limit on the change of the commanded linear velocity, m/s^2',
                       floating_point_range=_float_range(1e-3, 20))
