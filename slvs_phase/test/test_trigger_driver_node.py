@@ -286,3 +286,32 @@ def test_free_running_publishes_without_requests(graph_factory):
         assert [f.index for f in frames if f.sequence_id == sid][:PSET.count] == \
             list(range(PSET.count))
     assert g.capture().success
+
+
+def test_installed_config_file_declares_valid_parameters():
+    import os
+
+    import yaml
+    path = os.path.join(os.path.dirname(__file__), '..', 'config', 'trigger_driver.yaml')
+    with open(path) as f:
+        params = yaml.safe_load(f)['/**']['ros__parameters']
+
+    def flat(d, prefix=''):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f'{prefix}{k}.')
+            else:
+                yield f'{prefix}{k}', v
+
+    values = dict(flat(params))
+    from slvs_phase.nodes.trigger_driver import PARAMETERS
+    assert set(values) == set(PARAMETERS)
+    context = rclpy.Context()
+    rclpy.init(context=context, args=['--ros-args', '--disable-rosout-logs'])
+    try:
+        node = TriggerDriver(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in values.items()])
+        assert node.get_parameter('pattern.steps').value == [10]
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
