@@ -289,8 +289,10 @@ class StopCriteria:
             raise ValueError(f'divergence_ratio must be >= 1, got {self.divergence_ratio!r}')
 
     def normalised_error(self, s, s_star):
-        """max(position error / position tolerance, angle error / angle tolerance): < 1 is
-        converged; one number to watch for divergence across mixed units."""
+        """Return max(position error / tolerance, angle error / tolerance).
+
+        Below 1 is converged; one number to watch for divergence across mixed units.
+        """
         return max(F.position_error(s, s_star) / self.position_tolerance,
                    F.angle_error(s, s_star) / self.angle_tolerance)
 

@@ -74,8 +74,10 @@ def torch_pose_on_pipe(path_angle, tcp_to_axis=0.0, axial_offset=0.0):
 
 
 def camera_pose_for_torch_pose(pipe_T_t, e_T_t, e_T_c):
-    """c_T_pipe = e_T_c^-1 e_T_t pipe_T_t^-1: where the pipe is seen when the torch is at
-    `pipe_T_t` (all 4 x 4, m)."""
+    """Where the camera sees the pipe when the torch is at `pipe_T_t`.
+
+    c_T_pipe = e_T_c^-1 e_T_t pipe_T_t^-1 (all 4 x 4, m).
+    """
     pipe_T_t = _check_pose(pipe_T_t, 'pipe_T_t (desired torch pose on the pipe)')
     e_T_t = _check_pose(e_T_t, 'e_T_t (torch TCP in the flange)')
     e_T_c = _check_pose(e_T_c, 'e_T_c (hand-eye)')
@@ -83,9 +85,12 @@ def camera_pose_for_torch_pose(pipe_T_t, e_T_t, e_T_c):
 
 
 def desired_features(pipe_T_t, e_T_t, e_T_c):
-    """s* (5,) for the desired torch pose `pipe_T_t`, the TCP `e_T_t` and the hand-eye
-    `e_T_c`; raises ValueError when the pose is not rigid or the camera would see the
-    axis across the image (u, w undefined)."""
+    """Compute s* (5,) for the desired torch pose on the pipe.
+
+    `pipe_T_t` is the desired TCP pose in the pipe frame, `e_T_t` the TCP in the flange and
+    `e_T_c` the hand-eye. Raises ValueError when a pose is not rigid or the camera would
+    see the axis across the image (u, w undefined).
+    """
     return features_from_pose(camera_pose_for_torch_pose(pipe_T_t, e_T_t, e_T_c))
 
 

@@ -63,8 +63,10 @@ class AdaptiveGain:
 
 
 def make_gain(gain=None, at_zero=None, at_infinity=None, slope_at_zero=None):
-    """A ConstantGain(`gain`) or, when the three adaptive parameters are given, an
-    AdaptiveGain; raises ValueError on invalid or mixed parameters."""
+    """Build a ConstantGain(`gain`), or an AdaptiveGain when its three parameters are given.
+
+    Raises ValueError on invalid or mixed parameters.
+    """
     adaptive = (at_zero, at_infinity, slope_at_zero)
     if all(v is None for v in adaptive):
         if gain is None:

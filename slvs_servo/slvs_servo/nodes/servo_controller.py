@@ -44,7 +44,7 @@ from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
 from slvs_servo.control import (ControlLaw, InteractionChoice, ServoSession, SessionState,
                                 StopCriteria)
-from slvs_servo.features import angle_error, as_features, position_error
+from slvs_servo.features import as_features
 from slvs_servo.gains import AdaptiveGain, ConstantGain
 from slvs_servo.interaction import check_features, DegenerateFeaturesError
 
@@ -52,7 +52,7 @@ MODES = ('step', 'continuous')
 
 
 def features_to_array(msg):
-    """ServoFeatures -> (5,) float64 [x_o, y_s, z_o, u, w]."""
+    """Convert a ServoFeatures message to a (5,) float64 array [x_o, y_s, z_o, u, w]."""
     return np.array([msg.x_o, msg.y_s, msg.z_o, msg.u, msg.w], dtype=np.float64)
 
 
@@ -90,8 +90,8 @@ PARAMETERS = {
                     None, None, False),
     'gain': (0.5, 'constant gain lambda, 1/s (used when adaptive_gain is false)',
              (1e-3, 100.0), None, False),
-    'adaptive_gain': (False, "ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf)) "
-                      "+ linf instead of the constant gain", None, None, False),
+    'adaptive_gain': (False, "ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf))"
+                      ' + linf instead of the constant gain', None, None, False),
     'gain_at_zero': (1.0, 'adaptive gain l0 at zero error, 1/s', (1e-3, 100.0), None, False),
     'gain_at_infinity': (0.3, 'adaptive gain linf for large errors, 1/s (<= gain_at_zero)',
                          (1e-3, 100.0), None, False),
@@ -130,6 +130,7 @@ PARAMETERS = {
     'camera_frame': ('camera_optical_frame', 'frame_id of the status header', None, None,
                      True),
 }
+
 
 class _Goal:
     """Book-keeping of the active goal."""
