@@ -155,6 +155,13 @@ class _Layout:
         self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.width)
         self.count = pattern_set.count
         self.n_groups = len(steps)
+        # a set whose unit period is a whole multiple of every other period is periodic in
+        # T_0: the final column is wrapped into [lo, lo + T_0) too, which removes the
+        # ambiguity of the unit phase's wrap for columns at the projector's edges
+        ratios = self.periods[0] / self.periods[1:]
+        periodic = self.n_groups > 1 and np.allclose(ratios, np.round(ratios), rtol=0,
+                                                     atol=1e-9 * ratios.max())
+        self.wrap = float(self.periods[0]) if periodic else 0.0
 
 
 def _saturation_value(params, dtype):
@@ -265,6 +272,8 @@ def _decode_numpy(frames, layout, params, saturation, thresholds):
             up, mismatch = unwrap_step(up, phase, layout.periods[g])
             reason[(reason == VALID) & ~(mismatch <= params.order_tolerance)] = \
                 ORDER_INCONSISTENT
+    if layout.wrap > 0:
+        up = up - layout.wrap * np.floor((up - layout.lo) / layout.wrap)
     saturated = (frames >= saturation).any(axis=0)
     reason[saturated] = SATURATED
     up = up.astype(np.float32)
@@ -519,8 +528,8 @@ class StreamingDecoder:
             last = g == lay.n_groups - 1
             counts = self._kernels.complete_group(
                 frame, s, c, self._saturation, self._s, self._c, g, last, lay.norm[g],
-                lay.periods[g], lay.lo, thr, self._params.order_tolerance, self._up,
-                self._reason, self._mod)
+                lay.periods[g], lay.lo, thr, self._params.order_tolerance, lay.wrap,
+                self._up, self._reason, self._mod)
             self._thresholds.append(thr)
             if last:
                 self._counts = counts
@@ -572,6 +581,8 @@ class StreamingDecoder:
             reason[(reason == VALID) & ~(mismatch <= self._params.order_tolerance)] = \
                 ORDER_INCONSISTENT
         if g == lay.n_groups - 1:
+            if lay.wrap > 0:
+                self._up -= lay.wrap * np.floor((self._up - lay.lo) / lay.wrap)
             reason[self._sat_any] = SATURATED
             up = self._up.astype(np.float32)
             up[reason != VALID] = np.nan

@@ -41,6 +41,9 @@ _A14 = np.float32(-0.0161657367)
 _A16 = np.float32(0.0028662257)
 
 _R_VALID, _R_LOW, _R_ORDER, _R_SAT = 0, 1, 2, 3
+_U8_VALID, _U8_LOW, _U8_ORDER, _U8_SAT = (np.uint8(v) for v in range(4))
+#: rows per block of the batch kernel (sums of a block stay in L2; frames read in runs)
+_BLOCK_ROWS = 16
 
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
@@ -60,143 +63,274 @@ def atan2_f32(y, x):
     return -r if y < _ZERO else r
 
 
-@nb.njit(inline='always', fastmath=_FM, cache=True)
-def _finish_pixel(sv, cv, norm, g, period, lo, up_prev, r, thr, tol):
-    """Phase, modulation, unwrapped column and reason of one pixel of group g."""
-    t = atan2_f32(sv, cv) * _INV_2PI
-    m = norm * math.sqrt(sv * sv + cv * cv)
-    if r == _R_VALID and not (m >= thr):
-        r = _R_LOW
-    if g == 0:
-        u = t * period
-        u = u - period * math.floor((u - lo) / period)
+# -- row helpers: small loops LLVM vectorises (runtime alias checks), called per row ----------
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_zero(sa, ca, mx):
+    for x in range(sa.shape[0]):
+        sa[x] = _ZERO
+        ca[x] = _ZERO
+        mx[x] = 0
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_acc1(f0, s0, c0, sa, ca, mx):
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        mx[x] = max(mx[x], v0)
+        a = np.float32(v0)
+        sa[x] += a * s0
+        ca[x] += a * c0
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_acc2(f0, f1, s0, c0, s1, c1, sa, ca, mx):
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        v1 = f1[x]
+        mx[x] = max(mx[x], max(v0, v1))
+        a = np.float32(v0)
+        b = np.float32(v1)
+        sa[x] += a * s0 + b * s1
+        ca[x] += a * c0 + b * c1
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, sa, ca, mx):
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        v1 = f1[x]
+        v2 = f2[x]
+        v3 = f3[x]
+        mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
+        a = np.float32(v0)
+        b = np.float32(v1)
+        d = np.float32(v2)
+        e = np.float32(v3)
+        sa[x] += (a * s0 + b * s1) + (d * s2 + e * s3)
+        ca[x] += (a * c0 + b * c1) + (d * c2 + e * c3)
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_unit(sa, ca, norm, period, lo, thr, need_m, u, m, r):
+    """Group 0 of a row: column from the unit-period phase; reason LOW_MODULATION or VALID.
+
+    m (modulation, DN) is written only when `need_m`; otherwise the threshold is compared
+    on S^2 + C^2 and the square root is saved.
+    """
+    inv_period = _ONE / period
+    if need_m:
+        for x in range(sa.shape[0]):
+            sv = sa[x]
+            cv = ca[x]
+            mm = norm * math.sqrt(sv * sv + cv * cv)
+            uu = atan2_f32(sv, cv) * _INV_2PI * period
+            u[x] = uu - period * np.floor((uu - lo) * inv_period)
+            m[x] = mm
+            r[x] = _U8_VALID if mm >= thr else _U8_LOW
     else:
-        k = math.floor(up_prev / period - t + _HALF)
-        u = (k + t) * period
-        if r == _R_VALID and not (abs(up_prev - u) <= tol * period):
-            r = _R_ORDER
-    return u, m, r
+        thr2 = (thr / norm) * (thr / norm)
+        for x in range(sa.shape[0]):
+            sv = sa[x]
+            cv = ca[x]
+            uu = atan2_f32(sv, cv) * _INV_2PI * period
+            u[x] = uu - period * np.floor((uu - lo) * inv_period)
+            r[x] = _U8_VALID if sv * sv + cv * cv >= thr2 else _U8_LOW
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_step(sa, ca, norm, period, thr, tol, need_m, wrap, lo, u, m, r):
+    """Group g > 0 of a row: Eq. 5 from the coarser u, order check; u, r (and m) updated.
+
+    wrap > 0 (last group of a periodic set): u is finally wrapped into [lo, lo + wrap).
+    """
+    inv_period = _ONE / period
+    tol_px = tol * period
+    thr2 = (thr / norm) * (thr / norm)
+    for x in range(sa.shape[0]):
+        sv = sa[x]
+        cv = ca[x]
+        t = atan2_f32(sv, cv) * _INV_2PI
+        uc = u[x]
+        k = np.floor(uc * inv_period - t + _HALF)
+        un = (k + t) * period
+        u[x] = un
+        low = _U8_LOW if not (sv * sv + cv * cv >= thr2) else _U8_VALID
+        bad = _U8_ORDER if not (abs(uc - un) <= tol_px) else _U8_VALID
+        rr = r[x]
+        r[x] = rr if rr != _U8_VALID else (low if low != _U8_VALID else bad)
+    if need_m:
+        for x in range(sa.shape[0]):
+            sv = sa[x]
+            cv = ca[x]
+            m[x] = norm * math.sqrt(sv * sv + cv * cv)
+    if wrap > _ZERO:
+        inv_wrap = _ONE / wrap
+        for x in range(sa.shape[0]):
+            uu = u[x]
+            u[x] = uu - wrap * np.floor((uu - lo) * inv_wrap)
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_out(u, m, r, mx, sat, up, mod, reason, counts):
+    n0 = 0
+    n1 = 0
+    n2 = 0
+    n3 = 0
+    for x in range(u.shape[0]):
+        rr = _R_SAT if mx[x] >= sat else r[x]
+        up[x] = u[x] if rr == _R_VALID else _NAN
+        mod[x] = _NAN if rr == _R_SAT else m[x]
+        reason[x] = rr
+        n0 += rr == _R_VALID
+        n1 += rr == _R_LOW
+        n2 += rr == _R_ORDER
+        n3 += rr == _R_SAT
+    counts[0] += n0
+    counts[1] += n1
+    counts[2] += n2
+    counts[3] += n3
 
 
 @nb.njit(parallel=True, fastmath=_FM, cache=True)
 def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, lo, tol, sat,
-                  n_blocks, up, mod, reason, counts):
+                  wrap, n_blocks, up, mod, reason, counts):
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
     for b in nb.prange(n_blocks):
         y0 = b * h // n_blocks
         y1 = (b + 1) * h // n_blocks
-        s_acc = np.empty(w, np.float32)
-        c_acc = np.empty(w, np.float32)
-        u_row = np.empty(w, np.float32)
-        r_row = np.empty(w, np.uint8)
-        m_row = np.empty(w, np.float32)
-        mx = np.empty(w, frames.dtype)
-        for y in range(y0, y1):
-            for x in range(w):
-                r_row[x] = _R_VALID
-                mx[x] = 0
-            for g in range(n_groups):
-                k0 = group_start[g]
-                k1 = group_start[g + 1]
-                s = sins[k0]
-                c = coss[k0]
-                for x in range(w):
-                    v = frames[k0, y, x]
-                    mx[x] = max(mx[x], v)
-                    fv = np.float32(v)
-                    s_acc[x] = fv * s
-                    c_acc[x] = fv * c
-                for k in range(k0 + 1, k1):
-                    s = sins[k]
-                    c = coss[k]
-                    for x in range(w):
-                        v = frames[k, y, x]
-                        mx[x] = max(mx[x], v)
-                        fv = np.float32(v)
-                        s_acc[x] += fv * s
-                        c_acc[x] += fv * c
-                norm = norms[g]
-                period = periods[g]
-                thr = thresholds[g]
-                for x in range(w):
-                    u, m, r = _finish_pixel(s_acc[x], c_acc[x], norm, g, period, lo, u_row[x],
-                                            r_row[x], thr, tol)
-                    u_row[x] = u
-                    m_row[x] = m
-                    r_row[x] = r
-            n0 = 0
-            n1 = 0
-            n2 = 0
-            n3 = 0
-            for x in range(w):
-                r = r_row[x]
-                if mx[x] >= sat:
-                    r = _R_SAT
-                up[y, x] = u_row[x] if r == _R_VALID else _NAN
-                mod[y, x] = _NAN if r == _R_SAT else m_row[x]
-                reason[y, x] = r
-                n0 += r == _R_VALID
-                n1 += r == _R_LOW
-                n2 += r == _R_ORDER
-                n3 += r == _R_SAT
-            counts[y, 0] = n0
-            counts[y, 1] = n1
-            counts[y, 2] = n2
-            counts[y, 3] = n3
+        rows = y1 - y0
+        sa = np.empty((rows, w), np.float32)
+        ca = np.empty((rows, w), np.float32)
+        mx = np.empty((rows, w), frames.dtype)
+        u = np.empty((rows, w), np.float32)
+        m = np.empty((rows, w), np.float32)
+        r = np.empty((rows, w), np.uint8)
+        for j in range(rows):
+            _row_zero(sa[j], ca[j], mx[j])
+        for g in range(n_groups):
+            k0 = group_start[g]
+            k1 = group_start[g + 1]
+            if g > 0:
+                for j in range(rows):
+                    sa[j, :] = _ZERO
+                    ca[j, :] = _ZERO
+            k = k0
+            while k < k1:
+                # frames in fours, then twos, then one: fewer passes over the sums
+                if k1 - k >= 4:
+                    for j in range(rows):
+                        y = y0 + j
+                        _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
+                                  frames[k + 3, y], sins[k], coss[k], sins[k + 1],
+                                  coss[k + 1], sins[k + 2], coss[k + 2], sins[k + 3],
+                                  coss[k + 3], sa[j], ca[j], mx[j])
+                    k += 4
+                elif k1 - k >= 2:
+                    for j in range(rows):
+                        y = y0 + j
+                        _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k],
+                                  sins[k + 1], coss[k + 1], sa[j], ca[j], mx[j])
+                    k += 2
+                else:
+                    for j in range(rows):
+                        _row_acc1(frames[k, y0 + j], sins[k], coss[k], sa[j], ca[j], mx[j])
+                    k += 1
+            for j in range(rows):
+                if g == 0:
+                    _row_unit(sa[j], ca[j], norms[g], periods[g], lo, thresholds[g],
+                              g == n_groups - 1, u[j], m[j], r[j])
+                else:
+                    last = g == n_groups - 1
+                    _row_step(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, last,
+                              wrap if last else _ZERO, lo, u[j], m[j], r[j])
+        for j in range(rows):
+            y = y0 + j
+            _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y], counts[b])
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_stream_acc(fr, s, c, sat, first, sa, ca):
+    if first:
+        for x in range(fr.shape[0]):
+            v = fr[x]
+            a = np.float32(v)
+            sa[x] = a * s if v < sat else _NAN
+            ca[x] = a * c
+    else:
+        for x in range(fr.shape[0]):
+            v = fr[x]
+            a = np.float32(v)
+            sa[x] = sa[x] + a * s if v < sat else _NAN
+            ca[x] = ca[x] + a * c
 
 
 @nb.njit(parallel=True, fastmath=_FM, cache=True)
 def _accumulate(frame, s, c, sat, first, s_acc, c_acc):
     h, w = frame.shape
     for y in nb.prange(h):
-        if first:
-            for x in range(w):
-                v = frame[y, x]
-                fv = np.float32(v)
-                s_acc[y, x] = fv * s if v < sat else _NAN
-                c_acc[y, x] = fv * c
+        _row_stream_acc(frame[y], s, c, sat, first, s_acc[y], c_acc[y])
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_stream_last(fr, s, c, sat, sa, ca):
+    """Add the group's last frame in place; saturated pixels get NaN in sa."""
+    for x in range(fr.shape[0]):
+        v = fr[x]
+        a = np.float32(v)
+        sa[x] = sa[x] + a * s if v < sat else _NAN
+        ca[x] = ca[x] + a * c
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_stream_fold(sa, prev_r, r_tmp, last, u, m, up, mod, reason, counts):
+    """Merge the group's reasons (and saturation from NaN sums) into the row's state."""
+    n0 = 0
+    n1 = 0
+    n2 = 0
+    n3 = 0
+    for x in range(sa.shape[0]):
+        rp = prev_r[x]
+        rr = r_tmp[x] if rp == _R_VALID else rp
+        rr = _R_SAT if sa[x] != sa[x] else rr
+        reason[x] = rr
+        if last:
+            up[x] = u[x] if rr == _R_VALID else _NAN
+            mod[x] = _NAN if rr == _R_SAT else m[x]
         else:
-            for x in range(w):
-                v = frame[y, x]
-                fv = np.float32(v)
-                s_acc[y, x] = s_acc[y, x] + fv * s if v < sat else _NAN
-                c_acc[y, x] = c_acc[y, x] + fv * c
+            up[x] = u[x]
+        n0 += rr == _R_VALID
+        n1 += rr == _R_LOW
+        n2 += rr == _R_ORDER
+        n3 += rr == _R_SAT
+    counts[0] = n0
+    counts[1] = n1
+    counts[2] = n2
+    counts[3] = n3
 
 
 @nb.njit(parallel=True, fastmath=_FM, cache=True)
 def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, thr, tol,
-                    up, reason, mod, counts):
+                    wrap, up, reason, mod, counts):
     h, w = frame.shape
     for y in nb.prange(h):
-        n0 = 0
-        n1 = 0
-        n2 = 0
-        n3 = 0
-        for x in range(w):
-            v = frame[y, x]
-            fv = np.float32(v)
-            sv = s_acc[y, x] + fv * s
-            cv = c_acc[y, x] + fv * c
-            saturated = not (v < sat) or sv != sv
-            r = reason[y, x] if g > 0 else np.uint8(_R_VALID)
-            u, m, r = _finish_pixel(sv, cv, norm, g, period, lo, up[y, x], r, thr, tol)
-            if saturated:
-                r = _R_SAT
-            if last:
-                up[y, x] = u if r == _R_VALID else _NAN
-                mod[y, x] = _NAN if r == _R_SAT else m
-            else:
-                up[y, x] = u
-            reason[y, x] = r
-            n0 += r == _R_VALID
-            n1 += r == _R_LOW
-            n2 += r == _R_ORDER
-            n3 += r == _R_SAT
-        counts[y, 0] = n0
-        counts[y, 1] = n1
-        counts[y, 2] = n2
-        counts[y, 3] = n3
+        sa = s_acc[y]
+        ca = c_acc[y]
+        _row_stream_last(frame[y], s, c, sat, sa, ca)
+        u = np.empty(w, np.float32)
+        m = np.empty(w, np.float32)
+        r = np.empty(w, np.uint8)
+        if g == 0:
+            _row_unit(sa, ca, norm, period, lo, thr, last, u, m, r)
+            r0 = np.zeros(w, np.uint8)
+            _row_stream_fold(sa, r0, r, last, u, m, up[y], mod[y], reason[y], counts[y])
+        else:
+            u[:] = up[y]
+            r[:] = _R_VALID
+            _row_step(sa, ca, norm, period, thr, tol, last, wrap if last else _ZERO, lo, u, m,
+                      r)
+            _row_stream_fold(sa, reason[y], r, last, u, m, up[y], mod[y], reason[y], counts[y])
 
 
 def decode_batch(frames, layout, tol, saturation, thresholds):
@@ -206,14 +340,15 @@ def decode_batch(frames, layout, tol, saturation, thresholds):
     up = np.empty((h, w), np.float32)
     mod = np.empty((h, w), np.float32)
     reason = np.empty((h, w), np.uint8)
-    counts = np.empty((h, 4), np.int64)
+    n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
+    counts = np.zeros((n_blocks, 4), np.int64)
     sat = min(int(saturation), int(np.iinfo(frames.dtype).max) + 1)
     with _lock:
         _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
                       layout.periods.astype(np.float32), layout.norm.astype(np.float32),
                       np.asarray(thresholds, np.float32), np.float32(layout.lo),
-                      np.float32(tol), sat, min(h, 8 * nb.get_num_threads()),
-                      up, mod, reason, counts)
+                      np.float32(tol), sat, np.float32(layout.wrap), n_blocks, up, mod,
+                      reason, counts)
     return up, mod, reason, counts.sum(axis=0)
 
 
@@ -225,7 +360,7 @@ def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
 
 
 def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period, lo, thr,
-                   tol, up, reason, mod):
+                   tol, wrap, up, reason, mod):
     """Add the last frame of group g and fold the group into up / reason (/ mod if last)."""
     h, w = frame.shape
     counts = np.empty((h, 4), np.int64)
@@ -233,7 +368,8 @@ def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period,
     with _lock:
         _complete_group(frame, np.float32(s), np.float32(c), sat, s_acc, c_acc, int(g),
                         bool(last), np.float32(norm), np.float32(period), np.float32(lo),
-                        np.float32(thr), np.float32(tol), up, reason, mod, counts)
+                        np.float32(thr), np.float32(tol), np.float32(wrap), up, reason, mod,
+                        counts)
     return counts.sum(axis=0)
 
 
@@ -253,4 +389,6 @@ def warm_up():
         reason = np.zeros((2, 3), np.uint8)
         accumulate(frames[0], 0.5, 0.5, 255, True, s_acc, c_acc)
         complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, 0, False, 1.0, 8.0, -0.5, 1.0,
-                       0.25, up, reason, mod)
+                       0.25, 8.0, up, reason, mod)
+        complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, 1, True, 1.0, 4.0, -0.5, 1.0,
+                       0.25, 8.0, up, reason, mod)
