@@ -47,12 +47,15 @@ class GraphPeer:
 
     def __init__(self, name, namespace='slvs', threads=2):
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
         self.context = rclpy.Context()
         rclpy.init(context=self.context, args=['--ros-args', '--disable-rosout-logs'])
         self.node = rclpy.create_node(name, namespace=namespace, context=self.context,
                                       start_parameter_services=False)
-        self.executor = MultiThreadedExecutor(num_threads=threads, context=self.context)
+        if threads > 1:
+            self.executor = MultiThreadedExecutor(num_threads=threads, context=self.context)
+        else:
+            self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()

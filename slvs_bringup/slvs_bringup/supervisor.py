@@ -169,6 +169,8 @@ class Supervisor:
         self._context = None
         self._spin_thread = None
         self._spin_error = None
+        self._stop_peer = None
+        self._stop_pub = None
         os.makedirs(os.path.join(self.run_dir, 'logs'), exist_ok=True)
         os.makedirs(os.path.join(self.run_dir, 'params'), exist_ok=True)
 
@@ -181,6 +183,7 @@ class Supervisor:
         return path
 
     def start(self):
+        self._open_stop_publisher()
         if self.composed:
             self._start_composed()
         else:
@@ -264,16 +267,24 @@ class Supervisor:
                                        f'{sorted(missing)}')
                 time.sleep(0.1)
 
-    def stop_robot(self):
-        """Publish a zero Twist on cmd_vel for `stop_time` s from a private context."""
+    def _open_stop_publisher(self):
+        """The cmd_vel publisher of `stop_robot`, made at start so discovery is done when
+        it is needed."""
         from geometry_msgs.msg import Twist
         from slvs_bringup import rosutil
-        with rosutil.GraphPeer('slvs_supervisor_stop') as peer:
-            pub = peer.node.create_publisher(Twist, 'cmd_vel', 10)
-            end = time.monotonic() + self.stop_time
-            while time.monotonic() < end:
-                pub.publish(Twist())
-                time.sleep(0.02)
+        if self._stop_peer is None:
+            self._stop_peer = rosutil.GraphPeer(f'slvs_supervisor_{os.getpid()}',
+                                                self.namespace, threads=1)
+            self._stop_pub = self._stop_peer.node.create_publisher(Twist, 'cmd_vel', 10)
+
+    def stop_robot(self):
+        """Publish a zero Twist on cmd_vel for `stop_time` s (private context)."""
+        from geometry_msgs.msg import Twist
+        self._open_stop_publisher()
+        end = time.monotonic() + self.stop_time
+        while time.monotonic() < end:
+            self._stop_pub.publish(Twist())
+            time.sleep(0.02)
         self.log('[supervisor] robot stopped: zero Twist sent on cmd_vel')
 
     def run(self, should_stop=None, interval=0.1):
@@ -304,6 +315,8 @@ class Supervisor:
             return {}
         self._stopping = True
         codes = {}
+        if self._stop_peer is not None:
+            self._stop_peer.close()
         if self.composed:
             import rclpy
             if self._context is not None:
