@@ -126,3 +126,11 @@ def test_files_backend_replays_bit_exact_in_its_own_process(tmp_path):
                 assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == fr.stamp_ns
                 assert msg.header.frame_id == 'cam' and msg.pattern.step == p.step
         assert driver.stop() == 0, driver.output()
+
+
+@pytest.mark.process
+def test_bad_start_up_parameters_exit_with_the_reason():
+    with NodeProcess('slvs_phase', 'trigger_driver', params={'backend': 'files'}) as driver:
+        wait_until(lambda: not driver.alive(), 20.0, what='the driver to exit')
+        assert driver.proc.returncode == 2
+        assert 'the files backend needs files.path' in driver.output()

@@ -21,7 +21,9 @@ config/trigger_driver.yaml.
 
 import array
 import math
+import sys
 
+import numpy as np
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
@@ -37,7 +39,7 @@ from slvs_phase.acquisition.base import DeviceError, Projector
 from slvs_phase.acquisition.sequencer import SequencerConfig
 from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
-from slvs_phase.image_conversions import array_to_image_fields, image_to_array
+from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import (
     dual_frequency, PROJECTOR_HEIGHT, PROJECTOR_WIDTH, triple_frequency)
 
@@ -349,12 +351,15 @@ class TriggerDriver(Node):
             msg.pattern = self._pattern_msg(cf.pattern, pattern_set)
             msg.group_periods_px = periods
             msg.group_steps = steps
-            f = array_to_image_fields(cf.frame.image)
+            image = np.ascontiguousarray(cf.frame.image)
             msg.image.header = msg.header
-            msg.image.height, msg.image.width = f['height'], f['width']
-            msg.image.encoding, msg.image.is_bigendian = f['encoding'], f['is_bigendian']
-            msg.image.step = f['step']
-            msg.image.data = array.array('B', f['data'])
+            msg.image.height, msg.image.width = image.shape
+            msg.image.encoding = 'mono8' if image.dtype == np.uint8 else 'mono16'
+            msg.image.is_bigendian = int(image.dtype.byteorder == '>')
+            msg.image.step = image.shape[1] * image.itemsize
+            data = array.array('B')
+            data.frombytes(image.data.cast('B'))  # one copy, no per-element checks
+            msg.image.data = data
             msgs.append(msg)
         for msg in msgs:
             self._frames_pub.publish(msg)
@@ -389,7 +394,11 @@ def main(args=None):
     node = None
     executor = None
     try:
-        node = TriggerDriver()
+        try:
+            node = TriggerDriver()
+        except ValueError as exc:  # bad parameters: say which, without a traceback
+            rclpy.logging.get_logger('trigger_driver').fatal(str(exc))
+            sys.exit(2)
         executor = MultiThreadedExecutor(num_threads=3)
         executor.add_node(node)
         executor.spin()
