@@ -25,6 +25,7 @@ setup(
         'console_scripts': [
             'sim_camera = slvs_sim.nodes.sim_camera:main',
             'sim_egm_robot = slvs_sim.nodes.sim_egm_robot:main',
+            'render_preview = slvs_sim.preview:main',
         ],
     },
 )

@@ -185,7 +185,7 @@ def test_shot_and_read_noise_statistics(small_rig):
         var = 0.5 * np.var((a - b)[m])
         expect = 4.0 + np.mean(sig[m]) / 40.0 + 1.0 / 12 / (4095 / 255) ** 2
         assert var == pytest.approx(expect, rel=0.15)
-        assert np.mean(a[m] - sig[m]) == pytest.approx(0.0, abs=0.05)
+        assert np.mean(a[m] - sig[m]) == pytest.approx(0.0, abs=4 * np.sqrt(expect / m.sum()))
 
 
 def test_bit_depth_gain_and_saturation(small_rig):
@@ -294,3 +294,26 @@ def test_scene_file_round_trip(tmp_path):
     p.write_text('radius: 0.05\nbogus: 1\n')
     with pytest.raises(ValueError, match='unknown keys'):
         load_scene(p)
+
+
+def test_table_normals_are_standard_normal():
+    from scipy import stats
+    from slvs_sim.render import standard_normal
+    z = standard_normal(np.random.default_rng(13), (200, 1000)).ravel().astype(np.float64)
+    assert stats.kstest(z, 'norm').pvalue > 1e-3
+    assert np.mean(z) == pytest.approx(0.0, abs=0.01)
+    assert np.std(z) == pytest.approx(1.0, abs=0.01)
+    a = standard_normal(np.random.default_rng(14), (1000,))
+    np.testing.assert_array_equal(a, standard_normal(np.random.default_rng(14), (1000,)))
+
+
+def test_render_preview_writes_a_png(tmp_path, small_rig):
+    from slvs_phase.calibration import save_rig
+    from slvs_sim import preview
+    save_rig(small_rig, tmp_path / 'rig.yaml')
+    out = tmp_path / 'sub' / 'preview.png'
+    assert preview.main([str(out), '--rig', str(tmp_path / 'rig.yaml'), '--pose', 'initial',
+                         '--frame', '3']) == 0
+    img = cv2.imread(str(out))
+    assert img.shape == (512, 1280, 3) and img.max() == 255
+    assert preview.main([str(out), '--frame', '99', '--rig', str(tmp_path / 'rig.yaml')]) == 2

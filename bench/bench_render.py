@@ -1,0 +1,116 @@
+"""Benchmark of slvs_sim.render: geometry and pattern frames, beside naive numpy baselines.
+
+For 1280 x 1024 and 2560 x 2048 at the paper's desired pose, 20 frames (the default dual
+frequency set), prints the best of several runs (ms):
+- geometry: `Renderer.geometry` (ray trace, projector visibility and projection, shading);
+- naive geometry: the same maths on every pixel with np.where, float64, no compaction;
+- frames: `Renderer.frames`, 20 noisy 8-bit frames (float32, lit pixels only, cos/sin of
+  each group once);
+- frames, no noise: the same without noise (quantisation only);
+- naive frames: a per-frame float64 numpy loop over the whole image (cos per frame,
+  float64 normals), the same model;
+- noise floor: drawing 20 float32 standard-normal images alone (the cost of the noise);
+and the ratios naive / ours. Run: python bench/bench_render.py [--quick]
+"""
+
+import argparse
+import time
+
+import numpy as np
+from slvs_phase.calibration import default_rig
+from slvs_phase.patterns import default_pattern_set
+from slvs_sim import ground_truth
+from slvs_sim.render import Noise, Radiometry, Renderer
+from slvs_sim.scene import PipeScene
+
+S_DESIRED = [0.05, 0.0, 0.45, 0.8, 1.0]
+
+
+def best(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * min(times)
+
+
+def naive_geometry(rig, scene, c_T_pipe):
+    """Every pixel through the same formulas, float64, np.where instead of compaction."""
+    cam, proj = rig.camera, rig.projector
+    U, V = np.meshgrid(np.arange(cam.width, dtype=np.float64),
+                       np.arange(cam.height, dtype=np.float64))
+    rays = np.stack([(U - cam.cx) / cam.fx, (V - cam.cy) / cam.fy, np.ones_like(U)], -1)
+    pipe_T_c = np.linalg.inv(c_T_pipe)
+    d = rays @ pipe_T_c[:3, :3].T
+    o = pipe_T_c[:3, 3]
+    a = d[..., 0] ** 2 + d[..., 1] ** 2
+    b = o[0] * d[..., 0] + o[1] * d[..., 1]
+    c = o[0] ** 2 + o[1] ** 2 - scene.radius ** 2
+    disc = b * b - a * c
+    hit = (disc > 0) & (b < 0)
+    t = np.where(hit, (-b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.nan)
+    X = o + t[..., None] * d
+    z = X[..., 2]
+    on = hit & (np.abs(z) >= scene.gap / 2) & (np.abs(z) <= scene.gap / 2 + scene.length)
+    n = np.concatenate([X[..., :2] / scene.radius, np.zeros_like(z)[..., None]], -1)
+    pipe_T_p = pipe_T_c @ np.linalg.inv(rig.p_T_c)
+    lv = pipe_T_p[:3, 3] - X
+    cos_i = (n * lv).sum(-1) / np.linalg.norm(lv, axis=-1)
+    Xp = X @ np.linalg.inv(pipe_T_p)[:3, :3].T + np.linalg.inv(pipe_T_p)[:3, 3]
+    up = proj.fx * Xp[..., 0] / Xp[..., 2] + proj.cx
+    vp = proj.fy * Xp[..., 1] / Xp[..., 2] + proj.cy
+    lit = on & (cos_i > 0) & (up >= -0.5) & (up <= proj.width - 0.5) & (vp >= -0.5) \
+        & (vp <= proj.height - 0.5)
+    return np.where(lit, up, np.nan), np.where(lit, 160.0 * cos_i, 0.0), \
+        np.where(on, 15.0, 0.0)
+
+
+def naive_frames(ps, up, shading, ambient, rng, read=2.0, e_per_dn=40.0):
+    """Per-frame float64 loop over the whole image: pattern, noise, rounding, clipping."""
+    x = np.nan_to_num(up)
+    out = np.empty((ps.count,) + up.shape, np.uint8)
+    for p in ps.patterns():
+        s = ambient + shading * ps.intensity(p, x)
+        s = s + np.sqrt(read ** 2 + s / e_per_dn) * rng.standard_normal(s.shape)
+        out[p.index] = np.clip(np.round(s), 0, 255).astype(np.uint8)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description='slvs_sim renderer benchmark')
+    ap.add_argument('--quick', action='store_true', help='one run each, 1280 x 1024 only')
+    a = ap.parse_args()
+    repeat = 1 if a.quick else 3
+    ps = default_pattern_set()
+    scene = PipeScene()
+    c_T_pipe = ground_truth.camera_pose_for_features(S_DESIRED)
+    print(f'slvs_sim renderer, {ps.count} frames, desired pose, best of {repeat} (ms)')
+    for binning in ((2,) if a.quick else (2, 1)):
+        rig = default_rig(binning)
+        H, W = rig.camera.height, rig.camera.width
+        r = Renderer(rig, scene, ps, noise=Noise(), radiometry=Radiometry())
+        r_clean = Renderer(rig, scene, ps, noise=None)
+        g = r.geometry(c_T_pipe)
+        rng = np.random.default_rng(0)
+        t_geom = best(lambda: r.geometry(c_T_pipe), repeat)
+        t_geom_naive = best(lambda: naive_geometry(rig, scene, c_T_pipe), repeat)
+        t_frames = best(lambda: r.frames(g, rng), repeat)
+        t_clean = best(lambda: r_clean.frames(g), repeat)
+        up, sh, amb = naive_geometry(rig, scene, c_T_pipe)
+        t_naive = best(lambda: naive_frames(ps, up, sh, amb, rng), repeat)
+        t_floor = best(lambda: [rng.standard_normal((H, W), dtype=np.float32)
+                                for _ in range(ps.count)], repeat)
+        print(f'{W} x {H}:')
+        print(f'  geometry          {t_geom:8.1f}   naive geometry {t_geom_naive:8.1f}   '
+              f'ratio naive / ours {t_geom_naive / t_geom:5.2f}')
+        print(f'  frames            {t_frames:8.1f}   naive frames   {t_naive:8.1f}   '
+              f'ratio naive / ours {t_naive / t_frames:5.2f}')
+        print(f'  frames, no noise  {t_clean:8.1f}   noise floor    {t_floor:8.1f}   '
+              f'frames / floor {t_frames / t_floor:5.2f}')
+        print(f'  per frame         {t_frames / ps.count:8.2f}   geometry + 20 frames '
+              f'{t_geom + t_frames:8.1f}')
+
+
+if __name__ == '__main__':
+    main()
