@@ -102,3 +102,22 @@ def test_features_and_argument_checks(monkeypatch):
     monkeypatch.setenv('GENICAM_GENTL64_PATH', '')
     with pytest.raises(DeviceError, match='no GenTL producer'):
         GenICamCamera().open()
+
+
+def test_device_timestamps_are_carried_and_aligned_to_the_host_clock():
+    image = np.zeros((2, 2), np.uint8)
+    cam = GenICamCamera(CTI, timestamps='aligned')
+    # device clock starts at 5 s; host receives each frame 3 ms, then 1 ms, then 2 ms late
+    host0 = 1_700_000_000_000_000_000
+    arrivals = [(5_000_000_000, host0 - 5_000_000_000 + 5_000_000_000 + 3_000_000),
+                (5_100_000_000, host0 + 100_000_000 + 1_000_000),
+                (5_200_000_000, host0 + 200_000_000 + 2_000_000)]
+    stamps = [cam._frame(image, c, h) for c, h in arrivals]
+    assert all(f.clock == 'camera' for f in stamps)
+    # device intervals preserved exactly; the offset follows the least delayed frame
+    assert stamps[1].stamp_ns - stamps[0].stamp_ns == 100_000_000 - 2_000_000
+    assert stamps[2].stamp_ns == host0 + 200_000_000 + 1_000_000
+    raw = GenICamCamera(CTI, timestamps='camera')._frame(image, 5_000_000_000, host0)
+    assert raw.stamp_ns == 5_000_000_000 and raw.clock == 'camera'
+    none = cam._frame(image, 0, host0)
+    assert none.stamp_ns == host0 and none.clock == 'host'
