@@ -5,6 +5,7 @@ The sim backend runs against a fake sim_camera; each test has a private rclpy Co
 
 import threading
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 import pytest
 import rclpy
@@ -70,6 +71,9 @@ class Graph:
         self.cv = threading.Condition()
         self.peer.create_subscription(FringeFrame, 'fringe/frames', self.on_frame, QOS)
         self.client = self.peer.create_client(Capture, 'capture')
+        self.diagnostics = []
+        self.peer.create_subscription(DiagnosticArray, 'trigger_driver/diagnostics',
+                                      self.on_diag, QOS)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.driver)
         self.executor.add_node(self.peer)
@@ -80,6 +84,11 @@ class Graph:
     def on_frame(self, msg):
         with self.cv:
             self.frames.append(msg)
+            self.cv.notify_all()
+
+    def on_diag(self, msg):
+        with self.cv:
+            self.diagnostics.append(msg)
             self.cv.notify_all()
 
     def wait_frames(self, n, timeout=10):
@@ -163,6 +172,11 @@ def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
     assert not r.success and r.frames == 0
     assert match in r.message and 'frame 1 of 6' in r.message and '2 attempts' in r.message
     assert g.frames == []  # an aborted sequence is never published
+    with g.cv:
+        assert g.cv.wait_for(lambda: g.diagnostics, 10)
+    st = g.diagnostics[0].status[0]
+    assert st.level == DiagnosticStatus.ERROR and match in st.message
+    assert {kv.key: kv.value for kv in st.values}['aborted_total'] == '1'
     g.camera.behaviour = 'ok'
     r = g.capture()
     assert r.success, r.message

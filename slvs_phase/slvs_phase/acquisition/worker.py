@@ -67,10 +67,13 @@ class CaptureWorker:
         log(str).
     first_sequence_id : int
         Id of the first sequence; every started sequence takes the next id.
+    on_result : callable, optional
+        on_result(result) after every sequence attempt, successful or not (diagnostics);
+        called in the worker thread, exceptions are logged and ignored.
     """
 
     def __init__(self, open_backends, settings, publish, free_running=False, period_s=0.0,
-                 log_info=None, log_warn=None, first_sequence_id=1):
+                 log_info=None, log_warn=None, first_sequence_id=1, on_result=None):
         self._open_backends = open_backends
         self._settings = settings
         self._publish = publish
@@ -79,6 +82,7 @@ class CaptureWorker:
         self._info = log_info or (lambda msg: None)
         self._warn = log_warn or (lambda msg: None)
         self._next_id = int(first_sequence_id)
+        self._on_result = on_result
         self._requests = collections.deque()
         self._cv = threading.Condition()
         self._stop = threading.Event()
@@ -162,6 +166,11 @@ class CaptureWorker:
                     req = self._requests.popleft()
             last_start = time.monotonic()
             result = self._run_one(req.timeout_s if req is not None else 0.0)
+            if self._on_result is not None:
+                try:
+                    self._on_result(result)
+                except Exception as exc:
+                    self._warn(f'result callback failed: {type(exc).__name__}: {exc}')
             if req is not None:
                 self._finish(req, result)
             elif not result.success and not self._stop.is_set():

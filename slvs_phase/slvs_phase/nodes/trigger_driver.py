@@ -11,6 +11,8 @@ Interfaces (relative to the node's namespace, /slvs by default):
 - service 'capture' (slvs_msgs/Capture): capture one sequence; returns once it is published
   (success, sequence_id, frames) or failed (message).
 - 'fringe/frames' (slvs_msgs/FringeFrame, out).
+- 'trigger_driver/diagnostics' (diagnostic_msgs/DiagnosticArray): after every sequence,
+  OK or ERROR with the abort message, counts of published / aborted sequences and retries.
 - backend 'sim' only: 'projector/pattern' (slvs_msgs/PatternRequest, out) and
   'camera/image_raw' (sensor_msgs/Image, in), answered by sim_camera with the request's
   stamp.
@@ -23,6 +25,7 @@ import array
 import math
 import sys
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
@@ -185,6 +188,10 @@ class TriggerDriver(Node):
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.VOLATILE)
         self._frames_pub = self.create_publisher(FringeFrame, 'fringe/frames', reliable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, 'trigger_driver/diagnostics',
+                                               QoSProfile(depth=10,
+                                                          reliability=ReliabilityPolicy.RELIABLE))
+        self._retries_total = 0
         self._sim = None
         if self._backend == 'sim':
             self._pattern_pub = self.create_publisher(PatternRequest, 'projector/pattern',
@@ -196,7 +203,8 @@ class TriggerDriver(Node):
         self._worker = CaptureWorker(
             self._open_backends, self._settings, self._publish_sequence,
             free_running=p['mode'] == 'free_running', period_s=p['free_running.period'],
-            log_info=self.get_logger().info, log_warn=self.get_logger().warning)
+            log_info=self.get_logger().info, log_warn=self.get_logger().warning,
+            on_result=self._publish_diagnostics)
         self.create_service(Capture, 'capture', self._on_capture,
                             callback_group=ReentrantCallbackGroup())
         self._worker.start()
@@ -363,6 +371,22 @@ class TriggerDriver(Node):
             msgs.append(msg)
         for msg in msgs:
             self._frames_pub.publish(msg)
+
+    def _publish_diagnostics(self, result):
+        self._retries_total += result.retries
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: capture',
+                                  hardware_id=self._backend)
+        status.level = DiagnosticStatus.OK if result.success else DiagnosticStatus.ERROR
+        status.message = 'sequence published' if result.success else result.message
+        values = {'sequence_id': result.sequence_id, 'frames': len(result.frames),
+                  'count': result.count, 'retries': result.retries,
+                  'abort_reason': '' if result.reason is None else result.reason.value,
+                  'published_total': self._worker.published,
+                  'aborted_total': self._worker.aborted, 'retries_total': self._retries_total}
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
 
     def _on_capture(self, request, response):
         timeout = float(request.timeout)
