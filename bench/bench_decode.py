@@ -1,0 +1,126 @@
+"""Benchmark of slvs_phase.decode: fused kernel vs a naive per-frame numpy loop vs the floor.
+
+For each image size, prints (best of several runs, ms):
+- floor: reading every frame once (a parallel max over all frames, numba), the memory bound;
+- decode: `decode()` with the numba backend (whole sequence, batch);
+- stream/frame: `StreamingDecoder.add` of a frame that is not the last of its group;
+- stream/last: `add` of the last frame (completes the map: latency after the last exposure);
+- naive: a per-frame numpy loop (float32 running sums, np.arctan2, Eq. 5), same process;
+- reference: `decode()` with the numpy backend (float64).
+and the ratios naive / decode and decode / floor. Run: python bench/bench_decode.py [--quick]
+"""
+
+import argparse
+import time
+
+import numba as nb
+import numpy as np
+
+from slvs_phase import decode as dec
+from slvs_phase import decode_kernels
+from slvs_phase.patterns import default_pattern_set, render_frames
+
+
+@nb.njit(parallel=True, cache=True)
+def _read_all(frames, out):
+    n, h, w = frames.shape
+    for y in nb.prange(h):
+        acc = np.zeros(w, frames.dtype)
+        for k in range(n):
+            for x in range(w):
+                acc[x] = max(acc[x], frames[k, y, x])
+        m = acc[0]
+        for x in range(w):
+            m = max(m, acc[x])
+        out[y] = m
+
+
+def naive_decode(frames, ps, min_mod=4.0):
+    """A plain per-frame numpy loop: running sums, arctan2, modulation mask, Eq. 5."""
+    up = None
+    mask = np.ones(frames.shape[1:], bool)
+    for g, group in enumerate(ps.groups):
+        s = np.zeros(frames.shape[1:], np.float32)
+        c = np.zeros(frames.shape[1:], np.float32)
+        k0 = sum(gg.steps for gg in ps.groups[:g])
+        for n in range(group.steps):
+            f = frames[k0 + n].astype(np.float32)
+            d = 2 * np.pi * n / group.steps
+            s += f * np.float32(np.sin(d))
+            c += f * np.float32(np.cos(d))
+        phase = np.arctan2(s, c)
+        mask &= (2.0 / group.steps) * np.hypot(s, c) >= min_mod
+        if up is None:
+            up = np.mod(phase / (2 * np.pi) * group.period_px + 0.5, group.period_px) - 0.5
+        else:
+            t = phase / (2 * np.pi)
+            up = (np.round(up / group.period_px - t) + t) * group.period_px
+    mask &= (frames < 255).all(axis=0)
+    up[~mask] = np.nan
+    return up
+
+
+def best(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * min(times), 1e3 * float(np.median(times))
+
+
+def bench_size(h, w, repeat, ps):
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    up = 20.0 + 870.0 * xx / w + 5.0 * np.sin(yy / 50.0)
+    frames = render_frames(ps, up, 110.0, 90.0, 2.0, rng, np.uint8)
+    params = dec.DecoderParams(backend='numba')
+    out = np.empty(h, np.uint8)
+    _read_all(frames, out)
+    dec.decode(frames, ps, params)
+    rows = {}
+    rows['floor (read all frames once)'] = best(lambda: _read_all(frames, out), repeat)
+    rows['decode (numba, batch)'] = best(lambda: dec.decode(frames, ps, params), repeat)
+
+    sd = dec.StreamingDecoder(ps, h, w, params)
+    per_frame, last = [], []
+    for _ in range(repeat):
+        sd.reset()
+        for i in range(ps.count):
+            t0 = time.perf_counter()
+            sd.add(i, frames[i])
+            dt = time.perf_counter() - t0
+            (last if i == ps.count - 1 else per_frame).append(dt)
+        sd.finish()
+    g0_last = ps.groups[0].steps - 1
+    per_frame_ms = 1e3 * np.array(per_frame).reshape(repeat, -1)
+    acc_ms = np.delete(per_frame_ms, g0_last, axis=1)
+    rows['stream/frame (accumulate)'] = (float(acc_ms.min()), float(np.median(acc_ms)))
+    rows['stream/last (map ready)'] = (1e3 * min(last), 1e3 * float(np.median(last)))
+    naive_repeat = max(1, repeat // 3)
+    rows['naive numpy per-frame loop'] = best(lambda: naive_decode(frames, ps), naive_repeat)
+    rows['reference (numpy backend)'] = best(
+        lambda: dec.decode(frames, ps, dec.DecoderParams(backend='numpy')), 1)
+
+    print(f'\n{w} x {h}, {ps.count} frames ({" + ".join(str(g.steps) for g in ps.groups)}), '
+          f'uint8, {nb.get_num_threads()} threads')
+    for name, (b, med) in rows.items():
+        print(f'  {name:32s} best {b:9.2f} ms   median {med:9.2f} ms')
+    d = rows['decode (numba, batch)'][0]
+    print(f'  naive / decode = {rows["naive numpy per-frame loop"][0] / d:6.1f} x   '
+          f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x')
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--quick', action='store_true', help='fewer repetitions')
+    a = ap.parse_args()
+    decode_kernels.warm_up()
+    ps = default_pattern_set()
+    repeat = 5 if a.quick else 15
+    for h, w in ((2048, 2560), (1024, 1280)):
+        bench_size(h, w, repeat, ps)
+
+
+if __name__ == '__main__':
+    main()
