@@ -5,4 +5,4 @@
     backend: sim
 /slvs/sim_camera:
   ros__parameters:
-    motion_source: cmd_vel
+    motion_source: twist

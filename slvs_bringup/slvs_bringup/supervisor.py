@@ -268,8 +268,7 @@ class Supervisor:
                 time.sleep(0.1)
 
     def _open_stop_publisher(self):
-        """The cmd_vel publisher of `stop_robot`, made at start so discovery is done when
-        it is needed."""
+        """Make the cmd_vel publisher of `stop_robot` (at start: discovered when needed)."""
         from geometry_msgs.msg import Twist
         from slvs_bringup import rosutil
         if self._stop_peer is None:
