@@ -317,3 +317,15 @@ def test_render_preview_writes_a_png(tmp_path, small_rig):
     img = cv2.imread(str(out))
     assert img.shape == (512, 1280, 3) and img.max() == 255
     assert preview.main([str(out), '--frame', '99', '--rig', str(tmp_path / 'rig.yaml')]) == 2
+
+
+def test_any_pattern_set_renders_in_its_order(small_rig):
+    from slvs_phase.patterns import triple_frequency
+    ps = triple_frequency()
+    r = Renderer(small_rig, PipeScene(), ps, noise=None)
+    g, frames = r.render(gt.camera_pose_for_features(S_INITIAL))
+    assert frames.shape == (ps.count,) + g.shape and frames.dtype == np.uint8
+    lit = g.lit_mask
+    for p in ps.patterns():
+        expect = g.ambient + g.shading * ps.intensity(p, np.nan_to_num(g.U_p))
+        assert np.max(np.abs(frames[p.index] - expect)[lit]) <= 0.5 + 1e-4
