@@ -1,0 +1,149 @@
+"""Feature extraction: speed at 2560 x 2048 and 1280 x 1024, accuracy on simulated renders.
+
+    python bench/bench_features.py [--renders 50] [--rotated-renders 10] [--skip-accuracy]
+
+Speed: median wall time of `extract` per method on a noisy synthetic map (exact U_p plus
+0.1 px Gaussian noise, the decoder's noise level), beside two baselines measured in the
+same run: a plain pass over the map (np.isfinite(...).sum()) and the paper-faithful
+variant (integer maximum, plain least squares). Accuracy: the simulator renders 8-bit
+frames (read noise 2 DN, shot noise, modulation 80 DN, 10 + 10 steps) at 1280 x 1024, the
+decoder decodes them, and the errors against the ground truth are reported as mean and
+1-sigma (std) and RMS over the renders, at the paper's desired and initial poses, for the
+default generatrix route, the cylinder fit and the paper-faithful variant, then with the
+projector rotated 5 and 10 deg.
+"""
+
+import argparse
+import math
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slvs_phase.calibration import default_rig, make_pose, Rig
+from slvs_phase.cylinder import render_phase_map
+from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.generatrix import GeneratrixParams
+
+DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
+INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
+VARIANTS = {
+    'generatrix': ExtractionParams(),
+    'cylinder_fit': ExtractionParams(method='cylinder_fit'),
+    'paper': ExtractionParams(generatrix=GeneratrixParams.paper()),
+    'subpixel, no debias': ExtractionParams(generatrix=GeneratrixParams(debias_iterations=0)),
+    'debias, plain LS': ExtractionParams(generatrix=GeneratrixParams(robust=False)),
+}
+
+
+def pose_for(s, roll=0.3):
+    x, ys, z, u, w = s
+    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
+    a = np.cross(d, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
+    return make_pose(R, [x + u * ys, ys, z + w * ys])
+
+
+def rotated_rig(angle_deg, axis=(0.4, 1.0, -0.3)):
+    rig = default_rig(2)
+    ax = np.asarray(axis, float) / np.linalg.norm(axis)
+    p_R_c = Rotation.from_rotvec(np.radians(angle_deg) * ax).as_matrix().T
+    return Rig(rig.camera, rig.projector, make_pose(p_R_c, -p_R_c @ [-0.1, 0.0, 0.0]),
+               rig.e_T_c, rig.e_T_t)
+
+
+def median_time(fn, repeat):
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def speed(repeat):
+    print('## speed (median of %d, ms; ratio to the plain pass in brackets)' % repeat)
+    rng = np.random.default_rng(0)
+    for binning in (1, 2):
+        rig = default_rig(binning)
+        for name, s in (('desired', DESIRED), ('initial', INITIAL)):
+            up = render_phase_map(rig, pose_for(s))
+            up = (up + rng.normal(0, 0.1, up.shape)).astype(np.float32)
+            base = median_time(lambda: int(np.isfinite(up).sum()), repeat)
+            line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
+                    f'{base * 1e3:.1f}']
+            for v in ('paper', 'generatrix', 'cylinder_fit'):
+                t = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat)
+                line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x)')
+            res = extract(up, rig)
+            st = ', '.join(f'{k} {v * 1e3:.1f}' for k, v in res.timings.items())
+            print('  ' + '; '.join(line))
+            print(f'    generatrix stages (ms): {st}')
+
+
+def accuracy(n, rigs, variants):
+    from slvs_phase.decode import decode
+    from slvs_phase.patterns import default_pattern_set
+    from slvs_sim import ground_truth as gt
+    from slvs_sim.render import Noise, Renderer
+    from slvs_sim.scene import PipeScene
+    ps = default_pattern_set()
+    for rig_name, rig in rigs:
+        ren = Renderer(rig, PipeScene(), ps, noise=Noise())
+        for pose_name, s in (('desired', DESIRED), ('initial', INITIAL)):
+            rng = np.random.default_rng(2024)
+            T = gt.camera_pose_for_features(s, roll=0.3)
+            geom = ren.geometry(T)
+            true = gt.features(T)
+            d0 = np.array([true[3], 1.0, true[4]])
+            d0 /= np.linalg.norm(d0)
+            errs = {v: [] for v in variants}
+            invalid = {v: 0 for v in variants}
+            for _ in range(n):
+                up = decode(ren.frames(geom, rng), ps).up
+                for v in variants:
+                    res = extract(up, rig, VARIANTS[v])
+                    if not res.axis_valid or not res.seam_valid:
+                        invalid[v] += 1
+                        continue
+                    e = res.s - true
+                    ang = math.degrees(math.acos(min(1.0, abs(float(res.axis.direction @ d0)))))
+                    errs[v].append((e[0], e[2], math.hypot(e[0], e[2]), ang, e[1]))
+            print(f'## accuracy, {rig_name}, {pose_name} pose, {n} renders '
+                  f'(mm, mm, mm, deg, mm)')
+            for v in variants:
+                a = np.array(errs[v])
+                if a.size == 0:
+                    print(f'  {v:22s} all invalid')
+                    continue
+                a[:, [0, 1, 2, 4]] *= 1e3
+                rms = np.sqrt(np.mean(a ** 2, axis=0))
+                print(f'  {v:22s} x_o mean {a[:, 0].mean():+.4f} sd {a[:, 0].std():.4f} | '
+                      f'z_o mean {a[:, 1].mean():+.4f} sd {a[:, 1].std():.4f} | '
+                      f'point rms {rms[2]:.4f} | dir rms {rms[3]:.4f} sd {a[:, 3].std():.4f} | '
+                      f'seam y mean {a[:, 4].mean():+.4f} sd {a[:, 4].std():.4f}'
+                      + (f' | invalid {invalid[v]}' if invalid[v] else ''))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--renders', type=int, default=50)
+    ap.add_argument('--rotated-renders', type=int, default=10)
+    ap.add_argument('--repeat', type=int, default=15)
+    ap.add_argument('--skip-accuracy', action='store_true')
+    ap.add_argument('--skip-speed', action='store_true')
+    args = ap.parse_args()
+    if not args.skip_speed:
+        speed(args.repeat)
+    if not args.skip_accuracy:
+        accuracy(args.renders, [('parallel rig', default_rig(2))], list(VARIANTS))
+        if args.rotated_renders:
+            accuracy(args.rotated_renders,
+                     [(f'projector rotated {a:g} deg', rotated_rig(a)) for a in (5.0, 10.0)],
+                     ['generatrix', 'cylinder_fit'])
+
+
+if __name__ == '__main__':
+    main()
