@@ -37,7 +37,7 @@ def test_bridge_and_emulator_nodes_servo_and_report():
     bridge = NodeProcess('slvs_servo', 'egm_bridge', {
         'port': port, 'e_T_c': E_T_C, 'state_rate': 50.0, 'status_rate': 10.0})
     robot = NodeProcess('slvs_sim', 'sim_egm_robot', {
-        'bridge_port': port, 'initial_flange_pose': START})
+        'bridge_port': port, 'initial_pose_from': 'flange_pose', 'initial_flange_pose': START})
     with bridge, robot, RosPeer() as peer:
         flange = TopicProbe(PoseStamped, 'sim/flange_pose', peer=peer)
         pose = TopicProbe(PoseStamped, 'robot/pose', peer=peer)

@@ -23,44 +23,66 @@ def _pose_msg(xyz, q_xyzw):
 def test_emulator_node_streams_egm_and_moves_the_flange():
     pc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)     # plays egm_bridge
     pc.bind(('127.0.0.1', 0))
-    pc.settimeout(0.5)
     params = {'bridge_port': pc.getsockname()[1],
+              'initial_pose_from': 'flange_pose',
               'initial_flange_pose': [0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0],
               'move_linear_speed': 0.2, 'move_angular_speed': 1.0}
-    latest = {}
 
-    def poll():
-        try:
+    def seen(predicate):
+        """Read every queued packet; True if one satisfies `predicate`."""
+        found = False
+        pc.settimeout(0.05)
+        while True:
+            try:
+                data = pc.recvfrom(65536)[0]
+            except (socket.timeout, BlockingIOError):
+                return found
             m = egm_pb2.EgmRobot()
-            m.ParseFromString(pc.recvfrom(65536)[0])
-            latest['msg'] = m
-            return m
-        except socket.timeout:
-            return None
+            m.ParseFromString(data)
+            found = found or bool(predicate(m))
+            pc.settimeout(0.0)
+            if found:
+                return True
 
     try:
         with NodeProcess('slvs_sim', 'sim_egm_robot', params) as robot, RosPeer() as peer:
-            first = wait_until(poll, 20.0, what='an EgmRobot packet')
-            assert first.feedBack.cartesian.pos.x == pytest.approx(500.0)
-            assert first.feedBack.cartesian.orient.u1 == pytest.approx(1.0)
+            wait_until(lambda: seen(lambda m: m.feedBack.cartesian.pos.x == pytest.approx(500.0)
+                                    and m.feedBack.cartesian.orient.u1 == pytest.approx(1.0)),
+                       20.0, what='an EgmRobot packet at the start pose')
             probe = TopicProbe(PoseStamped, 'sim/flange_pose', peer=peer)
             probe.wait_for(lambda m: m.pose.position.x == pytest.approx(0.5), timeout=10.0)
             pub = peer.node.create_publisher(PoseStamped, 'sim/move_flange', 10)
             peer.wait_for_subscribers(pub)
+            seen(lambda m: False)                       # drop the backlog
             pub.publish(_pose_msg((0.5, 0.05, 0.4), (1.0, 0.0, 0.0, 0.0)))   # 50 mm: 0.25 s
             # during the MoveL the controller streams with EGM stopped ...
-            wait_until(lambda: (m := poll()) is not None and
-                       m.mciState.state == egm_pb2.EgmMCIState.MCI_STOPPED
-                       and 1.0 < m.feedBack.cartesian.pos.y < 49.0, 10.0,
+            wait_until(lambda: seen(lambda m: m.mciState.state == egm_pb2.EgmMCIState.MCI_STOPPED
+                                    and 1.0 < m.feedBack.cartesian.pos.y < 49.0), 10.0,
                        what='a packet sent mid-MoveL')
             # ... and a new session starts where it ended
-            wait_until(lambda: (m := poll()) is not None and
-                       m.mciState.state == egm_pb2.EgmMCIState.MCI_RUNNING
-                       and m.feedBack.cartesian.pos.y == pytest.approx(50.0), 10.0,
-                       what='a running session at the MoveL target')
+            wait_until(lambda: seen(lambda m: m.mciState.state == egm_pb2.EgmMCIState.MCI_RUNNING
+                                    and m.feedBack.cartesian.pos.y == pytest.approx(50.0)),
+                       10.0, what='a running session at the MoveL target')
             probe.wait_for(lambda m: np.isclose(m.pose.position.y, 0.05), timeout=10.0)
             probe.close()
             assert robot.stop() == 0, robot.output()
             assert 'MoveL done' in robot.output()
     finally:
         pc.close()
+
+
+def test_default_start_puts_the_camera_at_the_paper_initial_features():
+    from scipy.spatial.transform import Rotation
+    from slvs_phase.calibration import default_rig
+    from slvs_sim import ground_truth
+    with NodeProcess('slvs_sim', 'sim_egm_robot', {'bridge_port': 9}) as robot, \
+            TopicProbe(PoseStamped, 'sim/flange_pose') as probe:
+        m = probe.wait_for(timeout=20.0).pose
+        w_T_e = np.eye(4)
+        w_T_e[:3, :3] = Rotation.from_quat([m.orientation.x, m.orientation.y,
+                                            m.orientation.z, m.orientation.w]).as_matrix()
+        w_T_e[:3, 3] = [m.position.x, m.position.y, m.position.z]
+        c_T_pipe = np.linalg.inv(w_T_e @ default_rig().e_T_c)
+        np.testing.assert_allclose(ground_truth.features(c_T_pipe), [0.03, 0.0, 0.5, 0.5, -0.2],
+                                   atol=1e-9)
+        assert robot.stop() == 0, robot.output()

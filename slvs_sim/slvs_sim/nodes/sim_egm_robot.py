@@ -22,10 +22,14 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from scipy.spatial.transform import Rotation
 
+from slvs_sim import ground_truth
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
 from slvs_sim.egm_server import EgmControllerServer
 
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
+# The default rig's hand-eye (slvs_phase.calibration.default_rig), as sim_camera uses it.
+DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 
 
 def pose_from_vector(values, what):
@@ -59,8 +63,19 @@ class SimEgmRobot(Node):
         self._declare('local_address', '127.0.0.1', "the controller's own address", **ro)
         self._declare('local_port', 0, "the controller's own UDP port (0: any free one)",
                       integer_range=port_range, **ro)
-        self._declare('initial_flange_pose', [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        self._declare('initial_pose_from', 'features',
+                      "'features' (the flange that puts the camera at initial_features + "
+                      "initial_roll of the pipe at pipe_pose, through e_T_c, as sim_camera "
+                      "does) or 'flange_pose' (initial_flange_pose)", **ro)
+        self._declare('initial_flange_pose', IDENTITY_POSE,
                       'flange in world at start, [x, y, z, qx, qy, qz, qw] (m)', **ro)
+        self._declare('initial_features', PAPER_INITIAL_FEATURES,
+                      'initial camera features [x_o, y_s, z_o, u, w] (m, m, m, 1, 1)', **ro)
+        self._declare('initial_roll', 0.0, 'initial roll about the pipe axis, rad', **ro)
+        self._declare('pipe_pose', IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, '
+                      'qw] (m)', **ro)
+        self._declare('e_T_c', DEFAULT_E_T_C, 'hand-eye (camera in flange) [x, y, z, qx, qy, '
+                      'qz, qw] (m), for initial_pose_from features', **ro)
         self._declare('e_T_tool', IDENTITY_POSE, 'the EGM tool in the flange, [x, y, z, qx, '
                       'qy, qz, qw] (m); identity for tool0', **ro)
         self._declare('frame_id', 'world', 'frame_id of sim/flange_pose', **ro)
@@ -108,7 +123,7 @@ class SimEgmRobot(Node):
             restart_delay=self._p('restart_delay'), auto_restart=self._p('auto_restart'),
             joints_deg=tuple(self._p('joints_deg')),
             e_T_tool=pose_from_vector(self._p('e_T_tool'), 'e_T_tool'))
-        start = pose_from_vector(self._p('initial_flange_pose'), 'initial_flange_pose')
+        start = self._initial_flange_pose()
         self._core = EgmControllerCore(start, config, now=time.monotonic())
         seed = self._p('seed')
         self._server = EgmControllerServer(
@@ -126,6 +141,18 @@ class SimEgmRobot(Node):
         self.get_logger().info(
             f'EGM controller emulator on UDP {self._server.address[0]}:{self._server.port} '
             f'-> {self._p("bridge_address")}:{self._p("bridge_port")}')
+
+    def _initial_flange_pose(self):
+        mode = self._p('initial_pose_from')
+        if mode == 'flange_pose':
+            return pose_from_vector(self._p('initial_flange_pose'), 'initial_flange_pose')
+        if mode == 'features':
+            c_T_pipe = ground_truth.camera_pose_for_features(self._p('initial_features'),
+                                                             self._p('initial_roll'))
+            w_T_c = ground_truth.world_camera_pose(
+                pose_from_vector(self._p('pipe_pose'), 'pipe_pose'), c_T_pipe)
+            return w_T_c @ np.linalg.inv(pose_from_vector(self._p('e_T_c'), 'e_T_c'))
+        raise ValueError(f"initial_pose_from must be 'features' or 'flange_pose', got {mode!r}")
 
     def _declare(self, name, default, description, read_only=False, **ranges):
         self.declare_parameter(name, default, ParameterDescriptor(
