@@ -20,6 +20,7 @@ geometry is ray-traced once per pose and cached. See the package README.
 
 from collections import deque
 import math
+import sys
 import threading
 import time
 
@@ -419,6 +420,9 @@ def main(args=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except ValueError as exc:               # a bad rig / scene file or parameter value
+        print(f'sim_camera: {exc}', file=sys.stderr)
+        return 1
     finally:
         if node is not None:
             node.destroy_node()
@@ -426,4 +430,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
