@@ -102,6 +102,9 @@ def test_twist_moves_the_camera_for_the_command_timeout(small_rig_file):
         (cmd.linear.x, cmd.linear.y, cmd.linear.z,
          cmd.angular.x, cmd.angular.y, cmd.angular.z) = (float(v) for v in xi)
         start = len(poses.messages)
+        nan_cmd = Twist()
+        nan_cmd.linear.x = float('nan')
+        pub.publish(nan_cmd)                    # refused with a warning
         pub.publish(cmd)
         expect = integrate_twist(T0, xi, 0.1)
 
@@ -112,6 +115,7 @@ def test_twist_moves_the_camera_for_the_command_timeout(small_rig_file):
         n = len(poses.messages)
         later = poses.wait_count(n + 5, timeout=10.0)[n:]
         assert all(at_expected(m) for m in later)
+        assert 'cmd_vel ignored' in node.output()
         s = truth.wait_for(lambda m: m.header.stamp == later[-1].header.stamp, timeout=10.0)
         assert s.valid
         np.testing.assert_allclose([s.x_o, s.y_s, s.z_o, s.u, s.w],
