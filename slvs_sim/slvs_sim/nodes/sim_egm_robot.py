@@ -63,10 +63,12 @@ class SimEgmRobot(Node):
         self._declare('local_address', '127.0.0.1', "the controller's own address", **ro)
         self._declare('local_port', 0, "the controller's own UDP port (0: any free one)",
                       integer_range=port_range, **ro)
-        self._declare('initial_pose_from', 'features',
+        self._declare('initial_pose_from', 'auto',
                       "'features' (the flange that puts the camera at initial_features + "
                       "initial_roll of the pipe at pipe_pose, through e_T_c, as sim_camera "
-                      "does) or 'flange_pose' (initial_flange_pose)", **ro)
+                      "does), 'flange_pose' (initial_flange_pose) or 'auto' (flange_pose "
+                      "if initial_flange_pose is set, i.e. not the identity, else features)",
+                      **ro)
         self._declare('initial_flange_pose', IDENTITY_POSE,
                       'flange in world at start, [x, y, z, qx, qy, qz, qw] (m)', **ro)
         self._declare('initial_features', PAPER_INITIAL_FEATURES,
@@ -144,6 +146,9 @@ class SimEgmRobot(Node):
 
     def _initial_flange_pose(self):
         mode = self._p('initial_pose_from')
+        if mode == 'auto':
+            given = list(self._p('initial_flange_pose')) != IDENTITY_POSE
+            mode = 'flange_pose' if given else 'features'
         if mode == 'flange_pose':
             return pose_from_vector(self._p('initial_flange_pose'), 'initial_flange_pose')
         if mode == 'features':
@@ -152,7 +157,8 @@ class SimEgmRobot(Node):
             w_T_c = ground_truth.world_camera_pose(
                 pose_from_vector(self._p('pipe_pose'), 'pipe_pose'), c_T_pipe)
             return w_T_c @ np.linalg.inv(pose_from_vector(self._p('e_T_c'), 'e_T_c'))
-        raise ValueError(f"initial_pose_from must be 'features' or 'flange_pose', got {mode!r}")
+        raise ValueError("initial_pose_from must be 'auto', 'features' or 'flange_pose', "
+                         f'got {mode!r}')
 
     def _declare(self, name, default, description, read_only=False, **ranges):
         self.declare_parameter(name, default, ParameterDescriptor(
