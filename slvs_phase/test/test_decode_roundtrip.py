@@ -209,10 +209,10 @@ def test_input_errors_name_the_problem():
         D.decode(good, 'default')
     with pytest.raises(TypeError, match='DecoderParams'):
         D.decode(good, ps, {'min_modulation_dn': 3})
-    for bad in (dict(min_modulation_dn=-1), dict(min_modulation_dn=float('nan')),
-                dict(min_modulation_rel=1.0), dict(saturation_dn=0),
-                dict(saturation_dn=2.5), dict(order_tolerance=0.0),
-                dict(order_tolerance=0.6), dict(backend='cuda')):
+    for bad in ({'min_modulation_dn': -1}, {'min_modulation_dn': float('nan')},
+                {'min_modulation_rel': 1.0}, {'saturation_dn': 0},
+                {'saturation_dn': 2.5}, {'order_tolerance': 0.0},
+                {'order_tolerance': 0.6}, {'backend': 'cuda'}):
         with pytest.raises(ValueError):
             D.DecoderParams(**bad)
 

@@ -55,11 +55,11 @@ def test_image_dtypes_and_shape():
 
 
 @pytest.mark.parametrize('kwargs', [
-    dict(groups=()),
-    dict(groups=(P.PatternGroup(100.0, 3),)),                          # not unit period
-    dict(groups=(P.PatternGroup(912.0, 3), P.PatternGroup(57.0, 3), P.PatternGroup(100.0, 3))),
-    dict(groups=(P.PatternGroup(912.0, 3),), amplitude=0.6),            # A + B > 1
-    dict(groups=(P.PatternGroup(912.0, 3),), width=0),
+    {'groups': ()},
+    {'groups': (P.PatternGroup(100.0, 3),)},                           # not unit period
+    {'groups': (P.PatternGroup(912.0, 3), P.PatternGroup(57.0, 3), P.PatternGroup(100.0, 3))},
+    {'groups': (P.PatternGroup(912.0, 3),), 'amplitude': 0.6},          # A + B > 1
+    {'groups': (P.PatternGroup(912.0, 3),), 'width': 0},
 ])
 def test_invalid_sets_are_refused(kwargs):
     with pytest.raises(ValueError):

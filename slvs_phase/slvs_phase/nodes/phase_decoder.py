@@ -1,15 +1,292 @@
-"""The phase_decoder node (placeholder until its issue lands): starts, spins, exits cleanly."""
+"""The phase_decoder node: fringe frames in, projector-column map U_p out.
 
+Interfaces (relative to the node's namespace, /slvs by default):
+- 'fringe/frames' (slvs_msgs/FringeFrame, in; reliable, depth >= queue_depth). The pattern
+  set comes from the frames' metadata (group_periods_px, group_steps, pattern.width_px /
+  height_px); images mono8 or mono16.
+- 'phase/map' (sensor_msgs/Image 32FC1, out; reliable, depth 2): U_p in projector pixels,
+  NaN where invalid; stamp = the last exposure, frame_id = the frames' (camera optical).
+- 'phase/modulation' (sensor_msgs/Image 32FC1, out; sensor data QoS): B' of the finest
+  group, DN; same header.
+- 'phase/diagnostics' (diagnostic_msgs/DiagnosticArray, out; reliable): after every map
+  (OK: valid fraction, decode time, ...) and every dropped sequence (ERROR with the reason).
+
+Each frame is folded into running sums as it arrives (slvs_phase.decode_sequence and
+slvs_phase.decode), on a worker thread fed by a bounded drop-oldest queue; the map is ready
+one frame after the last exposure. A broken sequence (missing, duplicate, out-of-order,
+mismatched frame, unreadable image) is dropped whole with a diagnostic: nothing is
+published on phase/map for it.
+
+Parameters: see the package README ("Phase decoding").
+"""
+
+import array
+from collections import deque
+import threading
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+from sensor_msgs.msg import Image
+from slvs_msgs.msg import FringeFrame
+
+from slvs_phase.decode import BACKENDS, DecoderParams, kernels_available
+from slvs_phase.decode_sequence import FrameMeta, SequenceAssembler
+from slvs_phase.image_conversions import image_to_array
+
+
+def _float(desc, lo, hi, read_only=False):
+    return ParameterDescriptor(
+        type=ParameterType.PARAMETER_DOUBLE, description=desc, read_only=read_only,
+        floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi)])
+
+
+def _int(desc, lo, hi, read_only=False):
+    return ParameterDescriptor(
+        type=ParameterType.PARAMETER_INTEGER, description=desc, read_only=read_only,
+        integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])
+
+
+PARAMETERS = {
+    'min_modulation_dn': (4.0, _float(
+        "absolute modulation threshold B' (DN of the frames); lower is background", 0.0,
+        65535.0)),
+    'min_modulation_rel': (0.05, _float(
+        "relative modulation threshold, fraction of the 99th percentile B' of the image",
+        0.0, 0.99)),
+    'saturation_dn': (0, _int(
+        'a pixel with any frame >= this is saturated (DN); 0: the dtype maximum (255 or '
+        '65535); e.g. 4095 for a 12-bit camera in mono16', 0, 65535)),
+    'order_tolerance': (0.25, _float(
+        'largest |coarse - unwrapped| column difference, fraction of the finer period; '
+        '0.5 disables the fringe-order check', 0.01, 0.5)),
+    'sequence_timeout': (5.0, _float(
+        'drop a sequence in progress when no frame came for this long, s (0: never)', 0.0,
+        3600.0)),
+    'publish_modulation': (True, ParameterDescriptor(
+        type=ParameterType.PARAMETER_BOOL, description='publish phase/modulation')),
+    'backend': ('auto', ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, read_only=True,
+        description='decoder implementation: auto (numba if importable), numba or numpy',
+        additional_constraints='one of ' + ', '.join(BACKENDS))),
+    'queue_depth': (64, _int('frames buffered between the subscription and the decoder '
+                             '(drop oldest); also the subscription depth', 1, 4096,
+                             read_only=True)),
+}
+
+
+def _params_from(values):
+    """Build the DecoderParams of node parameter values (ValueError with the reason)."""
+    sat = int(values['saturation_dn'])
+    return DecoderParams(min_modulation_dn=float(values['min_modulation_dn']),
+                         min_modulation_rel=float(values['min_modulation_rel']),
+                         saturation_dn=sat if sat > 0 else None,
+                         order_tolerance=float(values['order_tolerance']),
+                         backend=str(values['backend']))
+
+
+def _meta(msg):
+    p = msg.pattern
+    return FrameMeta(sequence_id=int(msg.sequence_id), index=int(msg.index),
+                     count=int(msg.count), group=int(p.group), period_px=float(p.period_px),
+                     steps=int(p.steps), step=int(p.step), width_px=int(p.width_px),
+                     height_px=int(p.height_px),
+                     group_periods_px=tuple(float(v) for v in msg.group_periods_px),
+                     group_steps=tuple(int(v) for v in msg.group_steps),
+                     stamp_ns=int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec),
+                     frame_id=str(msg.header.frame_id))
+
+
+def _image(msg):
+    """The frame's pixels as a (H, W) uint8 / uint16 view of the message buffer."""
+    im = msg.image
+    return image_to_array(im.height, im.width, im.encoding, im.is_bigendian, im.step,
+                          im.data, accept=('mono8', 'mono16'))
 
 
 class PhaseDecoder(Node):
-    """phase_decoder: see the package README for its topics and parameters."""
+    """phase_decoder: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
         super().__init__('phase_decoder', namespace='slvs', **kwargs)
+        for name, (default, desc) in PARAMETERS.items():
+            self.declare_parameter(name, default, desc)
+        self._values = {n: self.get_parameter(n).value for n in PARAMETERS}
+        if self._values['backend'] not in BACKENDS:
+            raise ValueError(f'parameter backend must be one of {", ".join(BACKENDS)}, '
+                             f'got {self._values["backend"]!r}')
+        self._assembler = SequenceAssembler(_params_from(self._values))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        depth = int(self._values['queue_depth'])
+        reliable_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(depth, 50),
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.VOLATILE)
+        self._map_pub = self.create_publisher(
+            Image, 'phase/map', QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                                           reliability=ReliabilityPolicy.RELIABLE))
+        self._mod_pub = self.create_publisher(Image, 'phase/modulation',
+                                              qos_profile_sensor_data)
+        self._diag_pub = self.create_publisher(
+            DiagnosticArray, 'phase/diagnostics',
+            QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+
+        self._queue = deque(maxlen=depth)
+        self._cond = threading.Condition()
+        self._stop = False
+        self._counts = {'published': 0, 'dropped': 0, 'frames_ignored': 0, 'queue_overflows': 0}
+        self._worker = threading.Thread(target=self._work, name='phase_decoder', daemon=True)
+        self._warm = None
+        if self._values['backend'] != 'numpy' and kernels_available():
+            # compile / load the numba kernels off the executor; the worker's first decode
+            # waits on the kernel lock if frames come before this is done
+            from slvs_phase import decode_kernels
+            self._warm = threading.Thread(target=decode_kernels.warm_up, daemon=True,
+                                          name='phase_decoder_warm_up')
+            self._warm.start()
+        self._worker.start()
+        self._sub = self.create_subscription(FringeFrame, 'fringe/frames', self._on_frame,
+                                             reliable_in)
+        self.get_logger().info(
+            f'decoding fringe/frames -> phase/map (backend {self._values["backend"]}, '
+            f'queue {depth})')
+
+    # -- parameters --------------------------------------------------------------------
+
+    def _on_set_parameters(self, params):
+        values = dict(self._values)
+        for p in params:
+            if p.name in values:
+                values[p.name] = p.value
+        try:
+            decoder_params = _params_from(values)
+            if values['sequence_timeout'] < 0:
+                raise ValueError('sequence_timeout must be >= 0 s')
+        except (TypeError, ValueError) as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        with self._cond:
+            self._values = values
+            self._assembler.set_params(decoder_params)
+        return SetParametersResult(successful=True)
+
+    # -- executor side: enqueue only ---------------------------------------------------
+
+    def _on_frame(self, msg):
+        with self._cond:
+            if len(self._queue) == self._queue.maxlen:
+                self._counts['queue_overflows'] += 1
+                self.get_logger().warning(
+                    'decoder queue full: the oldest frame is dropped (its sequence will be '
+                    'dropped as incomplete)', throttle_duration_sec=2.0)
+            self._queue.append(msg)
+            self._cond.notify()
+
+    # -- worker ------------------------------------------------------------------------
+
+    def _work(self):
+        while True:
+            with self._cond:
+                timeout = float(self._values['sequence_timeout'])
+                wait = min(timeout, 0.5) if timeout > 0 else 0.5
+                if not self._queue and not self._stop:
+                    self._cond.wait(wait)
+                if self._stop:
+                    return
+                msg = self._queue.popleft() if self._queue else None
+            try:
+                if msg is None:
+                    events = self._assembler.expire(timeout) if timeout > 0 else []
+                else:
+                    events = self._handle(msg)
+                for ev in events:
+                    self._emit(ev)
+            except Exception as e:  # noqa: B902 - the worker must survive any bad frame
+                self.get_logger().error(f'phase decoder worker: {type(e).__name__}: {e}')
+
+    def _handle(self, msg):
+        meta = _meta(msg)
+        try:
+            image = _image(msg)
+            error = None
+        except (TypeError, ValueError) as e:
+            image, error = None, str(e)
+        return self._assembler.add(meta, image, error)
+
+    def _emit(self, ev):
+        if ev.kind == 'map':
+            self._publish_map(ev)
+        elif ev.kind == 'dropped':
+            self._counts['dropped'] += 1
+            self.get_logger().warning(ev.reason)
+            self._publish_diagnostics(ev)
+        else:
+            self._counts['frames_ignored'] += 1
+            self.get_logger().warning(ev.reason, throttle_duration_sec=2.0)
+
+    def _image_msg(self, ev, array2d):
+        m = Image()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(ev.stamp_ns), 10**9)
+        m.header.frame_id = ev.frame_id
+        a = np.ascontiguousarray(array2d, np.float32)
+        m.height, m.width = a.shape
+        m.encoding = '32FC1'
+        m.is_bigendian = 0
+        m.step = a.shape[1] * 4
+        data = array.array('B')
+        data.frombytes(memoryview(a).cast('B'))  # one copy, no per-element checks
+        m.data = data
+        return m
+
+    def _publish_map(self, ev):
+        r = ev.result
+        self._map_pub.publish(self._image_msg(ev, r.up))
+        if self._values['publish_modulation']:
+            self._mod_pub.publish(self._image_msg(ev, r.modulation))
+        self._counts['published'] += 1
+        self._publish_diagnostics(ev)
+
+    def _publish_diagnostics(self, ev):
+        st = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: decode',
+                              hardware_id='')
+        values = {'sequence_id': ev.sequence_id}
+        if ev.kind == 'map':
+            r = ev.result
+            st.level = DiagnosticStatus.OK
+            st.message = f'map published: {100 * r.valid_fraction:.1f} % valid'
+            values.update(valid_fraction=f'{r.valid_fraction:.6f}', valid_pixels=r.n_valid,
+                          low_modulation_pixels=r.n_low_modulation,
+                          order_inconsistent_pixels=r.n_order_inconsistent,
+                          saturated_pixels=r.n_saturated,
+                          decode_time_ms=f'{1e3 * ev.finish_time:.3f}',
+                          frame_time_ms=f'{1e3 * ev.frame_time:.3f}',
+                          thresholds_dn=' '.join(f'{t:.2f}' for t in r.thresholds_dn),
+                          width=r.up.shape[1], height=r.up.shape[0])
+        else:
+            st.level = DiagnosticStatus.ERROR
+            st.message = ev.reason
+        values.update({f'sequences_{k}' if k in ('published', 'dropped') else k: v
+                       for k, v in self._counts.items()})
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self._diag_pub.publish(arr)
+
+    def destroy_node(self):
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(5.0)
+        if self._warm is not None and self._warm.is_alive():
+            self._warm.join(30.0)
+        return super().destroy_node()
 
 
 def main(args=None):
