@@ -134,3 +134,64 @@ def test_bad_start_up_parameters_exit_with_the_reason():
         wait_until(lambda: not driver.alive(), 20.0, what='the driver to exit')
         assert driver.proc.returncode == 2
         assert 'the files backend needs files.path' in driver.output()
+
+
+def _decoder_node_landed():
+    from slvs_phase.nodes import phase_decoder
+    return hasattr(phase_decoder, 'PARAMETERS')
+
+
+@pytest.mark.process
+def test_full_graph_driver_sim_camera_phase_decoder(tmp_path):
+    if not _decoder_node_landed():
+        pytest.skip('phase_decoder is still the placeholder node')
+    from sensor_msgs.msg import Image
+    from slvs_sim import ground_truth as gt
+    from slvs_sim.render import Renderer
+    from slvs_sim.scene import PipeScene
+
+    rig = default_rig(2)
+    rig.camera = rig.camera.scaled(4)
+    rig_file = str(tmp_path / 'rig.yaml')
+    save_rig(rig, rig_file)
+    ps = default_pattern_set()
+    cam_params = {'rig_file': rig_file, 'noise': True, 'seed': 5, 'initial_features': S0,
+                  'initial_roll': ROLL}
+    driver_params = {'backend': 'sim', 'timing.frame_timeout': 5.0}
+    with NodeProcess('slvs_sim', 'sim_camera', params=cam_params) as camera, \
+            NodeProcess('slvs_phase', 'phase_decoder') as decoder, \
+            NodeProcess('slvs_phase', 'trigger_driver', params=driver_params) as driver, \
+            RosPeer() as peer:
+        maps = TopicProbe(Image, 'phase/map', QoSProfile(
+            depth=2, reliability=ReliabilityPolicy.RELIABLE), peer=peer)
+        frames = TopicProbe(FringeFrame, 'fringe/frames', RELIABLE, peer=peer)
+        client = peer.node.create_client(Capture, 'capture')
+        wait_until(lambda: peer.node.count_subscribers('projector/pattern') > 0
+                   and peer.node.count_subscribers('fringe/frames') > 1, 30.0,
+                   what='sim_camera and phase_decoder subscribed')
+        results = []
+
+        def capture_answered():
+            results.append(peer.call(client, Capture.Request(timeout=30.0), timeout=40.0))
+            return results[-1].success or 'is sim_camera running' not in results[-1].message
+
+        wait_until(capture_answered, 30.0, interval=0.2, what='a capture through sim_camera')
+        assert results[-1].success, results[-1].message
+        last = sequence(frames, results[-1].sequence_id, ps.count)[-1]
+        up_msg = maps.wait_for(lambda m: m.header.stamp == last.header.stamp, timeout=30.0,
+                               what='the phase map of the captured sequence')
+        for node in (driver, decoder, camera):
+            assert node.stop() == 0, node.output()
+    up = image_to_array(up_msg.height, up_msg.width, up_msg.encoding, up_msg.is_bigendian,
+                        up_msg.step, up_msg.data).astype(np.float64)
+    truth = Renderer(rig, PipeScene(), ps, noise=None).geometry(
+        gt.camera_pose_for_features(S0, ROLL)).U_p
+    lit = np.isfinite(truth)
+    both = lit & np.isfinite(up)
+    assert both.sum() > 0.9 * lit.sum()
+    err = np.abs(up[both] - truth[both])
+    print(f'phase/map: {both.sum()} of {lit.sum()} lit pixels valid; |error| median '
+          f'{np.median(err):.3f} px, 95th percentile {np.percentile(err, 95):.3f} px')
+    assert np.median(err) < 0.2
+    assert np.percentile(err, 95) < 1.0
+    assert (err > 2.0).mean() < 0.01
