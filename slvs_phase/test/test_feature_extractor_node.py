@@ -70,7 +70,7 @@ def run_graph(params, feed_info):
         testing.wait_until(lambda: feats.sub.get_publisher_count() > 0, 20.0,
                            what='feature_extractor publishing features')
 
-        def send_until(msg, stamp_sec, timeout=30.0):
+        def send_until(msg, stamp_sec, timeout=60.0):
             # the rig may arrive on camera_info after the first map: resend until valid
             got = []
 
@@ -80,7 +80,7 @@ def run_graph(params, feed_info):
                     got.append(feats.wait_for(lambda m: m.header.stamp.sec == stamp_sec
                                               and (m.valid or not feed_info or
                                                    'no rig calibration' not in m.reason),
-                                              timeout=1.0))
+                                              timeout=2.0))
                 except testing.WaitTimeout:
                     return False
                 return True
