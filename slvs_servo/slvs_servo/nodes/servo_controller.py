@@ -177,6 +177,7 @@ class ServoController(Node):
         self._capture = self.create_client(Capture, 'capture')
         self._teach_srv = self.create_service(TeachFeatures, 'servo/teach', self._on_teach)
         self._lock = threading.RLock()
+        self._shutting_down = False
         self._action = ActionServer(self, ServoTo, 'servo/servo_to',
                                     execute_callback=self._execute,
                                     goal_callback=self._on_goal,
@@ -374,6 +375,8 @@ class ServoController(Node):
                                       once=True)
             await g.done
         with self._lock:
+            if self._shutting_down:
+                return ServoTo.Result(message='node shutting down')
             return self._end_goal(g)
 
     def _start_goal(self, goal_handle):
@@ -637,15 +640,15 @@ class ServoController(Node):
 
     def destroy_node(self):
         with self._lock:
-            try:
-                if np.any(self._twist) or self._goal is not None:
-                    self._stop()
-                g = self._goal
-                if g is not None and g.outcome is None:
+            self._shutting_down = True
+            g = self._goal
+            if g is not None:
+                if g.outcome is None:
                     g.session.abort('node shutting down')
                     g.outcome = ('aborted', 'node shutting down')
-                    g.done.set_result(g.outcome)
-                    g.event.set()
+                self._release(g)   # the execute callback must not block the exit
+            try:
+                self._stop()       # best effort: the context may already be shut down
             except Exception:  # noqa: B902 - shutdown must go on
                 pass
         self._action.destroy()
