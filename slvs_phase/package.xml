@@ -19,11 +19,12 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- optional: the full-screen projector window backend -->
+  <exec_depend>python3-pygame</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
-  <test_depend>slvs_sim</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

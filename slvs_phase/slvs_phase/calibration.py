@@ -134,12 +134,15 @@ def go5000m_16mm():
 
 
 def lightcrafter4500():
-    """DLP LightCrafter 4500 (912 x 1140) intrinsics.
+    """DLP LightCrafter 4500 (912 x 1140) intrinsics, as mounted on the SLVS rig.
 
     The diamond array makes rows half as tall as columns are wide, so fy = 2 fx. The
-    throw is chosen to cover the camera's field at 0.45 m.
+    principal point is shifted (a lens-shifted projector) so that, with parallel axes and
+    the projector 0.1 m left of the camera, the projector's central column meets the camera
+    axis at the 0.45 m stand-off: cx = 455.5 - fx 0.1 / 0.45. The field then covers the
+    camera's whole view of the pipe from 0.3 m to 0.6 m.
     """
-    return Intrinsics(912, 1140, 1140.0, 2280.0, 455.5, 569.5, name='lightcrafter4500')
+    return Intrinsics(912, 1140, 1000.0, 2000.0, 233.0, 569.5, name='lightcrafter4500')
 
 
 @dataclass

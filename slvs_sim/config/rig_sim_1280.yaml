@@ -29,7 +29,7 @@ projector:
   camera_matrix:
     rows: 3
     cols: 3
-    data: [1140.0, 0.0, 455.5, 0.0, 2280.0, 569.5, 0.0, 0.0, 1.0]
+    data: [1000.0, 0.0, 233.0, 0.0, 2000.0, 569.5, 0.0, 0.0, 1.0]
   distortion_model: plumb_bob
   distortion_coefficients:
     rows: 1
@@ -42,7 +42,7 @@ projector:
   projection_matrix:
     rows: 3
     cols: 4
-    data: [1140.0, 0.0, 455.5, 0.0, 0.0, 2280.0, 569.5, 0.0, 0.0, 0.0, 1.0, 0.0]
+    data: [1000.0, 0.0, 233.0, 0.0, 0.0, 2000.0, 569.5, 0.0, 0.0, 0.0, 1.0, 0.0]
 p_T_c:
   translation: [0.1, 0.0, 0.0]
   rotation: [0.0, 0.0, 0.0, 1.0]

@@ -193,7 +193,7 @@ def test_bit_depth_gain_and_saturation(small_rig):
     T = gt.camera_pose_for_features(S_DESIRED)
     r8 = Renderer(small_rig, PipeScene(), ps, noise=None)
     r12 = Renderer(small_rig, PipeScene(), ps, noise=None, radiometry=Radiometry(bit_depth=12))
-    p = ps.patterns()[0]
+    p = ps.patterns()[5]  # phase shift pi: bright in the projector's middle, on the pipe
     f8 = r8.frame(r8.geometry(T), p)
     f12 = r12.frame(r12.geometry(T), p)
     assert f8.dtype == np.uint8 and f12.dtype == np.uint16 and f12.max() <= 4095
