@@ -9,13 +9,18 @@
     pattern.fringes: [16.0]
 /slvs/servo_controller:
   ros__parameters:
+    # step mode as in the paper, but lambda * step_time = 0.8 (the paper: 0.5 * 0.2 = 0.1)
+    # so a path point converges in a few captures instead of ~45
     mode: step
     interaction: mean
-    gain: 0.5
+    gain: 4.0
     step_time: 0.2
-    settle_time: 0.05
+    settle_time: 0.15                    # the EGM emulator settles in ~0.15 s (gain 20 /s)
     position_tolerance: 1.0e-5           # m (the paper: |e_x| < 0.01 mm)
     angle_tolerance: 0.00017453292519943 # rad (0.01 deg)
     max_iterations: 200
+    feature_max_age: 10.0                # s; a capture + decode + extraction takes seconds in simulation
     max_linear_speed: 0.02
-    max_angular_speed: 0.0872664626      # 5 deg/s
+    max_angular_speed: 0.15              # rad/s (8.6 deg/s; egm_bridge limits at 10 deg/s)
+    max_linear_acceleration: 0.5
+    max_angular_acceleration: 2.0

@@ -3,6 +3,7 @@
 /slvs/trigger_driver:
   ros__parameters:
     backend: sim
+    timing.frame_timeout: 10.0           # the simulator's first frame ray-traces the scene
 /slvs/sim_camera:
   ros__parameters:
     motion_source: twist

@@ -164,7 +164,7 @@ def run_demo(ns, out=print):
 
 
 def _walk(ns, path, scenario, store, olp, teach_pose, out, sup):
-    peer = GraphPeer(f'slvs_demo_{os.getpid()}', threads=4)
+    peer = GraphPeer(f'slvs_demo_{os.getpid()}', threads=1)
     link = None
     try:
         servo = ServoClient(peer.node)

@@ -190,13 +190,13 @@ def inject_errors(nominal, magnitudes, seed):
     m = magnitudes
     world_T_pipe = perturb_pose(nominal.world_T_pipe_nominal, rng, m.pipe_position,
                                 m.pipe_angle, keep_z=True)
-    radius = nominal.radius_nominal + m.pipe_radius * rng.choice([-1.0, 1.0])
+    radius = float(nominal.radius_nominal + m.pipe_radius * rng.choice([-1.0, 1.0]))
     rn = nominal.rig_nominal
     cam = rn.camera
-    f_scale = 1.0 + m.focal_relative * rng.choice([-1.0, 1.0])
+    f_scale = float(1.0 + m.focal_relative * rng.choice([-1.0, 1.0]))
     dc = random_vector(rng, m.principal_point_px, perpendicular_to=(0, 0, 1))
     cam_true = replace(cam, fx=cam.fx * f_scale, fy=cam.fy * f_scale,
-                       cx=cam.cx + dc[0], cy=cam.cy + dc[1], dist=cam.dist.copy())
+                       cx=float(cam.cx + dc[0]), cy=float(cam.cy + dc[1]), dist=cam.dist.copy())
     rig_true = replace(rn, camera=cam_true,
                        e_T_c=perturb_pose(rn.e_T_c, rng, m.hand_eye_position, m.hand_eye_angle),
                        e_T_t=perturb_pose(rn.e_T_t, rng, m.tool_position, m.tool_angle))

@@ -517,7 +517,7 @@ def main(argv=None):
         print(f'path_optimizer: {exc}', file=sys.stderr)
         return 2
     code = 0
-    peer = GraphPeer(f'slvs_path_optimizer_{os.getpid()}', threads=4)
+    peer = GraphPeer(f'slvs_path_optimizer_{os.getpid()}', threads=1)
     cell = None
     try:
         store = PointResultStore(os.path.join(ns.out, 'points'), path.fingerprint(), len(path),

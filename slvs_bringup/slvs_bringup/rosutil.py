@@ -45,7 +45,7 @@ def matrix_to_pose_msg(T, pose=None):
 class GraphPeer:
     """A node on a private Context, spun by a background thread (close() when done)."""
 
-    def __init__(self, name, namespace='slvs', threads=2):
+    def __init__(self, name, namespace='slvs', threads=1):
         import rclpy
         from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
         self.context = rclpy.Context()
@@ -66,6 +66,9 @@ class GraphPeer:
             self.executor.spin()
         except ExternalShutdownException:
             pass
+        except Exception:  # the context was shut down under a waiting executor
+            if self.context.ok():
+                raise
 
     def close(self):
         import rclpy
@@ -95,7 +98,7 @@ def wait_until(predicate, timeout, interval=0.02):
     deadline = time.monotonic() + timeout
     while True:
         v = predicate()
-        if v:
+        if v is not None and (isinstance(v, np.ndarray) or v):
             return v
         if time.monotonic() > deadline:
             return None

@@ -51,6 +51,15 @@ class NodeSpec:
     ros_args: list = field(default_factory=list)
 
 
+def _plain(v):
+    """Parameter values as plain Python types (numpy scalars and arrays to floats / lists)."""
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if hasattr(v, 'tolist'):
+        return v.tolist()
+    return v
+
+
 def flatten_params(d, prefix=''):
     """{'a': {'b': 1}} -> {'a.b': 1} (ROS parameter names)."""
     out = {}
@@ -59,7 +68,7 @@ def flatten_params(d, prefix=''):
         if isinstance(v, dict):
             out.update(flatten_params(v, key + '.'))
         else:
-            out[key] = v
+            out[key] = _plain(v)
     return out
 
 
@@ -178,21 +187,26 @@ class Supervisor:
     def params_file(self, spec):
         path = os.path.join(self.run_dir, 'params', f'{spec.name}.yaml')
         with open(path, 'w') as f:
-            section = {'ros__parameters': dict(spec.params)}
+            section = {'ros__parameters': flatten_params(spec.params)}
             yaml.safe_dump({f'/{self.namespace}/{spec.name}': section}, f)
         return path
 
     def start(self):
-        self._open_stop_publisher()
-        if self.composed:
-            self._start_composed()
-        else:
-            env = dict(os.environ, PYTHONUNBUFFERED='1')
-            for spec in self.specs:
-                cmd = [executable_path(spec.package, spec.executable), '--ros-args',
-                       '--params-file', self.params_file(spec), *spec.ros_args]
-                log_path = os.path.join(self.run_dir, 'logs', f'{spec.name}.log')
-                self.children[spec.name] = _Child(spec, cmd, env, log_path, self.echo)
+        """Start every node; on a failure the ones already started are stopped again."""
+        try:
+            self._open_stop_publisher()
+            if self.composed:
+                self._start_composed()
+            else:
+                env = dict(os.environ, PYTHONUNBUFFERED='1')
+                for spec in self.specs:
+                    cmd = [executable_path(spec.package, spec.executable), '--ros-args',
+                           '--params-file', self.params_file(spec), *spec.ros_args]
+                    log_path = os.path.join(self.run_dir, 'logs', f'{spec.name}.log')
+                    self.children[spec.name] = _Child(spec, cmd, env, log_path, self.echo)
+        except BaseException:
+            self.shutdown()
+            raise
         return self
 
     def _start_composed(self):
