@@ -256,3 +256,16 @@ def test_parameters_are_validated_in_process():
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.process
+def test_ctrl_c_during_a_goal_exits_cleanly(peer):
+    rig = FakeRig(peer, S_0)
+    params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
+    with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
+        _, handle = _send(peer, _goal())
+        for _ in range(3):
+            rig.publish()
+        wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0, what='a non-zero twist')
+        # the execute callback blocks a pool thread: shutdown must release it
+        assert node.stop() == 0
