@@ -54,12 +54,13 @@ PAPER_ANG_TOL = math.radians(0.01)
 CHOICES = (InteractionChoice.CURRENT, InteractionChoice.DESIRED, InteractionChoice.MEAN)
 
 # The paper's law: gain 0.5 1/s, step 0.2 s (lambda dt = 0.1), no speed limit.
-PAPER = dict(gain=0.5, step_time=0.2, max_linear_speed=math.inf, max_angular_speed=math.inf)
+PAPER = {'gain': 0.5, 'step_time': 0.2, 'max_linear_speed': math.inf,
+         'max_angular_speed': math.inf}
 # Ours: the mean L, lambda dt = 1 (a Gauss-Newton step per iteration, the mean L making it
 # close to second order), with the node's welding speed limits (20 mm/s, 5 deg/s) and a
 # 4 s step so that a saturated step still covers 80 mm / 20 deg.
-OURS = dict(gain=0.25, step_time=4.0, max_linear_speed=0.020,
-            max_angular_speed=math.radians(5.0))
+OURS = {'gain': 0.25, 'step_time': 4.0, 'max_linear_speed': 0.020,
+        'max_angular_speed': math.radians(5.0)}
 
 
 class Pipeline:
@@ -159,12 +160,35 @@ def feature_noise(pipeline, s_star=S_STAR, n=12):
         mean - s_star, len(samples)
 
 
+def pipeline_jacobian(pipeline, s, h_lin=1e-3, h_ang=math.radians(0.2)):
+    """Central finite differences of the whole pipeline's features under camera twists.
+
+    Returns (J (5, 6), L (5, 6), relative error max|J - L| / max|L|, per-column errors).
+    """
+    from slvs_servo.interaction import interaction_matrix
+    from slvs_sim.motion import se3_exp
+    c_T_pipe = camera_pose_for_features(s)
+    J = np.zeros((5, 6))
+    for i in range(6):
+        h = h_lin if i < 3 else h_ang
+        xi = np.zeros(6)
+        xi[i] = h
+        plus = pipeline.measure(np.linalg.inv(se3_exp(xi)) @ c_T_pipe)[0]
+        minus = pipeline.measure(np.linalg.inv(se3_exp(-xi)) @ c_T_pipe)[0]
+        J[:, i] = (plus - minus) / (2.0 * h)
+    L = interaction_matrix(s)
+    cols = [float(np.max(np.abs(J[:, i] - L[:, i])) / max(np.max(np.abs(L[:, i])), 1e-3))
+            for i in range(6)]
+    return J, L, float(np.max(np.abs(J - L)) / np.max(np.abs(L))), cols
+
+
 def _save(fig, path):
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix='.tmp-', suffix='.png', dir=d)
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=110)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -297,8 +321,27 @@ def main(argv=None):
     plot_trajectory(fig8, os.path.join(args.out, 'trajectory.png'),
                     'camera trajectory (world = pipe frame)')
     e_z = {run['choice']: float(np.min(np.array(run['e_true'])[:, 2]) * 1e3) for run in fig8}
+    e_y = {run['choice']: float(np.min(np.array(run['e_true'])[:, 1]) * 1e3) for run in fig8}
+    sigma_p, sigma_pa, _, n_p = feature_noise(Pipeline(binning, None, 1.0, seed=5))
+    print(f'feature noise at s* with phase noise variance 1 ({n_p} renders): sigma = '
+          f'{np.round(sigma_p[:3] * 1e3, 4).tolist()} mm, angle '
+          f'{math.degrees(sigma_pa):.4f} deg (the paper tolerance: 0.01 mm, 0.01 deg); '
+          f'most negative true e_z {e_z} mm, e_y {e_y} mm', flush=True)
     report['fig8'] = {'runs': fig8, 'summary': [_summary(r) for r in fig8],
-                      'min_true_e_z_mm': e_z}
+                      'min_true_e_z_mm': e_z, 'min_true_e_y_mm': e_y,
+                      'phase_noise_feature_sigma': sigma_p.tolist(),
+                      'phase_noise_angle_sigma_rad': sigma_pa}
+
+    # -- Part C: L against finite differences of the whole pipeline ----------------------------
+    clean = Pipeline(binning, image_noise=None, seed=1)
+    report['pipeline_fd'] = {}
+    for name, s in (('s_star', S_STAR), ('s0', S_0)):
+        J, L, rel, cols = pipeline_jacobian(clean, s)
+        report['pipeline_fd'][name] = {'J': J.tolist(), 'L': L.tolist(), 'relative_error': rel,
+                                       'column_relative_errors': cols}
+        print(f'L vs finite differences of render-decode-extract at {name} (1 mm, 0.2 deg): '
+              f'relative error {rel:.2e}; per column {np.round(cols, 4).tolist()}',
+              flush=True)
 
     # -- Part B: ours beside the paper's configuration -----------------------------------------
     noisy = Pipeline(binning, image_noise=Noise(), seed=99)
@@ -342,6 +385,7 @@ def main(argv=None):
     report['part_b'] = part_b
     report['seconds'] = time.perf_counter() - t_start
     atomic_write_text(os.path.join(args.out, 'fig8.json'), json.dumps(report, indent=1))
+    os.chmod(os.path.join(args.out, 'fig8.json'), 0o644)
     print(f'wrote {args.out} in {report["seconds"]:.0f} s')
     return 0
 
