@@ -242,6 +242,9 @@ def test_parameters_are_validated_in_process():
     try:
         with pytest.raises(ValueError, match='mode'):
             ServoController(context=ctx, parameter_overrides=[Parameter('mode', value='jog')])
+        with pytest.raises(ValueError, match='gain_at_infinity'):
+            ServoController(context=ctx, parameter_overrides=[
+                Parameter('gain_at_infinity', value=2.0)])
         node = ServoController(context=ctx)
         try:
             assert not node.set_parameters([Parameter('interaction', value='avg')])[0].successful

@@ -167,6 +167,9 @@ class ServoController(Node):
             self.declare_parameter(name, default, d)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         refused = self._check_parameters({n: self.get_parameter(n).value for n in PARAMETERS})
+        if not refused and self._p('gain_at_infinity') > self._p('gain_at_zero'):
+            refused = (f"gain_at_infinity ({self._p('gain_at_infinity')}) must not exceed "
+                       f"gain_at_zero ({self._p('gain_at_zero')})")
         if refused:
             raise ValueError(f'servo_controller: invalid parameters: {refused}')
 
