@@ -149,6 +149,7 @@ class SimRapidController:
         self._cond = threading.Condition()
         self._move_pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
         self._flange = _LatestPose(node, 'sim/flange_pose')
+        self._robot = _LatestPose(node, 'robot/pose')
         self._move_timeout = move_timeout
         self._stop = False
         self.error = None
@@ -196,6 +197,13 @@ class SimRapidController:
                 if not ok:
                     raise CellError(f'MoveL to point {k} did not arrive within '
                                     f'{self._move_timeout} s (sim/flange_pose)')
+                # the new EGM session: the bridge reports the pose it now starts from
+                arrived = time.monotonic()
+                ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
+                    self._robot.fresh(arrived)), self._move_timeout)
+                if not ok:
+                    raise CellError(f'no EGM feedback at point {k} within '
+                                    f'{self._move_timeout} s (robot/pose)')
                 # EGMActPose / EGMRunPose \NoWaitCond: the session runs, the PC servos
                 self.set('bSlvsAtPoint', 'TRUE')
                 if not self._wait_var('bSlvsConverged', 'TRUE'):

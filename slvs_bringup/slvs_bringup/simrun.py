@@ -1,0 +1,216 @@
+"""A simulated path run: scenario, graph, teach, cell; shared by the demo, tests and benches.
+
+`SimRun` draws the true world from the nominal one (slvs_bringup.evaluation), starts the
+graph of a simulation variant with the simulator rendering the true world and the
+perception / robot side using the nominal calibration, and offers the steps of a run:
+teach s* at the exact torch pose of a point, a path-optimizer cell (the emulated RAPID
+program for sim_egm, the direct camera placement for sim_twist), evaluation.
+"""
+
+import math
+import os
+import time
+
+import numpy as np
+from slvs_bringup import bringup, evaluation, path_io
+from slvs_bringup.path_optimizer import (_LatestPose, CellError, PathOptimizer, pose_close,
+                                         RapidCell, ServoClient, SimCameraCell,
+                                         SimRapidController)
+from slvs_bringup.rosutil import GraphPeer, matrix_to_pose_msg, pose_to_vector, wait_until
+from slvs_bringup.supervisor import Supervisor
+from slvs_phase.calibration import default_rig, save_rig
+
+
+def demo_path(n_points, step_deg=5.0):
+    """`n_points` points every `step_deg` centred on the top of the pipe (angle 0)."""
+    step = math.radians(step_deg)
+    return path_io.circumferential_path(n_points, step, start=-step * (n_points - 1) / 2)
+
+
+def nominal_scenario(camera_binning=2):
+    """The nominal world with the default rig at 2560 / `camera_binning` columns."""
+    rig = default_rig(1)
+    if camera_binning != 1:
+        rig.camera = rig.camera.scaled(camera_binning)
+    return evaluation.Scenario(rig_true=rig, rig_nominal=rig)
+
+
+def graph_overrides(scenario, run_dir, start_world_T_e, seed):
+    """Per-node parameters that put the scenario into the graph.
+
+    The simulator renders the true world; the feature extractor and the EGM bridge use
+    the nominal calibration (what a real cell would know).
+    """
+    true_file = os.path.join(run_dir, 'rig_true.yaml')
+    nominal = os.path.join(run_dir, 'rig_nominal.yaml')
+    save_rig(scenario.rig_true, true_file)
+    save_rig(scenario.rig_nominal, nominal)
+    return {
+        'sim_camera': {
+            'rig_file': true_file,
+            'radius': scenario.radius_true, 'gap': scenario.gap_width,
+            'pipe_pose': pose_to_vector(scenario.world_T_pipe_true),
+            'initial_pose_from': 'camera_pose',
+            'initial_camera_pose': pose_to_vector(start_world_T_e @ scenario.rig_true.e_T_c),
+            'seed': int(seed)},
+        'feature_extractor': {'calibration_file': nominal, 'radius': scenario.radius_nominal},
+        'egm_bridge': {'rig_calibration': nominal},
+        'sim_egm_robot': {'initial_flange_pose': pose_to_vector(start_world_T_e)},
+    }
+
+
+def merge_overrides(a, b):
+    out = {k: dict(v) for k, v in a.items()}
+    for k, v in (b or {}).items():
+        out.setdefault(k, {}).update(v)
+    return out
+
+
+class SimRun:
+    """One simulated run of `n_points` points (use as a context manager).
+
+    Parameters
+    ----------
+    variant : {'sim_egm', 'sim_twist'}
+    run_dir : str
+        Graph logs, params, rig files.
+    n_points, seed : int
+        Path length and the seed of the injected errors.
+    magnitudes : ErrorMagnitudes, optional
+        Default: slvs_bringup.evaluation.ErrorMagnitudes().
+    camera_binning : int
+        2 for 1280 x 1024 (default), 4 for a quick 640 x 512 test camera, 1 for 2560 x 2048.
+    overrides : dict
+        Extra {node: {param: value}}, applied last.
+    start_at : {'teach', 'olp'}
+        Where the robot starts: the exact pose of point 0 (to teach) or its OLP target
+        (an attribute; read by `start`).
+    """
+
+    def __init__(self, variant, run_dir, n_points=8, seed=2, magnitudes=None,
+                 camera_binning=2, composed=False, overrides=None, echo=False, log=print,
+                 start_at='teach'):
+        if variant not in ('sim_egm', 'sim_twist'):
+            raise ValueError(f'SimRun runs sim_egm or sim_twist, not {variant!r}')
+        self.variant, self.run_dir, self.seed = variant, os.path.abspath(run_dir), seed
+        os.makedirs(self.run_dir, exist_ok=True)
+        self.scenario = evaluation.inject_errors(
+            nominal_scenario(camera_binning),
+            evaluation.ErrorMagnitudes() if magnitudes is None else magnitudes, seed)
+        self.path = demo_path(n_points)
+        self.path.world_T_pipe = self.scenario.world_T_pipe_nominal
+        self.e_T_t = self.scenario.rig_nominal.e_T_t
+        self.olp = [evaluation.flange_target(self.path.world_T_pipe, p.pipe_T_t, self.e_T_t)
+                    for p in self.path]
+        self.log = log
+        self.start_at = start_at
+        self._overrides = overrides
+        self._sup_args = {'composed': composed, 'echo': echo, 'on_death': 'keep', 'log': log}
+        self.specs = None
+        self.supervisor = None
+        self.peer = None
+        self.servo = None
+        self._link = None
+        self._features = []
+
+    def exact_pose(self, k):
+        """The flange pose that puts the true torch exactly at point k of the true pipe."""
+        return evaluation.flange_target(self.scenario.world_T_pipe_true, self.path[k].pipe_T_t,
+                                        self.scenario.rig_true.e_T_t)
+
+    def start(self, timeout=120.0):
+        from slvs_msgs.msg import ServoFeatures
+        start = self.exact_pose(0) if self.start_at == 'teach' else self.olp[0]
+        self.specs = bringup.node_specs(self.variant, overrides=merge_overrides(
+            graph_overrides(self.scenario, self.run_dir, start, self.seed), self._overrides))
+        self.supervisor = Supervisor(self.specs, os.path.join(self.run_dir, 'graph'),
+                                     **self._sup_args)
+        self.supervisor.start()
+        try:
+            self.supervisor.wait_for_nodes(timeout)
+            self.peer = GraphPeer(f'slvs_simrun_{os.getpid()}')
+            self.servo = ServoClient(self.peer.node)
+            self.servo.wait_ready(timeout)
+            self.peer.node.create_subscription(ServoFeatures, 'features',
+                                               self._features.append, 10)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def place(self, world_T_e, timeout=30.0):
+        """Put the flange (sim_egm) or the camera (sim_twist) at a pose, wait until there."""
+        from geometry_msgs.msg import PoseStamped
+        node = self.peer.node
+        if not hasattr(self, '_place_pub'):
+            topic = 'sim/move_flange' if self.variant == 'sim_egm' else 'sim/set_camera_pose'
+            self._place_pub = node.create_publisher(PoseStamped, topic, 10)
+            self._place_pose = _LatestPose(node, 'sim/flange_pose' if self.variant == 'sim_egm'
+                                           else 'sim/camera_pose')
+        T = world_T_e if self.variant == 'sim_egm' else \
+            world_T_e @ self.scenario.rig_true.e_T_c
+        msg = PoseStamped()
+        msg.header.frame_id = 'world'
+        matrix_to_pose_msg(T, msg.pose)
+        wait_until(lambda: self._place_pub.get_subscription_count() > 0, timeout)
+        sent = time.monotonic()
+        self._place_pub.publish(msg)
+        if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T))(
+                self._place_pose.fresh(sent)), timeout):
+            raise CellError(f'the simulator did not take the pose within {timeout} s')
+
+    def teach(self, k=0, timeout=60.0):
+        """Place the torch exactly at point k, capture once, teach s* from those features."""
+        self.place(self.exact_pose(k))
+        n0 = len(self._features)
+        self.servo.capture(timeout)
+        if not wait_until(lambda: len(self._features) > n0, timeout):
+            raise CellError('no features after the teach capture')
+        f = self._features[-1]
+        if not f.valid:
+            raise CellError(f'the features at the teach pose are invalid: {f.reason}')
+        return self.servo.teach(None)
+
+    def teach_features(self, s):
+        """Teach given s* = [x_o, y_s, z_o, u, w] (a resumed run reuses the first teach)."""
+        from slvs_msgs.msg import ServoFeatures
+        return self.servo.teach(ServoFeatures(x_o=s[0], y_s=s[1], z_o=s[2], u=s[3], w=s[4],
+                                              valid=True))
+
+    def make_cell(self):
+        """The cell of the variant and a trajectory pose source for the plots."""
+        node = self.peer.node
+        if self.variant == 'sim_egm':
+            targets = [T @ self.e_T_t for T in self.olp]
+            self._link = SimRapidController(node, targets, self.e_T_t)
+            return RapidCell(self._link, self.e_T_t), _LatestPose(node, 'robot/pose', True)
+        return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
+                _LatestPose(node, 'sim/camera_pose', True))
+
+    def optimizer(self, store, out=print, **kwargs):
+        cell, traj = self.make_cell()
+        return PathOptimizer(self.path, self.e_T_t, cell, self.servo, store, trajectory=traj,
+                             out=out, **kwargs)
+
+    def evaluate(self, results):
+        """Rows and summary of the paper's measures: OLP vs the stored corrected poses."""
+        by_index = {r['index']: r for r in results}
+        corrected = [np.asarray(by_index[k]['world_T_e']) if k in by_index else None
+                     for k in range(len(self.path))]
+        rows = evaluation.evaluate_points(self.scenario, self.olp, corrected)
+        return rows, evaluation.summarize(rows)
+
+    def close(self):
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+        if self.peer is not None:
+            self.peer.close()
+            self.peer = None
+        return self.supervisor.shutdown() if self.supervisor is not None else {}
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
