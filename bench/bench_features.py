@@ -100,7 +100,7 @@ def accuracy(n, rigs, variants):
             d0 = np.array([true[3], 1.0, true[4]])
             d0 /= np.linalg.norm(d0)
             errs = {v: [] for v in variants}
-            invalid = {v: 0 for v in variants}
+            invalid = dict.fromkeys(variants, 0)
             for _ in range(n):
                 up = decode(ren.frames(geom, rng), ps).up
                 for v in variants:

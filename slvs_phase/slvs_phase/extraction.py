@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
-from slvs_phase.generatrix import GeneratrixParams, generatrix_axis, pipe_runs
+from slvs_phase.generatrix import generatrix_axis, GeneratrixParams, pipe_runs
 from slvs_phase.seam import find_seam, SeamParams
 from slvs_phase.triangulation import RigGeometry, undistort_phase_map
 

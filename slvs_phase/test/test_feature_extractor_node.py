@@ -94,10 +94,14 @@ def run_graph(params, feed_info):
         assert abs(f.u - axis.u) < 1e-6 and abs(f.w - axis.w) < 1e-6
         assert abs(f.y_s - S[1]) < 0.05e-3
         assert f.axis_stamp.sec == 7 and f.seam_stamp.sec == 7
-        a = axes.wait_for(lambda m: m.header.stamp.sec == 7)
+
+        # the first answers to map 7 may predate the rig (camera_info): skip those
+        def answered(m):
+            return m.header.stamp.sec == 7 and 'no rig calibration' not in m.reason
+        a = axes.wait_for(answered)
         assert a.valid and a.method == 'generatrix' and a.points_used > 30
         assert a.radius == pytest.approx(0.051)
-        s = seams.wait_for(lambda m: m.header.stamp.sec == 7)
+        s = seams.wait_for(answered)
         assert s.valid and s.width == pytest.approx(0.002, abs=0.2e-3)
         m = marks.wait_for(lambda m: any(k.ns == 'axis' for k in m.markers))
         assert {k.ns for k in m.markers} >= {'axis', 'generatrix', 'seam'}

@@ -31,11 +31,11 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
-from visualization_msgs.msg import Marker, MarkerArray
-
+# (flake8 google order, slvs_phase counted as third party: one alphabetical block)
 from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
-from slvs_phase.extraction import ExtractionParams, extract, METHODS, rig_geometry
+from slvs_phase.extraction import extract, ExtractionParams, METHODS, rig_geometry
 from slvs_phase.image_conversions import image_to_array
+from visualization_msgs.msg import Marker, MarkerArray
 
 NAN = float('nan')
 
