@@ -60,13 +60,15 @@ def naive_decode(frames, ps, min_mod=4.0):
     return up
 
 
-def best(fn, repeat):
-    times = []
+def interleaved(fns, repeat):
+    """Best and median ms of each function, runs interleaved so load hits all alike."""
+    times = {k: [] for k in fns}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * min(times), 1e3 * float(np.median(times))
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: (1e3 * min(v), 1e3 * float(np.median(v))) for k, v in times.items()}
 
 
 def bench_size(h, w, repeat, ps):
@@ -78,9 +80,10 @@ def bench_size(h, w, repeat, ps):
     out = np.empty(h, np.uint8)
     _read_all(frames, out)
     dec.decode(frames, ps, params)
-    rows = {}
-    rows['floor (read all frames once)'] = best(lambda: _read_all(frames, out), repeat)
-    rows['decode (numba, batch)'] = best(lambda: dec.decode(frames, ps, params), repeat)
+    rows = interleaved({
+        'floor (read all frames once)': lambda: _read_all(frames, out),
+        'decode (numba, batch)': lambda: dec.decode(frames, ps, params),
+    }, repeat)
 
     sd = dec.StreamingDecoder(ps, h, w, params)
     per_frame, last = [], []
@@ -97,10 +100,10 @@ def bench_size(h, w, repeat, ps):
     acc_ms = np.delete(per_frame_ms, g0_last, axis=1)
     rows['stream/frame (accumulate)'] = (float(acc_ms.min()), float(np.median(acc_ms)))
     rows['stream/last (map ready)'] = (1e3 * min(last), 1e3 * float(np.median(last)))
-    naive_repeat = max(1, repeat // 3)
-    rows['naive numpy per-frame loop'] = best(lambda: naive_decode(frames, ps), naive_repeat)
-    rows['reference (numpy backend)'] = best(
-        lambda: dec.decode(frames, ps, dec.DecoderParams(backend='numpy')), 1)
+    rows.update(interleaved({'naive numpy per-frame loop': lambda: naive_decode(frames, ps)},
+                            max(1, repeat // 5)))
+    rows.update(interleaved({'reference (numpy backend)': lambda: dec.decode(
+        frames, ps, dec.DecoderParams(backend='numpy'))}, 1))
 
     print(f'\n{w} x {h}, {ps.count} frames ({" + ".join(str(g.steps) for g in ps.groups)}), '
           f'uint8, {nb.get_num_threads()} threads')
@@ -108,16 +111,19 @@ def bench_size(h, w, repeat, ps):
         print(f'  {name:32s} best {b:9.2f} ms   median {med:9.2f} ms')
     d = rows['decode (numba, batch)'][0]
     print(f'  naive / decode = {rows["naive numpy per-frame loop"][0] / d:6.1f} x   '
-          f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x')
+          f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x   (best)')
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repetitions')
+    ap.add_argument('--threads', type=int, default=0, help='numba threads (default: all)')
     a = ap.parse_args()
+    if a.threads:
+        nb.set_num_threads(a.threads)
     decode_kernels.warm_up()
     ps = default_pattern_set()
-    repeat = 5 if a.quick else 15
+    repeat = 5 if a.quick else 25
     for h, w in ((2048, 2560), (1024, 1280)):
         bench_size(h, w, repeat, ps)
 

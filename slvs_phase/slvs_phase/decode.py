@@ -347,9 +347,9 @@ def decode(frames, pattern_set, params=None):
     k = _use_kernels(params)
     if k is None:
         return _decode_numpy(frames, layout, params, saturation, thresholds)
-    up, m, reason, counts = k.decode_batch(frames, layout, params.order_tolerance,
-                                           saturation, thresholds)
-    return PhaseResult(up=up, modulation=m, valid=reason == VALID, reason=reason,
+    up, m, reason, valid, counts = k.decode_batch(frames, layout, params.order_tolerance,
+                                                  saturation, thresholds)
+    return PhaseResult(up=up, modulation=m, valid=valid, reason=reason,
                        n_valid=int(counts[VALID]), n_low_modulation=int(counts[LOW_MODULATION]),
                        n_order_inconsistent=int(counts[ORDER_INCONSISTENT]),
                        n_saturated=int(counts[SATURATED]), thresholds_dn=thresholds)
@@ -381,7 +381,7 @@ class StreamingDecoder:
         self.height, self.width = int(height), int(width)
         self._kernels = _use_kernels(self._params)
         self._stride = subsample_stride(self.height, self.width)
-        self._s = self._c = self._up = self._reason = self._mod = None
+        self._s = self._c = self._up = self._reason = self._mod = self._valid = None
         self._sat_group = self._sat_any = None
         self.reset()
 
@@ -463,6 +463,8 @@ class StreamingDecoder:
         if frame.shape != (self.height, self.width):
             self._fail(f'frame {index} has shape {frame.shape}, expected '
                        f'({self.height}, {self.width})')
+        # one array layout for the kernels (a padded-row view would need its own compile)
+        frame = np.ascontiguousarray(frame)
         if self._dtype is None:
             self._dtype = frame.dtype
             self._saturation = _saturation_value(self._params, frame.dtype)
@@ -473,15 +475,17 @@ class StreamingDecoder:
         self._accumulate(index, frame)
         self._next = index + 1
         if self._next == count:
+            if self._kernels is None:
+                np.equal(self._reason, VALID, out=self._valid)
             self._result = PhaseResult(
-                up=self._up, modulation=self._mod, valid=self._reason == VALID,
+                up=self._up, modulation=self._mod, valid=self._valid,
                 reason=self._reason, n_valid=int(self._counts[VALID]),
                 n_low_modulation=int(self._counts[LOW_MODULATION]),
                 n_order_inconsistent=int(self._counts[ORDER_INCONSISTENT]),
                 n_saturated=int(self._counts[SATURATED]),
                 thresholds_dn=tuple(self._thresholds))
             # the result owns these arrays now; the next sequence gets new ones
-            self._up = self._mod = self._reason = None
+            self._up = self._mod = self._reason = self._valid = None
 
     def finish(self):
         """The decoded map of the complete sequence.
@@ -510,6 +514,7 @@ class StreamingDecoder:
             self._up = np.empty(shape, np.float32 if self._kernels is not None else np.float64)
             self._reason = np.zeros(shape, np.uint8)
             self._mod = np.empty(shape, np.float32)
+            self._valid = np.empty(shape, bool)
         if self._kernels is None:
             self._sat_group = np.empty(shape, bool)
             self._sat_any = np.zeros(shape, bool)
@@ -529,7 +534,7 @@ class StreamingDecoder:
             counts = self._kernels.complete_group(
                 frame, s, c, self._saturation, self._s, self._c, g, last, lay.norm[g],
                 lay.periods[g], lay.lo, thr, self._params.order_tolerance, lay.wrap,
-                self._up, self._reason, self._mod)
+                self._up, self._reason, self._mod, self._valid)
             self._thresholds.append(thr)
             if last:
                 self._counts = counts

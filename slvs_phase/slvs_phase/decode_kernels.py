@@ -112,6 +112,32 @@ def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, sa, ca, mx):
 
 
 @nb.njit(fastmath=_FM, cache=True)
+def _row_dif1(fa, fb, s0, c0, sa, ca, mx):
+    """Frames n and n + N/2 of an even-N group carry opposite weights: add their difference."""
+    for x in range(fa.shape[0]):
+        va = fa[x]
+        vb = fb[x]
+        mx[x] = max(mx[x], max(va, vb))
+        d = np.float32(va) - np.float32(vb)
+        sa[x] += d * s0
+        ca[x] += d * c0
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, sa, ca, mx):
+    for x in range(fa0.shape[0]):
+        va0 = fa0[x]
+        vb0 = fb0[x]
+        va1 = fa1[x]
+        vb1 = fb1[x]
+        mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
+        d0 = np.float32(va0) - np.float32(vb0)
+        d1 = np.float32(va1) - np.float32(vb1)
+        sa[x] += d0 * s0 + d1 * s1
+        ca[x] += d0 * c0 + d1 * c1
+
+
+@nb.njit(fastmath=_FM, cache=True)
 def _row_unit(sa, ca, norm, period, lo, thr, need_m, u, m, r):
     """Group 0 of a row: column from the unit-period phase; reason LOW_MODULATION or VALID.
 
@@ -172,20 +198,22 @@ def _row_step(sa, ca, norm, period, thr, tol, need_m, wrap, lo, u, m, r):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_out(u, m, r, mx, sat, up, mod, reason, counts):
+def _row_out(u, m, r, mx, sat, up, mod, reason, valid, counts):
     n0 = 0
     n1 = 0
     n2 = 0
     n3 = 0
     for x in range(u.shape[0]):
-        rr = _R_SAT if mx[x] >= sat else r[x]
-        up[x] = u[x] if rr == _R_VALID else _NAN
-        mod[x] = _NAN if rr == _R_SAT else m[x]
+        rr = _U8_SAT if mx[x] >= sat else r[x]
+        ok = rr == _U8_VALID
+        up[x] = u[x] if ok else _NAN
+        mod[x] = _NAN if rr == _U8_SAT else m[x]
         reason[x] = rr
-        n0 += rr == _R_VALID
-        n1 += rr == _R_LOW
-        n2 += rr == _R_ORDER
-        n3 += rr == _R_SAT
+        valid[x] = ok
+        n0 += rr == _U8_VALID
+        n1 += rr == _U8_LOW
+        n2 += rr == _U8_ORDER
+        n3 += rr == _U8_SAT
     counts[0] += n0
     counts[1] += n1
     counts[2] += n2
@@ -194,7 +222,7 @@ def _row_out(u, m, r, mx, sat, up, mod, reason, counts):
 
 @nb.njit(parallel=True, fastmath=_FM, cache=True)
 def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, lo, tol, sat,
-                  wrap, n_blocks, up, mod, reason, counts):
+                  wrap, n_blocks, up, mod, reason, valid, counts):
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
     for b in nb.prange(n_blocks):
@@ -216,38 +244,61 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, l
                 for j in range(rows):
                     sa[j, :] = _ZERO
                     ca[j, :] = _ZERO
-            k = k0
-            while k < k1:
-                # frames in fours, then twos, then one: fewer passes over the sums
-                if k1 - k >= 4:
-                    for j in range(rows):
-                        y = y0 + j
-                        _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
-                                  frames[k + 3, y], sins[k], coss[k], sins[k + 1],
-                                  coss[k + 1], sins[k + 2], coss[k + 2], sins[k + 3],
-                                  coss[k + 3], sa[j], ca[j], mx[j])
-                    k += 4
-                elif k1 - k >= 2:
-                    for j in range(rows):
-                        y = y0 + j
-                        _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k],
-                                  sins[k + 1], coss[k + 1], sa[j], ca[j], mx[j])
-                    k += 2
-                else:
-                    for j in range(rows):
-                        _row_acc1(frames[k, y0 + j], sins[k], coss[k], sa[j], ca[j], mx[j])
-                    k += 1
+            n = k1 - k0
+            if n % 2 == 0:
+                # even N: frame k0 + i and k0 + i + N/2 have opposite weights
+                half = n // 2
+                i = 0
+                while i < half:
+                    a = k0 + i
+                    if half - i >= 2:
+                        for j in range(rows):
+                            y = y0 + j
+                            _row_dif2(frames[a, y], frames[a + half, y], frames[a + 1, y],
+                                      frames[a + 1 + half, y], sins[a], coss[a], sins[a + 1],
+                                      coss[a + 1], sa[j], ca[j], mx[j])
+                        i += 2
+                    else:
+                        for j in range(rows):
+                            y = y0 + j
+                            _row_dif1(frames[a, y], frames[a + half, y], sins[a], coss[a],
+                                      sa[j], ca[j], mx[j])
+                        i += 1
+            else:
+                k = k0
+                while k < k1:
+                    # frames in fours, then twos, then one: fewer passes over the sums
+                    if k1 - k >= 4:
+                        for j in range(rows):
+                            y = y0 + j
+                            _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
+                                      frames[k + 3, y], sins[k], coss[k], sins[k + 1],
+                                      coss[k + 1], sins[k + 2], coss[k + 2], sins[k + 3],
+                                      coss[k + 3], sa[j], ca[j], mx[j])
+                        k += 4
+                    elif k1 - k >= 2:
+                        for j in range(rows):
+                            y = y0 + j
+                            _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k],
+                                      sins[k + 1], coss[k + 1], sa[j], ca[j], mx[j])
+                        k += 2
+                    else:
+                        for j in range(rows):
+                            _row_acc1(frames[k, y0 + j], sins[k], coss[k], sa[j], ca[j],
+                                      mx[j])
+                        k += 1
+            last = g == n_groups - 1
             for j in range(rows):
                 if g == 0:
-                    _row_unit(sa[j], ca[j], norms[g], periods[g], lo, thresholds[g],
-                              g == n_groups - 1, u[j], m[j], r[j])
+                    _row_unit(sa[j], ca[j], norms[g], periods[g], lo, thresholds[g], last,
+                              u[j], m[j], r[j])
                 else:
-                    last = g == n_groups - 1
                     _row_step(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, last,
                               wrap if last else _ZERO, lo, u[j], m[j], r[j])
         for j in range(rows):
             y = y0 + j
-            _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y], counts[b])
+            _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y], valid[y],
+                     counts[b])
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -284,7 +335,7 @@ def _row_stream_last(fr, s, c, sat, sa, ca):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_stream_fold(sa, prev_r, r_tmp, last, u, m, up, mod, reason, counts):
+def _row_stream_fold(sa, prev_r, r_tmp, last, u, m, up, mod, reason, valid, counts):
     """Merge the group's reasons (and saturation from NaN sums) into the row's state."""
     n0 = 0
     n1 = 0
@@ -292,45 +343,53 @@ def _row_stream_fold(sa, prev_r, r_tmp, last, u, m, up, mod, reason, counts):
     n3 = 0
     for x in range(sa.shape[0]):
         rp = prev_r[x]
-        rr = r_tmp[x] if rp == _R_VALID else rp
-        rr = _R_SAT if sa[x] != sa[x] else rr
+        rr = r_tmp[x] if rp == _U8_VALID else rp
+        rr = _U8_SAT if sa[x] != sa[x] else rr
         reason[x] = rr
-        if last:
-            up[x] = u[x] if rr == _R_VALID else _NAN
-            mod[x] = _NAN if rr == _R_SAT else m[x]
-        else:
+        n0 += rr == _U8_VALID
+        n1 += rr == _U8_LOW
+        n2 += rr == _U8_ORDER
+        n3 += rr == _U8_SAT
+    if last:
+        for x in range(sa.shape[0]):
+            rr = reason[x]
+            ok = rr == _U8_VALID
+            up[x] = u[x] if ok else _NAN
+            mod[x] = _NAN if rr == _U8_SAT else m[x]
+            valid[x] = ok
+    else:
+        for x in range(sa.shape[0]):
             up[x] = u[x]
-        n0 += rr == _R_VALID
-        n1 += rr == _R_LOW
-        n2 += rr == _R_ORDER
-        n3 += rr == _R_SAT
-    counts[0] = n0
-    counts[1] = n1
-    counts[2] = n2
-    counts[3] = n3
+    counts[0] += n0
+    counts[1] += n1
+    counts[2] += n2
+    counts[3] += n3
 
 
 @nb.njit(parallel=True, fastmath=_FM, cache=True)
 def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, thr, tol,
-                    wrap, up, reason, mod, counts):
+                    wrap, n_blocks, up, reason, mod, valid, counts):
     h, w = frame.shape
-    for y in nb.prange(h):
-        sa = s_acc[y]
-        ca = c_acc[y]
-        _row_stream_last(frame[y], s, c, sat, sa, ca)
+    for b in nb.prange(n_blocks):
         u = np.empty(w, np.float32)
         m = np.empty(w, np.float32)
         r = np.empty(w, np.uint8)
-        if g == 0:
-            _row_unit(sa, ca, norm, period, lo, thr, last, u, m, r)
-            r0 = np.zeros(w, np.uint8)
-            _row_stream_fold(sa, r0, r, last, u, m, up[y], mod[y], reason[y], counts[y])
-        else:
-            u[:] = up[y]
-            r[:] = _R_VALID
-            _row_step(sa, ca, norm, period, thr, tol, last, wrap if last else _ZERO, lo, u, m,
-                      r)
-            _row_stream_fold(sa, reason[y], r, last, u, m, up[y], mod[y], reason[y], counts[y])
+        r0 = np.zeros(w, np.uint8)
+        for y in range(b * h // n_blocks, (b + 1) * h // n_blocks):
+            sa = s_acc[y]
+            ca = c_acc[y]
+            _row_stream_last(frame[y], s, c, sat, sa, ca)
+            if g == 0:
+                _row_unit(sa, ca, norm, period, lo, thr, last, u, m, r)
+                _row_stream_fold(sa, r0, r, last, u, m, up[y], mod[y], reason[y], valid[y],
+                                 counts[b])
+            else:
+                u[:] = up[y]
+                r[:] = _U8_VALID
+                _row_step(sa, ca, norm, period, thr, tol, last, wrap if last else _ZERO, lo,
+                          u, m, r)
+                _row_stream_fold(sa, reason[y], r, last, u, m, up[y], mod[y], reason[y],
+                                 valid[y], counts[b])
 
 
 def decode_batch(frames, layout, tol, saturation, thresholds):
@@ -340,16 +399,17 @@ def decode_batch(frames, layout, tol, saturation, thresholds):
     up = np.empty((h, w), np.float32)
     mod = np.empty((h, w), np.float32)
     reason = np.empty((h, w), np.uint8)
+    valid = np.empty((h, w), np.bool_)
     n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
     counts = np.zeros((n_blocks, 4), np.int64)
     sat = min(int(saturation), int(np.iinfo(frames.dtype).max) + 1)
-    with _lock:
+    with _lock, nb.parallel_chunksize(1):
         _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
                       layout.periods.astype(np.float32), layout.norm.astype(np.float32),
                       np.asarray(thresholds, np.float32), np.float32(layout.lo),
                       np.float32(tol), sat, np.float32(layout.wrap), n_blocks, up, mod,
-                      reason, counts)
-    return up, mod, reason, counts.sum(axis=0)
+                      reason, valid, counts)
+    return up, mod, reason, valid, counts.sum(axis=0)
 
 
 def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
@@ -360,24 +420,29 @@ def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
 
 
 def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period, lo, thr,
-                   tol, wrap, up, reason, mod):
-    """Add the last frame of group g and fold the group into up / reason (/ mod if last)."""
+                   tol, wrap, up, reason, mod, valid):
+    """Add the last frame of group g and fold it into up / reason (/ mod, valid if last)."""
     h, w = frame.shape
-    counts = np.empty((h, 4), np.int64)
+    n_blocks = max(1, min(h, 16 * nb.get_num_threads()))
+    counts = np.zeros((n_blocks, 4), np.int64)
     sat = min(int(saturation), int(np.iinfo(frame.dtype).max) + 1)
-    with _lock:
+    with _lock, nb.parallel_chunksize(1):
         _complete_group(frame, np.float32(s), np.float32(c), sat, s_acc, c_acc, int(g),
                         bool(last), np.float32(norm), np.float32(period), np.float32(lo),
-                        np.float32(thr), np.float32(tol), np.float32(wrap), up, reason, mod,
-                        counts)
+                        np.float32(thr), np.float32(tol), np.float32(wrap), n_blocks, up,
+                        reason, mod, valid, counts)
     return counts.sum(axis=0)
 
 
 def warm_up():
-    """Compile (or load from the cache) every kernel for uint8 and uint16 frames."""
+    """Compile (or load from the cache) every kernel for uint8 and uint16 frames.
+
+    Read-only frames (e.g. numpy.frombuffer of bytes) are a numba type of their own and
+    compile on first use instead.
+    """
     from slvs_phase.decode import _Layout
     from slvs_phase.patterns import PatternGroup, PatternSet
-    ps = PatternSet((PatternGroup(8.0, 3), PatternGroup(4.0, 3)), 8, 4)
+    ps = PatternSet((PatternGroup(8.0, 3), PatternGroup(4.0, 4)), 8, 4)   # odd and even N
     layout = _Layout(ps)
     for dtype in (np.uint8, np.uint16):
         frames = np.zeros((ps.count, 2, 3), dtype)
@@ -387,8 +452,9 @@ def warm_up():
         up = np.zeros((2, 3), np.float32)
         mod = np.zeros((2, 3), np.float32)
         reason = np.zeros((2, 3), np.uint8)
+        valid = np.zeros((2, 3), np.bool_)
         accumulate(frames[0], 0.5, 0.5, 255, True, s_acc, c_acc)
-        complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, 0, False, 1.0, 8.0, -0.5, 1.0,
-                       0.25, 8.0, up, reason, mod)
-        complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, 1, True, 1.0, 4.0, -0.5, 1.0,
-                       0.25, 8.0, up, reason, mod)
+        accumulate(frames[0], 0.5, 0.5, 255, False, s_acc, c_acc)
+        for g, last in ((0, False), (1, True)):
+            complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, g, last, 1.0, 8.0, -0.5,
+                           1.0, 0.25, 8.0, up, reason, mod, valid)
