@@ -10,11 +10,15 @@ s* = [50 mm, 0, 450 mm, 0.8, 1], gain 0.5, step 0.2 s, no speed limit, Gaussian 
 variance 1 px^2 added to the phase map, noise-free images, stop at |e_pos| < 0.01 mm and
 angle error < 0.01 deg; L at the current, the desired and the mean pose.
 
-Part B: iterations from s0 to the tolerance, the paper's configuration (same L choice as
-ours) beside ours, (1) with noise-free images, tolerance the paper's, (2) with realistic
-image noise (read + shot noise of slvs_sim.render.Noise()), tolerance the larger of the
-paper's and 3 sigma of the feature noise measured at s*. Overshoot is measured on the true
-features: the largest excursion past zero, as a fraction of the initial error.
+Part B: iterations from s0 to the tolerance, the paper's configuration (gain 0.5, step
+0.2 s, with our L choice) beside ours (see OURS), (1) with noise-free images, tolerance
+the paper's, (2) with realistic image noise (read + shot noise of slvs_sim.render.Noise()),
+tolerance the larger of the paper's and 3 sigma of the feature noise measured at s*.
+Overshoot is measured on the true features: the largest excursion past zero, as a
+fraction of the initial error.
+
+Part C: L against central finite differences of the whole pipeline (noise-free images,
+twists of 1 mm and 0.2 deg) at s* and s0.
 
 Usage: bench/bench_servo.py [OUT_DIR] [--quick] [--max-iterations N]
 (default OUT_DIR reports/fig8/; --quick renders at 640 x 512 and caps Part A at 40).
@@ -56,10 +60,14 @@ CHOICES = (InteractionChoice.CURRENT, InteractionChoice.DESIRED, InteractionChoi
 # The paper's law: gain 0.5 1/s, step 0.2 s (lambda dt = 0.1), no speed limit.
 PAPER = {'gain': 0.5, 'step_time': 0.2, 'max_linear_speed': math.inf,
          'max_angular_speed': math.inf}
-# Ours: the mean L, lambda dt = 1 (a Gauss-Newton step per iteration, the mean L making it
-# close to second order), with the node's welding speed limits (20 mm/s, 5 deg/s) and a
-# 4 s step so that a saturated step still covers 80 mm / 20 deg.
-OURS = {'gain': 0.25, 'step_time': 4.0, 'max_linear_speed': 0.020,
+# Ours: L at the current features, lambda dt = 0.9 (nearly a Gauss-Newton step per
+# iteration, a little damped so no feature overshoots), with the node's welding speed
+# limits (20 mm/s, 5 deg/s) and a 5 s step, so that a saturated step still covers
+# 100 mm / 25 deg. L(s) keeps the feature path close to the straight line e -> 0: the seam
+# coordinate y_s, whose initial error is 0, strays 1.6 mm (3.9 mm with the mean L, which
+# needs one iteration less).
+OURS_CHOICE = InteractionChoice.CURRENT
+OURS = {'gain': 0.18, 'step_time': 5.0, 'max_linear_speed': 0.020,
         'max_angular_speed': math.radians(5.0)}
 
 
@@ -361,7 +369,7 @@ def main(argv=None):
           flush=True)
     rows = []
     part_b = {}
-    choice = InteractionChoice.MEAN
+    choice = OURS_CHOICE
     for cond, noise, ptol, atol, limit in (
             ('noise-free images', None, PAPER_POS_TOL, PAPER_ANG_TOL, 10),
             ('image noise', Noise(), pos_tol, ang_tol, 15)):
@@ -379,8 +387,9 @@ def main(argv=None):
               f'paper config {paper_run["iterations"]} it ({paper_run["state"]}), '
               f'ours {ours_run["iterations"]} it ({ours_run["state"]}, limit {limit}), '
               f'max overshoot ours {100 * max(over):.2f} % '
-              f'(paper {100 * max(v for v in paper_run["overshoot"] if v is not None):.2f} %)',
-              flush=True)
+              f'(paper {100 * max(v for v in paper_run["overshoot"] if v is not None):.2f} %); '
+              f'max |e_y| (initial 0) ours {_summary(ours_run)["max_abs_e_y_mm"]:.2f} mm, '
+              f'paper {_summary(paper_run)["max_abs_e_y_mm"]:.2f} mm', flush=True)
     plot_best(rows, os.path.join(args.out, 'best_vs_paper.png'))
     report['part_b'] = part_b
     report['seconds'] = time.perf_counter() - t_start
