@@ -9,7 +9,8 @@ Supervisor, one process per node):
 
 The same ServoTo goal (the paper's s*, from a start about 2-3 mm and 2 deg away: the size
 of the offline-programming error the cell corrects) runs in both; each must converge, and
-the EGM path must need about as many iterations and end about as close as the direct one.
+the EGM path must need about as many iterations (within 50 %: the steps are timed by wall
+clock, which a loaded machine stretches) and end about as close as the direct one.
 The figures are printed (pytest -s) for the report.
 """
 
@@ -19,7 +20,7 @@ import time
 
 import numpy as np
 import pytest
-from slvs_bringup.testing import RosPeer
+from slvs_bringup.testing import RosPeer, TopicProbe, wait_until
 
 pytestmark = pytest.mark.process
 
@@ -38,7 +39,8 @@ def _run_goal(variant, run_dir, timeout=240.0):
     from slvs_bringup import bringup
     from slvs_bringup.supervisor import Supervisor
     from slvs_msgs.action import ServoTo
-    from slvs_msgs.msg import ServoFeatures
+    from slvs_msgs.msg import EgmStatus, ServoFeatures
+    from slvs_msgs.srv import Capture
     overrides = {'sim_camera': {'initial_pose_from': 'features', 'initial_features': S_0},
                  'servo_controller': SERVO}
     if variant == 'sim_egm':
@@ -49,8 +51,24 @@ def _run_goal(variant, run_dir, timeout=240.0):
     try:
         sup.wait_for_nodes(60.0)
         with RosPeer('slvs_test_closed_loop') as peer:
+            truth = TopicProbe(ServoFeatures, 'sim/ground_truth', peer=peer)
+            status = TopicProbe(EgmStatus, 'robot/egm_status', peer=peer)
             client = ActionClient(peer.node, ServoTo, 'servo/servo_to')
             assert client.wait_for_server(timeout_sec=30.0), 'no servo/servo_to'
+            # the nodes are on the graph; wait until the links between them are matched too
+            links = ['/slvs/projector/pattern', '/slvs/cmd_vel', '/slvs/fringe/frames',
+                     '/slvs/phase/map', '/slvs/features']
+            if variant == 'sim_egm':
+                links.append('/slvs/sim/flange_pose')
+            wait_until(lambda: all(peer.node.count_subscribers(t) >= 1 for t in links), 60.0,
+                       what=f'subscribers on {links}')
+            # and until the driver itself sees the camera: one capture must succeed
+            capture = peer.node.create_client(Capture, 'capture')
+
+            def captured():
+                res = peer.call(capture, Capture.Request(timeout=30.0), timeout=60.0)
+                return res.success
+            wait_until(captured, 90.0, interval=0.5, what='a successful capture')
             goal = ServoTo.Goal(use_taught=False, position_tolerance=POSITION_TOLERANCE,
                                 angle_tolerance=ANGLE_TOLERANCE, max_iterations=150)
             goal.desired = ServoFeatures(x_o=S_STAR[0], y_s=S_STAR[1], z_o=S_STAR[2],
@@ -60,24 +78,40 @@ def _run_goal(variant, run_dir, timeout=240.0):
             assert handle.accepted
             result = peer.wait_future(handle.get_result_async(), timeout, 'the servo result')
             elapsed = time.monotonic() - t0
+            gt = truth.wait_for(start=len(truth.messages), timeout=10.0,
+                                what='ground truth after the goal')
+            true_error = np.array([gt.x_o, gt.y_s, gt.z_o, gt.u, gt.w]) - S_STAR
+            egm = status.wait_for(start=len(status.messages), timeout=5.0) \
+                if variant == 'sim_egm' else None
             client.destroy()
     finally:
         codes = sup.shutdown()
     res = result.result
-    print(f'\n{variant}: converged={res.converged} iterations={res.iterations} final error '
-          f'[mm, mm, mm, 1, 1]={np.round(np.asarray(res.final_error) * [1e3, 1e3, 1e3, 1, 1], 5)}'
-          f' ({elapsed:.1f} s) {res.message}; exit codes {codes}', flush=True)
-    return res, elapsed, codes
+    scale = np.array([1e3, 1e3, 1e3, 1, 1])
+    print(f'\n{variant}: converged={res.converged} iterations={res.iterations} ({elapsed:.1f} s)'
+          f'\n  measured final error [mm, mm, mm, 1, 1] = '
+          f'{np.round(np.asarray(res.final_error) * scale, 4)}; {res.message}'
+          f'\n  true final error (sim/ground_truth)   = {np.round(true_error * scale, 4)}'
+          f'\n  exit codes {codes}', flush=True)
+    if egm is not None:
+        print(f'  egm_status: received {egm.packets_received} lost {egm.packets_lost} '
+              f'foreign {egm.packets_foreign} malformed {egm.packets_malformed} '
+              f'latency {egm.latency * 1e3:.2f} ms cycle {egm.cycle_time * 1e3:.2f} ms '
+              f'clipped {egm.clipped}', flush=True)
+    return res, true_error, codes
 
 
 def test_servo_through_egm_converges_like_the_direct_twist_path(tmp_path):
     results = {}
     for variant in ('sim_twist', 'sim_egm'):
-        res, elapsed, codes = _run_goal(variant, os.fspath(tmp_path / variant))
-        results[variant] = (res, np.asarray(res.final_error), codes)
-    direct, egm = results['sim_twist'], results['sim_egm']
-    assert direct[0].converged, direct[0].message
-    assert egm[0].converged, egm[0].message
-    assert np.max(np.abs(egm[1][:3])) <= POSITION_TOLERANCE
-    assert abs(egm[0].iterations - direct[0].iterations) <= max(3, 0.2 * direct[0].iterations)
-    assert egm[2]['egm_bridge'] == 0 and egm[2]['sim_egm_robot'] == 0, egm[2]
+        results[variant] = _run_goal(variant, os.fspath(tmp_path / variant))
+    (direct, direct_true, _), (egm, egm_true, codes) = results['sim_twist'], results['sim_egm']
+    assert direct.converged, direct.message
+    assert egm.converged, egm.message
+    assert np.max(np.abs(np.asarray(egm.final_error)[:3])) <= POSITION_TOLERANCE
+    # the step length is step_time of wall time on both paths, so a loaded machine (late
+    # timers) changes the iteration count by a few either way (seen: 8 to 12 for both)
+    assert abs(egm.iterations - direct.iterations) <= max(4, 0.5 * direct.iterations)
+    # both end about as close to the truth (the noise of the features sets the floor)
+    assert np.max(np.abs(egm_true[:3])) <= max(2 * np.max(np.abs(direct_true[:3])), 1e-4)
+    assert codes['egm_bridge'] == 0 and codes['sim_egm_robot'] == 0, codes

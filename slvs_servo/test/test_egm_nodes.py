@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
-from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe
+from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
 from slvs_msgs.msg import EgmStatus
 
 pytestmark = pytest.mark.process
@@ -32,12 +32,45 @@ def _matrix(pose):
     return T
 
 
-def test_bridge_and_emulator_nodes_servo_and_report():
+def _vector_matrix(v):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(v[3:]).as_matrix()
+    T[:3, 3] = v[:3]
+    return T
+
+
+def _se3_log(T):
+    from scipy.linalg import logm
+    M = np.real(logm(T))
+    return np.array([M[0, 3], M[1, 3], M[2, 3], M[2, 1], M[0, 2], M[1, 0]])
+
+
+@pytest.mark.parametrize('tool', ['flange', 'torch'])
+def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
+    """cmd_vel moves the emulated camera by exp(tau [xi]); state and status come out.
+
+    'torch': the controller's EGM tool is the torch TCP 0.45 m out (\\Tool:=tSlvsTorch)
+    and the bridge takes it from the rig file (tool_from_rig): a rotation must still turn
+    the camera about its own origin.
+    """
+    from scipy.linalg import expm
     port = _free_port()
-    bridge = NodeProcess('slvs_servo', 'egm_bridge', {
-        'port': port, 'e_T_c': E_T_C, 'state_rate': 50.0, 'status_rate': 10.0})
-    robot = NodeProcess('slvs_sim', 'sim_egm_robot', {
-        'bridge_port': port, 'initial_pose_from': 'flange_pose', 'initial_flange_pose': START})
+    bridge_params = {'port': port, 'e_T_c': E_T_C, 'state_rate': 50.0, 'status_rate': 10.0}
+    robot_params = {'bridge_port': port, 'initial_pose_from': 'flange_pose',
+                    'initial_flange_pose': START}
+    e_T_c = _vector_matrix(E_T_C)
+    if tool == 'torch':
+        from slvs_phase.calibration import default_rig, save_rig
+        rig = default_rig()
+        rig.e_T_c = e_T_c
+        rig.e_T_t = _vector_matrix([0.01, 0.02, 0.45, *Rotation.from_rotvec(
+            [0.0, 0.3, 0.1]).as_quat().tolist()])
+        save_rig(rig, tmp_path / 'rig.yaml')
+        bridge_params.update(rig_calibration=str(tmp_path / 'rig.yaml'), tool_from_rig=True)
+        q = Rotation.from_matrix(rig.e_T_t[:3, :3]).as_quat().tolist()
+        robot_params['e_T_tool'] = [*rig.e_T_t[:3, 3].tolist(), *q]
+    bridge = NodeProcess('slvs_servo', 'egm_bridge', bridge_params)
+    robot = NodeProcess('slvs_sim', 'sim_egm_robot', robot_params)
     with bridge, robot, RosPeer() as peer:
         flange = TopicProbe(PoseStamped, 'sim/flange_pose', peer=peer)
         pose = TopicProbe(PoseStamped, 'robot/pose', peer=peer)
@@ -49,24 +82,36 @@ def test_bridge_and_emulator_nodes_servo_and_report():
         np.testing.assert_allclose(start[:3, 3], START[:3], atol=1e-9)
         pub = peer.node.create_publisher(Twist, 'cmd_vel', 10)
         peer.wait_for_subscribers(pub)
+        xi = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])   # 10 mm/s along x, 3 deg/s about z
         twist = Twist()
-        twist.linear.x = 0.01                       # 10 mm/s along the camera x axis
+        twist.linear.x, twist.angular.z = xi[0], xi[5]
         t_end = time.monotonic() + 0.5
         while time.monotonic() < t_end:
             pub.publish(twist)
             time.sleep(0.02)
-        e_T_c = np.eye(4)
-        e_T_c[:3, :3] = Rotation.from_quat(E_T_C[3:]).as_matrix()
-        e_T_c[:3, 3] = E_T_C[:3]
-        cam_x = (start @ e_T_c)[:3, 0]
+        # at rest: flange poses 0.1 s apart agree to 1 um
+        status.wait_for(lambda m: m.message.startswith('holding'), timeout=5.0,
+                        start=len(status.messages))
 
-        def moved(m):
-            d = _matrix(m.pose)[:3, 3] - start[:3, 3]
-            return np.linalg.norm(d) > 0.004 and float(d @ cam_x) > 0.99 * np.linalg.norm(d)
-        flange.wait_for(moved, timeout=5.0, start=0, what='the flange moving along camera x')
+        def at_rest():
+            msgs, stamps = list(flange.messages), list(flange.stamps)
+            if len(msgs) < 20 or stamps[-1] - stamps[0] < 0.1:
+                return None
+            back = next(i for i in range(len(stamps) - 1, -1, -1)
+                        if stamps[-1] - stamps[i] >= 0.1)
+            close = np.allclose(_matrix(msgs[-1].pose), _matrix(msgs[back].pose), atol=1e-6)
+            return msgs[-1] if close else None
+        last = wait_until(at_rest, 10.0, what='the flange at rest')
+        c0_T_c1 = np.linalg.inv(start @ e_T_c) @ _matrix(last.pose) @ e_T_c
+        log = _se3_log(c0_T_c1)
+        tau = float(log @ xi / (xi @ xi))
+        assert 0.5 < tau < 0.75                       # 0.5 s sent + 0.1 s timeout, +-
+        expected = expm(np.array([[0, -xi[5], 0, xi[0]], [xi[5], 0, 0, 0], [0, 0, 0, 0],
+                                  [0, 0, 0, 0]]) * tau)
+        np.testing.assert_allclose(c0_T_c1[:3, 3], expected[:3, 3], atol=1e-4)   # 0.1 mm
+        np.testing.assert_allclose(c0_T_c1[:3, :3], expected[:3, :3], atol=3e-4)
         # robot/pose follows the emulator's flange, in SI
-        last = flange.wait_for(lambda m: True, start=len(flange.messages) - 1)
-        pose.wait_for(lambda m: np.allclose(_matrix(m.pose), _matrix(last.pose), atol=1e-4)
+        pose.wait_for(lambda m: np.allclose(_matrix(m.pose), _matrix(last.pose), atol=1e-6)
                       and m.header.frame_id == 'world', timeout=5.0,
                       what='robot/pose equal to sim/flange_pose')
         js = joints.wait_for(timeout=5.0)

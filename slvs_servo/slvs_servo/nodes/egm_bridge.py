@@ -62,6 +62,10 @@ class EgmBridge(Node):
         self._declare('e_T_tool', IDENTITY_POSE,
                       'the EGM tool (\\Tool of EGMActPose) in the flange, [x, y, z, qx, qy, qz, '
                       'qw] (m); identity for tool0', **ro)
+        self._declare('tool_from_rig', False,
+                      "true: the EGM tool is the rig's torch TCP (rig_calibration's e_T_t, "
+                      'as \\Tool:=tSlvsTorch in docs/rapid/SLVS_PathOpt.mod); replaces e_T_tool',
+                      **ro)
         self._declare('base_frame', 'world', 'frame_id of robot/pose (the EGM base frame)', **ro)
         self._declare('joint_names', ['joint_1', 'joint_2', 'joint_3', 'joint_4', 'joint_5',
                                       'joint_6'], 'names for robot/joint_states', **ro)
@@ -96,11 +100,16 @@ class EgmBridge(Node):
                       floating_point_range=_float_range(0.0, math.pi))
 
         e_T_c = pose_from_vector(self._p('e_T_c'), 'e_T_c')
+        e_T_tool = pose_from_vector(self._p('e_T_tool'), 'e_T_tool')
         rig_path = self._p('rig_calibration')
         if rig_path:
             from slvs_phase.calibration import load_rig
-            e_T_c = load_rig(rig_path).e_T_c
-        e_T_tool = pose_from_vector(self._p('e_T_tool'), 'e_T_tool')
+            rig = load_rig(rig_path)
+            e_T_c = rig.e_T_c
+            if self._p('tool_from_rig'):
+                e_T_tool = rig.e_T_t
+        elif self._p('tool_from_rig'):
+            raise ValueError('tool_from_rig needs rig_calibration (the file holding e_T_t)')
         self._core = EgmBridgeCore(e_T_c, e_T_tool, self._limits_from({}))
         self._link = EgmBridgeLink(
             self._core, self._p('bind_address'), self._p('port'),
