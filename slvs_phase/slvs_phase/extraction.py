@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
-from slvs_phase.generatrix import generatrix_axis, GeneratrixParams, pipe_runs
+from slvs_phase.generatrix import BACKENDS, generatrix_axis, GeneratrixParams, kernels, pipe_runs
 from slvs_phase.seam import find_seam, SeamParams
 from slvs_phase.triangulation import RigGeometry, undistort_phase_map
 
@@ -39,6 +39,9 @@ class ExtractionParams:
         'generatrix' (default) or 'cylinder_fit'.
     generatrix, cylinder, seam
         The parameters of each stage.
+    backend : str
+        'auto' (numba kernels when numba imports, default), 'numba' or 'numpy' (the
+        reference implementation; same results to rounding, several times slower).
     """
 
     radius: float = 0.051
@@ -46,8 +49,12 @@ class ExtractionParams:
     generatrix: GeneratrixParams = field(default_factory=GeneratrixParams)
     cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
     seam: SeamParams = field(default_factory=SeamParams)
+    backend: str = 'auto'
 
     def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f'extraction backend must be one of {", ".join(BACKENDS)}, '
+                             f'got {self.backend!r}')
         if not (isinstance(self.radius, (int, float)) and math.isfinite(self.radius)
                 and 0.001 <= self.radius <= 2.0):
             raise ValueError(f'pipe radius must be between 0.001 and 2 m, got {self.radius!r}')
@@ -160,10 +167,11 @@ def extract(up_map, rig, params=ExtractionParams()):
                         f'{geom.width} x {geom.height}', method, radius)
     if rig.camera.has_distortion:
         up = undistort_phase_map(up, rig.camera)
-    gp = params.generatrix
-    runs = pipe_runs(up, gp.row_step, gp.close_px)
+    gp, backend = params.generatrix, params.backend
+    kernels(backend)  # ValueError when 'numba' is asked for and cannot be imported
+    runs = pipe_runs(up, gp.row_step, gp.close_px, backend=backend)
     timings = {'runs': time.perf_counter() - t0}
-    gen = generatrix_axis(up, geom, radius, gp, runs=runs)
+    gen = generatrix_axis(up, geom, radius, gp, runs=runs, backend=backend)
     timings['generatrix'] = time.perf_counter() - t0 - timings['runs']
     if not gen.valid:
         return _invalid(gen.reason, method, radius, timings=timings)
@@ -180,7 +188,7 @@ def extract(up_map, rig, params=ExtractionParams()):
     t2 = time.perf_counter()
     keep = ~runs.cut
     half = float(np.median(0.5 * (runs.right[keep] - runs.left[keep])))
-    seam = find_seam(up, geom, axis, r_used, half, params.seam)
+    seam = find_seam(up, geom, axis, r_used, half, params.seam, backend)
     timings['seam'] = time.perf_counter() - t2
     timings['total'] = time.perf_counter() - t0
     res = ExtractionResult(np.full(5, np.nan), False, '', axis, True, '', r_used, rms, used,

@@ -27,6 +27,33 @@ import numpy as np
 
 from slvs_phase.cylinder import Axis, generatrix_offsets, ray_cylinder_depth
 
+BACKENDS = ('auto', 'numba', 'numpy')
+_kernels = None
+
+
+def kernels(backend):
+    """The numba kernel module for `backend` ('auto', 'numba', 'numpy'), or None (numpy).
+
+    'auto' takes numba when it can be imported; 'numba' raises ValueError when it cannot.
+    """
+    global _kernels
+    if backend not in BACKENDS:
+        raise ValueError(f'extraction backend must be one of {", ".join(BACKENDS)}, '
+                         f'got {backend!r}')
+    if backend == 'numpy':
+        return None
+    if _kernels is None:
+        try:
+            from slvs_phase import extraction_kernels
+        except ImportError:
+            _kernels = False
+        else:
+            _kernels = extraction_kernels
+    if not _kernels and backend == 'numba':
+        raise ValueError('extraction backend "numba" was asked for but numba cannot be '
+                         'imported')
+    return _kernels or None
+
 
 @dataclass(frozen=True)
 class GeneratrixParams:
@@ -109,16 +136,26 @@ class PipeRuns:
     valid_fraction: float   # fraction of valid pixels in the (subsampled) map
 
 
-def pipe_runs(up, row_step=1, close_px=48, min_run_px=None):
+def pipe_runs(up, row_step=1, close_px=48, min_run_px=None, backend='auto'):
     """The longest lit run per row (after bridging short invalid runs): the pipe's extent.
 
     Columns are sampled every `col_step` = max(1, W // 640) pixels, so run ends are known to
     that step. Rows whose longest run is shorter than `min_run_px` (default W / 50) are
-    left out.
+    left out. `backend`: see `kernels` (the numba kernel and the numpy path agree exactly).
     """
     H, W = up.shape
     cs = max(1, W // 640)
     rows = np.arange(0, H, row_step)
+    kern = kernels(backend)
+    if kern is not None:
+        g = max(1, int(close_px) // cs)
+        min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
+        s0, e0, keep, n_valid = kern.pipe_runs_rows(up, int(row_step), cs, g, min_run)
+        Wc = (W + cs - 1) // cs
+        valid_fraction = n_valid / float(rows.size * Wc)
+        r, s0, e0 = rows[keep], s0[keep], e0[keep]
+        cut = (s0 == 0) | (e0 == Wc - 1)
+        return PipeRuns(r, s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut, valid_fraction)
     M = np.isfinite(up[::row_step, ::cs])
     Wc = M.shape[1]
     valid_fraction = float(M.mean())
@@ -204,7 +241,7 @@ def _gather(up, rows, cols):
     return vals
 
 
-def row_vertices(up, geom, runs, params):
+def row_vertices(up, geom, runs, params, backend='auto'):
     """Vertices of q per usable row. Returns (RowVertices, reason) (reason '' when fine)."""
     keep = ~runs.cut
     if not np.any(keep):
@@ -213,6 +250,18 @@ def row_vertices(up, geom, runs, params):
     half = 0.5 * (right - left)
     h_med = float(np.median(half))
     centre = np.round(0.5 * (left + right)).astype(np.intp)
+    kern = kernels(backend) if params.subpixel else None
+    if kern is not None:
+        k = max(3, int(round(params.window * h_med)))
+        centre = centre.astype(np.int64)
+        t, qv, ok, mask = kern.row_vertices_fit(
+            up, rows.astype(np.int64), centre, k, params.degree,
+            float(params.min_window_valid), geom.cx, geom.fx, geom.v_row, geom.parallel,
+            geom.cxp, geom.fxp, geom.R, geom.t)
+        ok &= np.abs(t) <= 0.5 * k
+        margin = params.edge_margin * half
+        ok &= (centre - k >= left + margin) & (centre + k <= right - margin)
+        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k), ''
     if params.subpixel:
         k = max(3, int(round(params.window * h_med)))
         ok = np.ones(rows.size, dtype=bool)
@@ -265,13 +314,19 @@ def vertex_points(geom, rv, t=None, q=None):
     return np.stack([uc * Z, vc * Z, Z], axis=-1)
 
 
-def model_vertex_bias(geom, rv, axis, radius, degree):
+def model_vertex_bias(geom, rv, axis, radius, degree, backend='auto'):
     """The fitted-minus-true vertex (dt px, dq 1/m) of the model cylinder in each row.
 
     The model's q profile is sampled on the rows' own windows and masks and fitted as the
     data were; the true vertex is the model's generatrix point in the row plane.
     """
     k = rv.k
+    kern = kernels(backend)
+    if kern is not None:
+        return kern.model_bias_rows(rv.rows.astype(np.int64), rv.centre.astype(np.int64),
+                                    rv.mask, k, degree, geom.cx, geom.fx, geom.v_row,
+                                    axis.point, axis.direction, float(radius), axis.x_o,
+                                    axis.z_o, axis.u, axis.w)
     cols = rv.centre[:, None] + np.arange(-k, k + 1)[None, :]
     uc = (cols - geom.cx) / geom.fx
     vc = geom.v_row[rv.rows]
@@ -309,8 +364,13 @@ class LineFit:
     rms: float            # RMS distance of the inliers from the line, m
 
 
-def fit_line(D, robust=True, k_sigma=3.5, max_iter=10):
+def fit_line(D, robust=True, k_sigma=3.5, max_iter=10, backend='auto'):
     """Fit the generatrix line to points D (n, 3); rows beyond k_sigma robust sigmas out."""
+    kern = kernels(backend)
+    if kern is not None and D.shape[0] >= 2:
+        u, x_d, w, z_d, inl, rms = kern.fit_line(np.ascontiguousarray(D, np.float64),
+                                                 bool(robust), float(k_sigma), int(max_iter))
+        return LineFit(float(u), float(x_d), float(w), float(z_d), inl, float(rms))
     Y = D[:, 1]
     A = np.stack([Y, np.ones_like(Y)], axis=1)
     inl = np.ones(D.shape[0], dtype=bool)
@@ -347,14 +407,14 @@ class GeneratrixResult:
     vertices: RowVertices
 
 
-def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None):
+def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, backend='auto'):
     """The axis of a cylinder of `radius` (m) from the phase map `up` by the generatrix route.
 
     Returns a `GeneratrixResult`; `valid` False with a `reason` (never raises on the map's
-    content).
+    content). `backend`: see `kernels`.
     """
     if runs is None:
-        runs = pipe_runs(up, params.row_step, params.close_px)
+        runs = pipe_runs(up, params.row_step, params.close_px, backend=backend)
     if runs.rows.size < params.min_rows:
         return _invalid(f'no pipe: only {runs.rows.size} rows show a lit run '
                         f'(need {params.min_rows})')
@@ -362,20 +422,20 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None):
     if cut > 0.5 * runs.rows.size:
         return _invalid(f'the pipe is cut by the left or right image border in {cut} of '
                         f'{runs.rows.size} rows')
-    rv, reason = row_vertices(up, geom, runs, params)
+    rv, reason = row_vertices(up, geom, runs, params, backend)
     if rv is None:
         return _invalid(reason)
     if rv.rows.size < params.min_rows:
         return _invalid(f'too few valid rows: {rv.rows.size} rows gave a vertex inside the '
                         f'pipe (need {params.min_rows})', rv)
     D = vertex_points(geom, rv)
-    line = fit_line(D, params.robust, params.outlier_sigma)
+    line = fit_line(D, params.robust, params.outlier_sigma, backend=backend)
     axis = axis_from_line(line, radius)
     if params.subpixel:
         for _ in range(params.debias_iterations):
-            dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree)
+            dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree, backend)
             D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
-            line = fit_line(D[good], params.robust, params.outlier_sigma)
+            line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend)
             full = np.zeros(good.size, dtype=bool)
             full[np.flatnonzero(good)[line.inliers]] = True
             line.inliers = full

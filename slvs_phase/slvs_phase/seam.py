@@ -93,8 +93,35 @@ def _litable(geom, P, A, d):
             & (Up >= 1.0) & (Up <= proj.width - 2.0) & (Vp >= 1.0) & (Vp <= proj.height - 2.0)
 
 
-def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams()):
-    """Locate the gap along the pipe; `half_width_px` is the pipe's apparent half-width."""
+def _band_numpy(up, geom, axis, radius, rows, centre_col, B, params):
+    """Axial coordinates a, off flags and band-row indices of the band's seen pixels."""
+    A = axis.point
+    d = axis.direction
+    cols = centre_col[:, None] + np.arange(-B, B + 1)[None, :]
+    uc = geom.u_col[cols]
+    vc = geom.v_row[rows][:, None]
+    Zm = ray_cylinder_depth(uc, vc, axis, radius)
+    seen = np.isfinite(Zm)
+    upw = up[rows[:, None], cols].astype(np.float64)
+    q = geom.inverse_depth_uv(upw, uc, vc)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        on = np.isfinite(q) & (np.abs(1.0 / q - Zm) <= params.depth_tolerance)
+    Pm = np.stack(np.broadcast_arrays(uc * Zm, vc * Zm, Zm), axis=-1)
+    seen &= _litable(geom, Pm, A, d)
+    a = (Pm[seen] - A) @ d
+    off = ~on[seen]
+    r_of = np.broadcast_to(np.arange(rows.size)[:, None], seen.shape)[seen]
+    return a, off, r_of
+
+
+def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backend='auto'):
+    """Locate the gap along the pipe; `half_width_px` is the pipe's apparent half-width.
+
+    `backend`: 'numba' (fused per-pixel kernel), 'numpy' (reference) or 'auto'
+    (`generatrix.kernels`).
+    """
+    from slvs_phase.generatrix import kernels
+    kern = kernels(backend)
     H, W = up.shape
     A = axis.point
     d = axis.direction
@@ -110,26 +137,21 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams()):
     rows = np.flatnonzero(np.isfinite(Ug) & (Gz > 0) & (Ug - B >= 0) & (Ug + B <= W - 1))
     if rows.size < 3:
         return _invalid('no seam in view: the pipe is not in the image')
-    cols = np.round(Ug[rows])[:, None].astype(np.intp) + np.arange(-B, B + 1)[None, :]
-    uc = geom.u_col[cols]
-    vc = geom.v_row[rows][:, None]
-    Zm = ray_cylinder_depth(uc, vc, axis, radius)
-    seen = np.isfinite(Zm)
-    upw = up[rows[:, None], cols].astype(np.float64)
-    q = geom.inverse_depth_uv(upw, uc, vc)
-    with np.errstate(invalid='ignore', divide='ignore'):
-        on = np.isfinite(q) & (np.abs(1.0 / q - Zm) <= params.depth_tolerance)
-    Pm = np.stack(np.broadcast_arrays(uc * Zm, vc * Zm, Zm), axis=-1)
-    seen &= _litable(geom, Pm, A, d)
-    Pm = Pm[seen]
-    a = (Pm - A) @ d
-    off = ~on[seen]
+    centre_col = np.round(Ug[rows]).astype(np.intp)
+    if kern is not None:
+        proj = geom.rig.projector
+        a, off, r_of = kern.seam_band(
+            up, rows.astype(np.int64), centre_col.astype(np.int64), B, geom.u_col,
+            geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.parallel,
+            geom.cxp, geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy,
+            float(proj.width), float(proj.height))
+    else:
+        a, off, r_of = _band_numpy(up, geom, axis, radius, rows, centre_col, B, params)
     if a.size == 0:
         return _invalid('no seam in view: the pipe is not in the image')
     # axial extent of one pixel near the generatrix: the spread of a across one row's band
     # is B px wide in u; the step between rows is a cleaner measure along the pipe
     a_row = np.full(rows.size, np.nan)
-    r_of = np.broadcast_to(np.arange(rows.size)[:, None], seen.shape)[seen]
     n_row = np.bincount(r_of, minlength=rows.size)
     has = n_row > 0
     a_row[has] = np.bincount(r_of, weights=a, minlength=rows.size)[has] / n_row[has]
@@ -141,11 +163,14 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams()):
     nb = int(math.ceil((hi - lo) / bin_w)) + 1
     if nb > 200000:
         return _invalid('seam search: the axial range is implausibly long')
-    idx = ((a - lo) / bin_w).astype(np.intp)
-    tot = np.bincount(idx, minlength=nb).astype(np.float64)
-    offc = np.bincount(idx, weights=off.astype(np.float64), minlength=nb)
-    tota = np.bincount(idx, weights=a, minlength=nb)
-    offa = np.bincount(idx, weights=a * off, minlength=nb)
+    if kern is not None:
+        tot, offc, tota, offa = kern.seam_bins(a, off, lo, bin_w, nb)
+    else:
+        idx = ((a - lo) / bin_w).astype(np.intp)
+        tot = np.bincount(idx, minlength=nb).astype(np.float64)
+        offc = np.bincount(idx, weights=off.astype(np.float64), minlength=nb)
+        tota = np.bincount(idx, weights=a, minlength=nb)
+        offa = np.bincount(idx, weights=a * off, minlength=nb)
     known = tot >= max(3.0, 0.25 * np.median(tot[tot > 0]))
     frac = np.where(known, offc / np.maximum(tot, 1), np.nan)
     centres = lo + (np.arange(nb) + 0.5) * bin_w
