@@ -250,8 +250,14 @@ class RapidCell:
     def move_to(self, k, world_T_e):
         """Ask RAPID to MoveL to point k and wait until the EGM session runs there.
 
-        k is 0-based here, 1-based in RAPID.
+        k is 0-based here, 1-based in RAPID. After a PC crash the program may still hold
+        a session: at point k it is reused, at another point it is released first.
         """
+        if self.link.get('bSlvsAtPoint') == 'TRUE':
+            if float(self.link.get('nSlvsPoint')) == k + 1:
+                return
+            self.link.set('bSlvsConverged', 'TRUE')
+            self._wait('bSlvsStored', 'TRUE', 'the program to release an old session')
         self.link.set('bSlvsConverged', 'FALSE')
         self.link.set('nSlvsPoint', str(k + 1))
         self.link.set('bSlvsGo', 'TRUE')
@@ -311,9 +317,15 @@ class SimCameraCell:
 # --- servo client ----------------------------------------------------------------------------
 
 class ServoClient:
-    """servo/servo_to and servo/teach from a node spun elsewhere."""
+    """servo/servo_to and servo/teach from a node spun elsewhere.
 
-    def __init__(self, node):
+    rclpy's ActionClient registers a request only after sending it, so a response handled
+    at once by the spinning thread is dropped ("Ignoring unexpected goal response"). With
+    `executor` given, goal, result and cancel requests are sent from inside that executor.
+    """
+
+    def __init__(self, node, executor=None):
+        self._executor = executor
         from rclpy.action import ActionClient
         from slvs_msgs.action import ServoTo
         from slvs_msgs.srv import Capture, TeachFeatures
@@ -322,6 +334,15 @@ class ServoClient:
         self._action = ActionClient(node, ServoTo, 'servo/servo_to')
         self._teach = node.create_client(TeachFeatures, 'servo/teach')
         self._capture = node.create_client(Capture, 'capture')
+
+    def _call(self, make_future, timeout):
+        """The result of the future `make_future()`, created in the executor when known."""
+        if self._executor is None:
+            return wait_future(make_future(), timeout)
+
+        async def run():
+            return await make_future()
+        return wait_future(self._executor.create_task(run), timeout)
 
     def wait_ready(self, timeout=30.0):
         if not self._action.wait_for_server(timeout_sec=timeout):
@@ -350,7 +371,7 @@ class ServoClient:
         return res.features
 
     def servo(self, desired=None, position_tolerance=0.0, angle_tolerance=0.0,
-              max_iterations=0, timeout=300.0, on_feedback=None):
+              max_iterations=0, timeout=300.0, on_feedback=None, accept_timeout=120.0):
         """Run one goal to its end; returns (result, feedback list [(t, fb)], status)."""
         goal = self._ServoTo.Goal(use_taught=desired is None,
                                   position_tolerance=float(position_tolerance),
@@ -364,12 +385,20 @@ class ServoClient:
             feedback.append((time.monotonic(), msg.feedback))
             if on_feedback is not None:
                 on_feedback(msg.feedback)
-        handle = wait_future(self._action.send_goal_async(goal, feedback_callback=fb), 10.0)
-        if handle is None or not handle.accepted:
-            raise CellError('the servo controller refused the goal')
-        res = wait_future(handle.get_result_async(), timeout)
+        # a goal left running by a killed client is refused until it ends: retry for a while
+        deadline = time.monotonic() + accept_timeout
+        while True:
+            handle = self._call(
+                lambda: self._action.send_goal_async(goal, feedback_callback=fb), 10.0)
+            if handle is not None and handle.accepted:
+                break
+            if time.monotonic() > deadline:
+                raise CellError(f'the servo controller refused the goal for '
+                                f'{accept_timeout} s (another goal active?)')
+            time.sleep(0.5)
+        res = self._call(handle.get_result_async, timeout)
         if res is None:
-            wait_future(handle.cancel_goal_async(), 5.0)
+            self._call(handle.cancel_goal_async, 5.0)
             raise CellError(f'servo goal did not finish within {timeout} s (canceled)')
         return res.result, feedback, res.status
 
@@ -542,7 +571,7 @@ def main(argv=None):
                 link = SimRapidController(peer.node, targets, rig.e_T_t)
             cell = RapidCell(link, rig.e_T_t)
             traj = _LatestPose(peer.node, 'robot/pose', keep_history=True)
-        servo = ServoClient(peer.node)
+        servo = ServoClient(peer.node, peer.executor)
         servo.wait_ready()
         opt = PathOptimizer(path, rig.e_T_t, cell, servo, store,
                             position_tolerance=ns.position_tolerance,

@@ -129,8 +129,14 @@ class SimRun:
         try:
             self.supervisor.wait_for_nodes(timeout)
             self.peer = GraphPeer(f'slvs_simrun_{os.getpid()}')
-            self.servo = ServoClient(self.peer.node)
+            self.servo = ServoClient(self.peer.node, self.peer.executor)
             self.servo.wait_ready(timeout)
+            # the graph is connected when the simulator listens to the driver's patterns
+            node = self.peer.node
+            if not wait_until(lambda: node.count_subscribers('projector/pattern') > 0
+                              and node.count_publishers('projector/pattern') > 0
+                              and node.count_subscribers('phase/map') > 0, timeout):
+                raise CellError(f'the graph did not connect within {timeout} s')
             self.peer.node.create_subscription(ServoFeatures, 'features',
                                                self._features.append, 10)
         except BaseException:
@@ -159,11 +165,18 @@ class SimRun:
                 self._place_pose.fresh(sent)), timeout):
             raise CellError(f'the simulator did not take the pose within {timeout} s')
 
-    def teach(self, k=0, timeout=60.0):
+    def teach(self, k=0, timeout=180.0):
         """Place the torch exactly at point k, capture once, teach s* from those features."""
         self.place(self.exact_pose(k))
         n0 = len(self._features)
-        self.servo.capture(timeout)
+        for attempt in range(3):
+            try:
+                self.servo.capture(timeout)
+                break
+            except CellError:  # discovery between the driver and the simulator may lag
+                if attempt == 2:
+                    raise
+                time.sleep(1.0)
         if not wait_until(lambda: len(self._features) > n0, timeout):
             raise CellError('no features after the teach capture')
         f = self._features[-1]

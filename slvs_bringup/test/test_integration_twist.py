@@ -1,0 +1,84 @@
+"""Integration, variant (a): every node in its own process, Twist straight to sim_camera.
+
+One path point converges; killing the feature extractor mid-servo stops the camera and the
+servo action aborts with a reason. A 640 x 512 camera keeps the captures quick.
+"""
+
+import threading
+import time
+
+from action_msgs.msg import GoalStatus
+from geometry_msgs.msg import PoseStamped, Twist
+import numpy as np
+import pytest
+from slvs_bringup.result_store import PointResultStore
+from slvs_bringup.simrun import SimRun
+from slvs_bringup.testing import TopicProbe, wait_until
+
+CAPTURE_TIMEOUT = 20.0
+
+
+@pytest.fixture
+def twist_run(tmp_path):
+    """A fresh graph per test (the kill test leaves it without a feature extractor)."""
+    run = SimRun('sim_twist', tmp_path / 'twist', n_points=1, seed=3, camera_binning=4,
+                 log=lambda *a, **k: None,
+                 overrides={'servo_controller': {'capture_timeout': CAPTURE_TIMEOUT,
+                                                 'max_lost_features': 1}})
+    run.start()
+    try:
+        run.teach()
+        yield run
+    finally:
+        codes = run.close()
+        survivors = {n: c for n, c in codes.items() if n != 'feature_extractor'}
+        assert all(c == 0 for c in survivors.values()), codes
+
+
+@pytest.mark.process
+def test_one_path_point_converges(twist_run, tmp_path):
+    store = PointResultStore(tmp_path / 'points', twist_run.path.fingerprint(), 1)
+    rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
+    assert rec['converged'], rec['message']
+    assert store.done_indices() == [0]
+    rows, summary = twist_run.evaluate(store.results())
+    # the corrected torch is far better than the offline program (1 mm / 1 deg errors)
+    assert rows[0]['olp_distance'] > 0.5e-3
+    assert rows[0]['corrected_distance'] < 0.1 * rows[0]['olp_distance']
+    assert rows[0]['corrected_angle'] < 0.1 * rows[0]['olp_angle']
+    assert len(rec['trace']['error']) == rec['iterations']
+
+
+@pytest.mark.process
+def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twist_run):
+    run = twist_run
+    start = run.olp[0].copy()
+    start[:3, 3] += [0.004, -0.003, 0.002]       # several iterations of work
+    run.place(start)
+    with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam:
+        out = []
+        first_feedback = threading.Event()
+        th = threading.Thread(target=lambda: out.append(run.servo.servo(
+            on_feedback=lambda fb: first_feedback.set(), timeout=120.0)))
+        th.start()
+        assert first_feedback.wait(60.0), 'the servo never started'
+        run.supervisor.children['feature_extractor'].proc.kill()
+        t_kill = time.monotonic()
+        th.join(CAPTURE_TIMEOUT + 60.0)
+        assert not th.is_alive(), 'the servo goal did not end after the extractor died'
+        result, _, status = out[0]
+        t_end = time.monotonic()
+        assert status == GoalStatus.STATUS_ABORTED
+        assert not result.converged and result.message
+        # stopped: the last command is zero and the camera stands still from at most one
+        # step (0.2 s) + the command timeout (0.1 s) after the kill
+        wait_until(lambda: cmd.messages and cmd.messages[-1] == Twist(), 5.0)
+        stop_by = t_kill + 0.2 + 0.1 + 0.1
+        late = [m for m, t in zip(cmd.messages, cmd.stamps) if t > stop_by]
+        assert all(m == Twist() for m in late)
+        cam.wait_for(lambda m: True, 5.0)
+        poses = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
+                          for m, t in zip(cam.messages, cam.stamps) if stop_by < t < t_end])
+        assert len(poses) > 5
+        assert np.ptp(poses, axis=0).max() < 1e-7
+    assert 'feature_extractor' in run.supervisor.poll()
