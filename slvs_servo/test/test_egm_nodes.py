@@ -47,9 +47,9 @@ def _se3_log(T):
 
 @pytest.mark.parametrize('tool', ['flange', 'torch'])
 def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
-    """cmd_vel moves the emulated camera by exp(tau [xi]); state and status come out.
+    r"""cmd_vel moves the emulated camera by exp(tau [xi]); state and status come out.
 
-    'torch': the controller's EGM tool is the torch TCP 0.45 m out (\\Tool:=tSlvsTorch)
+    'torch': the controller's EGM tool is the torch TCP 0.45 m out (\Tool:=tSlvsTorch)
     and the bridge takes it from the rig file (tool_from_rig): a rotation must still turn
     the camera about its own origin.
     """

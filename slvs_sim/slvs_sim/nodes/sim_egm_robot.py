@@ -65,9 +65,9 @@ class SimEgmRobot(Node):
                       integer_range=port_range, **ro)
         self._declare('initial_pose_from', 'auto',
                       "'features' (the flange that puts the camera at initial_features + "
-                      "initial_roll of the pipe at pipe_pose, through e_T_c, as sim_camera "
+                      'initial_roll of the pipe at pipe_pose, through e_T_c, as sim_camera '
                       "does), 'flange_pose' (initial_flange_pose) or 'auto' (flange_pose "
-                      "if initial_flange_pose is set, i.e. not the identity, else features)",
+                      'if initial_flange_pose is set, i.e. not the identity, else features)',
                       **ro)
         self._declare('initial_flange_pose', IDENTITY_POSE,
                       'flange in world at start, [x, y, z, qx, qy, qz, qw] (m)', **ro)
