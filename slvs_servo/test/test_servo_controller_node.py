@@ -24,7 +24,8 @@ from slvs_servo.features import features_from_pose, pose_from_features
 
 S_STAR = [0.05, 0.0, 0.45, 0.8, 1.0]
 S_0 = [0.03, 0.0, 0.5, 0.5, -0.2]
-FAST = {'gain': 3.0, 'step_time': 0.25, 'max_linear_speed': 0.5, 'max_angular_speed': 2.0,
+# lambda dt = 0.5: a late step timer under load (a longer move) must not destabilise it
+FAST = {'gain': 2.0, 'step_time': 0.25, 'max_linear_speed': 0.5, 'max_angular_speed': 2.0,
         'max_linear_acceleration': 0.0, 'max_angular_acceleration': 0.0,
         'settle_time': 0.0, 'position_tolerance': 2e-4,
         'angle_tolerance': math.radians(0.05), 'interaction': 'mean'}
@@ -139,7 +140,7 @@ def test_step_mode_converges_through_capture(peer):
         result = peer.wait_future(handle.get_result_async(), 60.0, 'the servo result').result
         assert result.converged, result.message
         # each iteration: one capture, one feedback; the exact plant converges in a few
-        assert 2 <= result.iterations <= 15
+        assert 2 <= result.iterations <= 30
         assert len(feedback) == result.iterations
         assert rig.captures == result.iterations + 1
         s = rig.features()
