@@ -5,7 +5,7 @@ For each image size, prints (best of several runs, ms):
 - decode: `decode()` with the numba backend (whole sequence, batch);
 - stream/frame: `StreamingDecoder.add` of a frame that is not the last of its group;
 - stream/last: `add` of the last frame (completes the map: latency after the last exposure);
-- naive: a per-frame numpy loop (float32 running sums, np.arctan2, Eq. 5), same process;
+- naive: a per-frame numpy loop (float64 running sums, np.arctan2, Eq. 5), same process;
 - reference: `decode()` with the numpy backend (float64).
 and the ratios naive / decode and decode / floor. Run: python bench/bench_decode.py [--quick]
 """
@@ -36,18 +36,18 @@ def _read_all(frames, out):
 
 
 def naive_decode(frames, ps, min_mod=4.0):
-    """A plain per-frame numpy loop: running sums, arctan2, modulation mask, Eq. 5."""
+    """A plain per-frame numpy loop (float64, numpy's default): sums, arctan2, mask, Eq. 5."""
     up = None
     mask = np.ones(frames.shape[1:], bool)
     for g, group in enumerate(ps.groups):
-        s = np.zeros(frames.shape[1:], np.float32)
-        c = np.zeros(frames.shape[1:], np.float32)
+        s = np.zeros(frames.shape[1:])
+        c = np.zeros(frames.shape[1:])
         k0 = sum(gg.steps for gg in ps.groups[:g])
         for n in range(group.steps):
-            f = frames[k0 + n].astype(np.float32)
+            f = frames[k0 + n].astype(np.float64)
             d = 2 * np.pi * n / group.steps
-            s += f * np.float32(np.sin(d))
-            c += f * np.float32(np.cos(d))
+            s += f * np.sin(d)
+            c += f * np.cos(d)
         phase = np.arctan2(s, c)
         mask &= (2.0 / group.steps) * np.hypot(s, c) >= min_mod
         if up is None:

@@ -506,15 +506,26 @@ class StreamingDecoder:
 
     def _allocate(self):
         shape = (self.height, self.width)
-        acc = np.float32 if self._kernels is not None else np.float64
-        if self._s is None or self._s.dtype != acc:
-            self._s = np.empty(shape, acc)
-            self._c = np.empty(shape, acc)
-        if self._up is None:
-            self._up = np.empty(shape, np.float32 if self._kernels is not None else np.float64)
-            self._reason = np.zeros(shape, np.uint8)
-            self._mod = np.empty(shape, np.float32)
-            self._valid = np.empty(shape, bool)
+        k = self._kernels
+        if k is not None:
+            # offsets apart modulo 4 KiB: see decode_kernels.aligned_empty
+            if self._s is None or self._s.dtype != np.float32:
+                self._s = k.aligned_empty(shape, np.float32, k._OFFSET_S)
+                self._c = k.aligned_empty(shape, np.float32, k._OFFSET_C)
+            if self._up is None:
+                self._up = k.aligned_empty(shape, np.float32, k._OFFSET_UP)
+                self._reason = k.aligned_empty(shape, np.uint8, k._OFFSET_REASON)
+                self._mod = k.aligned_empty(shape, np.float32, k._OFFSET_MOD)
+                self._valid = k.aligned_empty(shape, bool, k._OFFSET_VALID)
+        else:
+            if self._s is None or self._s.dtype != np.float64:
+                self._s = np.empty(shape)
+                self._c = np.empty(shape)
+            if self._up is None:
+                self._up = np.empty(shape)
+                self._reason = np.zeros(shape, np.uint8)
+                self._mod = np.empty(shape, np.float32)
+                self._valid = np.empty(shape, bool)
         if self._kernels is None:
             self._sat_group = np.empty(shape, bool)
             self._sat_any = np.zeros(shape, bool)

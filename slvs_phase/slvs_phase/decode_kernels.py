@@ -44,6 +44,11 @@ _R_VALID, _R_LOW, _R_ORDER, _R_SAT = 0, 1, 2, 3
 _U8_VALID, _U8_LOW, _U8_ORDER, _U8_SAT = (np.uint8(v) for v in range(4))
 #: rows per block of the batch kernel (sums of a block stay in L2; frames read in runs)
 _BLOCK_ROWS = 16
+#: offsets modulo 4 KiB of the large arrays (outputs, streaming sums) and of the batch
+#: kernel's row buffers, chosen pairwise apart (see `aligned_empty`)
+_OFFSET_UP, _OFFSET_MOD, _OFFSET_REASON, _OFFSET_VALID = 0, 2048, 1024, 3072
+_OFFSET_S, _OFFSET_C = 512, 2560
+_BLOCK_OFFSET = 256
 
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
@@ -229,11 +234,20 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, l
         y0 = b * h // n_blocks
         y1 = (b + 1) * h // n_blocks
         rows = y1 - y0
-        sa = np.empty((rows, w), np.float32)
-        ca = np.empty((rows, w), np.float32)
+        # the four float row buffers of the block sit 1 KiB apart modulo 4 KiB, and away
+        # from the outputs' offsets: a load after a store to an address 4 KiB apart
+        # stalls (4K aliasing), which otherwise happens on every pixel
+        region = ((rows * w * 4 + 4095) // 4096) * 1024          # float32 elements
+        fbuf = np.empty(4 * region + 2048, np.float32)
+        f0 = ((_BLOCK_OFFSET - fbuf.ctypes.data % 4096) % 4096) // 4
+        sa = fbuf[f0:f0 + rows * w].reshape((rows, w))
+        f1 = f0 + region + 256
+        ca = fbuf[f1:f1 + rows * w].reshape((rows, w))
+        f2 = f1 + region + 256
+        u = fbuf[f2:f2 + rows * w].reshape((rows, w))
+        f3 = f2 + region + 256
+        m = fbuf[f3:f3 + rows * w].reshape((rows, w))
         mx = np.empty((rows, w), frames.dtype)
-        u = np.empty((rows, w), np.float32)
-        m = np.empty((rows, w), np.float32)
         r = np.empty((rows, w), np.uint8)
         for j in range(rows):
             _row_zero(sa[j], ca[j], mx[j])
@@ -392,14 +406,27 @@ def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, t
                                  valid[y], counts[b])
 
 
+def aligned_empty(shape, dtype, offset):
+    """np.empty whose data starts `offset` bytes past a 4 KiB boundary.
+
+    Large arrays otherwise all start at the same offset (fresh pages), so that element i of
+    two of them is 4 KiB-aliased, and a load after a store to the other stalls.
+    """
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape)) * dtype.itemsize
+    buf = np.empty(n + 4096, np.uint8)
+    start = (offset - buf.ctypes.data) % 4096
+    return buf[start:start + n].view(dtype).reshape(shape)
+
+
 def decode_batch(frames, layout, tol, saturation, thresholds):
-    """Fused decode of a whole sequence: (up, modulation, reason, counts[4])."""
+    """Fused decode of a whole sequence: (up, modulation, reason, valid, counts[4])."""
     _, h, w = frames.shape
     frames = np.ascontiguousarray(frames)
-    up = np.empty((h, w), np.float32)
-    mod = np.empty((h, w), np.float32)
-    reason = np.empty((h, w), np.uint8)
-    valid = np.empty((h, w), np.bool_)
+    up = aligned_empty((h, w), np.float32, _OFFSET_UP)
+    mod = aligned_empty((h, w), np.float32, _OFFSET_MOD)
+    reason = aligned_empty((h, w), np.uint8, _OFFSET_REASON)
+    valid = aligned_empty((h, w), np.bool_, _OFFSET_VALID)
     n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
     counts = np.zeros((n_blocks, 4), np.int64)
     sat = min(int(saturation), int(np.iinfo(frames.dtype).max) + 1)
