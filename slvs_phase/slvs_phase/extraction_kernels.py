@@ -18,7 +18,7 @@ import math
 import numba as nb
 import numpy as np
 
-_NB = dict(nogil=True, cache=True, fastmath={'nsz', 'arcp', 'contract', 'reassoc'})
+_NB = {'nogil': True, 'cache': True, 'fastmath': {'nsz', 'arcp', 'contract', 'reassoc'}}
 
 
 @nb.njit(**_NB)
@@ -205,12 +205,13 @@ def _inverse_depth(up, uc, vc, parallel, cxp, fxp, R, t):
 
 
 @nb.njit(**_NB)
-def row_vertices_fit(up, rows, centre, k, degree, min_window_valid, u_col_cx, fx, v_row,
-                     parallel, cxp, fxp, R, t):
+def row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_cx, fx,
+                     v_row, parallel, cxp, fxp, R, t):
     """Per-row polynomial vertex of q around `centre` (updated in place), re-centred twice.
 
     As the numpy path of `generatrix.row_vertices`: returns (t px, q, ok, mask (n, 2k+1)).
-    `u_col_cx` is the camera's c_x (normalised u = (col - c_x) / f_x).
+    Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
+    u = (col - c_x) / f_x).
     """
     H, W = up.shape
     n = rows.size
@@ -228,8 +229,13 @@ def row_vertices_fit(up, rows, centre, k, degree, min_window_valid, u_col_cx, fx
         vc = v_row[r]
         for it in range(3):
             c = centre[i]
-            j0 = max(0, k - c)              # window columns inside the image
-            j1 = min(nw, W - c + k)
+            # window samples inside the image: 0 <= c + step (j - k) < W
+            j0 = max(0, k - c // step)
+            while j0 < nw and c + step * (j0 - k) < 0:
+                j0 += 1
+            j1 = nw
+            while j1 > 0 and c + step * (j1 - 1 - k) >= W:
+                j1 -= 1
             for j in range(0, j0):
                 fin[j] = False
                 qw[j] = np.nan
@@ -239,13 +245,13 @@ def row_vertices_fit(up, rows, centre, k, degree, min_window_valid, u_col_cx, fx
             if parallel:
                 inv_t0 = 1.0 / t[0]
                 for j in range(j0, j1):
-                    col = c - k + j
+                    col = c + step * (j - k)
                     q = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
                     qw[j] = q
                     fin[j] = math.isfinite(q)
             else:
                 for j in range(j0, j1):
-                    col = c - k + j
+                    col = c + step * (j - k)
                     q = _inverse_depth(np.float64(up[r, col]), (col - u_col_cx) / fx, vc,
                                        False, cxp, fxp, R, t)
                     qw[j] = q
@@ -259,11 +265,12 @@ def row_vertices_fit(up, rows, centre, k, degree, min_window_valid, u_col_cx, fx
                 cnt += m
             if cnt / nw >= min_window_valid:
                 tv[i], qv[i], okv[i] = _poly_vertex_row(qw, masks[i], k, degree, G, bvec)
+                tv[i] *= step
             else:
                 tv[i], qv[i], okv[i] = 0.0, np.nan, False
             shift = 0
             if okv[i]:
-                shift = int(min(max(round(tv[i]), -k), k))
+                shift = int(min(max(round(tv[i]), -k * step), k * step))
             if it == 2 or shift == 0:
                 break
             centre[i] = c + shift
@@ -271,7 +278,7 @@ def row_vertices_fit(up, rows, centre, k, degree, min_window_valid, u_col_cx, fx
 
 
 @nb.njit(**_NB)
-def model_bias_rows(rows, centre, masks, k, degree, cx, fx, v_row, A, dvec, radius,
+def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec, radius,
                     x_o, z_o, u, w):
     """Fitted-minus-true vertex (dt px, dq 1/m, good) of the model cylinder per row.
 
@@ -299,7 +306,7 @@ def model_bias_rows(rows, centre, masks, k, degree, cx, fx, v_row, A, dvec, radi
         rxd0 = vc * dvec[2] - dvec[1]
         inv_cc = 1.0 / cc
         for j in range(nw):
-            uc = (c - k + j - cx) / fx
+            uc = (c + step * (j - k) - cx) / fx
             rxd1 = dvec[0] - uc * dvec[2]
             rxd2 = uc * dvec[1] - vc * dvec[0]
             a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
@@ -314,6 +321,7 @@ def model_bias_rows(rows, centre, masks, k, degree, cx, fx, v_row, A, dvec, radi
         if not cnt / nw >= 0.5:
             continue
         tf, qf, okf = _poly_vertex_row(qm, mk, k, degree, G, bvec)
+        tf *= step
         y = (vc * z_o - vc * radius / s - radius * w / s) / (1.0 - vc * w)
         Gx = x_o + u * y
         Gz = z_o + w * y - radius / s
@@ -324,12 +332,13 @@ def model_bias_rows(rows, centre, masks, k, degree, cx, fx, v_row, A, dvec, radi
 
 
 @nb.njit(**_NB)
-def seam_band(up, rows, ucol0, B, u_col, v_row, A, dvec, radius, tol, parallel, cxp, fxp,
-              R, t, pfx, pfy, pcx, pcy, pw, ph):
+def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
+              fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
     """Axial coordinate and off flag of every seen pixel of the seam band (as seam.find_seam).
 
-    `ucol0[i]` is the band's centre column in row rows[i]. Returns (a, off, row_of) for the
-    pixels whose model point is seen and lit (row-major order), row_of the band row index.
+    `ucol0[i]` is the band's centre column in row rows[i], samples `step` px apart.
+    Returns (a, off, row_of) for the pixels whose model point is seen and lit (row-major
+    order), row_of the band row index.
     """
     n = rows.size
     nw = 2 * B + 1
@@ -350,7 +359,7 @@ def seam_band(up, rows, ucol0, B, u_col, v_row, A, dvec, radius, tol, parallel, 
         vc = v_row[r]
         rxd0 = vc * dvec[2] - dvec[1]
         for j in range(nw):
-            col = ucol0[i] - B + j
+            col = ucol0[i] + step * (j - B)
             uc = u_col[col]
             rxd1 = dvec[0] - uc * dvec[2]
             rxd2 = uc * dvec[1] - vc * dvec[0]

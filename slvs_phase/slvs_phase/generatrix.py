@@ -88,6 +88,10 @@ class GeneratrixParams:
     close_px : int
         Invalid runs up to this many pixels inside the pipe are bridged when finding the
         pipe's extent per row (the seam gap, dropouts).
+    col_step : int
+        Column stride of the vertex-fit window (the fit and the debiasing use the same
+        samples); 0 = max(1, W // 1280), so a 2560 px wide map is fitted on every other
+        column and a 1280 px one on all.
     """
 
     subpixel: bool = True
@@ -103,6 +107,7 @@ class GeneratrixParams:
     min_rows: int = 30
     row_step: int = 1
     close_px: int = 48
+    col_step: int = 0
 
     def __post_init__(self):
         if self.degree not in (2, 3, 4):
@@ -114,7 +119,7 @@ class GeneratrixParams:
             if not (isinstance(v, (int, float)) and lo <= v <= hi):
                 raise ValueError(f'generatrix {name} must be in [{lo}, {hi}], got {v!r}')
         for name, lo in (('debias_iterations', 0), ('min_rows', 3), ('row_step', 1),
-                         ('close_px', 0)):
+                         ('close_px', 0), ('col_step', 0)):
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and v >= lo):
                 raise ValueError(f'generatrix {name} must be an integer >= {lo}, got {v!r}')
@@ -198,8 +203,14 @@ class RowVertices:
     centre: np.ndarray    # (n,) int window centre column
     t: np.ndarray         # (n,) vertex offset from the centre, px (float)
     q: np.ndarray         # (n,) inverse depth at the vertex, 1/m
-    mask: np.ndarray      # (n, 2k+1) bool, window pixels that entered the fit
-    k: int                # window half-width, px
+    mask: np.ndarray      # (n, 2k+1) bool, window samples that entered the fit
+    k: int                # window half-width, samples
+    step: int = 1         # column stride of the window samples, px
+
+
+def window_step(params, width):
+    """The vertex-fit window's column stride for a map `width` px wide."""
+    return params.col_step or max(1, int(width) // 1280)
 
 
 def _poly_vertex(qw, mask, k, degree):
@@ -251,22 +262,23 @@ def row_vertices(up, geom, runs, params, backend='auto'):
     h_med = float(np.median(half))
     centre = np.round(0.5 * (left + right)).astype(np.intp)
     kern = kernels(backend) if params.subpixel else None
+    st = window_step(params, up.shape[1])
     if kern is not None:
-        k = max(3, int(round(params.window * h_med)))
+        k = max(3, int(round(params.window * h_med / st)))
         centre = centre.astype(np.int64)
         t, qv, ok, mask = kern.row_vertices_fit(
-            up, rows.astype(np.int64), centre, k, params.degree,
+            up, rows.astype(np.int64), centre, k, st, params.degree,
             float(params.min_window_valid), geom.cx, geom.fx, geom.v_row, geom.parallel,
             geom.cxp, geom.fxp, geom.R, geom.t)
-        ok &= np.abs(t) <= 0.5 * k
+        ok &= np.abs(t) <= 0.5 * k * st
         margin = params.edge_margin * half
-        ok &= (centre - k >= left + margin) & (centre + k <= right - margin)
-        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k), ''
+        ok &= (centre - k * st >= left + margin) & (centre + k * st <= right - margin)
+        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k, st), ''
     if params.subpixel:
-        k = max(3, int(round(params.window * h_med)))
+        k = max(3, int(round(params.window * h_med / st)))
         ok = np.ones(rows.size, dtype=bool)
         for it in range(3):
-            cols = centre[:, None] + np.arange(-k, k + 1)[None, :]
+            cols = centre[:, None] + st * np.arange(-k, k + 1)[None, :]
             upw = _gather(up, rows, cols)
             qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
             mask = np.isfinite(qw)
@@ -277,19 +289,20 @@ def row_vertices(up, geom, runs, params, backend='auto'):
             if np.any(enough):
                 t[enough], qv[enough], ok_e = _poly_vertex(qw[enough], mask[enough], k,
                                                            params.degree)
+                t *= st
                 ok = enough.copy()
                 ok[enough] = ok_e
             else:
                 ok = enough
-            shift = np.where(ok, np.clip(np.round(t), -k, k), 0).astype(np.intp)
+            shift = np.where(ok, np.clip(np.round(t), -k * st, k * st), 0).astype(np.intp)
             if it == 2 or not np.any(shift):
                 break
             centre = centre + shift  # re-centre the window on the vertex and fit again
-        ok &= np.abs(t) <= 0.5 * k
+        ok &= np.abs(t) <= 0.5 * k * st
         margin = params.edge_margin * half
-        inside = (centre - k >= left + margin) & (centre + k <= right - margin)
+        inside = (centre - k * st >= left + margin) & (centre + k * st <= right - margin)
         ok &= inside
-        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k), ''
+        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k, st), ''
     a = max(1, int(round(params.search * h_med)))
     cols = centre[:, None] + np.arange(-a, a + 1)[None, :]
     upw = _gather(up, rows, cols)
@@ -320,14 +333,14 @@ def model_vertex_bias(geom, rv, axis, radius, degree, backend='auto'):
     The model's q profile is sampled on the rows' own windows and masks and fitted as the
     data were; the true vertex is the model's generatrix point in the row plane.
     """
-    k = rv.k
+    k, st = rv.k, rv.step
     kern = kernels(backend)
     if kern is not None:
         return kern.model_bias_rows(rv.rows.astype(np.int64), rv.centre.astype(np.int64),
-                                    rv.mask, k, degree, geom.cx, geom.fx, geom.v_row,
+                                    rv.mask, k, st, degree, geom.cx, geom.fx, geom.v_row,
                                     axis.point, axis.direction, float(radius), axis.x_o,
                                     axis.z_o, axis.u, axis.w)
-    cols = rv.centre[:, None] + np.arange(-k, k + 1)[None, :]
+    cols = rv.centre[:, None] + st * np.arange(-k, k + 1)[None, :]
     uc = (cols - geom.cx) / geom.fx
     vc = geom.v_row[rv.rows]
     Zm = ray_cylinder_depth(uc, vc[:, None], axis, radius)
@@ -339,6 +352,7 @@ def model_vertex_bias(geom, rv, axis, radius, degree, backend='auto'):
     if not np.any(good):
         return dt, dq, good
     tf, qf, okf = _poly_vertex(qm[good], mask[good], k, degree)
+    tf = tf * st
     # the model's true generatrix point in the plane y = v z (docs/feature_extraction.md)
     s = math.sqrt(1.0 + axis.w ** 2)
     v = vc[good]

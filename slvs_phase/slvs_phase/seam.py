@@ -41,6 +41,9 @@ class SeamParams:
         Observed surface needed on each side of the gap, m along the axis.
     bin_px : float
         Axial bin size, in axial extents of one pixel.
+    col_step : int
+        Column stride of the band's samples; 0 = max(1, W // 1280) (every other column of
+        a 2560 px wide map, so each row has as many samples as at 1280 px).
     """
 
     band: float = 0.3
@@ -50,6 +53,7 @@ class SeamParams:
     min_peak: float = 0.8
     min_side: float = 0.002
     bin_px: float = 1.0
+    col_step: int = 0
 
     def __post_init__(self):
         if not (0.01 <= self.band <= 0.95):
@@ -61,6 +65,8 @@ class SeamParams:
             raise ValueError(f'seam min_peak must be in [0.5, 1], got {self.min_peak!r}')
         if not (self.bin_px > 0):
             raise ValueError('seam bin_px must be positive')
+        if not (isinstance(self.col_step, (int, np.integer)) and self.col_step >= 0):
+            raise ValueError(f'seam col_step must be an integer >= 0, got {self.col_step!r}')
 
 
 @dataclass
@@ -93,11 +99,11 @@ def _litable(geom, P, A, d):
             & (Up >= 1.0) & (Up <= proj.width - 2.0) & (Vp >= 1.0) & (Vp <= proj.height - 2.0)
 
 
-def _band_numpy(up, geom, axis, radius, rows, centre_col, B, params):
+def _band_numpy(up, geom, axis, radius, rows, centre_col, B, st, params):
     """Axial coordinates a, off flags and band-row indices of the band's seen pixels."""
     A = axis.point
     d = axis.direction
-    cols = centre_col[:, None] + np.arange(-B, B + 1)[None, :]
+    cols = centre_col[:, None] + st * np.arange(-B, B + 1)[None, :]
     uc = geom.u_col[cols]
     vc = geom.v_row[rows][:, None]
     Zm = ray_cylinder_depth(uc, vc, axis, radius)
@@ -133,20 +139,22 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
         Gx = axis.x_o + axis.u * y
         Gz = axis.z_o + axis.w * y - radius / s
         Ug = Gx / Gz * geom.fx + geom.cx
-    B = max(2, int(round(params.band * half_width_px)))
-    rows = np.flatnonzero(np.isfinite(Ug) & (Gz > 0) & (Ug - B >= 0) & (Ug + B <= W - 1))
+    st = params.col_step or max(1, W // 1280)
+    B = max(2, int(round(params.band * half_width_px / st)))
+    rows = np.flatnonzero(np.isfinite(Ug) & (Gz > 0) & (Ug - B * st >= 0)
+                          & (Ug + B * st <= W - 1))
     if rows.size < 3:
         return _invalid('no seam in view: the pipe is not in the image')
     centre_col = np.round(Ug[rows]).astype(np.intp)
     if kern is not None:
         proj = geom.rig.projector
         a, off, r_of = kern.seam_band(
-            up, rows.astype(np.int64), centre_col.astype(np.int64), B, geom.u_col,
+            up, rows.astype(np.int64), centre_col.astype(np.int64), B, st, geom.u_col,
             geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.parallel,
             geom.cxp, geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy,
             float(proj.width), float(proj.height))
     else:
-        a, off, r_of = _band_numpy(up, geom, axis, radius, rows, centre_col, B, params)
+        a, off, r_of = _band_numpy(up, geom, axis, radius, rows, centre_col, B, st, params)
     if a.size == 0:
         return _invalid('no seam in view: the pipe is not in the image')
     # axial extent of one pixel near the generatrix: the spread of a across one row's band

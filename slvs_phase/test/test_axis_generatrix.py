@@ -130,3 +130,54 @@ def test_simulator_truth_map_agrees():
         assert res.valid, res.reason
         e = res.s - gt.features(T)
         assert np.max(np.abs(e[[0, 2]])) < 1e-6 and np.max(np.abs(e[3:])) < 1e-6, e
+
+
+@pytest.mark.parametrize('s, step', [(DESIRED, 0), (INITIAL, 0), (INITIAL, 2)])
+def test_numba_kernels_match_numpy_reference(s, step):
+    """The fused kernels and the numpy reference agree to rounding, stage by stage.
+
+    step 2 is the column stride that 2560 px wide maps get by default.
+    """
+    pytest.importorskip('numba')
+    from slvs_phase import generatrix as g
+    from slvs_phase.extraction import rig_geometry
+    from slvs_phase.seam import find_seam, SeamParams
+    rig = default_rig(2)
+    geom = rig_geometry(rig)
+    rng = np.random.default_rng(5)
+    up = render_phase_map(rig, pose_for(s), R_PIPE)
+    up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
+    up[rng.random(up.shape) < 0.01] = np.nan          # dropouts: masked windows
+    runs = {b: g.pipe_runs(up, backend=b) for b in ('numpy', 'numba')}
+    for name in ('rows', 'left', 'right', 'cut'):
+        assert np.array_equal(getattr(runs['numpy'], name), getattr(runs['numba'], name))
+    assert runs['numpy'].valid_fraction == pytest.approx(runs['numba'].valid_fraction)
+    p = g.GeneratrixParams(col_step=step)
+    rv = {b: g.row_vertices(up, geom, runs['numpy'], p, b)[0] for b in ('numpy', 'numba')}
+    assert np.array_equal(rv['numpy'].rows, rv['numba'].rows)
+    assert np.array_equal(rv['numpy'].centre, rv['numba'].centre)
+    assert np.array_equal(rv['numpy'].mask, rv['numba'].mask)
+    assert (rv['numpy'].k, rv['numpy'].step) == (rv['numba'].k, rv['numba'].step)
+    np.testing.assert_allclose(rv['numba'].t, rv['numpy'].t, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rv['numba'].q, rv['numpy'].q, rtol=1e-12)
+    axis = axis_from_pose(pose_for(s))[0]
+    bias = {b: g.model_vertex_bias(geom, rv['numpy'], axis, R_PIPE, 2, b)
+            for b in ('numpy', 'numba')}
+    np.testing.assert_allclose(bias['numba'][0], bias['numpy'][0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(bias['numba'][1], bias['numpy'][1], rtol=0, atol=1e-11)
+    assert np.array_equal(bias['numba'][2], bias['numpy'][2])
+    D = g.vertex_points(geom, rv['numpy'])
+    lines = {b: g.fit_line(D, backend=b) for b in ('numpy', 'numba')}
+    assert np.array_equal(lines['numpy'].inliers, lines['numba'].inliers)
+    for name in ('u', 'x_d', 'w', 'z_d', 'rms'):
+        assert getattr(lines['numba'], name) == pytest.approx(getattr(lines['numpy'], name),
+                                                              rel=1e-9, abs=1e-13)
+    seams = {b: find_seam(up, geom, axis, R_PIPE, 100.0, SeamParams(col_step=step), b)
+             for b in ('numpy', 'numba')}
+    assert seams['numpy'].valid and seams['numba'].valid
+    np.testing.assert_allclose(seams['numba'].point, seams['numpy'].point, rtol=0, atol=1e-12)
+    assert seams['numba'].width == pytest.approx(seams['numpy'].width, rel=1e-9)
+    res = {b: extract(up, rig, ExtractionParams(generatrix=p, seam=SeamParams(col_step=step),
+                                                backend=b)) for b in ('numpy', 'numba')}
+    assert res['numpy'].valid and res['numba'].valid
+    np.testing.assert_allclose(res['numba'].s, res['numpy'].s, rtol=0, atol=1e-12)
