@@ -3,13 +3,15 @@
     python bench/bench_features.py [--renders 50] [--rotated-renders 10] [--skip-accuracy]
 
 Speed: median wall time of `extract` per method on a noisy synthetic map (exact U_p plus
-0.1 px Gaussian noise, the decoder's noise level), beside two baselines measured in the
-same run: a plain pass over the map (np.isfinite(...).sum()) and the paper-faithful
-variant (integer maximum, plain least squares). Accuracy: the simulator renders 8-bit
-frames (read noise 2 DN, shot noise, modulation 80 DN, 10 + 10 steps) at 1280 x 1024, the
-decoder decodes them, and the errors against the ground truth are reported as mean and
-1-sigma (std) and RMS over the renders, at the paper's desired and initial poses, for the
-default generatrix route, the cylinder fit and the paper-faithful variant, then with the
+0.1 px Gaussian noise, the decoder's noise level), beside baselines measured in the same
+run: a plain pass over the map (np.isfinite(...).sum()), the paper-faithful variant
+(integer maximum, plain least squares) and the default route on the numpy reference path
+('generatrix numpy', backend='numpy'; the default uses the numba kernels, warmed up
+first); thread CPU times beside. Accuracy: the simulator renders 8-bit frames (read noise
+2 DN, shot noise, modulation 80 DN, 10 + 10 steps) at 1280 x 1024, the decoder decodes
+them, and the errors against the ground truth are reported as mean and 1-sigma (std) and
+RMS over the renders, at the paper's desired and initial poses, for the default
+generatrix route, the cylinder fit and the paper-faithful variant, then with the
 projector rotated 5 and 10 deg.
 """
 
@@ -29,6 +31,7 @@ DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 VARIANTS = {
     'generatrix': ExtractionParams(),
+    'generatrix numpy': ExtractionParams(backend='numpy'),
     'cylinder_fit': ExtractionParams(method='cylinder_fit'),
     'paper': ExtractionParams(generatrix=GeneratrixParams.paper()),
     'subpixel, no debias': ExtractionParams(generatrix=GeneratrixParams(debias_iterations=0)),
@@ -53,30 +56,35 @@ def rotated_rig(angle_deg, axis=(0.4, 1.0, -0.3)):
                rig.e_T_c, rig.e_T_t)
 
 
-def median_time(fn, repeat):
+def median_time(fn, repeat, cpu=False):
+    """Median wall time (s) of fn(); with `cpu`, also the median CPU time of this thread
+    (less sensitive to other processes on a loaded machine; all kernels are serial)."""
     fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        cs.append(time.thread_time() - c0)
+    return (float(np.median(ts)), float(np.median(cs))) if cpu else float(np.median(ts))
 
 
 def speed(repeat):
-    print('## speed (median of %d, ms; ratio to the plain pass in brackets)' % repeat)
+    print('## speed (median of %d, wall ms; ratio to the plain pass and thread CPU ms in '
+          'brackets)' % repeat)
     rng = np.random.default_rng(0)
     for binning in (1, 2):
         rig = default_rig(binning)
         for name, s in (('desired', DESIRED), ('initial', INITIAL)):
             up = render_phase_map(rig, pose_for(s))
             up = (up + rng.normal(0, 0.1, up.shape)).astype(np.float32)
-            base = median_time(lambda: int(np.isfinite(up).sum()), repeat)
+            base, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
-                    f'{base * 1e3:.1f}']
-            for v in ('paper', 'generatrix', 'cylinder_fit'):
-                t = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat)
-                line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x)')
+                    f'{base * 1e3:.1f} (cpu {base_cpu * 1e3:.1f})']
+            for v in ('paper', 'generatrix', 'generatrix numpy', 'cylinder_fit'):
+                t, c = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat, True)
+                line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x; cpu {c * 1e3:.1f}, '
+                            f'{c / base_cpu:.1f}x)')
             res = extract(up, rig)
             st = ', '.join(f'{k} {v * 1e3:.1f}' for k, v in res.timings.items())
             print('  ' + '; '.join(line))
@@ -135,6 +143,9 @@ def main():
     ap.add_argument('--skip-accuracy', action='store_true')
     ap.add_argument('--skip-speed', action='store_true')
     args = ap.parse_args()
+    from slvs_phase.generatrix import kernels
+    if kernels('auto') is not None:
+        kernels('auto').warm_up()
     if not args.skip_speed:
         speed(args.repeat)
     if not args.skip_accuracy:
