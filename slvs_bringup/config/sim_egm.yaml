@@ -20,5 +20,10 @@
     bridge_address: 127.0.0.1
     local_address: 127.0.0.1
     cycle: 0.004
-    cond_time: 0.0
+    # Sessions end when the robot rests within the convergence bounds for cond_time and
+    # restart restart_delay later (the RAPID loop of docs/rapid): after a MoveL egm_bridge
+    # sees the session stop and start again and re-anchors its reference at the new point.
+    # (A MoveL alone jumps and restarts the session in the same cycle, unseen by the bridge.)
+    cond_time: 0.1
+    restart_delay: 0.2
     auto_restart: true

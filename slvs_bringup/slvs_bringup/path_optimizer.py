@@ -150,6 +150,11 @@ class SimRapidController:
         self._move_pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
         self._flange = _LatestPose(node, 'sim/flange_pose')
         self._robot = _LatestPose(node, 'robot/pose')
+        self._mci = []
+        from slvs_msgs.msg import EgmStatus
+        node.create_subscription(EgmStatus, 'robot/egm_status',
+                                 lambda m: self._mci.append((time.monotonic(), m.mci_state)),
+                                 10)
         self._move_timeout = move_timeout
         self._stop = False
         self.error = None
@@ -174,6 +179,18 @@ class SimRapidController:
                 self._cond.wait(0.1)
             return not self._stop
 
+    def _session_restarted(self, after):
+        """True once robot/egm_status showed a stopped then a running session after `after`."""
+        stopped = False
+        for t, state in list(self._mci):
+            if t <= after:
+                continue
+            if state != 3:
+                stopped = True
+            elif stopped:
+                return True
+        return False
+
     def _program(self):
         from geometry_msgs.msg import PoseStamped
         try:
@@ -190,8 +207,17 @@ class SimRapidController:
                 msg.header.frame_id = 'world'
                 msg.header.stamp = self._node.get_clock().now().to_msg()
                 matrix_to_pose_msg(world_T_e, msg.pose)
+                if not wait_until(lambda: self._move_pub.get_subscription_count() > 0,
+                                  self._move_timeout):
+                    raise CellError('nobody listens on sim/move_flange (sim_egm_robot)')
                 sent = time.monotonic()
-                self._move_pub.publish(msg)
+                here = wait_until(lambda: self._flange.fresh(sent - 1.0), 5.0)
+                # a zero-length MoveL is skipped (the emulator's timed MoveL divides by its
+                # duration); the robot is already there and its session keeps running
+                if here is None or not pose_close(here, world_T_e, 1e-7, 1e-6):
+                    self._move_pub.publish(msg)
+                else:
+                    sent -= 1.0
                 ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
                     self._flange.fresh(sent)), self._move_timeout)
                 if not ok:
@@ -202,8 +228,16 @@ class SimRapidController:
                 ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
                     self._robot.fresh(arrived)), self._move_timeout)
                 if not ok:
+                    T_r, _ = self._robot.get()
+                    got = 'none' if T_r is None else np.round(T_r[:3, 3], 5).tolist()
                     raise CellError(f'no EGM feedback at point {k} within '
-                                    f'{self._move_timeout} s (robot/pose)')
+                                    f'{self._move_timeout} s (robot/pose at {got}, MoveL '
+                                    f'target {np.round(world_T_e[:3, 3], 5).tolist()})')
+                # EGMRunPose: a fresh session at the point (stopped, then running again)
+                ok = wait_until(lambda: self._session_restarted(arrived), self._move_timeout)
+                if not ok:
+                    raise CellError(f'no new EGM session at point {k} within '
+                                    f'{self._move_timeout} s (robot/egm_status)')
                 # EGMActPose / EGMRunPose \NoWaitCond: the session runs, the PC servos
                 self.set('bSlvsAtPoint', 'TRUE')
                 if not self._wait_var('bSlvsConverged', 'TRUE'):

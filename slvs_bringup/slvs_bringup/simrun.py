@@ -160,14 +160,16 @@ class SimRun:
         matrix_to_pose_msg(T, msg.pose)
         wait_until(lambda: self._place_pub.get_subscription_count() > 0, timeout)
         sent = time.monotonic()
+        here = wait_until(lambda: self._place_pose.fresh(sent - 1.0), 5.0)
+        if here is not None and pose_close(here, T, 1e-7, 1e-6):
+            return      # already there (the emulator's timed MoveL cannot move by zero)
         self._place_pub.publish(msg)
         if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T))(
                 self._place_pose.fresh(sent)), timeout):
             raise CellError(f'the simulator did not take the pose within {timeout} s')
 
-    def teach(self, k=0, timeout=180.0):
-        """Place the torch exactly at point k, capture once, teach s* from those features."""
-        self.place(self.exact_pose(k))
+    def capture_features(self, timeout=180.0):
+        """One capture; returns the ServoFeatures it produced (valid or not)."""
         n0 = len(self._features)
         for attempt in range(3):
             try:
@@ -178,8 +180,18 @@ class SimRun:
                     raise
                 time.sleep(1.0)
         if not wait_until(lambda: len(self._features) > n0, timeout):
-            raise CellError('no features after the teach capture')
-        f = self._features[-1]
+            raise CellError(f'no features within {timeout} s of a capture')
+        return self._features[-1]
+
+    def teach(self, k=0, timeout=300.0):
+        """Place the torch exactly at point k, capture, teach s* from those features.
+
+        A first capture warms the graph up (the decoder compiles its kernels on first use,
+        which can take longer than the servo's feature_max_age).
+        """
+        self.place(self.exact_pose(k))
+        self.capture_features(timeout)
+        f = self.capture_features(timeout)
         if not f.valid:
             raise CellError(f'the features at the teach pose are invalid: {f.reason}')
         return self.servo.teach(None)
