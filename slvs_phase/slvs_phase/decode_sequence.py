@@ -208,8 +208,11 @@ class SequenceAssembler:
         dec = self._decoders.get(key)
         if dec is None or dec.params != self._params:
             # one decoder (40 MB of sums at full resolution) per set and size, reused
-            self._decoders = {key: StreamingDecoder(ps, h, w, self._params)}
-            dec = self._decoders[key]
+            try:
+                dec = StreamingDecoder(ps, h, w, self._params)
+            except (TypeError, ValueError) as e:
+                return f'sequence {sid} dropped: no decoder for it: {e}'
+            self._decoders = {key: dec}
         dec.reset()
         seq.decoder = dec
         seq.pattern_set = ps
