@@ -136,11 +136,18 @@ class SimRapidController:
         The program's robtargets pSlvsPath{1..n} (TCP in wobj0, m).
     e_T_t : (4, 4)
         The tool data tSlvsTorch (TCP in the flange).
+    e_T_c_sim : (4, 4), optional
+        The hand-eye the simulator renders with: MoveL then also waits until
+        sim/camera_pose shows the camera at the point (a loaded simulator can lag behind
+        sim/flange_pose, and a capture would see the old pose).
     """
 
-    def __init__(self, node, targets_world_T_t, e_T_t, move_timeout=30.0):
+    def __init__(self, node, targets_world_T_t, e_T_t, move_timeout=30.0, e_T_c_sim=None):
         from geometry_msgs.msg import PoseStamped
         self._node = node
+        # the simulator's hand-eye: MoveL is done when the simulated camera is there too
+        self._e_T_c = None if e_T_c_sim is None else np.asarray(e_T_c_sim, float)
+        self._camera = _LatestPose(node, 'sim/camera_pose') if e_T_c_sim is not None else None
         self._targets = [np.asarray(T, float) for T in targets_world_T_t]
         self._e_T_t = np.asarray(e_T_t, float)
         self._vars = {'nSlvsPoint': '0', 'bSlvsGo': 'FALSE', 'bSlvsAtPoint': 'FALSE',
@@ -223,8 +230,15 @@ class SimRapidController:
                 if not ok:
                     raise CellError(f'MoveL to point {k} did not arrive within '
                                     f'{self._move_timeout} s (sim/flange_pose)')
-                # the new EGM session: the bridge reports the pose it now starts from
                 arrived = time.monotonic()
+                if self._camera is not None:
+                    world_T_c = world_T_e @ self._e_T_c
+                    ok = wait_until(lambda: (lambda T: T is not None and pose_close(
+                        T, world_T_c))(self._camera.fresh(arrived)), self._move_timeout)
+                    if not ok:
+                        raise CellError(f'the simulated camera did not follow MoveL to point '
+                                        f'{k} within {self._move_timeout} s (sim/camera_pose)')
+                # the new EGM session: the bridge reports the pose it now starts from
                 ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
                     self._robot.fresh(arrived)), self._move_timeout)
                 if not ok:
@@ -571,8 +585,8 @@ def main(argv=None):
     p.add_argument('--out', required=True, help='run folder (resumed when it exists)')
     p.add_argument('--rig', required=True, help='rig calibration YAML (nominal tool e_T_t)')
     p.add_argument('--cell', choices=('sim_egm', 'sim_twist', 'rws'), default='sim_egm')
-    p.add_argument('--cell-rig', help='sim_twist: the rig whose e_T_c the simulator uses '
-                   '(default --rig)')
+    p.add_argument('--cell-rig', help='simulation: the rig the simulator renders with (its '
+                   'hand-eye places / checks the simulated camera; default --rig)')
     p.add_argument('--rws-url', default='http://127.0.0.1:80')
     p.add_argument('--rws-user', default=None)
     p.add_argument('--rws-password', default=None)
@@ -602,7 +616,9 @@ def main(argv=None):
                 link = RwsRapidLink(ns.rws_url, ns.rws_user, ns.rws_password)
             else:
                 targets = [path.world_T_pipe @ q.pipe_T_t for q in path]
-                link = SimRapidController(peer.node, targets, rig.e_T_t)
+                cell_rig = load_rig(ns.cell_rig) if ns.cell_rig else None
+                link = SimRapidController(peer.node, targets, rig.e_T_t,
+                                          e_T_c_sim=None if cell_rig is None else cell_rig.e_T_c)
             cell = RapidCell(link, rig.e_T_t)
             traj = _LatestPose(peer.node, 'robot/pose', keep_history=True)
         servo = ServoClient(peer.node, peer.executor)

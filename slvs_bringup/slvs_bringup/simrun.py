@@ -167,6 +167,13 @@ class SimRun:
         if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T))(
                 self._place_pose.fresh(sent)), timeout):
             raise CellError(f'the simulator did not take the pose within {timeout} s')
+        if self.variant == 'sim_egm':   # and the simulated camera followed the flange
+            if not hasattr(self, '_camera_pose'):
+                self._camera_pose = _LatestPose(node, 'sim/camera_pose')
+            T_c = T @ self.scenario.rig_true.e_T_c
+            if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T_c))(
+                    self._camera_pose.fresh(sent)), timeout):
+                raise CellError(f'the simulated camera did not follow within {timeout} s')
 
     def capture_features(self, timeout=180.0):
         """One capture; returns the ServoFeatures it produced (valid or not)."""
@@ -207,7 +214,8 @@ class SimRun:
         node = self.peer.node
         if self.variant == 'sim_egm':
             targets = [T @ self.e_T_t for T in self.olp]
-            self._link = SimRapidController(node, targets, self.e_T_t)
+            self._link = SimRapidController(node, targets, self.e_T_t,
+                                            e_T_c_sim=self.scenario.rig_true.e_T_c)
             return RapidCell(self._link, self.e_T_t), _LatestPose(node, 'robot/pose', True)
         return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
                 _LatestPose(node, 'sim/camera_pose', True))

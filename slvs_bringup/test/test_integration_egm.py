@@ -1,5 +1,7 @@
-"""Integration, variant (b): every node in its own process, through egm_bridge and the EGM
-controller emulator; the path optimizer as a user starts it, killed and resumed.
+"""Integration, variant (b): every node in its own process, through EGM.
+
+egm_bridge and the EGM controller emulator; the path optimizer started as a user starts it,
+killed and resumed.
 """
 
 import os
@@ -49,7 +51,7 @@ def test_killed_path_run_resumes_without_redoing_or_losing_points(egm_run, tmp_p
     out = tmp_path / 'out'
     cmd = [executable_path('slvs_bringup', 'path_optimizer'), '--path', str(path_file),
            '--out', str(out), '--rig', os.path.join(egm_run.run_dir, 'rig_nominal.yaml'),
-           '--cell', 'sim_egm']
+           '--cell', 'sim_egm', '--cell-rig', os.path.join(egm_run.run_dir, 'rig_true.yaml')]
     first = out / 'points' / 'point_0000.json'
     with open(tmp_path / 'run1.log', 'w') as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
