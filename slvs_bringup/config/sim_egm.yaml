@@ -20,10 +20,11 @@
     bridge_address: 127.0.0.1
     local_address: 127.0.0.1
     cycle: 0.004
-    # Sessions end when the robot rests within the convergence bounds for cond_time and
-    # restart restart_delay later (the RAPID loop of docs/rapid): after a MoveL egm_bridge
-    # sees the session stop and start again and re-anchors its reference at the new point.
-    # (A MoveL alone jumps and restarts the session in the same cycle, unseen by the bridge.)
-    cond_time: 0.1
-    restart_delay: 0.2
+    # MoveL between points takes time (v250, as on the robot): the EGM session is stopped
+    # while it runs, so egm_bridge sees the next session start and re-anchors its
+    # reference at the new point. (A jump MoveL restarts the session in the same cycle,
+    # unseen by the bridge, which then drives the robot back to its old reference.)
+    cond_time: 0.0
+    move_linear_speed: 0.25              # m/s
+    move_angular_speed: 1.0              # rad/s
     auto_restart: true

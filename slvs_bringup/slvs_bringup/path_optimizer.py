@@ -157,11 +157,6 @@ class SimRapidController:
         self._move_pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
         self._flange = _LatestPose(node, 'sim/flange_pose')
         self._robot = _LatestPose(node, 'robot/pose')
-        self._mci = []
-        from slvs_msgs.msg import EgmStatus
-        node.create_subscription(EgmStatus, 'robot/egm_status',
-                                 lambda m: self._mci.append((time.monotonic(), m.mci_state)),
-                                 10)
         self._move_timeout = move_timeout
         self._stop = False
         self.error = None
@@ -185,18 +180,6 @@ class SimRapidController:
             while not self._stop and self._vars[var] != value:
                 self._cond.wait(0.1)
             return not self._stop
-
-    def _session_restarted(self, after):
-        """True once robot/egm_status showed a stopped then a running session after `after`."""
-        stopped = False
-        for t, state in list(self._mci):
-            if t <= after:
-                continue
-            if state != 3:
-                stopped = True
-            elif stopped:
-                return True
-        return False
 
     def _program(self):
         from geometry_msgs.msg import PoseStamped
@@ -247,11 +230,16 @@ class SimRapidController:
                     raise CellError(f'no EGM feedback at point {k} within '
                                     f'{self._move_timeout} s (robot/pose at {got}, MoveL '
                                     f'target {np.round(world_T_e[:3, 3], 5).tolist()})')
-                # EGMRunPose: a fresh session at the point (stopped, then running again)
-                ok = wait_until(lambda: self._session_restarted(arrived), self._move_timeout)
-                if not ok:
-                    raise CellError(f'no new EGM session at point {k} within '
-                                    f'{self._move_timeout} s (robot/egm_status)')
+                # EGMRunPose: the new session holds the robot at the point (a bridge that
+                # kept its old reference would pull it back within a few cycles)
+                held = time.monotonic() + 0.3
+                wait_until(lambda: time.monotonic() > held, 1.0)
+                T_now = self._flange.fresh(held)
+                if T_now is None:
+                    T_now = wait_until(lambda: self._flange.fresh(held), 5.0)
+                if T_now is None or not pose_close(T_now, world_T_e, 1e-4, 1e-3):
+                    raise CellError(f'the EGM session did not hold the robot at point {k} '
+                                    f'after MoveL (egm_bridge kept an old reference?)')
                 # EGMActPose / EGMRunPose \NoWaitCond: the session runs, the PC servos
                 self.set('bSlvsAtPoint', 'TRUE')
                 if not self._wait_var('bSlvsConverged', 'TRUE'):

@@ -11,6 +11,7 @@ from action_msgs.msg import GoalStatus
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
 import pytest
+from rclpy.serialization import deserialize_message
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_bringup.testing import TopicProbe, wait_until
@@ -35,10 +36,47 @@ def twist_run(tmp_path):
         assert all(c == 0 for c in survivors.values()), codes
 
 
+RECORDED = {'features': 'slvs_msgs/msg/ServoFeatures', 'cmd_vel': 'geometry_msgs/msg/Twist',
+            'servo/status': 'slvs_msgs/msg/ServoStatus',
+            'sim/camera_pose': 'geometry_msgs/msg/PoseStamped',
+            'phase/map': 'sensor_msgs/msg/Image'}
+
+
 @pytest.mark.process
 def test_one_path_point_converges(twist_run, tmp_path):
+    """The point converges; a bag of the servo run reads back complete."""
+    from rosbags.rosbag2 import Reader
+    from slvs_bringup.recorder import BagRecorder
+    from slvs_bringup.rosutil import GraphPeer
+    from slvs_msgs.msg import ServoStatus
     store = PointResultStore(tmp_path / 'points', twist_run.path.fingerprint(), 1)
-    rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
+    bag = str(tmp_path / 'servo_bag')
+    peer = GraphPeer('servo_run_recorder')
+    rec_node = BagRecorder(peer.node, bag, dict(RECORDED), chunk_period=0.5)
+    status = TopicProbe(ServoStatus, 'servo/status')
+    try:
+        wait_until(lambda: len(rec_node.counts) == len(RECORDED), 20.0)
+        wait_until(lambda: status.sub.get_publisher_count() > 0, 20.0)
+        rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
+        # the goal's last status, then stop recording
+        status.wait_for(lambda m: m.state == ServoStatus.CONVERGED, 10.0)
+        wait_until(lambda: rec_node.counts['/slvs/servo/status'] >= len(status.messages),
+                   10.0)
+    finally:
+        rec_node.close()
+        peer.close()
+        status.close()
+    with Reader(bag) as r:
+        conns = {c.topic: c for c in r.connections}
+        assert set(conns) == {'/slvs/' + t for t in RECORDED}
+        for t, ty in RECORDED.items():
+            c = conns['/slvs/' + t]
+            assert c.msgtype == ty and c.msgdef.data.strip() and c.digest.startswith('RIHS01_')
+            assert c.msgcount > 0, t
+        got = [deserialize_message(bytes(d), ServoStatus)
+               for c, _, d in r.messages([conns['/slvs/servo/status']])]
+    # every status message the probe saw, in order, is in the bag
+    assert got == status.messages
     assert rec['converged'], rec['message']
     assert store.done_indices() == [0]
     rows, summary = twist_run.evaluate(store.results())

@@ -1,0 +1,86 @@
+"""Cycle time of one path point (MoveL + servo to convergence + store), variant (b).
+
+    python bench/bench_path.py [--points 3] [--binning 2] [--composed]
+
+Runs the simulated cell through EGM (slvs_bringup.simrun), every node in its own process,
+and reports per point: the cycle time (PathOptimizer record: move, servo, store), the
+iterations, the time per iteration. Baselines measured in the same run, with the robot at
+rest: capture -> features (the `capture` service then the next `features`: simulator
+rendering 20 frames, transport, decoding, extraction) and the servo's fixed time per step
+(step_time + settle_time). The projection to a 60 fps camera replaces the measured capture
+by 20 frames / 60 fps + the measured decode + extract compute: cycle - iterations x
+(capture_measured - (20 / 60 + compute)). Goal (brief): <= 3 s per point at 60 fps.
+"""
+
+import argparse
+import statistics
+import tempfile
+import time
+
+import numpy as np
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--points', type=int, default=3)
+    ap.add_argument('--binning', type=int, default=2, help='2: 1280 x 1024, 1: 2560 x 2048')
+    ap.add_argument('--composed', action='store_true')
+    ap.add_argument('--seed', type=int, default=2)
+    ns = ap.parse_args()
+    from slvs_bringup.result_store import PointResultStore
+    from slvs_bringup.simrun import SimRun
+    from slvs_phase.decode import decode
+    from slvs_phase.extraction import extract
+    from slvs_phase.patterns import default_pattern_set
+    from slvs_sim.ground_truth import camera_pose_for_features
+    from slvs_sim.render import Renderer
+    from slvs_sim.scene import PipeScene
+
+    run_dir = tempfile.mkdtemp(prefix='slvs-bench-path-')
+    sim = SimRun('sim_egm', run_dir, ns.points, ns.seed, camera_binning=ns.binning,
+                 composed=ns.composed, log=lambda *a, **k: None)
+    # compute baseline: decode + extract of one rendered sequence of this size, in-process
+    rig = sim.scenario.rig_nominal
+    ps = default_pattern_set()
+    frames = Renderer(rig, PipeScene(), ps).render(
+        camera_pose_for_features([0.05, 0.0, 0.45, 0.0, 0.0]), np.random.default_rng(0))[1]
+    decode(frames, ps)
+    t = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        extract(decode(frames, ps).up, rig)
+        t.append(time.perf_counter() - t0)
+    compute = min(t)
+    sim.start()
+    try:
+        sim.teach()
+        caps = []
+        for _ in range(3):
+            t0 = time.monotonic()
+            sim.capture_features()
+            caps.append(time.monotonic() - t0)
+        capture = statistics.median(caps)
+        store = PointResultStore(f'{run_dir}/points', sim.path.fingerprint(), ns.points)
+        opt = sim.optimizer(store, out=lambda *a, **k: None)
+        recs = [opt.run_point(k) for k in range(ns.points)]
+    finally:
+        sim.close()
+    servo = sim.specs[[s.name for s in sim.specs].index('servo_controller')].params
+    fixed = servo['step_time'] + servo['settle_time']
+    at60 = 20 / 60 + compute
+    w, h = rig.camera.width, rig.camera.height
+    print(f'{w} x {h}, {"composed" if ns.composed else "separate processes"}; baselines: '
+          f'capture -> features {capture:.2f} s (sim), decode + extract {1e3 * compute:.0f} '
+          f'ms, servo step + settle {fixed:.2f} s, 60 fps capture + compute {at60:.2f} s')
+    print(f'{"point":>6} {"conv":>5} {"iter":>5} {"cycle s":>8} {"s/iter":>7} '
+          f'{"at 60 fps s":>12} {"goal":>5}')
+    for r in recs:
+        n = max(r['iterations'], 1)
+        proj = r['duration'] - r['iterations'] * (capture - at60)
+        print(f'{r["name"]:>6} {str(r["converged"]):>5} {r["iterations"]:5d} '
+              f'{r["duration"]:8.2f} {r["duration"] / n:7.2f} {proj:12.2f} {3.0:5.1f}')
+
+
+if __name__ == '__main__':
+    main()
