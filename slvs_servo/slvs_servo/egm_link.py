@@ -280,6 +280,7 @@ class EgmBridgeLink:
         self._thread = None
         self.last_sample = None
         self.last_sender = None
+        self.last_error = ''
 
     @property
     def port(self):
@@ -326,7 +327,11 @@ class EgmBridgeLink:
                 if not self._running.is_set():
                     break
                 continue
-            self.handle(data, addr, self.clock())
+            try:
+                self.handle(data, addr, self.clock())
+            except Exception as exc:  # never let one packet end the thread: count, go on
+                self.last_error = f'{type(exc).__name__}: {exc}'
+                self._count('packets_malformed')
 
     def handle(self, data, addr, arrival):
         """Process one datagram: filter, parse, step the core, answer. Returns the answer."""

@@ -284,3 +284,22 @@ def test_foreign_sender_and_junk_are_ignored(rig_factory):
     rig.send_twist([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 0.2)
     rig.settle()
     assert np.linalg.norm(rig.ctl.base_T_tool[:3, 3] - base_x) > 0.002
+
+
+def test_an_error_in_one_cycle_does_not_stop_the_link(rig_factory):
+    rig = rig_factory()
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    step, failures = rig.core.step, []
+
+    def flaky(*args):
+        if len(failures) < 3:
+            failures.append(1)
+            raise RuntimeError('injected fault')
+        return step(*args)
+    rig.core.step = flaky
+    rig.core.set_twist([0.0] * 6, time.monotonic())
+    sent = rig.link.stats().packets_sent
+    wait_until(lambda: rig.link.stats().packets_sent > sent + 50, 5.0,
+               what='answers after the faults')
+    assert rig.link.stats().packets_malformed == 3
+    assert 'injected fault' in rig.link.last_error

@@ -125,6 +125,7 @@ class EgmBridge(Node):
         self.create_subscription(Twist, 'cmd_vel', self._on_twist, qos)
         self._last_published_seqno = None
         self._warned_clip = 0.0
+        self._logged_error = ''
         self.create_timer(1.0 / self._p('state_rate'), self._publish_state)
         self.create_timer(1.0 / self._p('status_rate'), self._publish_status)
         self._link.start()
@@ -223,6 +224,9 @@ class EgmBridge(Node):
                 time.monotonic() - self._warned_clip > 1.0:
             self._warned_clip = time.monotonic()
             self.get_logger().warning(msg.message)
+        if self._link.last_error != self._logged_error:
+            self._logged_error = self._link.last_error
+            self.get_logger().error(f'EGM cycle failed (packet dropped): {self._logged_error}')
         self._status_pub.publish(msg)
 
     def destroy_node(self):
