@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 import pytest
-from slvs_bringup.testing import RosPeer, TopicProbe, wait_until
+from slvs_bringup.rosutil import GraphPeer, wait_future
+from slvs_bringup.testing import TopicProbe, wait_until
 
 pytestmark = pytest.mark.process
 
@@ -50,7 +51,8 @@ def _run_goal(variant, run_dir, timeout=240.0):
     sup.start()
     try:
         sup.wait_for_nodes(60.0)
-        with RosPeer('slvs_test_closed_loop') as peer:
+        # GraphPeer: its spin thread tolerates the context shutting down under a loaded wait
+        with GraphPeer('slvs_test_closed_loop', threads=2) as peer:
             truth = TopicProbe(ServoFeatures, 'sim/ground_truth', peer=peer)
             status = TopicProbe(EgmStatus, 'robot/egm_status', peer=peer)
             client = ActionClient(peer.node, ServoTo, 'servo/servo_to')
@@ -62,21 +64,39 @@ def _run_goal(variant, run_dir, timeout=240.0):
                 links.append('/slvs/sim/flange_pose')
             wait_until(lambda: all(peer.node.count_subscribers(t) >= 1 for t in links), 60.0,
                        what=f'subscribers on {links}')
-            # and until the driver itself sees the camera: one capture must succeed
+            # and until the driver itself sees the camera and the pipeline has warmed up
+            # (numba kernels compiled): one capture must come out as valid features
+            features = TopicProbe(ServoFeatures, 'features', peer=peer)
             capture = peer.node.create_client(Capture, 'capture')
 
+            assert capture.wait_for_service(timeout_sec=30.0), 'no capture service'
+
             def captured():
-                res = peer.call(capture, Capture.Request(timeout=30.0), timeout=60.0)
-                return res.success
+                res = wait_future(capture.call_async(Capture.Request(timeout=30.0)), 60.0)
+                return res is not None and res.success
             wait_until(captured, 90.0, interval=0.5, what='a successful capture')
+            features.wait_for(lambda m: m.valid, timeout=180.0,
+                              what='valid features from the warm-up capture')
             goal = ServoTo.Goal(use_taught=False, position_tolerance=POSITION_TOLERANCE,
                                 angle_tolerance=ANGLE_TOLERANCE, max_iterations=150)
             goal.desired = ServoFeatures(x_o=S_STAR[0], y_s=S_STAR[1], z_o=S_STAR[2],
                                          u=S_STAR[3], w=S_STAR[4], valid=True)
             t0 = time.monotonic()
-            handle = peer.wait_future(client.send_goal_async(goal), 20.0, 'goal acceptance')
-            assert handle.accepted
-            result = peer.wait_future(handle.get_result_async(), timeout, 'the servo result')
+            history = []
+
+            def on_feedback(msg):
+                e = np.asarray(msg.feedback.error)
+                history.append((msg.feedback.iteration, np.max(np.abs(e[:3])) * 1e3))
+            handle = wait_future(client.send_goal_async(goal, feedback_callback=on_feedback),
+                                 20.0)
+            assert handle is not None and handle.accepted, 'goal not accepted'
+            # ask again now and then: on a loaded machine a result response can be lost
+            # (service discovery race); the server keeps the result of a finished goal
+            result = None
+            deadline = time.monotonic() + timeout
+            while result is None and time.monotonic() < deadline:
+                result = wait_future(handle.get_result_async(), 20.0)
+            assert result is not None, f'no servo result within {timeout} s'
             elapsed = time.monotonic() - t0
             gt = truth.wait_for(start=len(truth.messages), timeout=10.0,
                                 what='ground truth after the goal')
@@ -92,6 +112,8 @@ def _run_goal(variant, run_dir, timeout=240.0):
           f'\n  measured final error [mm, mm, mm, 1, 1] = '
           f'{np.round(np.asarray(res.final_error) * scale, 4)}; {res.message}'
           f'\n  true final error (sim/ground_truth)   = {np.round(true_error * scale, 4)}'
+          f'\n  max position error per iteration, mm: '
+          f'{" ".join(f"{i}:{e:.3f}" for i, e in history)}'
           f'\n  exit codes {codes}', flush=True)
     if egm is not None:
         print(f'  egm_status: received {egm.packets_received} lost {egm.packets_lost} '
