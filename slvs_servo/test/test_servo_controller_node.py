@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.action import ActionClient
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.parameter import Parameter
 from scipy.linalg import expm
 from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
@@ -24,10 +25,12 @@ from slvs_servo.features import features_from_pose, pose_from_features
 
 S_STAR = [0.05, 0.0, 0.45, 0.8, 1.0]
 S_0 = [0.03, 0.0, 0.5, 0.5, -0.2]
-# lambda dt = 0.5: a late step timer under load (a longer move) must not destabilise it
+# lambda dt = 0.5: a late step timer under load (a longer move) must not destabilise it;
+# settle_time: under load the zero Twist can reach the rig after the capture request, and
+# features of a still-moving rig are a delay that destabilises the loop
 FAST = {'gain': 2.0, 'step_time': 0.25, 'max_linear_speed': 0.5, 'max_angular_speed': 2.0,
         'max_linear_acceleration': 0.0, 'max_angular_acceleration': 0.0,
-        'settle_time': 0.0, 'position_tolerance': 2e-4,
+        'settle_time': 0.15, 'position_tolerance': 2e-4,
         'angle_tolerance': math.radians(0.05), 'interaction': 'mean'}
 
 
@@ -47,7 +50,12 @@ def _twist(msg):
 
 
 class FakeRig:
-    """Robot + camera + trigger driver stand-in."""
+    """Robot + camera + trigger driver stand-in.
+
+    Motion is integrated on the Twists' source timestamps (system time), so a lagging
+    test process does not change how far the rig moves; a capture waits (bounded) for the
+    robot to stop, as a real exposure after the stop would.
+    """
 
     def __init__(self, peer, s0, valid=True, stamp_age=0.0, latency=0.0):
         self.peer = peer
@@ -55,43 +63,60 @@ class FakeRig:
         self.valid = valid
         self.stamp_age = stamp_age
         self.latency = latency
-        self.lock = threading.Lock()
+        self.lock = threading.Condition()
         self.twist = np.zeros(6)
-        self.t_last = None
+        self.t_twist = self.t_last = None
         self.twists = []
         self.times = []
         self.captures = 0
         node = peer.node
         self.pub = node.create_publisher(ServoFeatures, 'features', 10)
         self.sub = node.create_subscription(Twist, 'cmd_vel', self._on_twist, 100)
-        self.srv = node.create_service(Capture, 'capture', self._on_capture)
+        # its own group: the capture waits for the zero Twist, which must still get through
+        self.srv = node.create_service(Capture, 'capture', self._on_capture,
+                                       callback_group=ReentrantCallbackGroup())
 
     def _advance(self, now):
-        if self.t_last is not None:
-            dt = min(now - self.t_last, 0.1)
+        """Integrate up to `now`; a twist is held for at most 0.1 s after it arrived."""
+        if self.t_last is not None and np.any(self.twist):
+            dt = max(0.0, min(now, self.t_twist + 0.1) - self.t_last)
             v, w = self.twist[:3], self.twist[3:]
             M = np.zeros((4, 4))
             M[:3, :3] = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]
             M[:3, 3] = v
             self.c_T_pipe = expm(-dt * M) @ self.c_T_pipe
+            if now >= self.t_twist + 0.1:
+                self.twist = np.zeros(6)     # the downstream command timeout
         self.t_last = now
 
-    def _on_twist(self, msg):
+    def _on_twist(self, msg, info):
         with self.lock:
-            self._advance(time.monotonic())
+            now = info['source_timestamp'] * 1e-9
+            self._advance(now)
             self.twist = _twist(msg)
+            self.t_twist = now
             self.twists.append(self.twist)
-            self.times.append(time.monotonic())
+            self.times.append(now)
+            self.lock.notify_all()
 
-    def features(self):
+    def features(self, at_rest=False):
+        """The exact features now, or (at_rest) once the robot has stopped.
+
+        The capture callback may run before a queued zero Twist under load (two entities
+        of one executor); a real capture exposes after the stop, so it measures where the
+        robot stops at the latest: 0.1 s after the last Twist.
+        """
         with self.lock:
-            self._advance(time.monotonic())
+            now = time.time()
+            if at_rest and np.any(self.twist):
+                now = max(now, self.t_twist + 0.1)
+            self._advance(now)
             return features_from_pose(self.c_T_pipe)
 
-    def publish(self):
+    def publish(self, at_rest=False):
         stamp = self.peer.node.get_clock().now() - rclpy.duration.Duration(
             seconds=self.stamp_age)
-        msg = _features_msg(self.features(), stamp.to_msg(), self.valid,
+        msg = _features_msg(self.features(at_rest), stamp.to_msg(), self.valid,
                             '' if self.valid else 'axis fit failed')
         if self.latency > 0.0:   # a slow pipeline: stamped at the capture, published later
             threading.Timer(self.latency, self.pub.publish, (msg,)).start()
@@ -100,7 +125,9 @@ class FakeRig:
 
     def _on_capture(self, request, response):
         self.captures += 1
-        self.publish()
+        with self.lock:
+            self.lock.wait_for(lambda: not np.any(self.twist), timeout=2.0)
+        self.publish(at_rest=True)
         response.success = True
         response.frames = 20
         return response
@@ -138,7 +165,16 @@ def test_step_mode_converges_through_capture(peer):
             NodeProcess('slvs_servo', 'servo_controller', params=FAST) as node:
         _, handle = _send(peer, _goal(), feedback.append)
         result = peer.wait_future(handle.get_result_async(), 60.0, 'the servo result').result
-        assert result.converged, result.message
+        moves, start = [], None
+        for tt, tw in zip(rig.times, rig.twists):
+            if np.any(tw) and start is None:
+                start = tt
+            elif not np.any(tw) and start is not None:
+                moves.append(round(tt - start, 3))
+                start = None
+        assert result.converged, (result.message, moves, [
+            round(float(np.linalg.norm(f.feedback.error)), 4) for f in feedback],
+            node.output()[-3000:])
         # each iteration: one capture, one feedback; the exact plant converges in a few
         assert 2 <= result.iterations <= 30
         assert len(feedback) == result.iterations
@@ -149,8 +185,8 @@ def test_step_mode_converges_through_capture(peer):
             [result.final_features.x_o, result.final_features.y_s, result.final_features.z_o,
              result.final_features.u, result.final_features.w]) - S_STAR, atol=1e-12)
         # the last command is an explicit zero, and moves were republished between stops
-        wait_until(lambda: rig.twists, 5.0, what='twists')
-        assert not np.any(rig.twists[-1])
+        wait_until(lambda: rig.twists and not np.any(rig.twists[-1]), 5.0,
+                   what='a zero twist last')
         assert len(rig.twists) > 3 * result.iterations
         for t in rig.twists:
             assert np.linalg.norm(t[:3]) <= FAST['max_linear_speed'] + 1e-12
