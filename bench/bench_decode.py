@@ -61,14 +61,23 @@ def naive_decode(frames, ps, min_mod=4.0):
 
 
 def interleaved(fns, repeat):
-    """Best and median ms of each function, runs interleaved so load hits all alike."""
+    """Best and median wall ms, and best process CPU ms, of each function.
+
+    Runs are interleaved so that load from other processes hits all alike; the CPU time
+    (all threads of this process) is robust to that load: on idle cores the wall time of a
+    kernel that scales is about CPU / threads.
+    """
     times = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
+            c0 = time.process_time()
             t0 = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t0)
-    return {k: (1e3 * min(v), 1e3 * float(np.median(v))) for k, v in times.items()}
+            cpu[k].append(time.process_time() - c0)
+    return {k: (1e3 * min(v), 1e3 * float(np.median(v)), 1e3 * min(cpu[k]))
+            for k, v in times.items()}
 
 
 def bench_size(h, w, repeat, ps):
@@ -86,20 +95,28 @@ def bench_size(h, w, repeat, ps):
     }, repeat)
 
     sd = dec.StreamingDecoder(ps, h, w, params)
-    per_frame, last = [], []
+    per_frame, last, per_frame_cpu, last_cpu = [], [], [], []
     for _ in range(repeat):
         sd.reset()
         for i in range(ps.count):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             sd.add(i, frames[i])
             dt = time.perf_counter() - t0
+            dc = time.process_time() - c0
             (last if i == ps.count - 1 else per_frame).append(dt)
+            (last_cpu if i == ps.count - 1 else per_frame_cpu).append(dc)
         sd.finish()
     g0_last = ps.groups[0].steps - 1
-    per_frame_ms = 1e3 * np.array(per_frame).reshape(repeat, -1)
-    acc_ms = np.delete(per_frame_ms, g0_last, axis=1)
-    rows['stream/frame (accumulate)'] = (float(acc_ms.min()), float(np.median(acc_ms)))
-    rows['stream/last (map ready)'] = (1e3 * min(last), 1e3 * float(np.median(last)))
+
+    def accumulate_only(values):
+        return np.delete(1e3 * np.array(values).reshape(repeat, -1), g0_last, axis=1)
+
+    acc_ms = accumulate_only(per_frame)
+    rows['stream/frame (accumulate)'] = (float(acc_ms.min()), float(np.median(acc_ms)),
+                                         float(accumulate_only(per_frame_cpu).min()))
+    rows['stream/last (map ready)'] = (1e3 * min(last), 1e3 * float(np.median(last)),
+                                       1e3 * min(last_cpu))
     rows.update(interleaved({'naive numpy per-frame loop': lambda: naive_decode(frames, ps)},
                             max(1, repeat // 5)))
     rows.update(interleaved({'reference (numpy backend)': lambda: dec.decode(
@@ -107,11 +124,14 @@ def bench_size(h, w, repeat, ps):
 
     print(f'\n{w} x {h}, {ps.count} frames ({" + ".join(str(g.steps) for g in ps.groups)}), '
           f'uint8, {nb.get_num_threads()} threads')
-    for name, (b, med) in rows.items():
-        print(f'  {name:32s} best {b:9.2f} ms   median {med:9.2f} ms')
+    for name, (b, med, c) in rows.items():
+        print(f'  {name:32s} best {b:9.2f} ms   median {med:9.2f} ms   cpu {c:9.2f} ms')
     d = rows['decode (numba, batch)'][0]
+    c = rows['decode (numba, batch)'][2]
     print(f'  naive / decode = {rows["naive numpy per-frame loop"][0] / d:6.1f} x   '
-          f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x   (best)')
+          f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x   (best wall)')
+    print(f'  naive / decode = {rows["naive numpy per-frame loop"][2] / c:6.1f} x   '
+          f'decode / floor = {c / rows["floor (read all frames once)"][2]:5.2f} x   (cpu)')
 
 
 def main():

@@ -203,47 +203,6 @@ def _row_step(sa, ca, norm, period, thr, tol, need_m, wrap, lo, u, m, r):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_last(sa, ca, norm, period, thr, tol, wrap, lo, u, r, mx, sat, up, mod, reason, valid,
-              counts):
-    """`_row_step` of the last group fused with `_row_out`: one pass writes the outputs."""
-    inv_period = _ONE / period
-    tol_px = tol * period
-    thr2 = (thr / norm) * (thr / norm)
-    inv_wrap = _ONE / wrap if wrap > _ZERO else _ZERO
-    n0 = 0
-    n1 = 0
-    n2 = 0
-    n3 = 0
-    for x in range(up.shape[0]):
-        sv = sa[x]
-        cv = ca[x]
-        q = sv * sv + cv * cv
-        t = atan2_f32(sv, cv) * _INV_2PI
-        uc = u[x]
-        k = np.floor(uc * inv_period - t + _HALF)
-        un = (k + t) * period
-        low = _U8_LOW if not (q >= thr2) else _U8_VALID
-        bad = _U8_ORDER if not (abs(uc - un) <= tol_px) else _U8_VALID
-        un = un - wrap * np.floor((un - lo) * inv_wrap)
-        rr = r[x]
-        rr = rr if rr != _U8_VALID else (low if low != _U8_VALID else bad)
-        rr = _U8_SAT if mx[x] >= sat else rr
-        ok = rr == _U8_VALID
-        up[x] = un if ok else _NAN
-        mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
-        reason[x] = rr
-        valid[x] = ok
-        n0 += rr == _U8_VALID
-        n1 += rr == _U8_LOW
-        n2 += rr == _U8_ORDER
-        n3 += rr == _U8_SAT
-    counts[0] += n0
-    counts[1] += n1
-    counts[2] += n2
-    counts[3] += n3
-
-
-@nb.njit(fastmath=_FM, cache=True)
 def _row_out(u, m, r, mx, sat, up, mod, reason, valid, counts):
     n0 = 0
     n1 = 0
@@ -347,18 +306,14 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, l
                 if g == 0:
                     _row_unit(sa[j], ca[j], norms[g], periods[g], lo, thresholds[g], last,
                               u[j], m[j], r[j])
-                    if last:
-                        y = y0 + j
-                        _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y],
-                                 valid[y], counts[b])
-                elif last:
-                    y = y0 + j
-                    _row_last(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, wrap,
-                              lo, u[j], r[j], mx[j], sat, up[y], mod[y], reason[y],
-                              valid[y], counts[b])
                 else:
-                    _row_step(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, False,
-                              _ZERO, lo, u[j], m[j], r[j])
+                    _row_step(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, last,
+                              wrap if last else _ZERO, lo, u[j], m[j], r[j])
+                if last:
+                    # while the row's buffers are still in L1
+                    y = y0 + j
+                    _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y],
+                             valid[y], counts[b])
 
 
 @nb.njit(fastmath=_FM, cache=True)
