@@ -15,16 +15,20 @@
     bind_address: 127.0.0.1
     controller_address: 127.0.0.1
     command_timeout: 0.1
+    status_rate: 100.0                   # Hz: the path optimizer watches for a stopped session
 /slvs/sim_egm_robot:
   ros__parameters:
     bridge_address: 127.0.0.1
     local_address: 127.0.0.1
     cycle: 0.004
-    # MoveL between points takes time (v250, as on the robot): the EGM session is stopped
-    # while it runs, so egm_bridge sees the next session start and re-anchors its
-    # reference at the new point. (A jump MoveL restarts the session in the same cycle,
-    # unseen by the bridge, which then drives the robot back to its old reference.)
-    cond_time: 0.0
-    move_linear_speed: 0.25              # m/s
-    move_angular_speed: 1.0              # rad/s
+    # The emulator's MoveL jumps and restarts the EGM session in the same cycle, unseen by
+    # egm_bridge, which would pull the robot back to its old reference. So sessions end
+    # when the robot rests (tight bounds for cond_time, as EGMRunPose's \CondTime) and
+    # restart restart_delay later; the emulated RAPID program (SimRapidController) starts
+    # each MoveL while the session is stopped, and the bridge anchors the new session at
+    # the new point. The bounds are tight so that no moving step ever ends a session.
+    cond_time: 0.3
+    restart_delay: 0.05
+    convergence_linear: 1.0e-7           # m
+    convergence_angular: 1.0e-6          # rad
     auto_restart: true

@@ -157,6 +157,11 @@ class SimRapidController:
         self._move_pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
         self._flange = _LatestPose(node, 'sim/flange_pose')
         self._robot = _LatestPose(node, 'robot/pose')
+        self._mci = [(0.0, 0)]
+        from slvs_msgs.msg import EgmStatus
+        node.create_subscription(EgmStatus, 'robot/egm_status',
+                                 lambda m: self._mci.append((time.monotonic(), m.mci_state)),
+                                 10)
         self._move_timeout = move_timeout
         self._stop = False
         self.error = None
@@ -181,6 +186,30 @@ class SimRapidController:
                 self._cond.wait(0.1)
             return not self._stop
 
+    def _move_between_sessions(self, k, msg):
+        """MoveL while the EGM session is stopped (egm_bridge released its reference).
+
+        Returns the time the move was sent.
+        """
+        asked = time.monotonic()
+        if not wait_until(lambda: self._mci[-1][0] > asked and self._mci[-1][1] != 3,
+                          self._move_timeout, 0.002):
+            raise CellError(f'the EGM session did not stop before MoveL to point {k} '
+                            f'within {self._move_timeout} s')
+        sent = time.monotonic()
+        self._move_pub.publish(msg)
+        return sent
+
+    def _holds(self, world_T_e, sent):
+        """The flange reached `world_T_e` after `sent` and stays there for 0.5 s."""
+        if not wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
+                self._flange.fresh(sent)), self._move_timeout):
+            return False
+        held = time.monotonic() + 0.5
+        wait_until(lambda: time.monotonic() > held, 1.0)
+        T_now = wait_until(lambda: self._flange.fresh(held), 5.0)
+        return T_now is not None and pose_close(T_now, world_T_e, 1e-4, 1e-3)
+
     def _program(self):
         from geometry_msgs.msg import PoseStamped
         try:
@@ -202,17 +231,17 @@ class SimRapidController:
                     raise CellError('nobody listens on sim/move_flange (sim_egm_robot)')
                 sent = time.monotonic()
                 here = wait_until(lambda: self._flange.fresh(sent - 1.0), 5.0)
-                # a zero-length MoveL is skipped (the emulator's timed MoveL divides by its
-                # duration); the robot is already there and its session keeps running
+                # a zero-length MoveL is skipped: the robot is there, its session runs
                 if here is None or not pose_close(here, world_T_e, 1e-7, 1e-6):
-                    self._move_pub.publish(msg)
-                else:
-                    sent -= 1.0
-                ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
-                    self._flange.fresh(sent)), self._move_timeout)
-                if not ok:
-                    raise CellError(f'MoveL to point {k} did not arrive within '
-                                    f'{self._move_timeout} s (sim/flange_pose)')
+                    for attempt in range(5):
+                        sent = self._move_between_sessions(k, msg)
+                        if self._holds(world_T_e, sent):
+                            break
+                    else:
+                        raise CellError(f'the EGM session did not hold the robot at point {k} '
+                                        f'after MoveL (egm_bridge kept an old reference)')
+                elif not self._holds(world_T_e, sent - 1.0):
+                    raise CellError(f'the robot is not at point {k}')
                 arrived = time.monotonic()
                 if self._camera is not None:
                     world_T_c = world_T_e @ self._e_T_c
@@ -221,7 +250,7 @@ class SimRapidController:
                     if not ok:
                         raise CellError(f'the simulated camera did not follow MoveL to point '
                                         f'{k} within {self._move_timeout} s (sim/camera_pose)')
-                # the new EGM session: the bridge reports the pose it now starts from
+                # the bridge reports the pose the session started from
                 ok = wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
                     self._robot.fresh(arrived)), self._move_timeout)
                 if not ok:
@@ -230,16 +259,6 @@ class SimRapidController:
                     raise CellError(f'no EGM feedback at point {k} within '
                                     f'{self._move_timeout} s (robot/pose at {got}, MoveL '
                                     f'target {np.round(world_T_e[:3, 3], 5).tolist()})')
-                # EGMRunPose: the new session holds the robot at the point (a bridge that
-                # kept its old reference would pull it back within a few cycles)
-                held = time.monotonic() + 0.3
-                wait_until(lambda: time.monotonic() > held, 1.0)
-                T_now = self._flange.fresh(held)
-                if T_now is None:
-                    T_now = wait_until(lambda: self._flange.fresh(held), 5.0)
-                if T_now is None or not pose_close(T_now, world_T_e, 1e-4, 1e-3):
-                    raise CellError(f'the EGM session did not hold the robot at point {k} '
-                                    f'after MoveL (egm_bridge kept an old reference?)')
                 # EGMActPose / EGMRunPose \NoWaitCond: the session runs, the PC servos
                 self.set('bSlvsAtPoint', 'TRUE')
                 if not self._wait_var('bSlvsConverged', 'TRUE'):
