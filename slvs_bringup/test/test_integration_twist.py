@@ -73,10 +73,13 @@ def test_one_path_point_converges(twist_run, tmp_path):
             c = conns['/slvs/' + t]
             assert c.msgtype == ty and c.msgdef.data.strip() and c.digest.startswith('RIHS01_')
             assert c.msgcount > 0, t
-        got = [deserialize_message(bytes(d), ServoStatus)
-               for c, _, d in r.messages([conns['/slvs/servo/status']])]
-    # every status message the probe saw, in order, is in the bag
-    assert got == status.messages
+        got = [bytes(d) for c, _, d in r.messages([conns['/slvs/servo/status']])]
+    # every status message the probe saw, in order, is in the bag (compared as plain data:
+    # the status carries NaN errors before the first iteration)
+    from slvs_bringup.graph import message_to_plain
+    assert [message_to_plain(deserialize_message(d, ServoStatus)) for d in got] == \
+        [message_to_plain(m) for m in status.messages]
+    assert ServoStatus.CONVERGED in [deserialize_message(d, ServoStatus).state for d in got]
     assert rec['converged'], rec['message']
     assert store.done_indices() == [0]
     rows, summary = twist_run.evaluate(store.results())
