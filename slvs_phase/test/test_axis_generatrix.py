@@ -33,8 +33,10 @@ def pose_for(s, roll=0.3):
 
 
 def rotated_rig(angle_deg, axis, binning=2):
-    """The default rig with the projector turned about `axis` (camera frame) through its
-    own centre (the projector keeps its place 0.1 m left of the camera)."""
+    """Return the default rig with the projector turned about `axis` (camera frame).
+
+    The projector turns through its own centre: it keeps its place 0.1 m left of the camera.
+    """
     rig = default_rig(binning)
     ax = np.asarray(axis, float) / np.linalg.norm(axis)
     c_R_p = Rotation.from_rotvec(np.radians(angle_deg) * ax).as_matrix()

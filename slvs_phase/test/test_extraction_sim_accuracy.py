@@ -73,8 +73,11 @@ def test_rotated_projector_accuracy(angle):
 
 
 def twist_pose(xi):
-    """exp of a twist (v, omega) as a 4 x 4 (first order in the small twists used here is
-    not enough for a 1e-6 comparison, so the exact SE(3) exponential via scipy)."""
+    """Return the SE(3) exponential of a twist (v, omega) as a 4 x 4.
+
+    First order in the small twists used here is not enough for a 1e-6 comparison, so
+    this is the exact exponential.
+    """
     v, om = np.asarray(xi[:3], float), np.asarray(xi[3:], float)
     th = np.linalg.norm(om)
     R = Rotation.from_rotvec(om).as_matrix()

@@ -1,14 +1,16 @@
 """The feature_extractor node: phase map in, cylinder axis, seam centre and servo features out.
 
-Subscribes
+Subscribes:
     phase/map (sensor_msgs/Image 32FC1, U_p in projector px, NaN invalid; reliable, depth 2)
     camera/camera_info, projector/camera_info (sensor_msgs/CameraInfo; reliable, transient
     local) unless `calibration_file` is set; the projector convention is
     slvs_phase.calibration.rig_to_camera_info_fields.
-Publishes (stamps carried from the phase map)
+
+Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
-Parameters
+
+Parameters:
     radius (m, pipe outer radius), method ('generatrix' | 'cylinder_fit'),
     calibration_file (rig YAML; '' = from camera_info topics; read-only).
 
