@@ -84,7 +84,7 @@ class RigGeometry:
         return self.fxp * Pp[..., 0] / Pp[..., 2] + self.cxp
 
     def points(self, up, cols, rows):
-        """Triangulate camera-frame points (..., 3), m, from `up` at pixels (cols, rows)."""
+        """Triangulate `up` at pixels (cols, rows) into camera-frame points, shape (..., 3), m."""
         uc = self.u_col[cols]
         vc = self.v_row[rows]
         Z = 1.0 / self.inverse_depth_uv(up, uc, vc)

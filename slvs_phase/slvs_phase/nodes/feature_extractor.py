@@ -10,7 +10,7 @@ Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
 
-Parameters:
+ROS parameters:
     radius (m, pipe outer radius), method ('generatrix' | 'cylinder_fit'),
     calibration_file (rig YAML; '' = from camera_info topics; read-only).
 
