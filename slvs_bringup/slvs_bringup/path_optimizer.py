@@ -187,7 +187,7 @@ class SimRapidController:
             return not self._stop
 
     def _move_between_sessions(self, k, msg):
-        """MoveL while the EGM session is stopped (egm_bridge released its reference).
+        """Send the MoveL while the EGM session is stopped (egm_bridge released its reference).
 
         Returns the time the move was sent.
         """
