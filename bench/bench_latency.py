@@ -69,7 +69,7 @@ import sys, time, rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 rclpy.init()
-n = rclpy.create_node('bench_echo')
+n = rclpy.create_node('bench_echo', namespace='slvs')
 pub = n.create_publisher(Image, 'bench/back', 10)
 n.create_subscription(Image, 'bench/out', lambda m: pub.publish(Image(header=m.header)), 10)
 try:
