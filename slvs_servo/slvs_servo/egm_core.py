@@ -318,6 +318,14 @@ class EgmBridgeCore:
         self._v = np.zeros(3)
         self._w = np.zeros(3)
 
+    def tracking_error(self, base_T_tool_fb):
+        """(distance m, angle rad) from the reference to a fed-back pose; (0, 0) unanchored."""
+        if self._ref is None:
+            return 0.0, 0.0
+        fb = np.asarray(base_T_tool_fb, dtype=np.float64)
+        d = float(np.linalg.norm(fb[:3, 3] - self._ref[:3, 3]))
+        return d, float(np.linalg.norm(rotation_log(fb[:3, :3] @ self._ref[:3, :3].T)))
+
     def map_twist(self, twist6, base_R_tool):
         """Camera twist -> tool twist in base axes: (v (3,), w (3,)), m/s and rad/s."""
         xi = self.tool_V_c @ np.asarray(twist6, dtype=np.float64)

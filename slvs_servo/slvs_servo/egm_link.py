@@ -11,6 +11,7 @@ address but the configured controller are counted and ignored; packets that do n
 as an EgmRobot with a header and a fed-back cartesian pose are counted and dropped.
 """
 
+from collections import deque
 from dataclasses import dataclass
 import math
 import socket
@@ -253,19 +254,27 @@ class EgmBridgeLink:
         keep it short (store, don't publish).
     clock : callable
         Monotonic time source, s (the one `core.set_twist` is stamped with).
+    reanchor_distance, reanchor_angle : float
+        A fed-back pose this far (m, rad) from the reference cannot come from tracking it:
+        the robot was moved between sessions unseen (a MoveL with no stopped packet or
+        silence in between). The link re-anchors there rather than pull the robot back.
     """
 
     def __init__(self, core, bind_address='127.0.0.1', port=6511,
                  controller_address='127.0.0.1', controller_port=0, session_timeout=0.5,
-                 on_sample=None, clock=time.monotonic):
+                 on_sample=None, clock=time.monotonic, reanchor_distance=0.01,
+                 reanchor_angle=math.radians(3.0)):
         self.core = core
         self.controller_address = str(controller_address)
         self.controller_port = int(controller_port)
         self.on_sample = on_sample
         self.clock = clock
         self.tracker = PacketTracker(session_timeout)
+        self.reanchor_distance = float(reanchor_distance)
+        self.reanchor_angle = float(reanchor_angle)
         self._stats = LinkStats()
         self._stats_lock = threading.Lock()
+        self._arrivals = deque(maxlen=250)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((bind_address, int(port)))
@@ -281,6 +290,7 @@ class EgmBridgeLink:
         self.last_sample = None
         self.last_sender = None
         self.last_error = ''
+        self.last_event = ''
 
     @property
     def port(self):
@@ -346,6 +356,12 @@ class EgmBridgeLink:
             return None
         new_session, newest, dt = self.tracker.update(sample, arrival)
         running = sample.mci_state in (MCI_RUNNING, MCI_UNDEFINED)
+        if running and newest and not new_session and self.core.anchored:
+            dist, angle = self.core.tracking_error(sample.base_T_tool)
+            if dist > self.reanchor_distance or angle > self.reanchor_angle:
+                new_session = True
+                self.last_event = (f're-anchored: the fed-back pose is {dist * 1e3:.1f} mm / '
+                                   f'{math.degrees(angle):.2f} deg from the reference')
         if running and (new_session or not self.core.anchored):
             self.core.anchor(sample.base_T_tool)
             with self._stats_lock:
@@ -374,10 +390,14 @@ class EgmBridgeLink:
             s.packets_received += 1
             s.packets_sent += int(sent)
             s.packets_lost = self.tracker.lost
-            if newest and math.isfinite(s.last_arrival) and not new_session:
-                gap = arrival - s.last_arrival
-                s.cycle_time = gap if s.cycle_time == 0.0 else 0.95 * s.cycle_time + 0.05 * gap
+            if new_session:
+                self._arrivals.clear()
             if newest:
+                # mean interval over the last second or so of packets (250 at 4 ms)
+                self._arrivals.append(arrival)
+                if len(self._arrivals) > 1:
+                    s.cycle_time = ((self._arrivals[-1] - self._arrivals[0])
+                                    / (len(self._arrivals) - 1))
                 s.last_arrival = arrival
             s.latency = latency
             s.max_latency = max(s.max_latency, latency)

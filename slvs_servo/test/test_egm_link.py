@@ -18,7 +18,7 @@ from slvs_bringup.testing import wait_until
 from slvs_servo.egm_core import EgmBridgeCore, EgmCommand, EgmLimits, rotation_log
 from slvs_servo.egm_link import build_egm_sensor, EgmBridgeLink, MCI_RUNNING, MCI_STOPPED
 from slvs_servo.egm_link import PacketTracker, parse_egm_robot, RobotSample
-from slvs_sim.egm_controller import EgmControllerCore, parse_egm_sensor
+from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore, parse_egm_sensor
 from slvs_sim.egm_server import EgmControllerServer
 
 
@@ -86,6 +86,20 @@ class Rig:
                     and np.allclose(self.ctl.base_T_tool, ref, atol=2e-6))
         wait_until(rested, timeout, what='the robot at rest on the held reference')
 
+    def active_time(self, since=0):
+        """Seconds of twist the bridge integrated (controller time, per newest packet, each
+        step capped at the core's max_dt), less half of its acceleration ramps."""
+        total, ramp, last_tm = 0.0, 0.0, None
+        for _, sample, command in self.log[since:]:
+            if sample.tm is None or (last_tm is not None and sample.tm <= last_tm):
+                continue
+            if last_tm is not None and command is not None and not command.stale:
+                dt = min((sample.tm - last_tm) / 1000.0, self.core.max_dt)
+                total += dt
+                ramp += dt if 'acceleration' in command.reasons else 0.0
+            last_tm = sample.tm
+        return total - 0.5 * ramp
+
     def close(self):
         self.server.stop()
         self.link.stop()
@@ -103,11 +117,18 @@ def rig_factory():
         r.close()
 
 
-def _check_camera_motion(w_T_c0, w_T_c1, xi, duration, tol_mm, tol_time):
-    """The camera moved by exp(tau [xi]) for some tau near `duration` (fitted)."""
+def _check_camera_motion(w_T_c0, w_T_c1, xi, duration, tol_mm, tol_time, wall=None):
+    """The camera moved by exp(tau [xi]) for some tau near `duration` (fitted).
+
+    `duration` is the bridge's integrated time; `wall` the time the test sent the twist
+    for, plus the timeout: they differ when a loaded machine stalls the emulator for more
+    than max_dt (that much of the stall is not integrated, by design).
+    """
     log = _se3_log(np.linalg.inv(w_T_c0) @ w_T_c1)
     tau = float(log @ xi / (xi @ xi))
     assert tau == pytest.approx(duration, abs=tol_time)
+    if wall is not None:
+        assert wall - 0.2 < tau < wall + 0.02
     expected = w_T_c0 @ expm(_xi_hat(xi) * tau)
     assert np.linalg.norm(w_T_c1[:3, 3] - expected[:3, 3]) * 1000 < tol_mm
     angle = np.linalg.norm(rotation_log(expected[:3, :3].T @ w_T_c1[:3, :3]))
@@ -169,11 +190,12 @@ def test_twist_moves_the_emulated_robot(rig_factory):
     rig.settle()
     w_T_c1 = rig.ctl.base_T_flange @ E_T_C
     # the accel ramp costs v / (2 a) = 10 ms; scheduling noise a few cycles
-    _check_camera_motion(w_T_c0, w_T_c1, xi, duration - 0.01, tol_mm=0.05, tol_time=0.03)
+    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(), tol_mm=0.05, tol_time=0.01,
+                         wall=duration)
     st = rig.link.stats()
     assert st.packets_sent == st.packets_received > 100 and st.sessions == 1
     assert st.packets_foreign == st.packets_malformed == 0
-    assert 0.003 < st.cycle_time < 0.006
+    assert 0.0035 < st.cycle_time < 0.01        # 4 ms; a loaded machine drops some
 
 
 def test_timeout_stops_the_robot_within_the_bound(rig_factory):
@@ -212,8 +234,10 @@ def test_limits_and_workspace_hold_under_random_twists_over_udp(rig_factory):
     assert max(np.linalg.norm(c.angular_velocity) for c in commands) <= \
         lim.max_angular_speed * 1.0001
     assert any('workspace' in c.reasons for c in commands)
-    assert worst[0] <= 0.01 + 1e-3                      # box + tracking overshoot
-    assert worst[1] <= math.radians(3) + math.radians(0.2)
+    # box + overshoot: the reference stops at the wall, the robot only a lag later
+    lag = EgmControllerConfig().lag + 2 * 0.004
+    assert worst[0] <= 0.01 + lim.max_linear_speed * lag + 0.5e-3
+    assert worst[1] <= math.radians(3) + lim.max_angular_speed * lag + math.radians(0.1)
 
 
 def test_loss_and_jitter_keep_the_session_running(rig_factory):
@@ -226,7 +250,8 @@ def test_loss_and_jitter_keep_the_session_running(rig_factory):
     duration = time.monotonic() - t0 + rig.core.limits.command_timeout
     rig.settle(timeout=5.0)
     w_T_c1 = rig.ctl.base_T_flange @ E_T_C
-    _check_camera_motion(w_T_c0, w_T_c1, xi, duration - 0.01, tol_mm=0.1, tol_time=0.08)
+    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(), tol_mm=0.1, tol_time=0.02,
+                         wall=duration)
     st = rig.link.stats()
     assert rig.ctl.sessions == 1 and rig.ctl.comm_timeouts == 0 and rig.ctl.running
     assert st.sessions == 1
@@ -245,12 +270,13 @@ def test_controller_restart_is_survived(rig_factory):
     np.testing.assert_allclose(rig.core.anchor_pose, moved, atol=1e-9)
     w_T_c0 = rig.ctl.base_T_flange @ E_T_C
     xi = np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0])
+    since = len(rig.log)
     t0 = time.monotonic()
     rig.send_twist(xi, 0.4)
     duration = time.monotonic() - t0 + rig.core.limits.command_timeout
     rig.settle()
-    _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, duration - 0.01,
-                         tol_mm=0.05, tol_time=0.03)
+    _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(since),
+                         tol_mm=0.05, tol_time=0.01, wall=duration)
 
 
 def test_foreign_sender_and_junk_are_ignored(rig_factory):
@@ -303,3 +329,28 @@ def test_an_error_in_one_cycle_does_not_stop_the_link(rig_factory):
                what='answers after the faults')
     assert rig.link.stats().packets_malformed == 3
     assert 'injected fault' in rig.link.last_error
+
+
+def test_an_unseen_move_between_sessions_re_anchors_instead_of_pulling_back():
+    """A controller that jumps and restarts EGM with no stopped packet in between."""
+    core = EgmBridgeCore(E_T_C)
+    link = EgmBridgeLink(core, port=0)
+    try:
+        ctl = EgmControllerCore(W_T_E0, now=0.0)
+        t = 0.0
+        for _ in range(10):
+            t += 0.004
+            ctl.step(t)
+            link.handle(ctl.robot_message(t), ('127.0.0.1', 9), t)
+        assert link.stats().sessions == 1
+        moved = _pose([0.0, 0.0, 0.2], [0.03, 0.0, 0.0]) @ W_T_E0
+        ctl.move_to(moved, t)
+        ctl.start_session(t)                   # no stopped cycle: invisible to the bridge
+        for _ in range(3):
+            t += 0.004
+            ctl.step(t)
+            link.handle(ctl.robot_message(t), ('127.0.0.1', 9), t)
+        assert link.stats().sessions == 2 and 're-anchored' in link.last_event
+        np.testing.assert_allclose(core.reference, moved, atol=1e-9)
+    finally:
+        link.stop()

@@ -17,7 +17,8 @@ The emulated controller runs EGMRunPose sessions on one EGM tool:
   ends a session on convergence), or on `stop_session`. With `auto_restart` a new session
   starts `restart_delay` s later (the RAPID loop retrying).
 - MoveL: `move_to` ends any session, moves the flange to a pose (at once or at a set
-  speed, 'moving'), then starts a new session from there.
+  speed, 'moving'), then starts a new session from there after `restart_delay` (at least
+  3 cycles, so the stopped state is always visible in the stream).
 
 Units: SI inside (m, rad, s, 4 x 4 poses, base = world); the wire's mm / deg / quaternion
 [u0 = w, ...] only in `robot_message` and `parse_egm_sensor`. Time `now` is any monotonic
@@ -350,10 +351,12 @@ class EgmControllerCore:
             self._event(f'MoveL started ({duration:.3f} s)')
 
     def _finish_move(self, t):
+        # RAPID goes on to EGMActPose / EGMRunPose: the new session starts restart_delay
+        # (at least 3 cycles) later, so a PC sees EGM stopped in between even after a jump
         self._move = None
         self.session = STOPPED
+        self._restart_at = t + max(self.config.restart_delay, 3 * self.config.cycle)
         self._event('MoveL done')
-        self.start_session(t)
 
     # -- EGM input -----------------------------------------------------------------------
     def receive(self, sample, now):

@@ -185,19 +185,28 @@ def test_cond_time_convergence_ends_the_session():
 
 
 def test_move_to_jumps_or_moves_at_speed_then_starts_a_session():
-    ctl = EgmControllerCore(W_T_E0, now=0.0)
+    ctl = EgmControllerCore(W_T_E0, EgmControllerConfig(restart_delay=0.1), now=0.0)
     target = _pose([0.1, 0.0, 0.0], [0.01, 0.02, 0.0]) @ W_T_E0
     ctl.move_to(target, 0.0)
     np.testing.assert_allclose(ctl.base_T_flange, target, atol=1e-12)
+    # even after a jump the stream shows EGM stopped before the new session starts
+    m = egm_pb2.EgmRobot()
+    m.ParseFromString(ctl.robot_message(0.0))
+    assert ctl.session == STOPPED and m.mciState.state == egm_pb2.EgmMCIState.MCI_STOPPED
+    t = _run(ctl, 0.0, 0.1 - CYCLE)
+    assert ctl.session == STOPPED
+    t = _run(ctl, t, 0.1 + CYCLE)
     assert ctl.running and ctl.sessions == 2
     back = W_T_E0
-    ctl.move_to(back, 0.0, linear_speed=0.1, angular_speed=1.0)   # 22.4 mm at 0.1 m/s
+    ctl.move_to(back, t, linear_speed=0.1, angular_speed=1.0)     # 22.4 mm at 0.1 m/s
     assert ctl.session == MOVING
-    t = _run(ctl, 0.0, 0.2)
+    t1 = _run(ctl, t, t + 0.2)
     assert ctl.session == MOVING
-    _run(ctl, t, math.hypot(0.01, 0.02) / 0.1 + CYCLE)
-    assert ctl.running and ctl.sessions == 3
+    t1 = _run(ctl, t1, t + math.hypot(0.01, 0.02) / 0.1 + CYCLE)
+    assert ctl.session == STOPPED
     np.testing.assert_allclose(ctl.base_T_flange, back, atol=1e-9)
+    _run(ctl, t1, t1 + 0.1 + CYCLE)
+    assert ctl.running and ctl.sessions == 3
 
 
 def test_tool_frame_and_bad_inputs():

@@ -126,6 +126,7 @@ class EgmBridge(Node):
         self._last_published_seqno = None
         self._warned_clip = 0.0
         self._logged_error = ''
+        self._logged_event = ''
         self.create_timer(1.0 / self._p('state_rate'), self._publish_state)
         self.create_timer(1.0 / self._p('status_rate'), self._publish_status)
         self._link.start()
@@ -224,6 +225,9 @@ class EgmBridge(Node):
                 time.monotonic() - self._warned_clip > 1.0:
             self._warned_clip = time.monotonic()
             self.get_logger().warning(msg.message)
+        if self._link.last_event != self._logged_event:
+            self._logged_event = self._link.last_event
+            self.get_logger().warning(self._logged_event)
         if self._link.last_error != self._logged_error:
             self._logged_error = self._link.last_error
             self.get_logger().error(f'EGM cycle failed (packet dropped): {self._logged_error}')
