@@ -73,6 +73,13 @@ class EgmBridge(Node):
                       'controller silence (s) after which the link is down and the next '
                       'packet starts a new session', floating_point_range=_float_range(0.01, 10),
                       **ro)
+        self._declare('reanchor_distance', 0.01,
+                      'a fed-back pose this far (m) from the reference means the robot was '
+                      'moved between sessions unseen: re-anchor there', **ro,
+                      floating_point_range=_float_range(1e-3, 1.0))
+        self._declare('reanchor_angle', math.radians(3.0),
+                      'the same for the orientation, rad', **ro,
+                      floating_point_range=_float_range(1e-3, math.pi))
         self._declare('state_rate', 100.0, 'rate of robot/pose and robot/joint_states, Hz',
                       floating_point_range=_float_range(1, 250), **ro)
         self._declare('status_rate', 10.0, 'rate of robot/egm_status, Hz',
@@ -114,7 +121,8 @@ class EgmBridge(Node):
         self._link = EgmBridgeLink(
             self._core, self._p('bind_address'), self._p('port'),
             self._p('controller_address'), self._p('controller_port'),
-            self._p('session_timeout'))
+            self._p('session_timeout'), reanchor_distance=self._p('reanchor_distance'),
+            reanchor_angle=self._p('reanchor_angle'))
         self._tool_T_e = np.linalg.inv(e_T_tool)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
