@@ -61,7 +61,7 @@ def test_one_path_point_converges(twist_run, tmp_path):
         # the goal's last status, then stop recording
         status.wait_for(lambda m: m.state == ServoStatus.CONVERGED, 10.0)
         wait_until(lambda: rec_node.counts['/slvs/servo/status'] >= len(status.messages),
-                   10.0)
+                   30.0, what='the recorder to catch up with the status probe')
     finally:
         rec_node.close()
         peer.close()

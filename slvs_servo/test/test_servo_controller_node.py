@@ -195,6 +195,13 @@ def test_step_mode_converges_through_capture(peer):
         status.wait_for(lambda m: m.state == ServoStatus.CONVERGED, 5.0)
         assert {ServoStatus.MOVING, ServoStatus.WAITING_FEATURES} <= states | {
             m.state for m in status.messages}
+        # A later goal that aborts, in the same process: rclpy refuses one call site that
+        # logs at info and then at warning, which once killed the node here.
+        rig.valid = False
+        _, handle = _send(peer, _goal())
+        result = peer.wait_future(handle.get_result_async(), 60.0, 'the second result').result
+        assert not result.converged and 'features lost' in result.message
+        assert node.alive(), node.output()[-3000:]
         assert node.stop() == 0
 
 

@@ -448,8 +448,12 @@ class ServoController(Node):
             return
         self._stop()
         g.outcome = (outcome, message)
-        log = self.get_logger().info if outcome == 'succeeded' else self.get_logger().warning
-        log(f'servo_to {outcome} after {g.session.iteration} iterations: {message}')
+        # Two call sites: rclpy refuses one call site logging at changing severities.
+        text = f'servo_to {outcome} after {g.session.iteration} iterations: {message}'
+        if outcome == 'succeeded':
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
         self._publish_status(message, state)
         if outcome != 'canceled':
             self._release(g)
