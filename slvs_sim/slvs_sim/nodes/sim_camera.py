@@ -192,8 +192,11 @@ class SimCamera(Node):
         if self._motion_source == 'twist':
             self.create_subscription(Twist, 'cmd_vel', self._on_twist, reliable)
         else:
+            # Keep only the newest pose: under load a backlog of 250 Hz poses would make
+            # the camera trail the robot, and a capture after a move render the old pose.
+            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
             self.create_subscription(PoseStamped, 'sim/flange_pose', self._on_flange,
-                                     reliable)
+                                     latest)
         self._publish_camera_info()
 
         self._queue = deque()
