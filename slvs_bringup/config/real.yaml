@@ -14,5 +14,6 @@
     bind_address: 192.168.125.100      # the PC on the controller network (not 0.0.0.0)
     port: 6511
     controller_address: 192.168.125.1
-    rig_calibration: ''                  # your rig calibration YAML (hand-eye e_T_c)
+    rig_calibration: ''                  # your rig calibration YAML (hand-eye e_T_c, torch e_T_t)
+    tool_from_rig: true                  # EGM runs with \Tool:=tSlvsTorch (docs/rapid/SLVS_PathOpt.mod)
     command_timeout: 0.1

@@ -20,6 +20,7 @@ import tempfile
 import threading
 import time
 
+from slvs_bringup.rosutil import GraphPeer
 import yaml
 
 
@@ -135,31 +136,17 @@ class NodeProcess:
         self.close()
 
 
-class RosPeer:
-    """A private rclpy Context with one node spun in a background thread.
+class RosPeer(GraphPeer):
+    """A private rclpy Context with one node spun in a background thread, for tests.
 
     Use `peer.node` to create publishers, clients and subscriptions from a test without
     touching the global context. Close with `close()` (or use as a context manager).
+    The spinning and shutdown are `slvs_bringup.rosutil.GraphPeer`'s; this adds bounded
+    waits that raise `WaitTimeout`.
     """
 
-    def __init__(self, name='slvs_test_peer', namespace='slvs'):
-        import rclpy
-        from rclpy.executors import MultiThreadedExecutor
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, args=['--ros-args', '--disable-rosout-logs'])
-        self.node = rclpy.create_node(name, namespace=namespace, context=self.context,
-                                      start_parameter_services=False)
-        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self):
-        from rclpy.executors import ExternalShutdownException
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
+    def __init__(self, name='slvs_test_peer', namespace='slvs', threads=2):
+        super().__init__(name, namespace, threads)
 
     def wait_for_subscribers(self, publisher, count=1, timeout=10.0):
         """Wait until `publisher` has at least `count` matched subscriptions."""
@@ -187,21 +174,6 @@ class RosPeer:
         if not done.wait(timeout):
             raise WaitTimeout(f'timed out after {timeout} s waiting for {what}')
         return future.result()
-
-    def close(self):
-        import rclpy
-        # Shut the context down first: the spinning executor then leaves spin() through
-        # ExternalShutdownException before any handle it waits on is destroyed.
-        rclpy.try_shutdown(context=self.context)
-        self._thread.join(5.0)
-        self.executor.shutdown(timeout_sec=2.0)
-        self.node.destroy_node()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 class TopicProbe:
