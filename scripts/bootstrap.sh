@@ -38,9 +38,9 @@ else
 fi
 req_hash="$(hash_of "${REQ[@]}" "$ROOT/requirements-python.txt")-${ROS_SYSTEM:-wheels}"
 if [ "$(cat "$VENV/.slvs-req" 2>/dev/null)" != "$req_hash" ]; then
-    PY=$(pick_python)
-    say "creating $VENV with $("$PY" --version)"
     if [ ! -x "$VENV/bin/python" ]; then
+        PY=$(pick_python)
+        say "creating $VENV with $("$PY" --version)"
         if [ -n "$ROS_SYSTEM" ]; then
             "$PY" -m venv --system-site-packages "$VENV"
         else
@@ -48,7 +48,9 @@ if [ "$(cat "$VENV/.slvs-req" 2>/dev/null)" != "$req_hash" ]; then
         fi
     fi
     say "installing pinned packages (first run: about a minute)"
-    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r "${REQ[@]}"
+    # (this machine's pip configuration warns about every absent local index: keep it quiet)
+    "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r "${REQ[@]}" \
+        2> >(grep -v '^WARNING: Location' >&2)
     rm -f "$VENV/.slvs-cmakefix" "$VENV/.slvs-build"
     echo "$req_hash" > "$VENV/.slvs-req"
 fi
