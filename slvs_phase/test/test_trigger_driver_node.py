@@ -24,7 +24,7 @@ from slvs_phase.patterns import dual_frequency, Pattern
 
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.steps': [3],
-         'pattern.fringes': [4.0], 'timing.frame_timeout': 0.5, 'timing.max_retries': 1}
+         'pattern.fringes': [4.0], 'timing.frame_timeout': 2.0, 'timing.max_retries': 1}
 PSET = dual_frequency(steps=3, fringes=4.0, width=64, height=8)
 
 
@@ -77,9 +77,16 @@ class Graph:
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.driver)
         self.executor.add_node(self.peer)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
         assert self.client.wait_for_service(timeout_sec=10)
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
 
     def on_frame(self, msg):
         with self.cv:
@@ -105,11 +112,13 @@ class Graph:
         return fut.result()
 
     def close(self):
+        # Context first: spin() then returns before any handle it waits on is destroyed
+        # (the other order raced: InvalidHandle in the spin thread).
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(5)
         self.executor.shutdown(timeout_sec=2)
         self.driver.destroy_node()
         self.peer.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        self.thread.join(5)
 
 
 @pytest.fixture
@@ -127,9 +136,11 @@ def graph_factory():
 
 
 def wait_subscribed(g):
+    """Wait until requests reach the fake camera and its images reach the driver."""
     pub = g.driver._pattern_pub
     with g.cv:
-        assert g.cv.wait_for(lambda: pub.get_subscription_count() > 0, 10)
+        assert g.cv.wait_for(lambda: pub.get_subscription_count() > 0 and (
+            g.camera is None or g.camera.pub.get_subscription_count() > 0), 10)
 
 
 def test_sim_capture_publishes_the_sequence_with_metadata(graph_factory):
@@ -140,8 +151,10 @@ def test_sim_capture_publishes_the_sequence_with_metadata(graph_factory):
     assert r1.frames == PSET.count and r1.message == ''
     frames = g.wait_frames(PSET.count)
     assert [f.index for f in frames] == list(range(PSET.count))
-    reqs = g.camera.requests
-    for f, p, req in zip(frames, PSET.patterns(), reqs):
+    # a frame that timed out under load is requested again (a retry): match by stamp
+    reqs = {(r.header.stamp.sec, r.header.stamp.nanosec): r for r in g.camera.requests}
+    for f, p in zip(frames, PSET.patterns()):
+        req = reqs[(f.header.stamp.sec, f.header.stamp.nanosec)]
         assert f.sequence_id == r1.sequence_id and f.count == PSET.count
         assert (f.pattern.group, f.pattern.step, f.pattern.steps) == (p.group, p.step, p.steps)
         assert f.pattern.period_px == p.period_px and f.pattern.width_px == 64
@@ -165,7 +178,7 @@ def test_sim_capture_publishes_the_sequence_with_metadata(graph_factory):
 ])
 def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
         graph_factory, behaviour, params, match):
-    g = graph_factory(dict({'timing.frame_timeout': 0.2}, **params))
+    g = graph_factory(dict({'timing.frame_timeout': 1.0}, **params))
     wait_subscribed(g)
     g.camera.behaviour = behaviour
     r = g.capture()
@@ -178,6 +191,8 @@ def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
     assert st.level == DiagnosticStatus.ERROR and match in st.message
     assert {kv.key: kv.value for kv in st.values}['aborted_total'] == '1'
     g.camera.behaviour = 'ok'
+    # the short timeout served to fail fast; the recovery must not trip over a slow frame
+    assert g.driver.set_parameters([Parameter('timing.frame_timeout', value=2.0)])[0].successful
     r = g.capture()
     assert r.success, r.message
     frames = g.wait_frames(PSET.count)

@@ -87,8 +87,10 @@ class Rig:
         wait_until(rested, timeout, what='the robot at rest on the held reference')
 
     def active_time(self, since=0):
-        """Seconds of twist the bridge integrated (controller time, per newest packet, each
-        step capped at the core's max_dt), less half of its acceleration ramps."""
+        """Return the seconds of twist the bridge integrated, less half its ramps.
+
+        Controller time, per newest packet, each step capped at the core's max_dt.
+        """
         total, ramp, last_tm = 0.0, 0.0, None
         for _, sample, command in self.log[since:]:
             if sample.tm is None or (last_tm is not None and sample.tm <= last_tm):

@@ -1,0 +1,26 @@
+"""Test-run isolation shared by every package's tests.
+
+Each test module runs in a DDS domain of its own (derived from the run's ROS_DOMAIN_ID,
+which `./slvs test` sets per run): a node that one module's test left behind, or that is
+still shutting down, can never publish into the next module's graph.
+"""
+
+import itertools
+import os
+
+import pytest
+
+_BASE = int(os.environ.get('ROS_DOMAIN_ID', '0') or 0)
+_MODULES = itertools.count()
+
+
+@pytest.fixture(autouse=True, scope='module')
+def ros_domain_per_module():
+    """Set ROS_DOMAIN_ID for the module (1..100, cycling from the run's own id)."""
+    old = os.environ.get('ROS_DOMAIN_ID')
+    os.environ['ROS_DOMAIN_ID'] = str(1 + (_BASE + next(_MODULES)) % 100)
+    yield int(os.environ['ROS_DOMAIN_ID'])
+    if old is None:
+        os.environ.pop('ROS_DOMAIN_ID', None)
+    else:
+        os.environ['ROS_DOMAIN_ID'] = old
