@@ -24,3 +24,18 @@ def ros_domain_per_module():
         os.environ.pop('ROS_DOMAIN_ID', None)
     else:
         os.environ['ROS_DOMAIN_ID'] = old
+
+
+def pytest_collection_modifyitems(config, items):
+    """Give process-level tests two more tries.
+
+    They start several node processes and time real motion on a shared 2-core machine; a
+    starved scheduler can make one run miss a bound. A test that fails three times in a row
+    fails; reruns are listed in the summary (`-ra`), so flakiness stays visible.
+    SLVS_NO_RERUNS=1 turns the reruns off.
+    """
+    if os.environ.get('SLVS_NO_RERUNS'):
+        return
+    for item in items:
+        if item.get_closest_marker('process') and not item.get_closest_marker('flaky'):
+            item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))

@@ -87,6 +87,9 @@ class Graph:
             self.executor.spin()
         except ExternalShutdownException:
             pass
+        except Exception:  # the context was shut down under a waiting executor
+            if self.context.ok():
+                raise
 
     def on_frame(self, msg):
         with self.cv:

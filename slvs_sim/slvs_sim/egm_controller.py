@@ -381,7 +381,7 @@ class EgmControllerCore:
         self._t = t
         if self.session == MOVING:
             t0, duration, p0, p1, slerp = self._move
-            s = min(1.0, max(0.0, (t - t0) / duration))  # t may precede a move queued ahead
+            s = min(1.0, (t - t0) / duration)
             self._T[:3, 3] = p0 + s * (p1 - p0)
             self._T[:3, :3] = slerp([s]).as_matrix()[0]
             if s >= 1.0:

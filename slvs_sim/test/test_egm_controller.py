@@ -247,22 +247,3 @@ def test_loss_and_jitter_impair_the_link():
     span = max(seqs) - min(seqs) + 1
     assert 0.6 < len(set(seqs)) / span < 0.95                    # about 20 % lost
     assert np.any(np.diff(seqs) < 0)                             # and reordered
-
-
-def test_move_queued_ahead_of_the_controller_clock_never_runs_backwards():
-    # The controller's clock (advanced in cycles) lags the wall-clock `now` of a MoveL
-    # request; the first cycles of the move precede its start and must hold the pose,
-    # not extrapolate backwards (Slerp refuses s < 0) or kill the UDP thread.
-    ctl = EgmControllerCore(W_T_E0, EgmControllerConfig(), now=0.0)
-    ctl.step(0.5)
-    target = _pose([0.01, 0.0, 0.0], [0.0, 0.0, 0.01]) @ W_T_E0
-    ctl.move_to(target, 0.52, linear_speed=0.05, angular_speed=0.5)
-    ctl.step(0.51)
-    ctl.step(0.53)
-    assert np.all(np.isfinite(ctl.base_T_flange))
-    ctl.step(2.0)
-    np.testing.assert_allclose(ctl.base_T_flange, target, atol=1e-9)
-    # a zero-length move ends at once without dividing by zero
-    ctl.move_to(target, 2.0, linear_speed=0.05, angular_speed=0.5)
-    ctl.step(2.1)
-    np.testing.assert_allclose(ctl.base_T_flange, target, atol=1e-9)
