@@ -13,7 +13,7 @@ from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set
 from slvs_sim import ground_truth as gt
 from slvs_sim.motion import integrate_twist
-from slvs_sim.nodes.sim_camera import pose_from_msg, pose_to_msg
+from slvs_sim.nodes.node_common import pose_from_msg, pose_to_msg
 from slvs_sim.render import Renderer
 from slvs_sim.scene import PipeScene
 

@@ -26,13 +26,12 @@ import time
 
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import PatternRequest, ServoFeatures
 from slvs_phase.calibration import default_rig, load_rig, rig_to_camera_info_fields
@@ -41,6 +40,8 @@ from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
 
 from slvs_sim import ground_truth
 from slvs_sim.motion import TwistIntegrator
+from slvs_sim.nodes.node_common import (float_range, pose_from_msg, pose_from_vector,
+                                        pose_to_msg)
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import load_scene, PipeScene
 
@@ -48,35 +49,6 @@ PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 MOTION_SOURCES = ('twist', 'flange_pose')
 QUEUE_DEPTH = 64
-
-
-def pose_from_vector(values, what):
-    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
-                         f'non-zero quaternion), got {list(values)!r}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
-def pose_from_msg(pose, what):
-    p, o = pose.position, pose.orientation
-    return pose_from_vector([p.x, p.y, p.z, o.x, o.y, o.z, o.w], what)
-
-
-def pose_to_msg(T, msg):
-    msg.position.x, msg.position.y, msg.position.z = (float(v) for v in T[:3, 3])
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    o = msg.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in q)
-    return msg
-
-
-def _range(lo, hi):
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
 
 
 class SimCamera(Node):
@@ -93,15 +65,15 @@ class SimCamera(Node):
         self._declare('scene_file', '', 'pipe scene YAML (empty: the scene parameters below)',
                       **ro)
         self._declare('radius', sd.radius, 'pipe outer radius, m', **ro,
-                      floating_point_range=_range(0.005, 1.0))
+                      floating_point_range=float_range(0.005, 1.0))
         self._declare('gap', sd.gap, 'I-groove gap, m', **ro,
-                      floating_point_range=_range(0.0, 0.05))
+                      floating_point_range=float_range(0.0, 0.05))
         self._declare('length', sd.length, 'length of each pipe, m', **ro,
-                      floating_point_range=_range(0.01, 10.0))
+                      floating_point_range=float_range(0.01, 10.0))
         self._declare('roughness', sd.roughness, 'RMS radial surface deviation, m', **ro,
-                      floating_point_range=_range(0.0, 1e-3))
+                      floating_point_range=float_range(0.0, 1e-3))
         self._declare('roughness_length', sd.roughness_length, 'roughness correlation '
-                      'length, m', **ro, floating_point_range=_range(1e-5, 1.0))
+                      'length, m', **ro, floating_point_range=float_range(1e-5, 1.0))
         self._declare('roughness_seed', 0, 'seed of the roughness field', **ro)
         self._declare('pipe_pose', IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, '
                       'qw] (m); origin at the seam centre, z along the axis', **ro)
@@ -113,37 +85,37 @@ class SimCamera(Node):
         self._declare('initial_camera_pose', IDENTITY_POSE, 'initial camera in world [x, y, z, '
                       'qx, qy, qz, qw] (m)', **ro)
         self._declare('amplitude_offset', 0.5, 'pattern offset A, fraction of full scale', **ro,
-                      floating_point_range=_range(0.0, 1.0))
+                      floating_point_range=float_range(0.0, 1.0))
         self._declare('amplitude', 0.5, 'pattern amplitude B, fraction of full scale', **ro,
-                      floating_point_range=_range(0.0, 1.0))
+                      floating_point_range=float_range(0.0, 1.0))
         self._declare('projector_dn', rd.projector_dn, 'signal of a white projector pixel at '
                       'normal incidence, DN (8-bit scale)', **ro,
-                      floating_point_range=_range(0.0, 1e4))
+                      floating_point_range=float_range(0.0, 1e4))
         self._declare('ambient_dn', rd.ambient_dn, 'ambient signal on the pipe, DN', **ro,
-                      floating_point_range=_range(0.0, 1e4))
+                      floating_point_range=float_range(0.0, 1e4))
         self._declare('reference_distance', rd.reference_distance, 'inverse-square fall-off '
                       'reference distance, m (0: off)', **ro,
-                      floating_point_range=_range(0.0, 10.0))
+                      floating_point_range=float_range(0.0, 10.0))
         self._declare('gamma', rd.gamma, 'projector gamma', **ro,
-                      floating_point_range=_range(0.1, 5.0))
+                      floating_point_range=float_range(0.1, 5.0))
         self._declare('gain', rd.gain, 'camera gain', **ro,
-                      floating_point_range=_range(0.01, 100.0))
+                      floating_point_range=float_range(0.01, 100.0))
         self._declare('black_level_dn', rd.black_level_dn, 'dark offset, DN', **ro,
-                      floating_point_range=_range(0.0, 255.0))
+                      floating_point_range=float_range(0.0, 255.0))
         self._declare('bit_depth', rd.bit_depth, '8 (mono8) or 12 (mono16, 0 .. 4095)', **ro,
                       integer_range=[IntegerRange(from_value=8, to_value=12, step=4)])
         self._declare('noise', True, 'add read and shot noise', **ro)
         self._declare('read_noise_dn', nd.read_noise_dn, 'read noise std, DN', **ro,
-                      floating_point_range=_range(0.0, 100.0))
+                      floating_point_range=float_range(0.0, 100.0))
         self._declare('electrons_per_dn', nd.electrons_per_dn, 'e-/DN at gain 1 (0: no shot '
-                      'noise)', **ro, floating_point_range=_range(0.0, 1e6))
+                      'noise)', **ro, floating_point_range=float_range(0.0, 1e6))
         self._declare('seed', -1, 'noise seed (-1: from the OS)', **ro)
         self._declare('motion_source', 'twist', "'twist' (cmd_vel) or 'flange_pose' "
                       '(sim/flange_pose)', **ro)
         self._declare('cmd_timeout', 0.1, 'a cmd_vel command holds this long, s',
-                      floating_point_range=_range(0.001, 10.0))
+                      floating_point_range=float_range(0.001, 10.0))
         self._declare('integration_rate', 100.0, 'pose update and ground-truth publish rate, '
-                      'Hz', **ro, floating_point_range=_range(1.0, 1000.0))
+                      'Hz', **ro, floating_point_range=float_range(1.0, 1000.0))
         self._declare('freeze_pose_per_sequence', True, 'render all frames of a sequence at '
                       'the pose of its first request (one ray trace per sequence)')
         self._declare('world_frame', 'world', 'frame_id of poses in the world', **ro)

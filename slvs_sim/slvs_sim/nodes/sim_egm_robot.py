@@ -14,38 +14,22 @@ import time
 
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 
 from slvs_sim import ground_truth
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
 from slvs_sim.egm_server import EgmControllerServer
+from slvs_sim.nodes.node_common import float_range, pose_from_vector, pose_to_msg
 
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 # The default rig's hand-eye (slvs_phase.calibration.default_rig), as sim_camera uses it.
 DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-
-
-def pose_from_vector(values, what):
-    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
-                         f'non-zero quaternion), got {list(values)!r}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
-def _range(lo, hi):
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
 
 
 class SimEgmRobot(Node):
@@ -82,40 +66,40 @@ class SimEgmRobot(Node):
                       'qy, qz, qw] (m); identity for tool0', **ro)
         self._declare('frame_id', 'world', 'frame_id of sim/flange_pose', **ro)
         self._declare('cycle', d.cycle, 'EGM sample time, s', **ro,
-                      floating_point_range=_range(0.004, 0.1))
+                      floating_point_range=float_range(0.004, 0.1))
         self._declare('lag', d.lag, 'delay before a received reference acts, s', **ro,
-                      floating_point_range=_range(0.0, 1.0))
+                      floating_point_range=float_range(0.0, 1.0))
         self._declare('position_gain', d.position_gain, 'position correction gain, 1/s', **ro,
-                      floating_point_range=_range(0.1, 200.0))
+                      floating_point_range=float_range(0.1, 200.0))
         self._declare('pos_corr_gain', d.pos_corr_gain, '\\PosCorrGain (0: speed only)', **ro,
-                      floating_point_range=_range(0.0, 1.0))
+                      floating_point_range=float_range(0.0, 1.0))
         self._declare('comm_timeout', d.comm_timeout, '\\CommTimeout, s', **ro,
-                      floating_point_range=_range(0.01, 60.0))
+                      floating_point_range=float_range(0.01, 60.0))
         self._declare('cond_time', d.cond_time, '\\CondTime, s (0: sessions never end on '
-                      'convergence)', **ro, floating_point_range=_range(0.0, 1e6))
+                      'convergence)', **ro, floating_point_range=float_range(0.0, 1e6))
         self._declare('convergence_linear', d.convergence_linear, 'convergence bound per '
-                      'axis, m', **ro, floating_point_range=_range(1e-7, 1.0))
+                      'axis, m', **ro, floating_point_range=float_range(1e-7, 1.0))
         self._declare('convergence_angular', d.convergence_angular, 'convergence bound per '
                       'rotation-vector component, rad', **ro,
-                      floating_point_range=_range(1e-7, 1.0))
+                      floating_point_range=float_range(1e-7, 1.0))
         self._declare('restart_delay', d.restart_delay, 'pause before an ended session '
-                      'restarts, s', **ro, floating_point_range=_range(0.0, 60.0))
+                      'restarts, s', **ro, floating_point_range=float_range(0.0, 60.0))
         self._declare('auto_restart', d.auto_restart, 'restart ended sessions', **ro)
         self._declare('stream', True, 'send EgmRobot between sessions too (EGMStreamStart)',
                       **ro)
         self._declare('joints_deg', list(d.joints_deg), 'placeholder joint positions sent in '
                       'feedBack.joints, deg', **ro)
         self._declare('loss', 0.0, 'test impairment: probability of losing a packet', **ro,
-                      floating_point_range=_range(0.0, 0.9))
+                      floating_point_range=float_range(0.0, 0.9))
         self._declare('jitter', 0.0, 'test impairment: max extra delay of sent packets, s',
-                      **ro, floating_point_range=_range(0.0, 1.0))
+                      **ro, floating_point_range=float_range(0.0, 1.0))
         self._declare('seed', -1, 'impairment random seed (-1: from the clock)', **ro)
         self._declare('publish_rate', 100.0, 'rate of sim/flange_pose, Hz', **ro,
-                      floating_point_range=_range(1.0, 250.0))
+                      floating_point_range=float_range(1.0, 250.0))
         self._declare('move_linear_speed', 0.0, 'MoveL speed for sim/move_flange, m/s (0: '
-                      'jump there)', floating_point_range=_range(0.0, 2.0))
+                      'jump there)', floating_point_range=float_range(0.0, 2.0))
         self._declare('move_angular_speed', 0.0, 'MoveL angular speed, rad/s (0: jump)',
-                      floating_point_range=_range(0.0, 10.0))
+                      floating_point_range=float_range(0.0, 10.0))
 
         config = EgmControllerConfig(
             cycle=self._p('cycle'), lag=self._p('lag'), position_gain=self._p('position_gain'),
@@ -198,11 +182,7 @@ class SimEgmRobot(Node):
         msg = PoseStamped()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = self._p('frame_id')
-        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (
-            float(v) for v in T[:3, 3])
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        o = msg.pose.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in q)
+        pose_to_msg(T, msg.pose)
         self._pose_pub.publish(msg)
 
     def destroy_node(self):
