@@ -1,7 +1,7 @@
-"""Helpers shared by the simulator's nodes: pose parameters and messages, parameter ranges."""
+"""Helpers shared by the simulator's nodes: poses, parameter declaration and ranges."""
 
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from scipy.spatial.transform import Rotation
 
 
@@ -35,3 +35,14 @@ def pose_to_msg(T, msg):
 def float_range(lo, hi):
     """A ParameterDescriptor floating_point_range [lo, hi]."""
     return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+
+class ParameterHelpers:
+    """Mixin for rclpy Nodes: declare a parameter with its descriptor, read its value."""
+
+    def _declare(self, name, default, description, read_only=False, **ranges):
+        self.declare_parameter(name, default, ParameterDescriptor(
+            description=description, read_only=read_only, **ranges))
+
+    def _p(self, name):
+        return self.get_parameter(name).value

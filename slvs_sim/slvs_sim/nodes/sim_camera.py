@@ -26,8 +26,7 @@ import time
 
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import IntegerRange, SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -40,8 +39,8 @@ from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
 
 from slvs_sim import ground_truth
 from slvs_sim.motion import TwistIntegrator
-from slvs_sim.nodes.node_common import (float_range, pose_from_msg, pose_from_vector,
-                                        pose_to_msg)
+from slvs_sim.nodes.node_common import (float_range, ParameterHelpers, pose_from_msg,
+                                        pose_from_vector, pose_to_msg)
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import load_scene, PipeScene
 
@@ -51,7 +50,7 @@ MOTION_SOURCES = ('twist', 'flange_pose')
 QUEUE_DEPTH = 64
 
 
-class SimCamera(Node):
+class SimCamera(ParameterHelpers, Node):
     """sim_camera: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
@@ -188,13 +187,6 @@ class SimCamera(Node):
             f'{np.round(self._features_of(self._integrator.pose)[0], 4).tolist()}')
 
     # -- parameters ------------------------------------------------------------------------
-
-    def _declare(self, name, default, description, read_only=False, **ranges):
-        self.declare_parameter(name, default, ParameterDescriptor(
-            description=description, read_only=read_only, **ranges))
-
-    def _p(self, name):
-        return self.get_parameter(name).value
 
     def _on_set_parameters(self, params):
         for p in params:

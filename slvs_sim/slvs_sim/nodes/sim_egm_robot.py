@@ -14,8 +14,7 @@ import time
 
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import IntegerRange, SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -24,15 +23,15 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from slvs_sim import ground_truth
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
 from slvs_sim.egm_server import EgmControllerServer
-from slvs_sim.nodes.node_common import float_range, pose_from_vector, pose_to_msg
-
+from slvs_sim.nodes.node_common import (float_range, ParameterHelpers, pose_from_vector,
+                                        pose_to_msg)
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 # The default rig's hand-eye (slvs_phase.calibration.default_rig), as sim_camera uses it.
 DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 
 
-class SimEgmRobot(Node):
+class SimEgmRobot(ParameterHelpers, Node):
     """sim_egm_robot: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
@@ -143,13 +142,6 @@ class SimEgmRobot(Node):
             return w_T_c @ np.linalg.inv(pose_from_vector(self._p('e_T_c'), 'e_T_c'))
         raise ValueError("initial_pose_from must be 'auto', 'features' or 'flange_pose', "
                          f'got {mode!r}')
-
-    def _declare(self, name, default, description, read_only=False, **ranges):
-        self.declare_parameter(name, default, ParameterDescriptor(
-            description=description, read_only=read_only, **ranges))
-
-    def _p(self, name):
-        return self.get_parameter(name).value
 
     def _on_set_parameters(self, params):
         for p in params:
