@@ -24,5 +24,14 @@ if [ -f "$_slvs_root/install/local_setup.bash" ]; then
 fi
 # Traffic on loopback only (Fast DDS would otherwise multicast on every interface).
 export ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}
+# Large images cross processes through shared memory in one piece (see the profile's
+# comment); an FASTRTPS_DEFAULT_PROFILES_FILE set by the user wins, an empty one disables it.
+if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE+set}" ]; then
+    if [ "$ROS_AUTOMATIC_DISCOVERY_RANGE" = LOCALHOST ]; then
+        export FASTRTPS_DEFAULT_PROFILES_FILE=$_slvs_root/slvs_bringup/config/fastdds_localhost.xml
+    else
+        export FASTRTPS_DEFAULT_PROFILES_FILE=$_slvs_root/slvs_bringup/config/fastdds_network.xml
+    fi
+fi
 export SLVS_ROOT=$_slvs_root
 unset _slvs_root _slvs_venv _slvs_u
