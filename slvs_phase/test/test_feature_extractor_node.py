@@ -69,6 +69,9 @@ def run_graph(params, feed_info):
         peer.wait_for_subscribers(pub, timeout=20.0)
         testing.wait_until(lambda: feats.sub.get_publisher_count() > 0, 20.0,
                            what='feature_extractor publishing features')
+        # markers are built only while someone subscribes: let the node see the probe
+        testing.wait_until(lambda: marks.sub.get_publisher_count() > 0, 20.0,
+                           what='feature_extractor publishing markers')
 
         def send_until(msg, stamp_sec, timeout=60.0):
             # the rig may arrive on camera_info after the first map: resend until valid

@@ -1,7 +1,10 @@
 """The feature_extractor node: phase map in, cylinder axis, seam centre and servo features out.
 
 Subscribes:
-    phase/map (sensor_msgs/Image 32FC1, U_p in projector px, NaN invalid; reliable, depth 2)
+    phase/map (sensor_msgs/Image 32FC1, U_p in projector px, NaN invalid; reliable, depth 2);
+    from a phase_decoder composed in the same process (same rclpy Context) the map comes
+    in-process without a copy (`slvs_phase.nodes.intra_process`), and its middleware twin,
+    if any, is dropped
     camera/camera_info, projector/camera_info (sensor_msgs/CameraInfo; reliable, transient
     local) unless `calibration_file` is set; the projector convention is
     slvs_phase.calibration.rig_to_camera_info_fields.
@@ -38,6 +41,8 @@ from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
 from slvs_phase.extraction import extract, ExtractionParams, METHODS, rig_geometry
 from slvs_phase.generatrix import kernels as extraction_kernels_for
 from slvs_phase.image_conversions import image_to_array
+from slvs_phase.nodes import intra_process
+from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 NAN = float('nan')
@@ -100,8 +105,12 @@ class FeatureExtractor(Node):
         self._worker = threading.Thread(target=self._work, name='feature_extractor',
                                         daemon=True)
         self._worker.start()
-        self.create_subscription(Image, 'phase/map', self._on_map,
-                                 QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        self._map_sub = self.create_subscription(
+            Image, 'phase/map', self._on_map,
+            QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        self._local_seen = intra_process.SeenStamps()
+        self._local_sub = intra_process.subscribe(self.context, self._map_sub.topic_name,
+                                                  self._on_local_map, also_middleware=True)
 
     # -- parameters and calibration ------------------------------------------------------
 
@@ -148,8 +157,18 @@ class FeatureExtractor(Node):
     # -- phase maps ------------------------------------------------------------------------
 
     def _on_map(self, msg):
+        stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if self._local_seen.take(stamp_ns, msg.header.frame_id):
+            return              # the in-process twin of a map already taken
+        self._enqueue(msg)
+
+    def _on_local_map(self, item):
+        self._local_seen.add(item.stamp_ns, item.frame_id)
+        self._enqueue(item)
+
+    def _enqueue(self, item):
         with self._cond:
-            self._queue.append(msg)  # drops the oldest unprocessed map
+            self._queue.append(item)  # drops the oldest unprocessed map
             self._cond.notify()
 
     def _work(self):
@@ -168,24 +187,32 @@ class FeatureExtractor(Node):
     def _process(self, msg):
         with self._lock:
             rig, params = self._rig, self._params
-        frame_id = msg.header.frame_id or (rig.camera_frame if rig else 'camera_optical_frame')
+        if isinstance(msg, intra_process.LocalImage):
+            header = Header(frame_id=msg.frame_id)
+            header.stamp.sec, header.stamp.nanosec = divmod(msg.stamp_ns, 10**9)
+        else:
+            header = msg.header
+        frame_id = header.frame_id or (rig.camera_frame if rig else 'camera_optical_frame')
         if rig is None:
-            self._publish_invalid(msg.header, frame_id, 'no rig calibration yet (waiting for '
+            self._publish_invalid(header, frame_id, 'no rig calibration yet (waiting for '
                                   'camera/camera_info and projector/camera_info)', params)
             return
-        try:
-            up = image_to_array(msg.height, msg.width, msg.encoding, msg.is_bigendian,
-                                msg.step, msg.data, accept=('32FC1',))
-        except ValueError as exc:
-            self.get_logger().warning(f'phase map refused: {exc}',
-                                      throttle_duration_sec=5.0)
-            self._publish_invalid(msg.header, frame_id, f'phase map refused: {exc}', params)
-            return
+        if isinstance(msg, intra_process.LocalImage):
+            up = msg.data
+        else:
+            try:
+                up = image_to_array(msg.height, msg.width, msg.encoding, msg.is_bigendian,
+                                    msg.step, msg.data, accept=('32FC1',))
+            except ValueError as exc:
+                self.get_logger().warning(f'phase map refused: {exc}',
+                                          throttle_duration_sec=5.0)
+                self._publish_invalid(header, frame_id, f'phase map refused: {exc}', params)
+                return
         res = extract(up, rig, params)
         if not res.valid:
             self.get_logger().warning(f'invalid features: {res.reason}',
                                       throttle_duration_sec=5.0)
-        self._publish(msg.header, frame_id, res, params)
+        self._publish(header, frame_id, res, params)
 
     def _publish_invalid(self, header, frame_id, reason, params):
         from slvs_phase.extraction import ExtractionResult
@@ -226,10 +253,11 @@ class FeatureExtractor(Node):
         s = res.s if res.valid else np.full(5, np.nan)
         feat.x_o, feat.y_s, feat.z_o, feat.u, feat.w = (float(v) for v in s)
         feat.axis_stamp = feat.seam_stamp = stamp
+        self._pub_features.publish(feat)       # first: the servo loop waits on it
         self._pub_axis.publish(axis)
         self._pub_seam.publish(seam)
-        self._pub_features.publish(feat)
-        self._pub_markers.publish(self._markers(header, frame_id, res))
+        if self._pub_markers.get_subscription_count() > 0:
+            self._pub_markers.publish(self._markers(header, frame_id, res))
 
     def _markers(self, header, frame_id, res):
         out = MarkerArray()
@@ -268,6 +296,7 @@ class FeatureExtractor(Node):
         return out
 
     def destroy_node(self):
+        self._local_sub.close()
         with self._cond:
             self._stop = True
             self._cond.notify_all()

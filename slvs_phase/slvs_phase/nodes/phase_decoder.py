@@ -6,8 +6,11 @@ Interfaces (relative to the node's namespace, /slvs by default):
   height_px); images mono8 or mono16.
 - 'phase/map' (sensor_msgs/Image 32FC1, out; reliable, depth 2): U_p in projector pixels,
   NaN where invalid; stamp = the last exposure, frame_id = the frames' (camera optical).
+  A feature_extractor composed in the same process (same rclpy Context) gets the map
+  in-process, without a copy (`slvs_phase.nodes.intra_process`); the middleware carries it
+  only to subscribers elsewhere.
 - 'phase/modulation' (sensor_msgs/Image 32FC1, out; sensor data QoS): B' of the finest
-  group, DN; same header.
+  group, DN; same header. Converted and published only while someone subscribes.
 - 'phase/diagnostics' (diagnostic_msgs/DiagnosticArray, out; reliable): after every map
   (OK: valid fraction, decode time, ...) and every dropped sequence (ERROR with the reason).
 
@@ -39,6 +42,7 @@ from slvs_msgs.msg import FringeFrame
 from slvs_phase.decode import BACKENDS, DecoderParams, kernels_available
 from slvs_phase.decode_sequence import FrameMeta, SequenceAssembler
 from slvs_phase.image_conversions import image_to_array
+from slvs_phase.nodes import intra_process
 
 
 def _float(desc, lo, hi, read_only=False):
@@ -245,8 +249,15 @@ class PhaseDecoder(Node):
 
     def _publish_map(self, ev):
         r = ev.result
-        self._map_pub.publish(self._image_msg(ev, r.up))
-        if self._values['publish_modulation']:
+        # local subscribers first (latency), then the middleware only if someone else listens
+        _, errors = intra_process.deliver(
+            self.context, self._map_pub.topic_name,
+            intra_process.LocalImage(int(ev.stamp_ns), ev.frame_id, r.up))
+        for exc in errors:
+            self.get_logger().error(f'in-process phase/map subscriber failed: {exc!r}')
+        if intra_process.middleware_subscribers(self._map_pub, self.context) > 0:
+            self._map_pub.publish(self._image_msg(ev, r.up))
+        if self._values['publish_modulation'] and self._mod_pub.get_subscription_count() > 0:
             self._mod_pub.publish(self._image_msg(ev, r.modulation))
         self._counts['published'] += 1
         self._publish_diagnostics(ev)
