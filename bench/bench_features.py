@@ -5,18 +5,21 @@
 Speed: median wall time of `extract` per method on a noisy synthetic map (exact U_p plus
 0.1 px Gaussian noise, the decoder's noise level), beside baselines measured in the same
 run: a plain pass over the map (np.isfinite(...).sum()), the paper-faithful variant
-(integer maximum, plain least squares) and the default route on the numpy reference path
+(integer maximum, plain least squares), the default route on the numpy reference path
 ('generatrix numpy', backend='numpy'; the default uses the numba kernels, warmed up
-first); thread CPU times beside. Accuracy: the simulator renders 8-bit frames (read noise
-2 DN, shot noise, modulation 80 DN, 10 + 10 steps) at 1280 x 1024, the decoder decodes
-them, and the errors against the ground truth are reported as mean and 1-sigma (std) and
-RMS over the renders, at the paper's desired and initial poses, for the default
-generatrix route, the cylinder fit and the paper-faithful variant, then with the
-projector rotated 5 and 10 deg.
+first) and on the numba kernels run serially ('... 1 thread', threads=1; the default
+runs them on all cores); process CPU times (all threads) beside, and the load average
+before the speed part (parallel kernels lose much of their gain on a loaded machine).
+Accuracy: the simulator renders 8-bit frames (read noise 2 DN, shot noise, modulation
+80 DN, 10 + 10 steps) at 1280 x 1024, the decoder decodes them, and the errors against
+the ground truth are reported as mean and 1-sigma (std) and RMS over the renders, at the
+paper's desired and initial poses, for the default generatrix route, the cylinder fit and
+the paper-faithful variant, then with the projector rotated 5 and 10 deg.
 """
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -31,8 +34,10 @@ DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 VARIANTS = {
     'generatrix': ExtractionParams(),
+    'generatrix 1 thread': ExtractionParams(threads=1),
     'generatrix numpy': ExtractionParams(backend='numpy'),
     'cylinder_fit': ExtractionParams(method='cylinder_fit'),
+    'cylinder_fit 1 thread': ExtractionParams(method='cylinder_fit', threads=1),
     'paper': ExtractionParams(generatrix=GeneratrixParams.paper()),
     'subpixel, no debias': ExtractionParams(generatrix=GeneratrixParams(debias_iterations=0)),
     'debias, plain LS': ExtractionParams(generatrix=GeneratrixParams(robust=False)),
@@ -57,21 +62,22 @@ def rotated_rig(angle_deg, axis=(0.4, 1.0, -0.3)):
 
 
 def median_time(fn, repeat, cpu=False):
-    """Median wall time (s) of fn(); with `cpu`, also the median CPU time of this thread
-    (less sensitive to other processes on a loaded machine; all kernels are serial)."""
+    """Median wall time (s) of fn(); with `cpu`, also the median CPU time of the process
+    (all threads: the parallel kernels' workers count, spinning included)."""
     fn()
     ts, cs = [], []
     for _ in range(repeat):
-        c0, t0 = time.thread_time(), time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-        cs.append(time.thread_time() - c0)
+        cs.append(time.process_time() - c0)
     return (float(np.median(ts)), float(np.median(cs))) if cpu else float(np.median(ts))
 
 
 def speed(repeat):
-    print('## speed (median of %d, wall ms; ratio to the plain pass and thread CPU ms in '
-          'brackets)' % repeat)
+    load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
+    print(f'## speed (median of {repeat}, wall ms; ratio to the plain pass and process CPU ms '
+          f'in brackets); load average {load}')
     rng = np.random.default_rng(0)
     for binning in (1, 2):
         rig = default_rig(binning)
@@ -81,13 +87,14 @@ def speed(repeat):
             base, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
                     f'{base * 1e3:.1f} (cpu {base_cpu * 1e3:.1f})']
-            for v in ('paper', 'generatrix', 'generatrix numpy', 'cylinder_fit'):
+            for v in ('paper', 'generatrix', 'generatrix 1 thread', 'generatrix numpy',
+                      'cylinder_fit', 'cylinder_fit 1 thread'):
                 t, c = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat, True)
                 line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x; cpu {c * 1e3:.1f}, '
                             f'{c / base_cpu:.1f}x)')
             res = extract(up, rig)
             st = ', '.join(f'{k} {v * 1e3:.1f}' for k, v in res.timings.items())
-            print('  ' + '; '.join(line))
+            print('  ' + ';\n    '.join(line))
             print(f'    generatrix stages (ms): {st}')
 
 
@@ -149,7 +156,8 @@ def main():
     if not args.skip_speed:
         speed(args.repeat)
     if not args.skip_accuracy:
-        accuracy(args.renders, [('parallel rig', default_rig(2))], list(VARIANTS))
+        accuracy(args.renders, [('parallel rig', default_rig(2))],
+                 [v for v in VARIANTS if not v.endswith('thread')])
         if args.rotated_renders:
             accuracy(args.rotated_renders,
                      [(f'projector rotated {a:g} deg', rotated_rig(a)) for a in (5.0, 10.0)],

@@ -42,6 +42,9 @@ class ExtractionParams:
     backend : str
         'auto' (numba kernels when numba imports, default), 'numba' or 'numpy' (the
         reference implementation; same results to rounding, several times slower).
+    threads : int
+        Most threads of the parallel numba kernels (0, default: numba's thread count,
+        one per core; 1: serial). Results do not depend on it.
     """
 
     radius: float = 0.051
@@ -50,6 +53,7 @@ class ExtractionParams:
     cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
     seam: SeamParams = field(default_factory=SeamParams)
     backend: str = 'auto'
+    threads: int = 0
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
@@ -58,6 +62,10 @@ class ExtractionParams:
         if not (isinstance(self.radius, (int, float)) and math.isfinite(self.radius)
                 and 0.001 <= self.radius <= 2.0):
             raise ValueError(f'pipe radius must be between 0.001 and 2 m, got {self.radius!r}')
+        if not (isinstance(self.threads, (int, np.integer)) and not isinstance(self.threads, bool)
+                and 0 <= self.threads <= 256):
+            raise ValueError(f'extraction threads must be an integer in [0, 256], '
+                             f'got {self.threads!r}')
         if self.method not in METHODS:
             raise ValueError(f'extraction method must be one of {", ".join(METHODS)}, '
                              f'got {self.method!r}')
@@ -153,6 +161,14 @@ def extract(up_map, rig, params=ExtractionParams()):
     """
     if not isinstance(params, ExtractionParams):
         raise TypeError(f'params must be an ExtractionParams, got {type(params).__name__}')
+    kern = kernels(params.backend)  # ValueError when 'numba' is asked for but cannot import
+    if kern is None or not params.threads:
+        return _extract(up_map, rig, params)
+    with kern.threads(params.threads):
+        return _extract(up_map, rig, params)
+
+
+def _extract(up_map, rig, params):
     geom = rig_geometry(rig)
     method, radius = params.method, params.radius
     t0 = time.perf_counter()
@@ -168,7 +184,6 @@ def extract(up_map, rig, params=ExtractionParams()):
     if rig.camera.has_distortion:
         up = undistort_phase_map(up, rig.camera)
     gp, backend = params.generatrix, params.backend
-    kernels(backend)  # ValueError when 'numba' is asked for and cannot be imported
     runs = pipe_runs(up, gp.row_step, gp.close_px, backend=backend)
     timings = {'runs': time.perf_counter() - t0}
     gen = generatrix_axis(up, geom, radius, gp, runs=runs, backend=backend)

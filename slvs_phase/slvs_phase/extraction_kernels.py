@@ -6,22 +6,111 @@ vertex of the inverse depth (with re-centring), the model-cylinder vertex bias o
 row's own window and mask, and the seam band's per-pixel axial coordinates and off flags,
 binned along the axis.
 
-Serial kernels (no parallel=True): they are called from worker threads of nodes that may
-share a process with the decoder's parallel kernels, and numba's default threading layer
-is not safe for concurrent parallel launches. They release the GIL (nogil) so an executor
-thread keeps running while one works. Compiled with cache=True; `warm_up()` compiles (or
-loads from the cache) every kernel, so the first phase map is not slowed by compilation.
+The per-row kernels run in parallel over blocks of rows (`nb.prange`); every row is
+computed exactly as by a serial loop, so results do not depend on the thread count. Each
+parallel kernel is called through a wrapper of the same name without the underscore that
+holds `slvs_phase.parallel.PARALLEL_LOCK` during the launch (numba's threading layers must
+not see two parallel launches from two threads at once: the decoder may share the
+process). All kernels release the GIL (nogil), so executor threads keep running. Compiled
+with cache=True; `warm_up()` compiles (or loads from the cache) every kernel, so the first
+phase map is not slowed by compilation.
 """
 
+import contextlib
 import math
 
 import numba as nb
 import numpy as np
 
+from slvs_phase.parallel import PARALLEL_LOCK
+
 _NB = {'nogil': True, 'cache': True, 'fastmath': {'nsz', 'arcp', 'contract', 'reassoc'}}
+_NBP = dict(_NB, parallel=True)
+
+
+def _n_blocks(n):
+    """Row blocks for a parallel kernel over n rows: a few per thread, for balance."""
+    return max(1, min(int(n), 4 * nb.get_num_threads()))
+
+
+@contextlib.contextmanager
+def threads(n):
+    """Limit the parallel kernels launched by this thread to n threads, 0 for all.
+
+    numba's thread count is per launching thread, so other threads are not affected; the
+    previous count is restored on exit.
+    """
+    if not n:
+        yield
+        return
+    previous = nb.get_num_threads()
+    nb.set_num_threads(min(int(n), nb.config.NUMBA_NUM_THREADS))
+    try:
+        yield
+    finally:
+        nb.set_num_threads(previous)
 
 
 @nb.njit(**_NB)
+def _pipe_run_row(up, r, cs, g, min_run, M, nxt):
+    """Longest bridged lit run of row r on the coarse grid: (start, end, keep, n_valid)."""
+    Wc = M.size
+    far = Wc + g + 10
+    n_valid = 0
+    for j in range(Wc):
+        x = up[r, j * cs]
+        M[j] = math.isfinite(x)
+        n_valid += M[j]
+    nx = far + Wc
+    for j in range(Wc - 1, -1, -1):
+        nxt[j] = nx
+        if M[j]:
+            nx = j
+    last = -far
+    best_s, best_len, best_fill = -1, 0, 0
+    in_run = False
+    s = 0
+    fill = 0
+    for j in range(Wc):
+        m = M[j]
+        if not m and g > 0:
+            m = (j - last <= g) and (nxt[j] - j <= g)
+        if m:
+            if not in_run:
+                in_run, s, fill = True, j, 0
+            fill += M[j]
+        elif in_run:
+            in_run = False
+            if j - s > best_len:
+                best_s, best_len, best_fill = s, j - s, fill
+        if M[j]:
+            last = j
+    if in_run and Wc - s > best_len:
+        best_s, best_len, best_fill = s, Wc - s, fill
+    if best_s < 0:
+        return 0, 0, False, n_valid
+    keep = best_len >= min_run and best_fill >= 0.5 * best_len
+    return best_s, best_s + best_len - 1, keep, n_valid
+
+
+@nb.njit(**_NBP)
+def _pipe_runs_rows(up, row_step, cs, g, min_run, n_blocks):
+    H, W = up.shape
+    n = (H + row_step - 1) // row_step
+    Wc = (W + cs - 1) // cs
+    start = np.zeros(n, np.int64)
+    end = np.zeros(n, np.int64)
+    keep = np.zeros(n, np.bool_)
+    n_valid = np.zeros(n, np.int64)
+    for blk in nb.prange(n_blocks):
+        M = np.zeros(Wc, np.bool_)
+        nxt = np.zeros(Wc, np.int64)
+        for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
+            start[i], end[i], keep[i], n_valid[i] = _pipe_run_row(up, i * row_step, cs, g,
+                                                                  min_run, M, nxt)
+    return start, end, keep, n_valid.sum()
+
+
 def pipe_runs_rows(up, row_step, cs, g, min_run):
     """Longest bridged lit run per sampled row, on the column grid j * cs.
 
@@ -29,60 +118,21 @@ def pipe_runs_rows(up, row_step, cs, g, min_run):
     inclusive), whether the row keeps it (long enough, at least half lit), and the number
     of valid samples in the subsampled map (for its valid fraction).
     """
-    H, W = up.shape
-    n = (H + row_step - 1) // row_step
-    Wc = (W + cs - 1) // cs
-    start = np.zeros(n, np.int64)
-    end = np.zeros(n, np.int64)
-    keep = np.zeros(n, np.bool_)
-    M = np.zeros(Wc, np.bool_)
-    nxt = np.zeros(Wc, np.int64)
-    n_valid = 0
-    far = Wc + g + 10
-    for i in range(n):
-        r = i * row_step
-        for j in range(Wc):
-            x = up[r, j * cs]
-            M[j] = math.isfinite(x)
-            n_valid += M[j]
-        nx = far + Wc
-        for j in range(Wc - 1, -1, -1):
-            nxt[j] = nx
-            if M[j]:
-                nx = j
-        last = -far
-        best_s, best_len, best_fill = -1, 0, 0
-        in_run = False
-        s = 0
-        fill = 0
-        for j in range(Wc):
-            m = M[j]
-            if not m and g > 0:
-                m = (j - last <= g) and (nxt[j] - j <= g)
-            if m:
-                if not in_run:
-                    in_run, s, fill = True, j, 0
-                fill += M[j]
-            elif in_run:
-                in_run = False
-                if j - s > best_len:
-                    best_s, best_len, best_fill = s, j - s, fill
-            if M[j]:
-                last = j
-        if in_run and Wc - s > best_len:
-            best_s, best_len, best_fill = s, Wc - s, fill
-        if best_s >= 0:
-            start[i] = best_s
-            end[i] = best_s + best_len - 1
-            keep[i] = best_len >= min_run and best_fill >= 0.5 * best_len
-    return start, end, keep, n_valid
+    n = (up.shape[0] + row_step - 1) // row_step
+    with PARALLEL_LOCK:
+        return _pipe_runs_rows(up, row_step, cs, g, min_run, _n_blocks(n))
 
 
 @nb.njit(**_NB)
-def _solve(G, b, d):
-    """Solve G x = b (d x d, Gaussian elimination with partial pivoting); NaN if singular."""
-    A = G.copy()
-    x = b.copy()
+def _solve(G, b, d, A, x):
+    """Solve G x = b into x (d x d, Gaussian elimination, partial pivoting; NaN if singular).
+
+    A (d, d) is scratch.
+    """
+    for r in range(d):
+        x[r] = b[r]
+        for c in range(d):
+            A[r, c] = G[r, c]
     for c in range(d):
         p = c
         for r in range(c + 1, d):
@@ -90,7 +140,7 @@ def _solve(G, b, d):
                 p = r
         if A[p, c] == 0.0:
             x[:] = np.nan
-            return x
+            return
         if p != c:
             for k in range(d):
                 A[c, k], A[p, k] = A[p, k], A[c, k]
@@ -105,15 +155,15 @@ def _solve(G, b, d):
         for k in range(c + 1, d):
             s -= A[c, k] * x[k]
         x[c] = s / A[c, c]
-    return x
 
 
 @nb.njit(**_NB)
-def _moments(qw, mask, k, degree, S, bvec):
+def _moments(qw, mask, k, degree, S, bvec, Y):
     """Mask moments S_e = sum t^e and data moments b_e = sum (q - q_mean) t^e of a window.
 
     t = (j - k) / k; returns q_mean. Sums are taken about a reference value (the centre
-    pixel's q, when finite) so that the q_mean subtraction loses no digits.
+    pixel's q, when finite) so that the q_mean subtraction loses no digits. Y (d,) is
+    scratch.
     """
     d = degree + 1
     n = 2 * k + 1
@@ -143,7 +193,7 @@ def _moments(qw, mask, k, degree, S, bvec):
         bvec[2] = y2 - ym * s2
         return q_ref + ym
     S[:] = 0.0
-    Y = np.zeros(d)
+    Y[:] = 0.0
     for j in range(n):
         if mask[j]:
             tt = (j - k) * inv_k
@@ -161,15 +211,23 @@ def _moments(qw, mask, k, degree, S, bvec):
 
 
 @nb.njit(**_NB)
-def _poly_vertex_row(qw, mask, k, degree, G, bvec):
-    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as _poly_vertex)."""
+def _fit_scratch(degree):
+    """Scratch arrays of `_poly_vertex_row` (one set per thread block)."""
     d = degree + 1
-    S = np.empty(2 * d - 1)
-    qmean = _moments(qw, mask, k, degree, S, bvec)
+    return (np.empty(2 * d - 1), np.empty((d, d)), np.empty((d, d)), np.empty(d),
+            np.empty(d), np.empty(d))
+
+
+@nb.njit(**_NB)
+def _poly_vertex_row(qw, mask, k, degree, scratch):
+    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as _poly_vertex)."""
+    S, G, A, bvec, c, Y = scratch
+    d = degree + 1
+    qmean = _moments(qw, mask, k, degree, S, bvec, Y)
     for a in range(d):
         for b in range(d):
             G[a, b] = S[a + b]
-    c = _solve(G, bvec, d)
+    _solve(G, bvec, d, A, c)
     t = -c[1] / (2.0 * c[2])
     if degree > 2:
         d2 = 0.0
@@ -205,6 +263,86 @@ def _inverse_depth(up, uc, vc, parallel, cxp, fxp, R, t):
 
 
 @nb.njit(**_NB)
+def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, fx, vc,
+                parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
+    """Row r's vertex (t px, q, ok) around centre[i] (updated in place), re-centred twice.
+
+    `mask` (2k+1,) receives the window samples that entered the last fit; qw, fin scratch.
+    """
+    W = up.shape[1]
+    nw = 2 * k + 1
+    tv, qv, ok = 0.0, np.nan, False
+    for it in range(3):
+        c = centre[i]
+        # window samples inside the image: 0 <= c + step (j - k) < W
+        j0 = max(0, k - c // step)
+        while j0 < nw and c + step * (j0 - k) < 0:
+            j0 += 1
+        j1 = nw
+        while j1 > 0 and c + step * (j1 - 1 - k) >= W:
+            j1 -= 1
+        for j in range(0, j0):
+            fin[j] = False
+            qw[j] = np.nan
+        for j in range(max(j1, 0), nw):
+            fin[j] = False
+            qw[j] = np.nan
+        if parallel:
+            inv_t0 = 1.0 / t[0]
+            for j in range(j0, j1):
+                col = c + step * (j - k)
+                q = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
+                qw[j] = q
+                fin[j] = math.isfinite(q)
+        else:
+            for j in range(j0, j1):
+                col = c + step * (j - k)
+                q = _inverse_depth(np.float64(up[r, col]), (col - u_col_cx) / fx, vc,
+                                   False, cxp, fxp, R, t)
+                qw[j] = q
+                fin[j] = math.isfinite(q)
+        cnt = 0
+        for j in range(nw):
+            m = fin[j]
+            if 0 < j < nw - 1:
+                m = m and fin[j - 1] and fin[j + 1]
+            mask[j] = m
+            cnt += m
+        if cnt / nw >= min_window_valid:
+            tv, qv, ok = _poly_vertex_row(qw, mask, k, degree, scratch)
+            tv *= step
+        else:
+            tv, qv, ok = 0.0, np.nan, False
+        shift = 0
+        if ok:
+            shift = int(min(max(round(tv), -k * step), k * step))
+        if it == 2 or shift == 0:
+            break
+        centre[i] = c + shift
+    return tv, qv, ok
+
+
+@nb.njit(**_NBP)
+def _row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_cx, fx,
+                      v_row, parallel, cxp, fxp, R, t, n_blocks):
+    n = rows.size
+    nw = 2 * k + 1
+    tv = np.zeros(n)
+    qv = np.full(n, np.nan)
+    okv = np.zeros(n, np.bool_)
+    masks = np.zeros((n, nw), np.bool_)
+    for blk in nb.prange(n_blocks):
+        qw = np.zeros(nw)
+        fin = np.zeros(nw, np.bool_)
+        scratch = _fit_scratch(degree)
+        for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
+            r = rows[i]
+            tv[i], qv[i], okv[i] = _row_vertex(
+                up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, fx, v_row[r],
+                parallel, cxp, fxp, R, t, qw, fin, masks[i], scratch)
+    return tv, qv, okv, masks
+
+
 def row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_cx, fx,
                      v_row, parallel, cxp, fxp, R, t):
     """Per-row polynomial vertex of q around `centre` (updated in place), re-centred twice.
@@ -213,71 +351,60 @@ def row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_
     Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
     u = (col - c_x) / f_x).
     """
-    H, W = up.shape
+    with PARALLEL_LOCK:
+        return _row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid,
+                                 u_col_cx, fx, v_row, parallel, cxp, fxp, R, t,
+                                 _n_blocks(rows.size))
+
+
+@nb.njit(**_NBP)
+def _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec, radius,
+                     x_o, z_o, u, w, n_blocks):
     n = rows.size
     nw = 2 * k + 1
-    tv = np.zeros(n)
-    qv = np.full(n, np.nan)
-    okv = np.zeros(n, np.bool_)
-    masks = np.zeros((n, nw), np.bool_)
-    qw = np.zeros(nw)
-    fin = np.zeros(nw, np.bool_)
-    G = np.zeros((degree + 1, degree + 1))
-    bvec = np.zeros(degree + 1)
-    for i in range(n):
-        r = rows[i]
-        vc = v_row[r]
-        for it in range(3):
+    dt = np.zeros(n)
+    dq = np.zeros(n)
+    good = np.zeros(n, np.bool_)
+    Axd0 = A[1] * dvec[2] - A[2] * dvec[1]
+    Axd1 = A[2] * dvec[0] - A[0] * dvec[2]
+    Axd2 = A[0] * dvec[1] - A[1] * dvec[0]
+    cc = Axd0 * Axd0 + Axd1 * Axd1 + Axd2 * Axd2 - radius * radius
+    inv_cc = 1.0 / cc
+    s = math.sqrt(1.0 + w * w)
+    for blk in nb.prange(n_blocks):
+        qm = np.zeros(nw)
+        mk = np.zeros(nw, np.bool_)
+        scratch = _fit_scratch(degree)
+        for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
+            vc = v_row[rows[i]]
             c = centre[i]
-            # window samples inside the image: 0 <= c + step (j - k) < W
-            j0 = max(0, k - c // step)
-            while j0 < nw and c + step * (j0 - k) < 0:
-                j0 += 1
-            j1 = nw
-            while j1 > 0 and c + step * (j1 - 1 - k) >= W:
-                j1 -= 1
-            for j in range(0, j0):
-                fin[j] = False
-                qw[j] = np.nan
-            for j in range(max(j1, 0), nw):
-                fin[j] = False
-                qw[j] = np.nan
-            if parallel:
-                inv_t0 = 1.0 / t[0]
-                for j in range(j0, j1):
-                    col = c + step * (j - k)
-                    q = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
-                    qw[j] = q
-                    fin[j] = math.isfinite(q)
-            else:
-                for j in range(j0, j1):
-                    col = c + step * (j - k)
-                    q = _inverse_depth(np.float64(up[r, col]), (col - u_col_cx) / fx, vc,
-                                       False, cxp, fxp, R, t)
-                    qw[j] = q
-                    fin[j] = math.isfinite(q)
+            rxd0 = vc * dvec[2] - dvec[1]
+            for j in range(nw):
+                uc = (c + step * (j - k) - cx) / fx
+                rxd1 = dvec[0] - uc * dvec[2]
+                rxd2 = uc * dvec[1] - vc * dvec[0]
+                a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
+                b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
+                # 1 / Z with Z = c / (b + root); NaN where the ray misses (disc < 0)
+                qm[j] = (b + math.sqrt(b * b - a * cc)) * inv_cc
             cnt = 0
             for j in range(nw):
-                m = fin[j]
-                if 0 < j < nw - 1:
-                    m = m and fin[j - 1] and fin[j + 1]
-                masks[i, j] = m
+                m = masks[i, j] and math.isfinite(qm[j])
+                mk[j] = m
                 cnt += m
-            if cnt / nw >= min_window_valid:
-                tv[i], qv[i], okv[i] = _poly_vertex_row(qw, masks[i], k, degree, G, bvec)
-                tv[i] *= step
-            else:
-                tv[i], qv[i], okv[i] = 0.0, np.nan, False
-            shift = 0
-            if okv[i]:
-                shift = int(min(max(round(tv[i]), -k * step), k * step))
-            if it == 2 or shift == 0:
-                break
-            centre[i] = c + shift
-    return tv, qv, okv, masks
+            if not cnt / nw >= 0.5:
+                continue
+            tf, qf, okf = _poly_vertex_row(qm, mk, k, degree, scratch)
+            tf *= step
+            y = (vc * z_o - vc * radius / s - radius * w / s) / (1.0 - vc * w)
+            Gx = x_o + u * y
+            Gz = z_o + w * y - radius / s
+            dt[i] = tf - (Gx / Gz * fx + cx - c)
+            dq[i] = qf - 1.0 / Gz
+            good[i] = okf
+    return dt, dq, good
 
 
-@nb.njit(**_NB)
 def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec, radius,
                     x_o, z_o, u, w):
     """Fitted-minus-true vertex (dt px, dq 1/m, good) of the model cylinder per row.
@@ -286,65 +413,22 @@ def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec
     and mask, fitted the same way. `A`, `dvec`: the axis point (x_o, 0, z_o) and unit
     direction.
     """
-    n = rows.size
-    nw = 2 * k + 1
-    dt = np.zeros(n)
-    dq = np.zeros(n)
-    good = np.zeros(n, np.bool_)
-    qm = np.zeros(nw)
-    mk = np.zeros(nw, np.bool_)
-    G = np.zeros((degree + 1, degree + 1))
-    bvec = np.zeros(degree + 1)
-    Axd0 = A[1] * dvec[2] - A[2] * dvec[1]
-    Axd1 = A[2] * dvec[0] - A[0] * dvec[2]
-    Axd2 = A[0] * dvec[1] - A[1] * dvec[0]
-    cc = Axd0 * Axd0 + Axd1 * Axd1 + Axd2 * Axd2 - radius * radius
-    s = math.sqrt(1.0 + w * w)
-    for i in range(n):
-        vc = v_row[rows[i]]
-        c = centre[i]
-        rxd0 = vc * dvec[2] - dvec[1]
-        inv_cc = 1.0 / cc
-        for j in range(nw):
-            uc = (c + step * (j - k) - cx) / fx
-            rxd1 = dvec[0] - uc * dvec[2]
-            rxd2 = uc * dvec[1] - vc * dvec[0]
-            a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
-            b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
-            # 1 / Z with Z = c / (b + root); NaN where the ray misses (disc < 0)
-            qm[j] = (b + math.sqrt(b * b - a * cc)) * inv_cc
-        cnt = 0
-        for j in range(nw):
-            m = masks[i, j] and math.isfinite(qm[j])
-            mk[j] = m
-            cnt += m
-        if not cnt / nw >= 0.5:
-            continue
-        tf, qf, okf = _poly_vertex_row(qm, mk, k, degree, G, bvec)
-        tf *= step
-        y = (vc * z_o - vc * radius / s - radius * w / s) / (1.0 - vc * w)
-        Gx = x_o + u * y
-        Gz = z_o + w * y - radius / s
-        dt[i] = tf - (Gx / Gz * fx + cx - c)
-        dq[i] = qf - 1.0 / Gz
-        good[i] = okf
-    return dt, dq, good
+    with PARALLEL_LOCK:
+        return _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec,
+                                radius, x_o, z_o, u, w, _n_blocks(rows.size))
 
 
-@nb.njit(**_NB)
-def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
-              fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
-    """Axial coordinate and off flag of every seen pixel of the seam band (as seam.find_seam).
-
-    `ucol0[i]` is the band's centre column in row rows[i], samples `step` px apart.
-    Returns (a, off, row_of) for the pixels whose model point is seen and lit (row-major
-    order), row_of the band row index.
-    """
+@nb.njit(**_NBP)
+def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
+               fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
     n = rows.size
     nw = 2 * B + 1
-    a_out = np.empty(n * nw)
-    off_out = np.empty(n * nw, np.bool_)
-    row_out = np.empty(n * nw, np.int64)
+    a_out = np.zeros((n, nw))
+    code = np.zeros((n, nw), np.int8)
+    row_sum = np.zeros(n)
+    row_cnt = np.zeros(n, np.int64)
+    row_lo = np.full(n, np.inf)
+    row_hi = np.full(n, -np.inf)
     Axd0 = A[1] * dvec[2] - A[2] * dvec[1]
     Axd1 = A[2] * dvec[0] - A[0] * dvec[2]
     Axd2 = A[0] * dvec[1] - A[1] * dvec[0]
@@ -353,11 +437,11 @@ def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, para
     Cp0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])
     Cp1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
     Cp2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
-    m = 0
-    for i in range(n):
+    for i in nb.prange(n):
         r = rows[i]
         vc = v_row[r]
         rxd0 = vc * dvec[2] - dvec[1]
+        acc, cnt, lo, hi = 0.0, 0, np.inf, -np.inf
         for j in range(nw):
             col = ucol0[i] + step * (j - B)
             uc = u_col[col]
@@ -388,27 +472,53 @@ def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, para
                 continue
             q = _inverse_depth(np.float64(up[r, col]), uc, vc, parallel, cxp, fxp, R, t)
             on = math.isfinite(q) and abs(1.0 / q - Zm) <= tol
-            a_out[m] = ax
-            off_out[m] = not on
-            row_out[m] = i
-            m += 1
-    return a_out[:m], off_out[:m], row_out[:m]
+            a_out[i, j] = ax
+            code[i, j] = 1 if on else 2
+            acc += ax
+            cnt += 1
+            lo = min(lo, ax)
+            hi = max(hi, ax)
+        row_sum[i], row_cnt[i], row_lo[i], row_hi[i] = acc, cnt, lo, hi
+    return a_out, code, row_sum, row_cnt, row_lo, row_hi
+
+
+def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
+              fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
+    """Axial coordinate and on/off code of every pixel of the seam band (as seam.find_seam).
+
+    `ucol0[i]` is the band's centre column in row rows[i], samples `step` px apart.
+    Returns (a (n, 2B+1), code (n, 2B+1) int8: 0 the model point is not seen or not lit,
+    1 on the surface, 2 off; and per band row the sum, count, min and max of a over its
+    seen pixels).
+    """
+    with PARALLEL_LOCK:
+        return _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol,
+                          parallel, cxp, fxp, R, t, pfx, pfy, pcx, pcy, pw, ph)
 
 
 @nb.njit(**_NB)
-def seam_bins(a, off, lo, bin_w, nb_):
-    """Per-bin pixel count, off count, sum of a and sum of a over off pixels."""
+def seam_bins(a, code, lo, bin_w, nb_):
+    """Per-bin pixel count, off count, sum of a and sum of a over off pixels.
+
+    `a`, `code`: as returned by `seam_band` (pixels with code 0 are not counted).
+    """
     tot = np.zeros(nb_)
     offc = np.zeros(nb_)
     tota = np.zeros(nb_)
     offa = np.zeros(nb_)
-    for i in range(a.size):
-        j = int((a[i] - lo) / bin_w)
-        tot[j] += 1.0
-        tota[j] += a[i]
-        if off[i]:
-            offc[j] += 1.0
-            offa[j] += a[i]
+    n, nw = a.shape
+    for i in range(n):
+        for j in range(nw):
+            cd = code[i, j]
+            if cd == 0:
+                continue
+            x = a[i, j]
+            b = int((x - lo) / bin_w)
+            tot[b] += 1.0
+            tota[b] += x
+            if cd == 2:
+                offc[b] += 1.0
+                offa[b] += x
     return tot, offc, tota, offa
 
 

@@ -76,7 +76,10 @@ class GeneratrixParams:
     debias_iterations : int
         Most model debiasing passes (0: none). Needs `subpixel`.
     debias_tolerance : float
-        Stop debiasing when no feature moved by more than this (m, or - for u, w).
+        Stop debiasing when no feature moved by more than this (m, or - for u, w). The
+        passes contract the error about 12-fold each, so the result is within about a
+        tenth of this of the converged one (1e-7: 6 passes at the paper's desired pose,
+        4 at its initial one).
     robust : bool
         Reject outlier rows in the line fit (False: plain least squares).
     outlier_sigma : float
@@ -101,7 +104,7 @@ class GeneratrixParams:
     edge_margin: float = 0.08
     min_window_valid: float = 0.7
     debias_iterations: int = 10
-    debias_tolerance: float = 1e-9
+    debias_tolerance: float = 1e-7
     robust: bool = True
     outlier_sigma: float = 3.5
     min_rows: int = 30

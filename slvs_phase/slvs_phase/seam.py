@@ -148,31 +148,35 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
     centre_col = np.round(Ug[rows]).astype(np.intp)
     if kern is not None:
         proj = geom.rig.projector
-        a, off, r_of = kern.seam_band(
+        a, code, row_sum, n_row, row_lo, row_hi = kern.seam_band(
             up, rows.astype(np.int64), centre_col.astype(np.int64), B, st, geom.u_col,
             geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.parallel,
             geom.cxp, geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy,
             float(proj.width), float(proj.height))
+        has = n_row > 0
+        if not np.any(has):
+            return _invalid('no seam in view: the pipe is not in the image')
+        lo, hi = float(row_lo[has].min()), float(row_hi[has].max())
     else:
         a, off, r_of = _band_numpy(up, geom, axis, radius, rows, centre_col, B, st, params)
-    if a.size == 0:
-        return _invalid('no seam in view: the pipe is not in the image')
+        if a.size == 0:
+            return _invalid('no seam in view: the pipe is not in the image')
+        n_row = np.bincount(r_of, minlength=rows.size)
+        has = n_row > 0
+        row_sum = np.bincount(r_of, weights=a, minlength=rows.size)
+        lo, hi = a.min(), a.max()
     # axial extent of one pixel near the generatrix: the spread of a across one row's band
     # is B px wide in u; the step between rows is a cleaner measure along the pipe
-    a_row = np.full(rows.size, np.nan)
-    n_row = np.bincount(r_of, minlength=rows.size)
-    has = n_row > 0
-    a_row[has] = np.bincount(r_of, weights=a, minlength=rows.size)[has] / n_row[has]
-    step = np.nanmedian(np.abs(np.diff(a_row[has]))) if np.sum(has) > 2 else math.nan
+    a_row = row_sum[has] / n_row[has]
+    step = np.median(np.abs(np.diff(a_row))) if a_row.size > 2 else math.nan
     if not np.isfinite(step) or step <= 0:
         return _invalid('no seam in view: the pipe does not extend along the image')
     bin_w = params.bin_px * step
-    lo, hi = a.min(), a.max()
     nb = int(math.ceil((hi - lo) / bin_w)) + 1
     if nb > 200000:
         return _invalid('seam search: the axial range is implausibly long')
     if kern is not None:
-        tot, offc, tota, offa = kern.seam_bins(a, off, lo, bin_w, nb)
+        tot, offc, tota, offa = kern.seam_bins(a, code, lo, bin_w, nb)
     else:
         idx = ((a - lo) / bin_w).astype(np.intp)
         tot = np.bincount(idx, minlength=nb).astype(np.float64)
