@@ -21,7 +21,7 @@ Three implementations share these definitions: `decode` (one batch, fused numba 
 the pure-numpy reference), and `StreamingDecoder` (running sums, one frame at a time).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 import threading
 from typing import Optional
@@ -104,25 +104,32 @@ class PhaseResult:
         Projector column U_p, projector pixels; NaN where invalid.
     modulation : ndarray, (H, W) float32
         B' of the finest (last) group, DN; NaN where saturated.
-    valid : ndarray, (H, W) bool
-        True where `up` is finite.
     reason : ndarray, (H, W) uint8
         VALID, LOW_MODULATION, ORDER_INCONSISTENT or SATURATED per pixel.
     n_valid, n_low_modulation, n_order_inconsistent, n_saturated : int
         Pixel counts per reason.
     thresholds_dn : tuple of float
         Effective modulation threshold of every group, DN.
+    valid : ndarray, (H, W) bool
+        True where `up` is finite (reason VALID); a property, computed on first use.
     """
 
     up: np.ndarray
     modulation: np.ndarray
-    valid: np.ndarray
     reason: np.ndarray
     n_valid: int
     n_low_modulation: int
     n_order_inconsistent: int
     n_saturated: int
     thresholds_dn: tuple = ()
+    _valid: Optional[np.ndarray] = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(H, W) bool: True where `up` is finite, i.e. reason VALID."""
+        if self._valid is None:
+            self._valid = self.reason == VALID
+        return self._valid
 
     @property
     def n_pixels(self) -> int:
@@ -188,11 +195,18 @@ def _threshold(params, reference):
     return max(float(params.min_modulation_dn), float(params.min_modulation_rel) * reference)
 
 
-def _group_thresholds(frames, layout, params, saturation):
-    """Effective threshold of every group from a strided subsample of the frames, DN."""
+def _group_thresholds(frames, layout, params, saturation, kernels=None):
+    """Effective threshold of every group from a strided subsample of the frames, DN.
+
+    With `kernels` (the numba backend) the subsample's modulation is computed by one
+    kernel (0.3 ms at 2560 x 2048 instead of 2 ms in numpy).
+    """
     if params.min_modulation_rel == 0.0:
         return tuple(float(params.min_modulation_dn) for _ in range(layout.n_groups))
     st = subsample_stride(frames.shape[1], frames.shape[2])
+    if kernels is not None:
+        m = kernels.subsample_modulation(frames, layout, st, saturation)
+        return tuple(_threshold(params, _reference(mg)) for mg in m)
     out = []
     for g in range(layout.n_groups):
         k0, k1 = layout.group_start[g], layout.group_start[g + 1]
@@ -241,9 +255,8 @@ def _check_frames(frames, layout):
     return frames
 
 
-def _result(up, modulation, reason, thresholds):
-    counts = np.bincount(reason.ravel(), minlength=4)
-    return PhaseResult(up=up, modulation=modulation, valid=reason == VALID, reason=reason,
+def _result(up, modulation, reason, counts, thresholds):
+    return PhaseResult(up=up, modulation=modulation, reason=reason,
                        n_valid=int(counts[VALID]), n_low_modulation=int(counts[LOW_MODULATION]),
                        n_order_inconsistent=int(counts[ORDER_INCONSISTENT]),
                        n_saturated=int(counts[SATURATED]), thresholds_dn=tuple(thresholds))
@@ -280,7 +293,7 @@ def _decode_numpy(frames, layout, params, saturation, thresholds):
     up[reason != VALID] = np.nan
     m = m.astype(np.float32)
     m[saturated] = np.nan
-    return _result(up, m, reason, thresholds)
+    return _result(up, m, reason, np.bincount(reason.ravel(), minlength=4), thresholds)
 
 
 _kernels = None
@@ -343,16 +356,13 @@ def decode(frames, pattern_set, params=None):
     layout = _Layout(pattern_set)
     frames = _check_frames(frames, layout)
     saturation = _saturation_value(params, frames.dtype)
-    thresholds = _group_thresholds(frames, layout, params, saturation)
     k = _use_kernels(params)
+    thresholds = _group_thresholds(frames, layout, params, saturation, k)
     if k is None:
         return _decode_numpy(frames, layout, params, saturation, thresholds)
-    up, m, reason, valid, counts = k.decode_batch(frames, layout, params.order_tolerance,
-                                                  saturation, thresholds)
-    return PhaseResult(up=up, modulation=m, valid=valid, reason=reason,
-                       n_valid=int(counts[VALID]), n_low_modulation=int(counts[LOW_MODULATION]),
-                       n_order_inconsistent=int(counts[ORDER_INCONSISTENT]),
-                       n_saturated=int(counts[SATURATED]), thresholds_dn=thresholds)
+    up, m, reason, counts = k.decode_batch(frames, layout, params.order_tolerance, saturation,
+                                           thresholds)
+    return _result(up, m, reason, counts, thresholds)
 
 
 class StreamingDecoder:
@@ -381,7 +391,7 @@ class StreamingDecoder:
         self.height, self.width = int(height), int(width)
         self._kernels = _use_kernels(self._params)
         self._stride = subsample_stride(self.height, self.width)
-        self._s = self._c = self._up = self._reason = self._mod = self._valid = None
+        self._s = self._c = self._up = self._reason = self._mod = None
         self._sat_group = self._sat_any = None
         self.reset()
 
@@ -475,17 +485,11 @@ class StreamingDecoder:
         self._accumulate(index, frame)
         self._next = index + 1
         if self._next == count:
-            if self._kernels is None:
-                np.equal(self._reason, VALID, out=self._valid)
-            self._result = PhaseResult(
-                up=self._up, modulation=self._mod, valid=self._valid,
-                reason=self._reason, n_valid=int(self._counts[VALID]),
-                n_low_modulation=int(self._counts[LOW_MODULATION]),
-                n_order_inconsistent=int(self._counts[ORDER_INCONSISTENT]),
-                n_saturated=int(self._counts[SATURATED]),
-                thresholds_dn=tuple(self._thresholds))
-            # the result owns these arrays now; the next sequence gets new ones
-            self._up = self._mod = self._reason = self._valid = None
+            self._result = _result(self._up, self._mod, self._reason, self._counts,
+                                   self._thresholds)
+            # the result owns these arrays now; the next sequence gets others (from the
+            # output pool: those of a result nobody holds any more)
+            self._up = self._mod = self._reason = None
 
     def finish(self):
         """The decoded map of the complete sequence.
@@ -513,10 +517,9 @@ class StreamingDecoder:
                 self._s = k.aligned_empty(shape, np.float32, k._OFFSET_S)
                 self._c = k.aligned_empty(shape, np.float32, k._OFFSET_C)
             if self._up is None:
-                self._up = k.aligned_empty(shape, np.float32, k._OFFSET_UP)
-                self._reason = k.aligned_empty(shape, np.uint8, k._OFFSET_REASON)
-                self._mod = k.aligned_empty(shape, np.float32, k._OFFSET_MOD)
-                self._valid = k.aligned_empty(shape, bool, k._OFFSET_VALID)
+                self._up = k.OUTPUT_POOL.take(shape, np.float32, k._OFFSET_UP)
+                self._reason = k.OUTPUT_POOL.take(shape, np.uint8, k._OFFSET_REASON)
+                self._mod = k.OUTPUT_POOL.take(shape, np.float32, k._OFFSET_MOD)
         else:
             if self._s is None or self._s.dtype != np.float64:
                 self._s = np.empty(shape)
@@ -525,7 +528,6 @@ class StreamingDecoder:
                 self._up = np.empty(shape)
                 self._reason = np.zeros(shape, np.uint8)
                 self._mod = np.empty(shape, np.float32)
-                self._valid = np.empty(shape, bool)
         if self._kernels is None:
             self._sat_group = np.empty(shape, bool)
             self._sat_any = np.zeros(shape, bool)
@@ -545,7 +547,7 @@ class StreamingDecoder:
             counts = self._kernels.complete_group(
                 frame, s, c, self._saturation, self._s, self._c, g, last, lay.norm[g],
                 lay.periods[g], lay.lo, thr, self._params.order_tolerance, lay.wrap,
-                self._up, self._reason, self._mod, self._valid)
+                self._up, self._reason, self._mod)
             self._thresholds.append(thr)
             if last:
                 self._counts = counts

@@ -1,23 +1,35 @@
 """Numba kernels of `slvs_phase.decode`: fused, row-parallel, float32, polynomial atan2.
 
 Same definitions as the numpy reference in `slvs_phase.decode` (which the tests compare
-against). The batch kernel reads every frame once, row by row, keeping the running sums of
-one row in cache; the streaming kernels add one frame into full-size float32 sums and mark
-saturation by poisoning the sine sum with NaN, so no extra per-pixel state is written.
+against). The batch kernel reads every frame once, in blocks of rows, keeping the running
+sums of a block in L2: a group's frames are added in at most a few passes (frames n and
+n + N/2 of an even-N group carry opposite weights, so their difference is added), the first
+of which assigns the sums instead of adding to zeroed ones; the last group is unwrapped,
+classified, counted and written out in one loop. The streaming kernels add one frame into
+full-size float32 sums and mark saturation by poisoning the sine sum with NaN, so no extra
+per-pixel state is written.
 
-Compiled with cache=True (first call in a fresh checkout compiles for a few seconds, later
-processes load the cache); `warm_up()` compiles the uint8 and uint16 variants. Calls are
-serialised by a lock: numba's default threading layer is not safe for concurrent parallel
-calls from several Python threads.
+Outputs are `up` (float32), `reason` (uint8) and, when asked, the modulation (float32);
+`PhaseResult.valid` is `reason == VALID`, computed on first use. Output arrays come from
+`OutputPool` (re-used once nothing outside the pool refers to them any more), so that a
+decoder called in a loop does not fault in 50 MB of fresh pages per call.
+
+Every parallel launch holds `slvs_phase.parallel.PARALLEL_LOCK` (numba's default threading
+layer aborts on concurrent parallel launches) and the kernels are compiled with nogil=True,
+so other Python threads run while a decode does. Compiled with cache=True (the first call in
+a fresh checkout, or after an edit of this file, compiles for about 30 s of CPU; later
+processes load the cache); `warm_up()` compiles every variant for uint8 and uint16 frames.
 """
 
+from collections import OrderedDict
 import math
+import sys
 import threading
 
 import numba as nb
 import numpy as np
 
-_lock = threading.Lock()
+from slvs_phase.parallel import PARALLEL_LOCK
 
 # fast-math without 'nnan' / 'ninf': NaN marks saturated and invalid pixels
 _FM = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}
@@ -40,13 +52,12 @@ _A12 = np.float32(0.0429096138)
 _A14 = np.float32(-0.0161657367)
 _A16 = np.float32(0.0028662257)
 
-_R_VALID, _R_LOW, _R_ORDER, _R_SAT = 0, 1, 2, 3
 _U8_VALID, _U8_LOW, _U8_ORDER, _U8_SAT = (np.uint8(v) for v in range(4))
 #: rows per block of the batch kernel (sums of a block stay in L2; frames read in runs)
 _BLOCK_ROWS = 16
 #: offsets modulo 4 KiB of the large arrays (outputs, streaming sums) and of the batch
 #: kernel's row buffers, chosen pairwise apart (see `aligned_empty`)
-_OFFSET_UP, _OFFSET_MOD, _OFFSET_REASON, _OFFSET_VALID = 0, 2048, 1024, 3072
+_OFFSET_UP, _OFFSET_MOD, _OFFSET_REASON = 0, 2048, 1024
 _OFFSET_S, _OFFSET_C = 512, 2560
 _BLOCK_OFFSET = 256
 
@@ -68,252 +79,432 @@ def atan2_f32(y, x):
     return -r if y < _ZERO else r
 
 
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _unit_column(sv, cv, period, inv_period, lo):
+    """Column of a unit-period phase atan2(sv, cv), in [lo, lo + period), px."""
+    uu = atan2_f32(sv, cv) * _INV_2PI * period
+    return uu - period * np.floor((uu - lo) * inv_period)
+
+
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _step_column(sv, cv, uc, period, inv_period):
+    """Eq. 5: the column from the coarser estimate uc and the phase atan2(sv, cv), px."""
+    t = atan2_f32(sv, cv) * _INV_2PI
+    return (np.floor(uc * inv_period - t + _HALF) + t) * period
+
+
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _merge(rp, q, thr2, uc, un, tol_px):
+    """Reason after a group g > 0: the earlier one, else LOW_MODULATION, else ORDER."""
+    low = _U8_LOW if not (q >= thr2) else _U8_VALID
+    bad = _U8_ORDER if not (abs(uc - un) <= tol_px) else _U8_VALID
+    return rp if rp != _U8_VALID else (low if low != _U8_VALID else bad)
+
+
+@nb.njit(inline='always', cache=True)
+def _inc(n, flag):
+    """n + flag in int32 (numba would widen int32 + int32 to int64: half the vector lanes)."""
+    return np.int32(n + np.int32(flag))
+
+
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _wrap(uu, wrap, inv_wrap, lo):
+    return uu - wrap * np.floor((uu - lo) * inv_wrap)
+
+
 # -- row helpers: small loops LLVM vectorises (runtime alias checks), called per row ----------
+# `first`: the pass assigns the sums (first pass of a group) instead of adding to them.
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_zero(sa, ca, mx):
-    for x in range(sa.shape[0]):
-        sa[x] = _ZERO
-        ca[x] = _ZERO
-        mx[x] = 0
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_acc1(f0, s0, c0, sa, ca, mx):
-    for x in range(f0.shape[0]):
-        v0 = f0[x]
-        mx[x] = max(mx[x], v0)
-        a = np.float32(v0)
-        sa[x] += a * s0
-        ca[x] += a * c0
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_acc2(f0, f1, s0, c0, s1, c1, sa, ca, mx):
-    for x in range(f0.shape[0]):
-        v0 = f0[x]
-        v1 = f1[x]
-        mx[x] = max(mx[x], max(v0, v1))
-        a = np.float32(v0)
-        b = np.float32(v1)
-        sa[x] += a * s0 + b * s1
-        ca[x] += a * c0 + b * c1
+def _row_acc1(f0, s0, c0, first, sa, ca, mx):
+    if first:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            mx[x] = max(mx[x], v0)
+            a = np.float32(v0)
+            sa[x] = a * s0
+            ca[x] = a * c0
+    else:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            mx[x] = max(mx[x], v0)
+            a = np.float32(v0)
+            sa[x] += a * s0
+            ca[x] += a * c0
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, sa, ca, mx):
-    for x in range(f0.shape[0]):
-        v0 = f0[x]
-        v1 = f1[x]
-        v2 = f2[x]
-        v3 = f3[x]
-        mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
-        a = np.float32(v0)
-        b = np.float32(v1)
-        d = np.float32(v2)
-        e = np.float32(v3)
-        sa[x] += (a * s0 + b * s1) + (d * s2 + e * s3)
-        ca[x] += (a * c0 + b * c1) + (d * c2 + e * c3)
+def _row_acc2(f0, f1, s0, c0, s1, c1, first, sa, ca, mx):
+    if first:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            v1 = f1[x]
+            mx[x] = max(mx[x], max(v0, v1))
+            a = np.float32(v0)
+            b = np.float32(v1)
+            sa[x] = a * s0 + b * s1
+            ca[x] = a * c0 + b * c1
+    else:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            v1 = f1[x]
+            mx[x] = max(mx[x], max(v0, v1))
+            a = np.float32(v0)
+            b = np.float32(v1)
+            sa[x] += a * s0 + b * s1
+            ca[x] += a * c0 + b * c1
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_dif1(fa, fb, s0, c0, sa, ca, mx):
+def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, first, sa, ca, mx):
+    if first:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            v1 = f1[x]
+            v2 = f2[x]
+            v3 = f3[x]
+            mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
+            a = np.float32(v0)
+            b = np.float32(v1)
+            d = np.float32(v2)
+            e = np.float32(v3)
+            sa[x] = (a * s0 + b * s1) + (d * s2 + e * s3)
+            ca[x] = (a * c0 + b * c1) + (d * c2 + e * c3)
+    else:
+        for x in range(f0.shape[0]):
+            v0 = f0[x]
+            v1 = f1[x]
+            v2 = f2[x]
+            v3 = f3[x]
+            mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
+            a = np.float32(v0)
+            b = np.float32(v1)
+            d = np.float32(v2)
+            e = np.float32(v3)
+            sa[x] += (a * s0 + b * s1) + (d * s2 + e * s3)
+            ca[x] += (a * c0 + b * c1) + (d * c2 + e * c3)
+
+
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _dif(va, vb):
+    """Difference of two frame values as float32 (exact: integers below 2^24)."""
+    return np.float32(va) - np.float32(vb)
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_dif1(fa, fb, s0, c0, first, sa, ca, mx):
     """Frames n and n + N/2 of an even-N group carry opposite weights: add their difference."""
-    for x in range(fa.shape[0]):
-        va = fa[x]
-        vb = fb[x]
-        mx[x] = max(mx[x], max(va, vb))
-        d = np.float32(va) - np.float32(vb)
-        sa[x] += d * s0
-        ca[x] += d * c0
+    if first:
+        for x in range(fa.shape[0]):
+            va = fa[x]
+            vb = fb[x]
+            mx[x] = max(mx[x], max(va, vb))
+            d = _dif(va, vb)
+            sa[x] = d * s0
+            ca[x] = d * c0
+    else:
+        for x in range(fa.shape[0]):
+            va = fa[x]
+            vb = fb[x]
+            mx[x] = max(mx[x], max(va, vb))
+            d = _dif(va, vb)
+            sa[x] += d * s0
+            ca[x] += d * c0
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, sa, ca, mx):
-    for x in range(fa0.shape[0]):
-        va0 = fa0[x]
-        vb0 = fb0[x]
-        va1 = fa1[x]
-        vb1 = fb1[x]
-        mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
-        d0 = np.float32(va0) - np.float32(vb0)
-        d1 = np.float32(va1) - np.float32(vb1)
-        sa[x] += d0 * s0 + d1 * s1
-        ca[x] += d0 * c0 + d1 * c1
+def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, first, sa, ca, mx):
+    if first:
+        for x in range(fa0.shape[0]):
+            va0 = fa0[x]
+            vb0 = fb0[x]
+            va1 = fa1[x]
+            vb1 = fb1[x]
+            mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
+            d0 = _dif(va0, vb0)
+            d1 = _dif(va1, vb1)
+            sa[x] = d0 * s0 + d1 * s1
+            ca[x] = d0 * c0 + d1 * c1
+    else:
+        for x in range(fa0.shape[0]):
+            va0 = fa0[x]
+            vb0 = fb0[x]
+            va1 = fa1[x]
+            vb1 = fb1[x]
+            mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
+            d0 = _dif(va0, vb0)
+            d1 = _dif(va1, vb1)
+            sa[x] += d0 * s0 + d1 * s1
+            ca[x] += d0 * c0 + d1 * c1
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_unit(sa, ca, norm, period, lo, thr, need_m, u, m, r):
+def _row_dif3(fa0, fb0, fa1, fb1, fa2, fb2, s0, c0, s1, c1, s2, c2, first, sa, ca, mx):
+    if first:
+        for x in range(fa0.shape[0]):
+            va0 = fa0[x]
+            vb0 = fb0[x]
+            va1 = fa1[x]
+            vb1 = fb1[x]
+            va2 = fa2[x]
+            vb2 = fb2[x]
+            mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
+            d0 = _dif(va0, vb0)
+            d1 = _dif(va1, vb1)
+            d2 = _dif(va2, vb2)
+            sa[x] = (d0 * s0 + d1 * s1) + d2 * s2
+            ca[x] = (d0 * c0 + d1 * c1) + d2 * c2
+    else:
+        for x in range(fa0.shape[0]):
+            va0 = fa0[x]
+            vb0 = fb0[x]
+            va1 = fa1[x]
+            vb1 = fb1[x]
+            va2 = fa2[x]
+            vb2 = fb2[x]
+            mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
+            d0 = _dif(va0, vb0)
+            d1 = _dif(va1, vb1)
+            d2 = _dif(va2, vb2)
+            sa[x] += (d0 * s0 + d1 * s1) + d2 * s2
+            ca[x] += (d0 * c0 + d1 * c1) + d2 * c2
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_unit(sa, ca, period, lo, thr2, u, r):
     """Group 0 of a row: column from the unit-period phase; reason LOW_MODULATION or VALID.
 
-    m (modulation, DN) is written only when `need_m`; otherwise the threshold is compared
-    on S^2 + C^2 and the square root is saved.
+    The threshold is compared on S^2 + C^2 (thr2 = (threshold / norm)^2): no square root.
     """
     inv_period = _ONE / period
-    if need_m:
-        for x in range(sa.shape[0]):
-            sv = sa[x]
-            cv = ca[x]
-            mm = norm * math.sqrt(sv * sv + cv * cv)
-            uu = atan2_f32(sv, cv) * _INV_2PI * period
-            u[x] = uu - period * np.floor((uu - lo) * inv_period)
-            m[x] = mm
-            r[x] = _U8_VALID if mm >= thr else _U8_LOW
-    else:
-        thr2 = (thr / norm) * (thr / norm)
-        for x in range(sa.shape[0]):
-            sv = sa[x]
-            cv = ca[x]
-            uu = atan2_f32(sv, cv) * _INV_2PI * period
-            u[x] = uu - period * np.floor((uu - lo) * inv_period)
-            r[x] = _U8_VALID if sv * sv + cv * cv >= thr2 else _U8_LOW
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_step(sa, ca, norm, period, thr, tol, need_m, wrap, lo, u, m, r):
-    """Group g > 0 of a row: Eq. 5 from the coarser u, order check; u, r (and m) updated.
-
-    wrap > 0 (last group of a periodic set): u is finally wrapped into [lo, lo + wrap).
-    """
-    inv_period = _ONE / period
-    tol_px = tol * period
-    thr2 = (thr / norm) * (thr / norm)
     for x in range(sa.shape[0]):
         sv = sa[x]
         cv = ca[x]
-        t = atan2_f32(sv, cv) * _INV_2PI
-        uc = u[x]
-        k = np.floor(uc * inv_period - t + _HALF)
-        un = (k + t) * period
-        u[x] = un
-        low = _U8_LOW if not (sv * sv + cv * cv >= thr2) else _U8_VALID
-        bad = _U8_ORDER if not (abs(uc - un) <= tol_px) else _U8_VALID
-        rr = r[x]
-        r[x] = rr if rr != _U8_VALID else (low if low != _U8_VALID else bad)
-    if need_m:
-        for x in range(sa.shape[0]):
-            sv = sa[x]
-            cv = ca[x]
-            m[x] = norm * math.sqrt(sv * sv + cv * cv)
-    if wrap > _ZERO:
-        inv_wrap = _ONE / wrap
-        for x in range(sa.shape[0]):
-            uu = u[x]
-            u[x] = uu - wrap * np.floor((uu - lo) * inv_wrap)
+        u[x] = _unit_column(sv, cv, period, inv_period, lo)
+        r[x] = _U8_VALID if sv * sv + cv * cv >= thr2 else _U8_LOW
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_out(u, m, r, mx, sat, up, mod, reason, valid, counts):
-    n0 = 0
-    n1 = 0
-    n2 = 0
-    n3 = 0
-    for x in range(u.shape[0]):
-        rr = _U8_SAT if mx[x] >= sat else r[x]
-        ok = rr == _U8_VALID
-        up[x] = u[x] if ok else _NAN
-        mod[x] = _NAN if rr == _U8_SAT else m[x]
-        reason[x] = rr
-        valid[x] = ok
-        n0 += rr == _U8_VALID
-        n1 += rr == _U8_LOW
-        n2 += rr == _U8_ORDER
-        n3 += rr == _U8_SAT
+def _row_step(sa, ca, period, thr2, tol, u, r):
+    """Group g > 0 of a row: Eq. 5 from the coarser u, order check; u and r updated."""
+    inv_period = _ONE / period
+    tol_px = tol * period
+    for x in range(sa.shape[0]):
+        sv = sa[x]
+        cv = ca[x]
+        uc = u[x]
+        un = _step_column(sv, cv, uc, period, inv_period)
+        u[x] = un
+        r[x] = _merge(r[x], sv * sv + cv * cv, thr2, uc, un, tol_px)
+
+
+@nb.njit(fastmath=_FM, cache=True)
+def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, r, mx, up,
+               mod, reason, counts):
+    """The last group of a row, fused with the output: up, reason (and mod) written, counted.
+
+    unit: the last group is group 0 (a single-group set); otherwise Eq. 5 from u and r.
+    wrap > 0: the column is finally wrapped into [lo, lo + wrap) (a periodic set).
+    """
+    inv_period = _ONE / period
+    tol_px = tol * period
+    inv_wrap = _ONE / wrap if wrap > _ZERO else _ZERO
+    n0 = np.int32(0)
+    n1 = np.int32(0)
+    n2 = np.int32(0)
+    n = sa.shape[0]
+    if unit:
+        for x in range(n):
+            sv = sa[x]
+            cv = ca[x]
+            q = sv * sv + cv * cv
+            un = _unit_column(sv, cv, period, inv_period, lo)
+            rr = _U8_VALID if q >= thr2 else _U8_LOW
+            rr = _U8_SAT if mx[x] >= sat else rr
+            up[x] = un if rr == _U8_VALID else _NAN
+            reason[x] = rr
+            n0 = _inc(n0, rr == _U8_VALID)
+            n1 = _inc(n1, rr == _U8_LOW)
+            if want_m:
+                mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
+    elif wrap > _ZERO and want_m:
+        for x in range(n):
+            sv = sa[x]
+            cv = ca[x]
+            q = sv * sv + cv * cv
+            uc = u[x]
+            un = _step_column(sv, cv, uc, period, inv_period)
+            rr = _merge(r[x], q, thr2, uc, un, tol_px)
+            rr = _U8_SAT if mx[x] >= sat else rr
+            up[x] = _wrap(un, wrap, inv_wrap, lo) if rr == _U8_VALID else _NAN
+            mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
+            reason[x] = rr
+            n0 = _inc(n0, rr == _U8_VALID)
+            n1 = _inc(n1, rr == _U8_LOW)
+            n2 = _inc(n2, rr == _U8_ORDER)
+    elif wrap > _ZERO:
+        for x in range(n):
+            sv = sa[x]
+            cv = ca[x]
+            uc = u[x]
+            un = _step_column(sv, cv, uc, period, inv_period)
+            rr = _merge(r[x], sv * sv + cv * cv, thr2, uc, un, tol_px)
+            rr = _U8_SAT if mx[x] >= sat else rr
+            up[x] = _wrap(un, wrap, inv_wrap, lo) if rr == _U8_VALID else _NAN
+            reason[x] = rr
+            n0 = _inc(n0, rr == _U8_VALID)
+            n1 = _inc(n1, rr == _U8_LOW)
+            n2 = _inc(n2, rr == _U8_ORDER)
+    else:
+        for x in range(n):
+            sv = sa[x]
+            cv = ca[x]
+            q = sv * sv + cv * cv
+            uc = u[x]
+            un = _step_column(sv, cv, uc, period, inv_period)
+            rr = _merge(r[x], q, thr2, uc, un, tol_px)
+            rr = _U8_SAT if mx[x] >= sat else rr
+            up[x] = un if rr == _U8_VALID else _NAN
+            reason[x] = rr
+            n0 = _inc(n0, rr == _U8_VALID)
+            n1 = _inc(n1, rr == _U8_LOW)
+            n2 = _inc(n2, rr == _U8_ORDER)
+            if want_m:
+                mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
     counts[0] += n0
     counts[1] += n1
     counts[2] += n2
-    counts[3] += n3
+    counts[3] += n - n0 - n1 - n2
 
 
-@nb.njit(parallel=True, fastmath=_FM, cache=True)
-def _decode_batch(frames, sins, coss, group_start, periods, norms, thresholds, lo, tol, sat,
-                  wrap, n_blocks, up, mod, reason, valid, counts):
+@nb.njit(fastmath=_FM, cache=True)
+def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
+    """Add the frames k0 .. k1 - 1 of one group into the sums of rows y0 .. y0 + rows - 1."""
+    n = k1 - k0
+    first = True
+    if n % 2 == 0:
+        # even N: frame k0 + i and k0 + i + N/2 have opposite weights
+        half = n // 2
+        i = 0
+        while i < half:
+            a = k0 + i
+            b = a + half
+            if half - i >= 3:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_dif3(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
+                              frames[a + 2, y], frames[b + 2, y], sins[a], coss[a],
+                              sins[a + 1], coss[a + 1], sins[a + 2], coss[a + 2], first,
+                              sa[j], ca[j], mx[j])
+                i += 3
+            elif half - i == 2:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_dif2(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
+                              sins[a], coss[a], sins[a + 1], coss[a + 1], first, sa[j],
+                              ca[j], mx[j])
+                i += 2
+            else:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_dif1(frames[a, y], frames[b, y], sins[a], coss[a], first, sa[j],
+                              ca[j], mx[j])
+                i += 1
+            first = False
+    else:
+        k = k0
+        while k < k1:
+            # frames in fours, then twos, then one: fewer passes over the sums
+            if k1 - k >= 4:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
+                              frames[k + 3, y], sins[k], coss[k], sins[k + 1], coss[k + 1],
+                              sins[k + 2], coss[k + 2], sins[k + 3], coss[k + 3], first,
+                              sa[j], ca[j], mx[j])
+                k += 4
+            elif k1 - k >= 2:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k], sins[k + 1],
+                              coss[k + 1], first, sa[j], ca[j], mx[j])
+                k += 2
+            else:
+                for j in range(rows):
+                    _row_acc1(frames[k, y0 + j], sins[k], coss[k], first, sa[j], ca[j],
+                              mx[j])
+                k += 1
+            first = False
+
+
+@nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
+def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol, sat, wrap,
+                  n_blocks, want_m, up, mod, reason, counts):
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
     for b in nb.prange(n_blocks):
         y0 = b * h // n_blocks
         y1 = (b + 1) * h // n_blocks
         rows = y1 - y0
-        # the four float row buffers of the block sit 1 KiB apart modulo 4 KiB, and away
+        # the three float row buffers of the block sit 1 KiB apart modulo 4 KiB, and away
         # from the outputs' offsets: a load after a store to an address 4 KiB apart
         # stalls (4K aliasing), which otherwise happens on every pixel
         region = ((rows * w * 4 + 4095) // 4096) * 1024          # float32 elements
-        fbuf = np.empty(4 * region + 2048, np.float32)
+        fbuf = np.empty(3 * region + 2048, np.float32)
         f0 = ((_BLOCK_OFFSET - fbuf.ctypes.data % 4096) % 4096) // 4
         sa = fbuf[f0:f0 + rows * w].reshape((rows, w))
         f1 = f0 + region + 256
         ca = fbuf[f1:f1 + rows * w].reshape((rows, w))
         f2 = f1 + region + 256
         u = fbuf[f2:f2 + rows * w].reshape((rows, w))
-        f3 = f2 + region + 256
-        m = fbuf[f3:f3 + rows * w].reshape((rows, w))
-        mx = np.empty((rows, w), frames.dtype)
+        mx = np.zeros((rows, w), frames.dtype)
         r = np.empty((rows, w), np.uint8)
-        for j in range(rows):
-            _row_zero(sa[j], ca[j], mx[j])
+        for g in range(n_groups):
+            _block_group(frames, sins, coss, group_start[g], group_start[g + 1], y0, rows, sa,
+                         ca, mx)
+            if g == n_groups - 1:
+                for j in range(rows):
+                    y = y0 + j
+                    _row_final(sa[j], ca[j], g == 0, norms[g], periods[g], lo, thr2[g], tol,
+                               wrap, sat, want_m, u[j], r[j], mx[j], up[y], mod[y], reason[y],
+                               counts[b])
+            elif g == 0:
+                for j in range(rows):
+                    _row_unit(sa[j], ca[j], periods[g], lo, thr2[g], u[j], r[j])
+            else:
+                for j in range(rows):
+                    _row_step(sa[j], ca[j], periods[g], thr2[g], tol, u[j], r[j])
+
+
+@nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
+def _subsample_modulation(frames, sins, coss, group_start, norms, stride, sat, out):
+    """B' of every group on the subsample frames[:, ::stride, ::stride]; NaN if saturated.
+
+    out : (n_groups, ceil(H / stride), ceil(W / stride)) float32, DN.
+    """
+    n_groups = norms.shape[0]
+    ny = out.shape[1]
+    nx = out.shape[2]
+    for i in nb.prange(ny):
+        y = i * stride
         for g in range(n_groups):
             k0 = group_start[g]
             k1 = group_start[g + 1]
-            if g > 0:
-                for j in range(rows):
-                    sa[j, :] = _ZERO
-                    ca[j, :] = _ZERO
-            n = k1 - k0
-            if n % 2 == 0:
-                # even N: frame k0 + i and k0 + i + N/2 have opposite weights
-                half = n // 2
-                i = 0
-                while i < half:
-                    a = k0 + i
-                    if half - i >= 2:
-                        for j in range(rows):
-                            y = y0 + j
-                            _row_dif2(frames[a, y], frames[a + half, y], frames[a + 1, y],
-                                      frames[a + 1 + half, y], sins[a], coss[a], sins[a + 1],
-                                      coss[a + 1], sa[j], ca[j], mx[j])
-                        i += 2
-                    else:
-                        for j in range(rows):
-                            y = y0 + j
-                            _row_dif1(frames[a, y], frames[a + half, y], sins[a], coss[a],
-                                      sa[j], ca[j], mx[j])
-                        i += 1
-            else:
-                k = k0
-                while k < k1:
-                    # frames in fours, then twos, then one: fewer passes over the sums
-                    if k1 - k >= 4:
-                        for j in range(rows):
-                            y = y0 + j
-                            _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
-                                      frames[k + 3, y], sins[k], coss[k], sins[k + 1],
-                                      coss[k + 1], sins[k + 2], coss[k + 2], sins[k + 3],
-                                      coss[k + 3], sa[j], ca[j], mx[j])
-                        k += 4
-                    elif k1 - k >= 2:
-                        for j in range(rows):
-                            y = y0 + j
-                            _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k],
-                                      sins[k + 1], coss[k + 1], sa[j], ca[j], mx[j])
-                        k += 2
-                    else:
-                        for j in range(rows):
-                            _row_acc1(frames[k, y0 + j], sins[k], coss[k], sa[j], ca[j],
-                                      mx[j])
-                        k += 1
-            last = g == n_groups - 1
-            for j in range(rows):
-                if g == 0:
-                    _row_unit(sa[j], ca[j], norms[g], periods[g], lo, thresholds[g], last,
-                              u[j], m[j], r[j])
-                else:
-                    _row_step(sa[j], ca[j], norms[g], periods[g], thresholds[g], tol, last,
-                              wrap if last else _ZERO, lo, u[j], m[j], r[j])
-                if last:
-                    # while the row's buffers are still in L1
-                    y = y0 + j
-                    _row_out(u[j], m[j], r[j], mx[j], sat, up[y], mod[y], reason[y],
-                             valid[y], counts[b])
+            for j in range(nx):
+                # frames innermost: the group's rows are read side by side, as streams the
+                # prefetcher follows (one row after the other waits on memory each time)
+                x = j * stride
+                s = _ZERO
+                c = _ZERO
+                bad = False
+                for k in range(k0, k1):
+                    v = frames[k, y, x]
+                    bad = bad or v >= sat
+                    a = np.float32(v)
+                    s += a * sins[k]
+                    c += a * coss[k]
+                # a pixel saturated in a frame of the group is left out of its reference
+                out[g, i, j] = _NAN if bad else norms[g] * math.sqrt(s * s + c * c)
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -332,7 +523,7 @@ def _row_stream_acc(fr, s, c, sat, first, sa, ca):
             ca[x] = ca[x] + a * c
 
 
-@nb.njit(parallel=True, fastmath=_FM, cache=True)
+@nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
 def _accumulate(frame, s, c, sat, first, s_acc, c_acc):
     h, w = frame.shape
     for y in nb.prange(h):
@@ -340,71 +531,55 @@ def _accumulate(frame, s, c, sat, first, s_acc, c_acc):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_stream_last(fr, s, c, sat, sa, ca):
-    """Add the group's last frame in place; saturated pixels get NaN in sa."""
-    for x in range(fr.shape[0]):
-        v = fr[x]
-        a = np.float32(v)
-        sa[x] = sa[x] + a * s if v < sat else _NAN
-        ca[x] = ca[x] + a * c
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_stream_fold(sa, prev_r, r_tmp, last, u, m, up, mod, reason, valid, counts):
-    """Merge the group's reasons (and saturation from NaN sums) into the row's state."""
-    n0 = 0
-    n1 = 0
-    n2 = 0
-    n3 = 0
-    for x in range(sa.shape[0]):
-        rp = prev_r[x]
-        rr = r_tmp[x] if rp == _U8_VALID else rp
-        rr = _U8_SAT if sa[x] != sa[x] else rr
+def _row_stream_fold(sa, ca, r, last, norm, wrap, lo, u, up, mod, reason, counts):
+    """Saturation (NaN sums) into the row's reasons; on the last group, the outputs."""
+    n0 = np.int32(0)
+    n1 = np.int32(0)
+    n2 = np.int32(0)
+    n = sa.shape[0]
+    for x in range(n):
+        rr = _U8_SAT if sa[x] != sa[x] else r[x]
         reason[x] = rr
-        n0 += rr == _U8_VALID
-        n1 += rr == _U8_LOW
-        n2 += rr == _U8_ORDER
-        n3 += rr == _U8_SAT
+        n0 = _inc(n0, rr == _U8_VALID)
+        n1 = _inc(n1, rr == _U8_LOW)
+        n2 = _inc(n2, rr == _U8_ORDER)
     if last:
-        for x in range(sa.shape[0]):
+        inv_wrap = _ONE / wrap if wrap > _ZERO else _ZERO
+        for x in range(n):
             rr = reason[x]
-            ok = rr == _U8_VALID
-            up[x] = u[x] if ok else _NAN
-            mod[x] = _NAN if rr == _U8_SAT else m[x]
-            valid[x] = ok
+            uu = _wrap(u[x], wrap, inv_wrap, lo) if wrap > _ZERO else u[x]
+            up[x] = uu if rr == _U8_VALID else _NAN
+            sv = sa[x]
+            cv = ca[x]
+            mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(sv * sv + cv * cv)
     else:
-        for x in range(sa.shape[0]):
+        for x in range(n):
             up[x] = u[x]
     counts[0] += n0
     counts[1] += n1
     counts[2] += n2
-    counts[3] += n3
+    counts[3] += n - n0 - n1 - n2
 
 
-@nb.njit(parallel=True, fastmath=_FM, cache=True)
-def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, thr, tol,
-                    wrap, n_blocks, up, reason, mod, valid, counts):
+@nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
+def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, thr2, tol,
+                    wrap, n_blocks, up, reason, mod, counts):
     h, w = frame.shape
     for b in nb.prange(n_blocks):
         u = np.empty(w, np.float32)
-        m = np.empty(w, np.float32)
         r = np.empty(w, np.uint8)
-        r0 = np.zeros(w, np.uint8)
         for y in range(b * h // n_blocks, (b + 1) * h // n_blocks):
             sa = s_acc[y]
             ca = c_acc[y]
-            _row_stream_last(frame[y], s, c, sat, sa, ca)
+            _row_stream_acc(frame[y], s, c, sat, False, sa, ca)
             if g == 0:
-                _row_unit(sa, ca, norm, period, lo, thr, last, u, m, r)
-                _row_stream_fold(sa, r0, r, last, u, m, up[y], mod[y], reason[y], valid[y],
-                                 counts[b])
+                _row_unit(sa, ca, period, lo, thr2, u, r)
             else:
                 u[:] = up[y]
-                r[:] = _U8_VALID
-                _row_step(sa, ca, norm, period, thr, tol, last, wrap if last else _ZERO, lo,
-                          u, m, r)
-                _row_stream_fold(sa, reason[y], r, last, u, m, up[y], mod[y], reason[y],
-                                 valid[y], counts[b])
+                r[:] = reason[y]
+                _row_step(sa, ca, period, thr2, tol, u, r)
+            _row_stream_fold(sa, ca, r, last, norm, wrap, lo, u, up[y], mod[y], reason[y],
+                             counts[b])
 
 
 def aligned_empty(shape, dtype, offset):
@@ -420,45 +595,133 @@ def aligned_empty(shape, dtype, offset):
     return buf[start:start + n].view(dtype).reshape(shape)
 
 
-def decode_batch(frames, layout, tol, saturation, thresholds):
-    """Fused decode of a whole sequence: (up, modulation, reason, valid, counts[4])."""
+def _references(a):
+    """Reference counts of an array and of the buffer that owns its memory."""
+    return sys.getrefcount(a), sys.getrefcount(a.base)
+
+
+class OutputPool:
+    """Output arrays handed out again once nothing outside the pool refers to them.
+
+    A freshly allocated 20 MB array costs its page faults (the kernel zeroes every page) on
+    first write, a few ms per decode at full resolution; re-using the arrays of a result
+    the caller has dropped avoids that. An array is free when its reference count and that
+    of its memory's owner are what the pool alone holds: any result, view or memoryview a
+    caller keeps holds one of them, so a kept result is never overwritten. Thread-safe.
+
+    Parameters
+    ----------
+    per_key : int
+        Arrays kept per (shape, dtype, offset); more in use at once are allocated unpooled.
+    max_keys : int
+        Distinct (shape, dtype, offset) kept; the least recently used is forgotten.
+    """
+
+    def __init__(self, per_key=2, max_keys=12):
+        self._per_key = int(per_key)
+        self._max_keys = int(max_keys)
+        self._lock = threading.Lock()
+        self._arrays = OrderedDict()
+        self._free_refs = None
+
+    def take(self, shape, dtype, offset):
+        """An array (uninitialised) of this shape and dtype, `offset` bytes past 4 KiB."""
+        key = (tuple(int(n) for n in shape), np.dtype(dtype).str, int(offset))
+        with self._lock:
+            arrays = self._arrays.get(key)
+            if arrays is None:
+                arrays = self._arrays[key] = []
+                while len(self._arrays) > self._max_keys:
+                    self._arrays.popitem(last=False)
+            else:
+                self._arrays.move_to_end(key)
+            for a in arrays:
+                if _references(a) == self._free_refs:
+                    return a
+            a = aligned_empty(key[0], dtype, offset)
+            if len(arrays) < self._per_key:
+                arrays.append(a)
+                # measured in the same situation as the test above: the list, this frame
+                self._free_refs = _references(a)
+            return a
+
+    def clear(self):
+        """Forget every pooled array (memory is freed once no result holds it)."""
+        with self._lock:
+            self._arrays.clear()
+
+
+#: the pool of the batch decoder's and the streaming decoder's output arrays
+OUTPUT_POOL = OutputPool()
+
+
+def _saturation(saturation, dtype):
+    """The saturation level as the kernels compare it (>= sat), within the dtype's range."""
+    return min(int(saturation), int(np.iinfo(dtype).max) + 1)
+
+
+def _thr2(thresholds, norms):
+    """Thresholds on S^2 + C^2 instead of B' = norm sqrt(S^2 + C^2), float32."""
+    t = np.asarray(thresholds, np.float64) / np.asarray(norms, np.float64)
+    return (t * t).astype(np.float32)
+
+
+def subsample_modulation(frames, layout, stride, saturation):
+    """B' of every group on frames[:, ::stride, ::stride], NaN where saturated, DN.
+
+    Returns
+    -------
+    ndarray, (n_groups, ceil(H / stride), ceil(W / stride)) float32
+    """
+    _, h, w = frames.shape
+    out = np.empty((layout.n_groups, -(-h // stride), -(-w // stride)), np.float32)
+    with PARALLEL_LOCK:
+        _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
+                              layout.norm.astype(np.float32), int(stride),
+                              _saturation(saturation, frames.dtype), out)
+    return out
+
+
+def decode_batch(frames, layout, tol, saturation, thresholds, modulation=True):
+    """Fused decode of a whole sequence: (up, modulation or None, reason, counts[4])."""
     _, h, w = frames.shape
     frames = np.ascontiguousarray(frames)
-    up = aligned_empty((h, w), np.float32, _OFFSET_UP)
-    mod = aligned_empty((h, w), np.float32, _OFFSET_MOD)
-    reason = aligned_empty((h, w), np.uint8, _OFFSET_REASON)
-    valid = aligned_empty((h, w), np.bool_, _OFFSET_VALID)
+    up = OUTPUT_POOL.take((h, w), np.float32, _OFFSET_UP)
+    reason = OUTPUT_POOL.take((h, w), np.uint8, _OFFSET_REASON)
+    # the kernel's signature takes an array either way: a 1 x 1 stand-in when not asked
+    mod = (OUTPUT_POOL.take((h, w), np.float32, _OFFSET_MOD) if modulation else
+           np.empty((1, 1), np.float32))
     n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
     counts = np.zeros((n_blocks, 4), np.int64)
-    sat = min(int(saturation), int(np.iinfo(frames.dtype).max) + 1)
-    with _lock, nb.parallel_chunksize(1):
+    with PARALLEL_LOCK, nb.parallel_chunksize(1):
         _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
                       layout.periods.astype(np.float32), layout.norm.astype(np.float32),
-                      np.asarray(thresholds, np.float32), np.float32(layout.lo),
-                      np.float32(tol), sat, np.float32(layout.wrap), n_blocks, up, mod,
-                      reason, valid, counts)
-    return up, mod, reason, valid, counts.sum(axis=0)
+                      _thr2(thresholds, layout.norm), np.float32(layout.lo),
+                      np.float32(tol), _saturation(saturation, frames.dtype),
+                      np.float32(layout.wrap), n_blocks, bool(modulation), up, mod, reason,
+                      counts)
+    return up, (mod if modulation else None), reason, counts.sum(axis=0)
 
 
 def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
     """Add one frame (weights s, c) into the float32 sums; NaN in s_acc marks saturation."""
-    sat = min(int(saturation), int(np.iinfo(frame.dtype).max) + 1)
-    with _lock:
-        _accumulate(frame, np.float32(s), np.float32(c), sat, bool(first), s_acc, c_acc)
+    with PARALLEL_LOCK:
+        _accumulate(frame, np.float32(s), np.float32(c), _saturation(saturation, frame.dtype),
+                    bool(first), s_acc, c_acc)
 
 
 def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period, lo, thr,
-                   tol, wrap, up, reason, mod, valid):
-    """Add the last frame of group g and fold it into up / reason (/ mod, valid if last)."""
+                   tol, wrap, up, reason, mod):
+    """Add the last frame of group g and fold it into up / reason (/ mod if last): counts."""
     h, w = frame.shape
     n_blocks = max(1, min(h, 16 * nb.get_num_threads()))
     counts = np.zeros((n_blocks, 4), np.int64)
-    sat = min(int(saturation), int(np.iinfo(frame.dtype).max) + 1)
-    with _lock, nb.parallel_chunksize(1):
-        _complete_group(frame, np.float32(s), np.float32(c), sat, s_acc, c_acc, int(g),
+    with PARALLEL_LOCK, nb.parallel_chunksize(1):
+        _complete_group(frame, np.float32(s), np.float32(c),
+                        _saturation(saturation, frame.dtype), s_acc, c_acc, int(g),
                         bool(last), np.float32(norm), np.float32(period), np.float32(lo),
-                        np.float32(thr), np.float32(tol), np.float32(wrap), n_blocks, up,
-                        reason, mod, valid, counts)
+                        _thr2([thr], [norm])[0], np.float32(tol), np.float32(wrap), n_blocks,
+                        up, reason, mod, counts)
     return counts.sum(axis=0)
 
 
@@ -474,15 +737,16 @@ def warm_up():
     layout = _Layout(ps)
     for dtype in (np.uint8, np.uint16):
         frames = np.zeros((ps.count, 2, 3), dtype)
-        decode_batch(frames, layout, 0.25, 255, (1.0, 1.0))
+        for modulation in (True, False):
+            decode_batch(frames, layout, 0.25, 255, (1.0, 1.0), modulation)
+        subsample_modulation(frames, layout, 1, 255)
         s_acc = np.zeros((2, 3), np.float32)
         c_acc = np.zeros((2, 3), np.float32)
         up = np.zeros((2, 3), np.float32)
         mod = np.zeros((2, 3), np.float32)
         reason = np.zeros((2, 3), np.uint8)
-        valid = np.zeros((2, 3), np.bool_)
         accumulate(frames[0], 0.5, 0.5, 255, True, s_acc, c_acc)
         accumulate(frames[0], 0.5, 0.5, 255, False, s_acc, c_acc)
         for g, last in ((0, False), (1, True)):
             complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, g, last, 1.0, 8.0, -0.5,
-                           1.0, 0.25, 8.0, up, reason, mod, valid)
+                           1.0, 0.25, 8.0, up, reason, mod)
