@@ -103,7 +103,7 @@ def _merge(rp, q, thr2, uc, un, tol_px):
 
 @nb.njit(inline='always', cache=True)
 def _inc(n, flag):
-    """n + flag in int32 (numba would widen int32 + int32 to int64: half the vector lanes)."""
+    """Return n + flag as int32 (numba widens int32 + int32 to int64: half the lanes)."""
     return np.int32(n + np.int32(flag))
 
 
