@@ -437,47 +437,50 @@ def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, par
     Cp0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])
     Cp1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
     Cp2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    # q = (u_p c2 - c0) / (t_0 - u_p t_2) as `_inverse_depth`; for the parallel rig
+    # (R = I, t_1 = t_2 = 0) it is the same number as (u_p - u_c) / t_0
     for i in nb.prange(n):
         r = rows[i]
         vc = v_row[r]
         rxd0 = vc * dvec[2] - dvec[1]
-        acc, cnt, lo, hi = 0.0, 0, np.inf, -np.inf
+        c00 = R[0, 1] * vc + R[0, 2]
+        c20 = R[2, 1] * vc + R[2, 2]
+        col0 = ucol0[i] - step * B
+        # branch-free per pixel, so that the loop vectorises: every test is a flag
         for j in range(nw):
-            col = ucol0[i] + step * (j - B)
+            col = col0 + step * j
             uc = u_col[col]
             rxd1 = dvec[0] - uc * dvec[2]
             rxd2 = uc * dvec[1] - vc * dvec[0]
             a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
             b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
             disc = b * b - a * cc
-            if not disc >= 0.0:
-                continue
-            Zm = cc / (b + math.sqrt(disc))
-            if not math.isfinite(Zm):
-                continue
+            Zm = cc / (b + math.sqrt(max(disc, 0.0)))
             P0, P1, P2 = uc * Zm, vc * Zm, Zm
             e0, e1, e2 = P0 - A[0], P1 - A[1], P2 - A[2]
             ax = e0 * dvec[0] + e1 * dvec[1] + e2 * dvec[2]
             n0, n1, n2 = e0 - ax * dvec[0], e1 - ax * dvec[1], e2 - ax * dvec[2]
-            if not ((Cp0 - P0) * n0 + (Cp1 - P1) * n1 + (Cp2 - P2) * n2 > 0):
-                continue
             X = R[0, 0] * P0 + R[0, 1] * P1 + R[0, 2] * P2 + t[0]
             Y = R[1, 0] * P0 + R[1, 1] * P1 + R[1, 2] * P2 + t[1]
             Z = R[2, 0] * P0 + R[2, 1] * P1 + R[2, 2] * P2 + t[2]
-            if not Z > 0:
-                continue
             Up = pfx * X / Z + pcx
             Vp = pfy * Y / Z + pcy
-            if not (Up >= 1.0 and Up <= pw - 2.0 and Vp >= 1.0 and Vp <= ph - 2.0):
-                continue
-            q = _inverse_depth(np.float64(up[r, col]), uc, vc, parallel, cxp, fxp, R, t)
-            on = math.isfinite(q) and abs(1.0 / q - Zm) <= tol
+            seen = ((disc >= 0.0) & (abs(Zm) < np.inf)
+                    & ((Cp0 - P0) * n0 + (Cp1 - P1) * n1 + (Cp2 - P2) * n2 > 0) & (Z > 0)
+                    & (Up >= 1.0) & (Up <= pw - 2.0) & (Vp >= 1.0) & (Vp <= ph - 2.0))
+            up_n = (np.float64(up[r, col]) - cxp) / fxp
+            q = (up_n * (R[2, 0] * uc + c20) - (R[0, 0] * uc + c00)) / (t[0] - up_n * t[2])
+            on = abs(1.0 / q - Zm) <= tol
             a_out[i, j] = ax
-            code[i, j] = 1 if on else 2
-            acc += ax
-            cnt += 1
-            lo = min(lo, ax)
-            hi = max(hi, ax)
+            code[i, j] = seen * (2 - on)
+        acc, cnt, lo, hi = 0.0, 0, np.inf, -np.inf
+        for j in range(nw):
+            if code[i, j]:
+                x = a_out[i, j]
+                acc += x
+                cnt += 1
+                lo = min(lo, x)
+                hi = max(hi, x)
         row_sum[i], row_cnt[i], row_lo[i], row_hi[i] = acc, cnt, lo, hi
     return a_out, code, row_sum, row_cnt, row_lo, row_hi
 
