@@ -73,13 +73,15 @@ def main():
     print(f'{w} x {h}, {"composed" if ns.composed else "separate processes"}; baselines: '
           f'capture -> features {capture:.2f} s (sim), decode + extract {1e3 * compute:.0f} '
           f'ms, servo step + settle {fixed:.2f} s, 60 fps capture + compute {at60:.2f} s')
-    print(f'{"point":>6} {"conv":>5} {"iter":>5} {"cycle s":>8} {"s/iter":>7} '
-          f'{"at 60 fps s":>12} {"goal":>5}')
+    print(f'{"point":>6} {"conv":>5} {"iter":>5} {"cycle s":>8} {"move":>6} {"servo":>6} '
+          f'{"store":>6} {"s/iter":>7} {"at 60 fps s":>12} {"goal":>5}')
     for r in recs:
         n = max(r['iterations'], 1)
         proj = r['duration'] - r['iterations'] * (capture - at60)
+        tm = r['timing']
         print(f'{r["name"]:>6} {str(r["converged"]):>5} {r["iterations"]:5d} '
-              f'{r["duration"]:8.2f} {r["duration"] / n:7.2f} {proj:12.2f} {3.0:5.1f}')
+              f'{r["duration"]:8.2f} {tm["move"]:6.2f} {tm["servo"]:6.2f} {tm["finish"]:6.2f} '
+              f'{tm["servo"] / n:7.2f} {proj:12.2f} {3.0:5.1f}')
 
 
 if __name__ == '__main__':

@@ -496,6 +496,7 @@ class PathOptimizer:
         t0 = time.monotonic()
         target = self.target(k)
         self.cell.move_to(k, target)
+        t_moved = time.monotonic()
         if self.trajectory is not None:
             self.trajectory.history.clear()
             self.trajectory.recording = True
@@ -511,6 +512,7 @@ class PathOptimizer:
         result, feedback, status = self.servo.servo(self.desired, *self.tol,
                                                     timeout=self.servo_timeout,
                                                     on_feedback=progress)
+        t_servoed = time.monotonic()
         world_T_e = self.cell.finish(k)
         if self.trajectory is not None:
             self.trajectory.recording = False
@@ -522,6 +524,9 @@ class PathOptimizer:
             'final_error': err.tolist(), 'message': result.message, 'status': int(status),
             'olp_world_T_e': target.tolist(), 'world_T_e': world_T_e.tolist(),
             'duration': time.monotonic() - t0,
+            # s: move to the point, servo to convergence, store the reached pose
+            'timing': {'move': t_moved - t0, 'servo': t_servoed - t_moved,
+                       'finish': time.monotonic() - t_servoed},
             'trace': {'t': [t - fb_t0 for t, _ in feedback],
                       'iteration': [int(f.iteration) for _, f in feedback],
                       'error': [list(f.error) for _, f in feedback],

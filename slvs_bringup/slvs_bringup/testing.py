@@ -127,7 +127,14 @@ class NodeProcess:
         code = self.stop()
         if self._params_file and os.path.exists(self._params_file):
             os.unlink(self._params_file)
+        self._log.close()        # the child has its own descriptor; output() reads by name
         return code
+
+    def __del__(self):
+        # a test that failed before close(): no ResourceWarning later, in another test
+        log = getattr(self, '_log', None)
+        if log is not None:
+            log.close()
 
     def __enter__(self):
         return self

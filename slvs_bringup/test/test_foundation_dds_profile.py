@@ -20,7 +20,7 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 CONFIG = os.path.join(ROOT, 'slvs_bringup', 'config')
 NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 
-_DIGEST_ECHO = r'''
+_DIGEST_ECHO = r"""
 import hashlib, rclpy
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
@@ -33,7 +33,7 @@ try:
     rclpy.spin(n)
 except KeyboardInterrupt:
     pass
-'''
+"""
 
 
 def _transports(path):
