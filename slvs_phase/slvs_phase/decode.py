@@ -22,6 +22,7 @@ the pure-numpy reference), and `StreamingDecoder` (running sums, one frame at a 
 """
 
 from dataclasses import dataclass, field
+import functools
 import math
 import threading
 from typing import Optional
@@ -171,6 +172,19 @@ class _Layout:
         self.wrap = float(self.periods[0]) if periodic else 0.0
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_layout(pattern_set):
+    return _Layout(pattern_set)
+
+
+def _layout_of(pattern_set):
+    """The (shared, not to be modified) _Layout of a pattern set: built once per set."""
+    if not isinstance(pattern_set, PatternSet):
+        raise TypeError(f'pattern_set must be a slvs_phase.patterns.PatternSet, '
+                        f'got {type(pattern_set).__name__}')
+    return _cached_layout(pattern_set)
+
+
 def _saturation_value(params, dtype):
     if params.saturation_dn is not None:
         return int(params.saturation_dn)
@@ -183,12 +197,21 @@ def subsample_stride(height, width):
 
 
 def _reference(modulation_sample):
-    """The REFERENCE_PERCENTILE of the finite values of a modulation sample (0 if none)."""
-    m = np.asarray(modulation_sample, np.float64).ravel()
+    """The REFERENCE_PERCENTILE of the finite values of a modulation sample (0 if none).
+
+    In the sample's own float dtype (a float32 sample is not copied to float64 first).
+    """
+    m = np.asarray(modulation_sample).ravel()
     m = m[np.isfinite(m)]
     if m.size == 0:
         return 0.0
-    return float(np.percentile(m, REFERENCE_PERCENTILE))
+    # 'linear' is numpy's default; partition (O(n)) instead of a sort, in place
+    k = (m.size - 1) * (REFERENCE_PERCENTILE / 100.0)
+    lo = int(math.floor(k))
+    hi = min(lo + 1, m.size - 1)
+    m.partition((lo, hi) if hi > lo else lo)
+    a, b = float(m[lo]), float(m[hi])
+    return a + (b - a) * (k - lo)
 
 
 def _threshold(params, reference):
@@ -353,7 +376,7 @@ def decode(frames, pattern_set, params=None):
     params = DecoderParams() if params is None else params
     if not isinstance(params, DecoderParams):
         raise TypeError(f'params must be a DecoderParams, got {type(params).__name__}')
-    layout = _Layout(pattern_set)
+    layout = _layout_of(pattern_set)
     frames = _check_frames(frames, layout)
     saturation = _saturation_value(params, frames.dtype)
     k = _use_kernels(params)
@@ -385,7 +408,7 @@ class StreamingDecoder:
         self._params = DecoderParams() if params is None else params
         if not isinstance(self._params, DecoderParams):
             raise TypeError(f'params must be a DecoderParams, got {type(self._params).__name__}')
-        self._layout = _Layout(pattern_set)
+        self._layout = _layout_of(pattern_set)
         if not (int(height) == height and int(width) == width and height >= 1 and width >= 1):
             raise ValueError(f'image size must be positive integers, got {width} x {height}')
         self.height, self.width = int(height), int(width)
