@@ -26,6 +26,9 @@ from slvs_phase.parallel import PARALLEL_LOCK
 
 _NB = {'nogil': True, 'cache': True, 'fastmath': {'nsz', 'arcp', 'contract', 'reassoc'}}
 _NBP = dict(_NB, parallel=True)
+# per-row helpers are inlined into the kernels' loops at numba IR level (as a call they
+# cost up to 40 % more: the loops over the row's arrays lose their context)
+_NBI = dict(_NB, inline='always')
 
 
 def _n_blocks(n):
@@ -51,7 +54,7 @@ def threads(n):
         nb.set_num_threads(previous)
 
 
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _pipe_run_row(up, r, cs, g, min_run, M, nxt):
     """Longest bridged lit run of row r on the coarse grid: (start, end, keep, n_valid)."""
     Wc = M.size
@@ -123,7 +126,7 @@ def pipe_runs_rows(up, row_step, cs, g, min_run):
         return _pipe_runs_rows(up, row_step, cs, g, min_run, _n_blocks(n))
 
 
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _solve(G, b, d, A, x):
     """Solve G x = b into x (d x d, Gaussian elimination, partial pivoting; NaN if singular).
 
@@ -157,7 +160,7 @@ def _solve(G, b, d, A, x):
         x[c] = s / A[c, c]
 
 
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _moments(qw, mask, k, degree, S, bvec, Y):
     """Mask moments S_e = sum t^e and data moments b_e = sum (q - q_mean) t^e of a window.
 
@@ -210,7 +213,7 @@ def _moments(qw, mask, k, degree, S, bvec, Y):
     return q_ref + ym
 
 
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _fit_scratch(degree):
     """Scratch arrays of `_poly_vertex_row` (one set per thread block)."""
     d = degree + 1
@@ -218,7 +221,7 @@ def _fit_scratch(degree):
             np.empty(d), np.empty(d))
 
 
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _poly_vertex_row(qw, mask, k, degree, scratch):
     """Vertex (t px, q, ok) of the least-squares polynomial of one window (as _poly_vertex)."""
     S, G, A, bvec, c, Y = scratch
@@ -251,18 +254,7 @@ def _poly_vertex_row(qw, mask, k, degree, scratch):
     return t * k, qv, ok
 
 
-@nb.njit(**_NB)
-def _inverse_depth(up, uc, vc, parallel, cxp, fxp, R, t):
-    """As RigGeometry.inverse_depth_uv for one pixel."""
-    up_n = (up - cxp) / fxp
-    if parallel:
-        return (up_n - uc) / t[0]
-    c0 = R[0, 0] * uc + R[0, 1] * vc + R[0, 2]
-    c2 = R[2, 0] * uc + R[2, 1] * vc + R[2, 2]
-    return (up_n * c2 - c0) / (t[0] - up_n * t[2])
-
-
-@nb.njit(**_NB)
+@nb.njit(**_NBI)
 def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, fx, vc,
                 parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
     """Row r's vertex (t px, q, ok) around centre[i] (updated in place), re-centred twice.
@@ -271,6 +263,9 @@ def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, f
     """
     W = up.shape[1]
     nw = 2 * k + 1
+    c00 = R[0, 1] * vc + R[0, 2]
+    c20 = R[2, 1] * vc + R[2, 2]
+    inv_t0 = 1.0 / t[0]
     tv, qv, ok = 0.0, np.nan, False
     for it in range(3):
         c = centre[i]
@@ -287,20 +282,19 @@ def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, f
         for j in range(max(j1, 0), nw):
             fin[j] = False
             qw[j] = np.nan
+        # q = 1 / Z as RigGeometry.inverse_depth_uv
         if parallel:
-            inv_t0 = 1.0 / t[0]
             for j in range(j0, j1):
                 col = c + step * (j - k)
-                q = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
-                qw[j] = q
-                fin[j] = math.isfinite(q)
+                qw[j] = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
         else:
             for j in range(j0, j1):
                 col = c + step * (j - k)
-                q = _inverse_depth(np.float64(up[r, col]), (col - u_col_cx) / fx, vc,
-                                   False, cxp, fxp, R, t)
-                qw[j] = q
-                fin[j] = math.isfinite(q)
+                uc = (col - u_col_cx) / fx
+                up_n = (np.float64(up[r, col]) - cxp) / fxp
+                qw[j] = (up_n * (R[2, 0] * uc + c20) - (R[0, 0] * uc + c00)) / (t[0] - up_n * t[2])
+        for j in range(j0, j1):
+            fin[j] = abs(qw[j]) < np.inf
         cnt = 0
         for j in range(nw):
             m = fin[j]
@@ -419,8 +413,8 @@ def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec
 
 
 @nb.njit(**_NBP)
-def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
-               fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
+def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp, fxp, R, t,
+               pfx, pfy, pcx, pcy, pw, ph):
     n = rows.size
     nw = 2 * B + 1
     a_out = np.zeros((n, nw))
@@ -437,8 +431,8 @@ def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, par
     Cp0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])
     Cp1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
     Cp2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
-    # q = (u_p c2 - c0) / (t_0 - u_p t_2) as `_inverse_depth`; for the parallel rig
-    # (R = I, t_1 = t_2 = 0) it is the same number as (u_p - u_c) / t_0
+    # q = (u_p c2 - c0) / (t_0 - u_p t_2) as RigGeometry.inverse_depth_uv; for the parallel
+    # rig (R = I, t_1 = t_2 = 0) it is the same number as its (u_p - u_c) / t_0
     for i in nb.prange(n):
         r = rows[i]
         vc = v_row[r]
@@ -485,8 +479,8 @@ def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, par
     return a_out, code, row_sum, row_cnt, row_lo, row_hi
 
 
-def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, parallel, cxp,
-              fxp, R, t, pfx, pfy, pcx, pcy, pw, ph):
+def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp, fxp, R, t,
+              pfx, pfy, pcx, pcy, pw, ph):
     """Axial coordinate and on/off code of every pixel of the seam band (as seam.find_seam).
 
     `ucol0[i]` is the band's centre column in row rows[i], samples `step` px apart.
@@ -495,8 +489,8 @@ def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, para
     seen pixels).
     """
     with PARALLEL_LOCK:
-        return _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol,
-                          parallel, cxp, fxp, R, t, pfx, pfy, pcx, pcy, pw, ph)
+        return _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp,
+                          fxp, R, t, pfx, pfy, pcx, pcy, pw, ph)
 
 
 @nb.njit(**_NB)

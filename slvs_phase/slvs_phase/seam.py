@@ -150,9 +150,9 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
         proj = geom.rig.projector
         a, code, row_sum, n_row, row_lo, row_hi = kern.seam_band(
             up, rows.astype(np.int64), centre_col.astype(np.int64), B, st, geom.u_col,
-            geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.parallel,
-            geom.cxp, geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy,
-            float(proj.width), float(proj.height))
+            geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.cxp,
+            geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy, float(proj.width),
+            float(proj.height))
         has = n_row > 0
         if not np.any(has):
             return _invalid('no seam in view: the pipe is not in the image')
