@@ -42,6 +42,9 @@ SATURATED = 3
 REFERENCE_PERCENTILE = 99.0
 #: the reference is estimated from about this many pixels (a regular subsample)
 REFERENCE_SAMPLES = 16384
+#: the subsample's row stride over its column stride: few rows, since reading a sampled
+#: row costs its whole cache lines (64 px of mono8) whatever the column stride
+SUBSAMPLE_ASPECT = 16
 
 BACKENDS = ('auto', 'numba', 'numpy')
 
@@ -191,9 +194,18 @@ def _saturation_value(params, dtype):
     return int(np.iinfo(dtype).max)
 
 
-def subsample_stride(height, width):
-    """Row and column stride of the subsample the modulation reference is estimated on."""
-    return max(1, int(math.sqrt(height * width / REFERENCE_SAMPLES)))
+def subsample_strides(height, width):
+    """Row and column stride (sy, sx) of the subsample the modulation reference is taken on.
+
+    About REFERENCE_SAMPLES pixels on a regular grid, rows SUBSAMPLE_ASPECT times further
+    apart than columns (as far as the image size allows); every pixel of a small image.
+    """
+    s = math.sqrt(height * width / REFERENCE_SAMPLES)
+    if s <= 1.0:
+        return 1, 1
+    sx = max(1, int(s / math.sqrt(SUBSAMPLE_ASPECT)))
+    sy = max(1, min(int(s * s / sx), max(1, height // 16)))
+    return sy, sx
 
 
 def _reference(modulation_sample):
@@ -222,18 +234,19 @@ def _group_thresholds(frames, layout, params, saturation, kernels=None):
     """Effective threshold of every group from a strided subsample of the frames, DN.
 
     With `kernels` (the numba backend) the subsample's modulation is computed by one
-    kernel (0.3 ms at 2560 x 2048 instead of 2 ms in numpy).
+    kernel: 0.2 ms at 2560 x 2048 with the percentiles, where numpy on the square-grid
+    subsample of before took 2 ms.
     """
     if params.min_modulation_rel == 0.0:
         return tuple(float(params.min_modulation_dn) for _ in range(layout.n_groups))
-    st = subsample_stride(frames.shape[1], frames.shape[2])
+    sy, sx = subsample_strides(frames.shape[1], frames.shape[2])
     if kernels is not None:
-        m = kernels.subsample_modulation(frames, layout, st, saturation)
+        m = kernels.subsample_modulation(frames, layout, (sy, sx), saturation)
         return tuple(_threshold(params, _reference(mg)) for mg in m)
     out = []
     for g in range(layout.n_groups):
         k0, k1 = layout.group_start[g], layout.group_start[g + 1]
-        sub = frames[k0:k1, ::st, ::st].astype(np.float32)
+        sub = frames[k0:k1, ::sy, ::sx].astype(np.float32)
         s = np.tensordot(layout.sin[k0:k1], sub, axes=1)
         c = np.tensordot(layout.cos[k0:k1], sub, axes=1)
         m = layout.norm[g] * np.hypot(s, c)
@@ -413,7 +426,7 @@ class StreamingDecoder:
             raise ValueError(f'image size must be positive integers, got {width} x {height}')
         self.height, self.width = int(height), int(width)
         self._kernels = _use_kernels(self._params)
-        self._stride = subsample_stride(self.height, self.width)
+        self._strides = subsample_strides(self.height, self.width)
         self._s = self._c = self._up = self._reason = self._mod = None
         self._sat_group = self._sat_any = None
         self.reset()
@@ -594,21 +607,21 @@ class StreamingDecoder:
         p = self._params
         if p.min_modulation_rel == 0.0:
             return float(p.min_modulation_dn)
-        st = self._stride
-        f = frame[::st, ::st]
-        sv = self._s[::st, ::st] + f.astype(np.float32) * s
-        cv = self._c[::st, ::st] + f.astype(np.float32) * c
+        sub = np.s_[::self._strides[0], ::self._strides[1]]
+        f = frame[sub]
+        sv = self._s[sub] + f.astype(np.float32) * s
+        cv = self._c[sub] + f.astype(np.float32) * c
         m = np.float32(self._layout.norm[g]) * np.hypot(sv, cv)
         m[f >= self._saturation] = np.nan
         return _threshold(p, _reference(m))
 
     def _complete_numpy(self, g):
         lay = self._layout
-        st = self._stride
+        sub = np.s_[::self._strides[0], ::self._strides[1]]
         phase = np.arctan2(self._s, self._c)
         m = lay.norm[g] * np.hypot(self._s, self._c)
-        sample = m[::st, ::st].copy()
-        sample[self._sat_group[::st, ::st]] = np.nan
+        sample = m[sub].copy()
+        sample[self._sat_group[sub]] = np.nan
         thr = _threshold(self._params, _reference(sample))
         self._thresholds.append(thr)
         reason = self._reason

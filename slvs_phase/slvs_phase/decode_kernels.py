@@ -477,23 +477,23 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
-def _subsample_modulation(frames, sins, coss, group_start, norms, stride, sat, out):
-    """B' of every group on the subsample frames[:, ::stride, ::stride]; NaN if saturated.
+def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, sat, out):
+    """B' of every group on the subsample frames[:, ::sy, ::sx]; NaN if saturated.
 
-    out : (n_groups, ceil(H / stride), ceil(W / stride)) float32, DN.
+    out : (n_groups, ceil(H / sy), ceil(W / sx)) float32, DN.
     """
     n_groups = norms.shape[0]
     ny = out.shape[1]
     nx = out.shape[2]
     for i in nb.prange(ny):
-        y = i * stride
+        y = i * sy
         for g in range(n_groups):
             k0 = group_start[g]
             k1 = group_start[g + 1]
             for j in range(nx):
                 # frames innermost: the group's rows are read side by side, as streams the
                 # prefetcher follows (one row after the other waits on memory each time)
-                x = j * stride
+                x = j * sx
                 s = _ZERO
                 c = _ZERO
                 bad = False
@@ -666,18 +666,19 @@ def _thr2(thresholds, norms):
     return (t * t).astype(np.float32)
 
 
-def subsample_modulation(frames, layout, stride, saturation):
-    """B' of every group on frames[:, ::stride, ::stride], NaN where saturated, DN.
+def subsample_modulation(frames, layout, strides, saturation):
+    """B' of every group on frames[:, ::sy, ::sx], NaN where saturated, DN.
 
     Returns
     -------
-    ndarray, (n_groups, ceil(H / stride), ceil(W / stride)) float32
+    ndarray, (n_groups, ceil(H / sy), ceil(W / sx)) float32
     """
     _, h, w = frames.shape
-    out = np.empty((layout.n_groups, -(-h // stride), -(-w // stride)), np.float32)
+    sy, sx = (int(v) for v in strides)
+    out = np.empty((layout.n_groups, -(-h // sy), -(-w // sx)), np.float32)
     with PARALLEL_LOCK:
         _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
-                              layout.norm.astype(np.float32), int(stride),
+                              layout.norm.astype(np.float32), sy, sx,
                               _saturation(saturation, frames.dtype), out)
     return out
 
@@ -739,7 +740,7 @@ def warm_up():
         frames = np.zeros((ps.count, 2, 3), dtype)
         for modulation in (True, False):
             decode_batch(frames, layout, 0.25, 255, (1.0, 1.0), modulation)
-        subsample_modulation(frames, layout, 1, 255)
+        subsample_modulation(frames, layout, (1, 1), 255)
         s_acc = np.zeros((2, 3), np.float32)
         c_acc = np.zeros((2, 3), np.float32)
         up = np.zeros((2, 3), np.float32)
