@@ -255,9 +255,10 @@ def _poly_vertex_row(qw, mask, k, degree, scratch):
 
 
 @nb.njit(**_NBI)
-def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, fx, vc,
-                parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
-    """Row r's vertex (t px, q, ok) around centre[i] (updated in place), re-centred twice.
+def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_col_cx, fx,
+                vc, parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
+    """Row r's vertex (t px, q, ok) around centre[i] (updated in place), fitted n_fits times
+    at most, the window re-centred on the vertex between fits.
 
     `mask` (2k+1,) receives the window samples that entered the last fit; qw, fin scratch.
     """
@@ -267,7 +268,7 @@ def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, f
     c20 = R[2, 1] * vc + R[2, 2]
     inv_t0 = 1.0 / t[0]
     tv, qv, ok = 0.0, np.nan, False
-    for it in range(3):
+    for it in range(n_fits):
         c = centre[i]
         # window samples inside the image: 0 <= c + step (j - k) < W
         j0 = max(0, k - c // step)
@@ -310,15 +311,15 @@ def _row_vertex(up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, f
         shift = 0
         if ok:
             shift = int(min(max(round(tv), -k * step), k * step))
-        if it == 2 or shift == 0:
+        if it == n_fits - 1 or shift == 0:
             break
         centre[i] = c + shift
     return tv, qv, ok
 
 
 @nb.njit(**_NBP)
-def _row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_cx, fx,
-                      v_row, parallel, cxp, fxp, R, t, n_blocks):
+def _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid, u_col_cx,
+                      fx, v_row, parallel, cxp, fxp, R, t, n_blocks):
     n = rows.size
     nw = 2 * k + 1
     tv = np.zeros(n)
@@ -332,21 +333,21 @@ def _row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col
         for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
             r = rows[i]
             tv[i], qv[i], okv[i] = _row_vertex(
-                up, i, r, centre, k, step, degree, min_window_valid, u_col_cx, fx, v_row[r],
-                parallel, cxp, fxp, R, t, qw, fin, masks[i], scratch)
+                up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_col_cx, fx,
+                v_row[r], parallel, cxp, fxp, R, t, qw, fin, masks[i], scratch)
     return tv, qv, okv, masks
 
 
-def row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid, u_col_cx, fx,
-                     v_row, parallel, cxp, fxp, R, t):
-    """Per-row polynomial vertex of q around `centre` (updated in place), re-centred twice.
+def row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid, u_col_cx,
+                     fx, v_row, parallel, cxp, fxp, R, t):
+    """Per-row polynomial vertex of q around `centre` (updated in place), up to n_fits fits.
 
     As the numpy path of `generatrix.row_vertices`: returns (t px, q, ok, mask (n, 2k+1)).
     Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
     u = (col - c_x) / f_x).
     """
     with PARALLEL_LOCK:
-        return _row_vertices_fit(up, rows, centre, k, step, degree, min_window_valid,
+        return _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid,
                                  u_col_cx, fx, v_row, parallel, cxp, fxp, R, t,
                                  _n_blocks(rows.size))
 
@@ -544,13 +545,16 @@ def _ls_line(Y, X, Z, inl):
 
 
 @nb.njit(**_NB)
-def fit_line(D, robust, k_sigma, max_iter):
-    """As `generatrix.fit_line` (numpy): returns (u, x_d, w, z_d, inliers, rms)."""
+def fit_line(D, robust, k_sigma, max_iter, inliers):
+    """As `generatrix.fit_line` (numpy): returns (u, x_d, w, z_d, inliers, rms).
+
+    `inliers` (n,) bool: the rows the first fit uses.
+    """
     n = D.shape[0]
     Y = D[:, 1].copy()
     X = D[:, 0].copy()
     Z = D[:, 2].copy()
-    inl = np.ones(n, np.bool_)
+    inl = inliers.copy()
     rx = np.zeros(n)
     rz = np.zeros(n)
     u = x_d = w = z_d = np.nan

@@ -28,6 +28,8 @@ import numpy as np
 from slvs_phase.cylinder import Axis, generatrix_offsets, ray_cylinder_depth
 
 BACKENDS = ('auto', 'numba', 'numpy')
+CENTRINGS = ('line', 'iterate')
+_LINE_ROWS = 64   # rows sampled for the vertex line of the 'line' centring
 _kernels = None
 
 
@@ -95,6 +97,11 @@ class GeneratrixParams:
         Column stride of the vertex-fit window (the fit and the debiasing use the same
         samples); 0 = max(1, W // 1280), so a 2560 px wide map is fitted on every other
         column and a 1280 px one on all.
+    centring : str
+        Where each row's window is centred: 'line' (default) on a line through the
+        vertices of about 64 sample rows, one fit per row; 'iterate' from the run's
+        centre, re-centred on the vertex twice (three fits per row; the vertex is often
+        a third of the window off the run's centre).
     """
 
     subpixel: bool = True
@@ -111,8 +118,12 @@ class GeneratrixParams:
     row_step: int = 1
     close_px: int = 48
     col_step: int = 0
+    centring: str = 'line'
 
     def __post_init__(self):
+        if self.centring not in CENTRINGS:
+            raise ValueError(f'generatrix centring must be one of {", ".join(CENTRINGS)}, '
+                             f'got {self.centring!r}')
         if self.degree not in (2, 3, 4):
             raise ValueError(f'generatrix degree must be 2, 3 or 4, got {self.degree!r}')
         for name, lo, hi in (('window', 0.02, 0.9), ('search', 0.05, 0.95),
@@ -255,8 +266,69 @@ def _gather(up, rows, cols):
     return vals
 
 
+def _fit_windows(up, geom, rows, centre, n_fits, k, st, params, kern):
+    """Polynomial vertices (t px, q, ok, mask, centre) of the windows around `centre`.
+
+    Up to `n_fits` fits per row, the window re-centred on the vertex between fits.
+    """
+    if kern is not None:
+        centre = centre.astype(np.int64)
+        t, qv, ok, mask = kern.row_vertices_fit(
+            up, rows.astype(np.int64), centre, n_fits, k, st, params.degree,
+            float(params.min_window_valid), geom.cx, geom.fx, geom.v_row, geom.parallel,
+            geom.cxp, geom.fxp, geom.R, geom.t)
+        return t, qv, ok, mask, centre
+    ok = np.ones(rows.size, dtype=bool)
+    for it in range(n_fits):
+        cols = centre[:, None] + st * np.arange(-k, k + 1)[None, :]
+        upw = _gather(up, rows, cols)
+        qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
+        mask = np.isfinite(qw)
+        mask[:, 1:-1] &= mask[:, :-2] & mask[:, 2:]  # drop pixels beside a hole
+        enough = mask.mean(axis=1) >= params.min_window_valid
+        t = np.zeros(rows.size)
+        qv = np.full(rows.size, np.nan)
+        if np.any(enough):
+            t[enough], qv[enough], ok_e = _poly_vertex(qw[enough], mask[enough], k,
+                                                       params.degree)
+            t *= st
+            ok = enough.copy()
+            ok[enough] = ok_e
+        else:
+            ok = enough
+        shift = np.where(ok, np.clip(np.round(t), -k * st, k * st), 0).astype(np.intp)
+        if it == n_fits - 1 or not np.any(shift):
+            break
+        centre = centre + shift  # re-centre the window on the vertex and fit again
+    return t, qv, ok, mask, centre
+
+
+def _vertex_line(rows, cols, k_sigma=3.5, iterations=4):
+    """Robust line col = a + b row through vertex columns; (a, b), or None (< 8 rows)."""
+    inl = np.isfinite(cols)
+    if inl.sum() < 8:
+        return None
+    A = np.stack([np.ones(rows.size), rows.astype(np.float64)], axis=1)
+    for _ in range(iterations):
+        coef = np.linalg.lstsq(A[inl], cols[inl], rcond=None)[0]
+        r = cols - A @ coef
+        med = np.median(r[inl])
+        mad = max(1.4826 * np.median(np.abs(r[inl] - med)), 0.05)
+        new = inl & (np.abs(r - med) <= k_sigma * mad)
+        if new.sum() < 8 or np.array_equal(new, inl):
+            break
+        inl = new
+    return coef
+
+
 def row_vertices(up, geom, runs, params, backend='auto'):
-    """Vertices of q per usable row. Returns (RowVertices, reason) (reason '' when fine)."""
+    """Vertices of q per usable row. Returns (RowVertices, reason) (reason '' when fine).
+
+    Sub-pixel route (`params.centring`): 'line' fits the windows of a subsample of rows
+    from the lit runs' centres, re-centring twice, fits a line to their vertex columns
+    (the image of the generatrix is a straight line) and fits every row once around it;
+    'iterate' fits every row from its run's centre, re-centring twice.
+    """
     keep = ~runs.cut
     if not np.any(keep):
         return None, 'the pipe is cut by the left or right image border in every row'
@@ -266,41 +338,21 @@ def row_vertices(up, geom, runs, params, backend='auto'):
     centre = np.round(0.5 * (left + right)).astype(np.intp)
     kern = kernels(backend) if params.subpixel else None
     st = window_step(params, up.shape[1])
-    if kern is not None:
-        k = max(3, int(round(params.window * h_med / st)))
-        centre = centre.astype(np.int64)
-        t, qv, ok, mask = kern.row_vertices_fit(
-            up, rows.astype(np.int64), centre, k, st, params.degree,
-            float(params.min_window_valid), geom.cx, geom.fx, geom.v_row, geom.parallel,
-            geom.cxp, geom.fxp, geom.R, geom.t)
-        ok &= np.abs(t) <= 0.5 * k * st
-        margin = params.edge_margin * half
-        ok &= (centre - k * st >= left + margin) & (centre + k * st <= right - margin)
-        return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k, st), ''
     if params.subpixel:
         k = max(3, int(round(params.window * h_med / st)))
-        ok = np.ones(rows.size, dtype=bool)
-        for it in range(3):
-            cols = centre[:, None] + st * np.arange(-k, k + 1)[None, :]
-            upw = _gather(up, rows, cols)
-            qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
-            mask = np.isfinite(qw)
-            mask[:, 1:-1] &= mask[:, :-2] & mask[:, 2:]  # drop pixels beside a hole
-            enough = mask.mean(axis=1) >= params.min_window_valid
-            t = np.zeros(rows.size)
-            qv = np.full(rows.size, np.nan)
-            if np.any(enough):
-                t[enough], qv[enough], ok_e = _poly_vertex(qw[enough], mask[enough], k,
-                                                           params.degree)
-                t *= st
-                ok = enough.copy()
-                ok[enough] = ok_e
-            else:
-                ok = enough
-            shift = np.where(ok, np.clip(np.round(t), -k * st, k * st), 0).astype(np.intp)
-            if it == 2 or not np.any(shift):
-                break
-            centre = centre + shift  # re-centre the window on the vertex and fit again
+        n_fits = 3
+        if params.centring == 'line':
+            sub = slice(None, None, max(1, rows.size // _LINE_ROWS))
+            t, _, ok, _, c = _fit_windows(up, geom, rows[sub], centre[sub], 3, k, st, params,
+                                          kern)
+            ok &= np.abs(t) <= 0.5 * k * st
+            coef = _vertex_line(rows[sub], np.where(ok, c + t, np.nan))
+            if coef is not None:
+                centre = np.clip(np.round(coef[0] + coef[1] * rows), left, right)
+                centre = centre.astype(np.intp)
+                n_fits = 1
+        t, qv, ok, mask, centre = _fit_windows(up, geom, rows, centre, n_fits, k, st, params,
+                                               kern)
         ok &= np.abs(t) <= 0.5 * k * st
         margin = params.edge_margin * half
         inside = (centre - k * st >= left + margin) & (centre + k * st <= right - margin)
@@ -381,16 +433,24 @@ class LineFit:
     rms: float            # RMS distance of the inliers from the line, m
 
 
-def fit_line(D, robust=True, k_sigma=3.5, max_iter=10, backend='auto'):
-    """Fit the generatrix line to points D (n, 3); rows beyond k_sigma robust sigmas out."""
+def fit_line(D, robust=True, k_sigma=3.5, max_iter=10, backend='auto', inliers=None):
+    """Fit the generatrix line to points D (n, 3); rows beyond k_sigma robust sigmas out.
+
+    `inliers` (n,) bool, optional: the rows of the first fit (default all; a previous
+    fit's inliers make the rejection converge in fewer iterations). Fewer than 3 of them
+    start from all rows.
+    """
+    if inliers is None or np.count_nonzero(inliers) < 3:
+        inliers = np.ones(D.shape[0], dtype=bool)
     kern = kernels(backend)
     if kern is not None and D.shape[0] >= 2:
         u, x_d, w, z_d, inl, rms = kern.fit_line(np.ascontiguousarray(D, np.float64),
-                                                 bool(robust), float(k_sigma), int(max_iter))
+                                                 bool(robust), float(k_sigma), int(max_iter),
+                                                 np.asarray(inliers, np.bool_))
         return LineFit(float(u), float(x_d), float(w), float(z_d), inl, float(rms))
     Y = D[:, 1]
     A = np.stack([Y, np.ones_like(Y)], axis=1)
-    inl = np.ones(D.shape[0], dtype=bool)
+    inl = np.array(inliers, dtype=bool)
     for _ in range(max_iter if robust else 1):
         sol, *_ = np.linalg.lstsq(A[inl], D[inl][:, [0, 2]], rcond=None)
         r = D[:, [0, 2]] - A @ sol
@@ -452,7 +512,8 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, back
         for _ in range(params.debias_iterations):
             dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree, backend)
             D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
-            line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend)
+            line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend,
+                            inliers=line.inliers[good])
             full = np.zeros(good.size, dtype=bool)
             full[np.flatnonzero(good)[line.inliers]] = True
             line.inliers = full
