@@ -257,8 +257,9 @@ def _poly_vertex_row(qw, mask, k, degree, scratch):
 @nb.njit(**_NBI)
 def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_col_cx, fx,
                 vc, parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
-    """Row r's vertex (t px, q, ok) around centre[i] (updated in place), fitted n_fits times
-    at most, the window re-centred on the vertex between fits.
+    """Row r's vertex (t px, q, ok) around centre[i] (updated in place), n_fits fits at most.
+
+    The window is re-centred on the vertex between fits.
 
     `mask` (2k+1,) receives the window samples that entered the last fit; qw, fin scratch.
     """
