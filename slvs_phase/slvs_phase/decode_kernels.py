@@ -476,6 +476,25 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
                     _row_step(sa[j], ca[j], periods[g], thr2[g], tol, u[j], r[j])
 
 
+@nb.njit(fastmath=_FM, cache=True)
+def _row_sample_acc(fr, sk, ck, first, n, s, c, top):
+    """Weighted sums and maximum of the first n pixels of a frame row (assigned if first)."""
+    if first:
+        for x in range(n):
+            v = fr[x]
+            a = np.float32(v)
+            s[x] = a * sk
+            c[x] = a * ck
+            top[x] = v
+    else:
+        for x in range(n):
+            v = fr[x]
+            a = np.float32(v)
+            s[x] += a * sk
+            c[x] += a * ck
+            top[x] = max(top[x], v)
+
+
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
 def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, sat, out):
     """B' of every group on the subsample frames[:, ::sy, ::sx]; NaN if saturated.
@@ -485,26 +504,23 @@ def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, sat, o
     n_groups = norms.shape[0]
     ny = out.shape[1]
     nx = out.shape[2]
+    # every pixel of a sampled row, then every sx-th picked: sx times the arithmetic, but
+    # vectorised (strided loads are not), several times faster
+    n = (nx - 1) * sx + 1
     for i in nb.prange(ny):
         y = i * sy
+        s = np.empty(n, np.float32)
+        c = np.empty(n, np.float32)
+        top = np.empty(n, frames.dtype)
         for g in range(n_groups):
             k0 = group_start[g]
-            k1 = group_start[g + 1]
+            for k in range(k0, group_start[g + 1]):
+                _row_sample_acc(frames[k, y], sins[k], coss[k], k == k0, n, s, c, top)
+            # a pixel saturated in a frame of the group is left out of its reference
             for j in range(nx):
-                # frames innermost: the group's rows are read side by side, as streams the
-                # prefetcher follows (one row after the other waits on memory each time)
                 x = j * sx
-                s = _ZERO
-                c = _ZERO
-                bad = False
-                for k in range(k0, k1):
-                    v = frames[k, y, x]
-                    bad = bad or v >= sat
-                    a = np.float32(v)
-                    s += a * sins[k]
-                    c += a * coss[k]
-                # a pixel saturated in a frame of the group is left out of its reference
-                out[g, i, j] = _NAN if bad else norms[g] * math.sqrt(s * s + c * c)
+                m = norms[g] * math.sqrt(s[x] * s[x] + c[x] * c[x])
+                out[g, i, j] = _NAN if top[x] >= sat else m
 
 
 @nb.njit(fastmath=_FM, cache=True)
