@@ -299,7 +299,7 @@ def _row_step(sa, ca, period, thr2, tol, u, r):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, r, mx, up,
+def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, want_m, u, r, mx, up,
                mod, reason, counts):
     """The last group of a row, fused with the output: up, reason (and mod) written, counted.
 
@@ -320,7 +320,7 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, 
             q = sv * sv + cv * cv
             un = _unit_column(sv, cv, period, inv_period, lo)
             rr = _U8_VALID if q >= thr2 else _U8_LOW
-            rr = _U8_SAT if mx[x] >= sat else rr
+            rr = _U8_SAT if mx[x] > top else rr
             up[x] = un if rr == _U8_VALID else _NAN
             reason[x] = rr
             n0 = _inc(n0, rr == _U8_VALID)
@@ -335,7 +335,7 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, 
             uc = u[x]
             un = _step_column(sv, cv, uc, period, inv_period)
             rr = _merge(r[x], q, thr2, uc, un, tol_px)
-            rr = _U8_SAT if mx[x] >= sat else rr
+            rr = _U8_SAT if mx[x] > top else rr
             up[x] = _wrap(un, wrap, inv_wrap, lo) if rr == _U8_VALID else _NAN
             mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
             reason[x] = rr
@@ -349,7 +349,7 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, 
             uc = u[x]
             un = _step_column(sv, cv, uc, period, inv_period)
             rr = _merge(r[x], sv * sv + cv * cv, thr2, uc, un, tol_px)
-            rr = _U8_SAT if mx[x] >= sat else rr
+            rr = _U8_SAT if mx[x] > top else rr
             up[x] = _wrap(un, wrap, inv_wrap, lo) if rr == _U8_VALID else _NAN
             reason[x] = rr
             n0 = _inc(n0, rr == _U8_VALID)
@@ -363,7 +363,7 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, sat, want_m, u, 
             uc = u[x]
             un = _step_column(sv, cv, uc, period, inv_period)
             rr = _merge(r[x], q, thr2, uc, un, tol_px)
-            rr = _U8_SAT if mx[x] >= sat else rr
+            rr = _U8_SAT if mx[x] > top else rr
             up[x] = un if rr == _U8_VALID else _NAN
             reason[x] = rr
             n0 = _inc(n0, rr == _U8_VALID)
@@ -438,7 +438,7 @@ def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
-def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol, sat, wrap,
+def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol, top, wrap,
                   n_blocks, want_m, up, mod, reason, counts):
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
@@ -466,7 +466,7 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
                 for j in range(rows):
                     y = y0 + j
                     _row_final(sa[j], ca[j], g == 0, norms[g], periods[g], lo, thr2[g], tol,
-                               wrap, sat, want_m, u[j], r[j], mx[j], up[y], mod[y], reason[y],
+                               wrap, top, want_m, u[j], r[j], mx[j], up[y], mod[y], reason[y],
                                counts[b])
             elif g == 0:
                 for j in range(rows):
@@ -477,7 +477,7 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_sample_acc(fr, sk, ck, first, n, s, c, top):
+def _row_sample_acc(fr, sk, ck, first, n, s, c, mx):
     """Weighted sums and maximum of the first n pixels of a frame row (assigned if first)."""
     if first:
         for x in range(n):
@@ -485,18 +485,18 @@ def _row_sample_acc(fr, sk, ck, first, n, s, c, top):
             a = np.float32(v)
             s[x] = a * sk
             c[x] = a * ck
-            top[x] = v
+            mx[x] = v
     else:
         for x in range(n):
             v = fr[x]
             a = np.float32(v)
             s[x] += a * sk
             c[x] += a * ck
-            top[x] = max(top[x], v)
+            mx[x] = max(mx[x], v)
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
-def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, sat, out):
+def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, top, out):
     """B' of every group on the subsample frames[:, ::sy, ::sx]; NaN if saturated.
 
     out : (n_groups, ceil(H / sy), ceil(W / sx)) float32, DN.
@@ -511,39 +511,39 @@ def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, sat, o
         y = i * sy
         s = np.empty(n, np.float32)
         c = np.empty(n, np.float32)
-        top = np.empty(n, frames.dtype)
+        mx = np.empty(n, frames.dtype)
         for g in range(n_groups):
             k0 = group_start[g]
             for k in range(k0, group_start[g + 1]):
-                _row_sample_acc(frames[k, y], sins[k], coss[k], k == k0, n, s, c, top)
+                _row_sample_acc(frames[k, y], sins[k], coss[k], k == k0, n, s, c, mx)
             # a pixel saturated in a frame of the group is left out of its reference
             for j in range(nx):
                 x = j * sx
                 m = norms[g] * math.sqrt(s[x] * s[x] + c[x] * c[x])
-                out[g, i, j] = _NAN if top[x] >= sat else m
+                out[g, i, j] = _NAN if mx[x] > top else m
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_stream_acc(fr, s, c, sat, first, sa, ca):
+def _row_stream_acc(fr, s, c, top, first, sa, ca):
     if first:
         for x in range(fr.shape[0]):
             v = fr[x]
             a = np.float32(v)
-            sa[x] = a * s if v < sat else _NAN
+            sa[x] = a * s if v <= top else _NAN
             ca[x] = a * c
     else:
         for x in range(fr.shape[0]):
             v = fr[x]
             a = np.float32(v)
-            sa[x] = sa[x] + a * s if v < sat else _NAN
+            sa[x] = sa[x] + a * s if v <= top else _NAN
             ca[x] = ca[x] + a * c
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
-def _accumulate(frame, s, c, sat, first, s_acc, c_acc):
+def _accumulate(frame, s, c, top, first, s_acc, c_acc):
     h, w = frame.shape
     for y in nb.prange(h):
-        _row_stream_acc(frame[y], s, c, sat, first, s_acc[y], c_acc[y])
+        _row_stream_acc(frame[y], s, c, top, first, s_acc[y], c_acc[y])
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -578,7 +578,7 @@ def _row_stream_fold(sa, ca, r, last, norm, wrap, lo, u, up, mod, reason, counts
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
-def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, thr2, tol,
+def _complete_group(frame, s, c, top, s_acc, c_acc, g, last, norm, period, lo, thr2, tol,
                     wrap, n_blocks, up, reason, mod, counts):
     h, w = frame.shape
     for b in nb.prange(n_blocks):
@@ -587,7 +587,7 @@ def _complete_group(frame, s, c, sat, s_acc, c_acc, g, last, norm, period, lo, t
         for y in range(b * h // n_blocks, (b + 1) * h // n_blocks):
             sa = s_acc[y]
             ca = c_acc[y]
-            _row_stream_acc(frame[y], s, c, sat, False, sa, ca)
+            _row_stream_acc(frame[y], s, c, top, False, sa, ca)
             if g == 0:
                 _row_unit(sa, ca, period, lo, thr2, u, r)
             else:
@@ -671,9 +671,13 @@ class OutputPool:
 OUTPUT_POOL = OutputPool()
 
 
-def _saturation(saturation, dtype):
-    """The saturation level as the kernels compare it (>= sat), within the dtype's range."""
-    return min(int(saturation), int(np.iinfo(dtype).max) + 1)
+def _top(saturation, dtype):
+    """The largest unsaturated value (saturation - 1, at most the dtype's maximum) as dtype.
+
+    The kernels test v > top: a comparison in the frames' own type (against an int64
+    level, numba widens every pixel to 64 bits, a quarter of the vector lanes).
+    """
+    return np.dtype(dtype).type(min(int(saturation), int(np.iinfo(dtype).max) + 1) - 1)
 
 
 def _thr2(thresholds, norms):
@@ -695,7 +699,7 @@ def subsample_modulation(frames, layout, strides, saturation):
     with PARALLEL_LOCK:
         _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
                               layout.norm.astype(np.float32), sy, sx,
-                              _saturation(saturation, frames.dtype), out)
+                              _top(saturation, frames.dtype), out)
     return out
 
 
@@ -714,7 +718,7 @@ def decode_batch(frames, layout, tol, saturation, thresholds, modulation=True):
         _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
                       layout.periods.astype(np.float32), layout.norm.astype(np.float32),
                       _thr2(thresholds, layout.norm), np.float32(layout.lo),
-                      np.float32(tol), _saturation(saturation, frames.dtype),
+                      np.float32(tol), _top(saturation, frames.dtype),
                       np.float32(layout.wrap), n_blocks, bool(modulation), up, mod, reason,
                       counts)
     return up, (mod if modulation else None), reason, counts.sum(axis=0)
@@ -723,7 +727,7 @@ def decode_batch(frames, layout, tol, saturation, thresholds, modulation=True):
 def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
     """Add one frame (weights s, c) into the float32 sums; NaN in s_acc marks saturation."""
     with PARALLEL_LOCK:
-        _accumulate(frame, np.float32(s), np.float32(c), _saturation(saturation, frame.dtype),
+        _accumulate(frame, np.float32(s), np.float32(c), _top(saturation, frame.dtype),
                     bool(first), s_acc, c_acc)
 
 
@@ -735,7 +739,7 @@ def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period,
     counts = np.zeros((n_blocks, 4), np.int64)
     with PARALLEL_LOCK, nb.parallel_chunksize(1):
         _complete_group(frame, np.float32(s), np.float32(c),
-                        _saturation(saturation, frame.dtype), s_acc, c_acc, int(g),
+                        _top(saturation, frame.dtype), s_acc, c_acc, int(g),
                         bool(last), np.float32(norm), np.float32(period), np.float32(lo),
                         _thr2([thr], [norm])[0], np.float32(tol), np.float32(wrap), n_blocks,
                         up, reason, mod, counts)
