@@ -7,9 +7,11 @@ Speed: median wall time of `extract` per method on a noisy synthetic map (exact 
 run: a plain pass over the map (np.isfinite(...).sum()), the paper-faithful variant
 (integer maximum, plain least squares), the default route on the numpy reference path
 ('generatrix numpy', backend='numpy'; the default uses the numba kernels, warmed up
-first) and on the numba kernels run serially ('... 1 thread', threads=1; the default
-runs them on all cores); process CPU times (all threads) beside, and the load average
-before the speed part (parallel kernels lose much of their gain on a loaded machine).
+first), on the numba kernels run serially ('... 1 thread', threads=1; the default runs
+them on all cores) and the previous serial route ('generatrix iterate 1 thread': three
+fits per row from the run's centre, debias tolerance 1e-9); the 90th percentile of the
+wall time and the process CPU time (all threads) beside, and the load average before the
+speed part (parallel kernels lose much of their gain on a loaded machine).
 Accuracy: the simulator renders 8-bit frames (read noise 2 DN, shot noise, modulation
 80 DN, 10 + 10 steps) at 1280 x 1024, the decoder decodes them, and the errors against
 the ground truth are reported as mean and 1-sigma (std) and RMS over the renders, at the
@@ -35,6 +37,8 @@ INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 VARIANTS = {
     'generatrix': ExtractionParams(),
     'generatrix 1 thread': ExtractionParams(threads=1),
+    'generatrix iterate 1 thread': ExtractionParams(
+        generatrix=GeneratrixParams(centring='iterate', debias_tolerance=1e-9), threads=1),
     'generatrix numpy': ExtractionParams(backend='numpy'),
     'cylinder_fit': ExtractionParams(method='cylinder_fit'),
     'cylinder_fit 1 thread': ExtractionParams(method='cylinder_fit', threads=1),
@@ -62,8 +66,11 @@ def rotated_rig(angle_deg, axis=(0.4, 1.0, -0.3)):
 
 
 def median_time(fn, repeat, cpu=False):
-    """Median wall time (s) of fn(); with `cpu`, also the median CPU time of the process
-    (all threads: the parallel kernels' workers count, spinning included)."""
+    """Median wall time (s) of fn().
+
+    With `cpu`, also its 90th percentile and the median CPU time of the process (all
+    threads: the parallel kernels' workers count, spinning included).
+    """
     fn()
     ts, cs = [], []
     for _ in range(repeat):
@@ -71,7 +78,9 @@ def median_time(fn, repeat, cpu=False):
         fn()
         ts.append(time.perf_counter() - t0)
         cs.append(time.process_time() - c0)
-    return (float(np.median(ts)), float(np.median(cs))) if cpu else float(np.median(ts))
+    if not cpu:
+        return float(np.median(ts))
+    return float(np.median(ts)), float(np.percentile(ts, 90)), float(np.median(cs))
 
 
 def speed(repeat):
@@ -84,14 +93,14 @@ def speed(repeat):
         for name, s in (('desired', DESIRED), ('initial', INITIAL)):
             up = render_phase_map(rig, pose_for(s))
             up = (up + rng.normal(0, 0.1, up.shape)).astype(np.float32)
-            base, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
+            base, _, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
                     f'{base * 1e3:.1f} (cpu {base_cpu * 1e3:.1f})']
-            for v in ('paper', 'generatrix', 'generatrix 1 thread', 'generatrix numpy',
-                      'cylinder_fit', 'cylinder_fit 1 thread'):
-                t, c = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat, True)
-                line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x; cpu {c * 1e3:.1f}, '
-                            f'{c / base_cpu:.1f}x)')
+            for v in ('paper', 'generatrix', 'generatrix 1 thread', 'generatrix iterate 1 thread',
+                      'generatrix numpy', 'cylinder_fit', 'cylinder_fit 1 thread'):
+                t, t90, c = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat, True)
+                line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x; p90 {t90 * 1e3:.1f}; '
+                            f'cpu {c * 1e3:.1f}, {c / base_cpu:.1f}x)')
             res = extract(up, rig)
             st = ', '.join(f'{k} {v * 1e3:.1f}' for k, v in res.timings.items())
             print('  ' + ';\n    '.join(line))
