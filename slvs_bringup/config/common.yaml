@@ -9,11 +9,12 @@
     pattern.fringes: [16.0]
 /slvs/servo_controller:
   ros__parameters:
-    # step mode as in the paper, but lambda * step_time = 0.8 (the paper: 0.5 * 0.2 = 0.1)
-    # so a path point converges in a few captures instead of ~45
+    # step mode as in the paper, but lambda * step_time = 0.9 (the paper: 0.5 * 0.2 = 0.1):
+    # from ~1 mm / 1 deg a path point converges in 3 moves and 4 captures instead of ~45
+    # (bench/bench_path.py: 0.8 needed 4 moves; the first move of a point falls short)
     mode: step
     interaction: mean
-    gain: 4.0
+    gain: 4.5
     step_time: 0.2
     settle_time: 0.15                    # the EGM emulator settles in ~0.15 s (gain 20 /s)
     position_tolerance: 1.0e-5           # m (the paper: |e_x| < 0.01 mm)

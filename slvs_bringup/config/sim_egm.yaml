@@ -21,14 +21,10 @@
     bridge_address: 127.0.0.1
     local_address: 127.0.0.1
     cycle: 0.004
-    # The emulator's MoveL jumps and restarts the EGM session in the same cycle, unseen by
-    # egm_bridge, which would pull the robot back to its old reference. So sessions end
-    # when the robot rests (tight bounds for cond_time, as EGMRunPose's \CondTime) and
-    # restart restart_delay later; the emulated RAPID program (SimRapidController) starts
-    # each MoveL while the session is stopped, and the bridge anchors the new session at
-    # the new point. The bounds are tight so that no moving step ever ends a session.
-    cond_time: 0.3
+    # As SLVS_PathOpt.mod (EGMRunPose \NoWaitCond \CondTime:=1000): a session never ends
+    # on convergence; the emulated RAPID program ends it with EGMStop (sim/egm_stop) when
+    # the PC reports the servo done, then MoveL's to the next point, after which the next
+    # session starts. auto_restart stands for the RAPID loop retrying after an error.
+    cond_time: 0.0
     restart_delay: 0.05
-    convergence_linear: 1.0e-7           # m
-    convergence_angular: 1.0e-6          # rad
     auto_restart: true

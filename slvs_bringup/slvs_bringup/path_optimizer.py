@@ -124,9 +124,9 @@ class SimRapidController:
     Holds the PERS variables in memory (the `RapidLink` interface: get / set strings) and
     runs the program's loop in a thread: on bSlvsGo it MoveL's to the robtarget of
     nSlvsPoint (sim/move_flange), waits until the flange is there, then (EGM session
-    running) raises bSlvsAtPoint; on bSlvsConverged it stores the reached pose
-    (CRobT: the flange pose of sim/flange_pose with the tool) in pSlvsReached and raises
-    bSlvsStored.
+    running) raises bSlvsAtPoint; on bSlvsConverged it ends the session (EGMStop:
+    sim/egm_stop), stores the reached pose (CRobT: the flange pose of sim/flange_pose with
+    the tool) in pSlvsReached and raises bSlvsStored.
 
     Parameters
     ----------
@@ -155,6 +155,9 @@ class SimRapidController:
                       'pSlvsReached': rapid.robtarget_literal(np.eye(4))}
         self._cond = threading.Condition()
         self._move_pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
+        from std_msgs.msg import Empty
+        self._egm_stop_pub = node.create_publisher(Empty, 'sim/egm_stop', 10)
+        self._empty = Empty
         self._flange = _LatestPose(node, 'sim/flange_pose')
         self._robot = _LatestPose(node, 'robot/pose')
         self._mci = [(0.0, 0)]
@@ -192,20 +195,36 @@ class SimRapidController:
         Returns the time the move was sent.
         """
         asked = time.monotonic()
-        if not wait_until(lambda: self._mci[-1][0] > asked and self._mci[-1][1] != 3,
-                          self._move_timeout, 0.002):
-            raise CellError(f'the EGM session did not stop before MoveL to point {k} '
-                            f'within {self._move_timeout} s')
+        if not wait_until(lambda: self._mci[-1][0] > asked, self._move_timeout, 0.002):
+            raise CellError(f'no EGM status before MoveL to point {k} within '
+                            f'{self._move_timeout} s')
+        if self._session_running():
+            self._egm_stop()     # a session still runs (e.g. the teach-in's): end it first
         sent = time.monotonic()
         self._move_pub.publish(msg)
         return sent
 
-    def _holds(self, world_T_e, sent):
-        """The flange reached `world_T_e` after `sent` and stays there for 0.5 s."""
+    def _session_running(self):
+        return self._mci[-1][1] == 3
+
+    def _egm_stop(self):
+        """End the session as `EGMStop egmSlvs, EGM_STOP_HOLD` does; wait until EGM reports it."""
+        asked = time.monotonic()
+        self._egm_stop_pub.publish(self._empty())
+        if not wait_until(lambda: self._mci[-1][0] > asked and self._mci[-1][1] != 3,
+                          self._move_timeout, 0.002):
+            raise CellError(f'EGMStop: the session still runs after {self._move_timeout} s')
+
+    def _holds(self, world_T_e, sent, hold=0.2):
+        """The flange reached `world_T_e` after `sent` and stays there for `hold` s.
+
+        (An egm_bridge that kept the old session's reference would pull the robot back
+        within a few EGM cycles.)
+        """
         if not wait_until(lambda: (lambda T: T is not None and pose_close(T, world_T_e))(
                 self._flange.fresh(sent)), self._move_timeout):
             return False
-        held = time.monotonic() + 0.5
+        held = time.monotonic() + hold
         wait_until(lambda: time.monotonic() > held, 1.0)
         T_now = wait_until(lambda: self._flange.fresh(held), 5.0)
         return T_now is not None and pose_close(T_now, world_T_e, 1e-4, 1e-3)
@@ -231,8 +250,9 @@ class SimRapidController:
                     raise CellError('nobody listens on sim/move_flange (sim_egm_robot)')
                 sent = time.monotonic()
                 here = wait_until(lambda: self._flange.fresh(sent - 1.0), 5.0)
-                # a zero-length MoveL is skipped: the robot is there, its session runs
-                if here is None or not pose_close(here, world_T_e, 1e-7, 1e-6):
+                # a zero-length MoveL is skipped when the robot is there and its session runs
+                if here is None or not self._session_running() or \
+                        not pose_close(here, world_T_e, 1e-7, 1e-6):
                     for attempt in range(5):
                         sent = self._move_between_sessions(k, msg)
                         if self._holds(world_T_e, sent):
@@ -264,6 +284,7 @@ class SimRapidController:
                 if not self._wait_var('bSlvsConverged', 'TRUE'):
                     return
                 # EGMStop; pSlvsReached := CRobT(\Tool:=tSlvsTorch \WObj:=wobj0)
+                self._egm_stop()
                 T_e, _ = self._flange.get()
                 with self._cond:
                     self._vars['pSlvsReached'] = rapid.robtarget_literal(T_e @ self._e_T_t)

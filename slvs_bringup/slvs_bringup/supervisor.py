@@ -333,12 +333,15 @@ class Supervisor:
         if self.composed:
             import rclpy
             if self._context is not None:
-                rclpy.try_shutdown(context=self._context)
+                # executor first, then the nodes (their worker threads still publish), then
+                # the context: shutting the context down first left pending futures and
+                # workers publishing on an invalid context
+                self._executor.shutdown(timeout_sec=2.0)
                 if self._spin_thread is not None:
                     self._spin_thread.join(timeout)
-                self._executor.shutdown(timeout_sec=2.0)
                 for node in self._nodes:
                     node.destroy_node()
+                rclpy.try_shutdown(context=self._context)
             return {'composed': 1 if self._spin_error else 0}
         for ch in self.children.values():
             if ch.proc.poll() is None:

@@ -297,12 +297,16 @@ class EgmControllerCore:
             self._restart_at = None
             self._event(f'session {self.sessions} started')
 
-    def stop_session(self, now, reason='stopped'):
-        """End the session (EGM_STOP_HOLD): the robot stays where it is."""
-        with self._lock:
-            self._end(float(now), reason)
+    def stop_session(self, now, reason='stopped', restart=None):
+        """End the session (EGM_STOP_HOLD): the robot stays where it is.
 
-    def _end(self, t, reason):
+        `restart` None follows `auto_restart`; False (RAPID's EGMStop: the program goes on
+        to its next MoveL) keeps the session stopped until the next `move_to`.
+        """
+        with self._lock:
+            self._end(float(now), reason, restart)
+
+    def _end(self, t, reason, restart=None):
         if self.session != RUNNING:
             return
         self.session = STOPPED
@@ -310,7 +314,8 @@ class EgmControllerCore:
         self._queue.clear()
         self._ref = None
         self.converged = False
-        self._restart_at = t + self.config.restart_delay if self.config.auto_restart else None
+        restart = self.config.auto_restart if restart is None else bool(restart)
+        self._restart_at = t + self.config.restart_delay if restart else None
         if reason == 'comm_timeout':
             self.comm_timeouts += 1
             self._event('41822 No data from the UdpUc device: session ended (ERR_UDPUC_COMM)')

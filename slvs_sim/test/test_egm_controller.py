@@ -184,6 +184,25 @@ def test_cond_time_convergence_ends_the_session():
     np.testing.assert_allclose(ctl.base_T_tool[:3, 3], target[:3, 3], atol=cfg.convergence_linear)
 
 
+def test_egm_stop_holds_until_the_next_move_even_with_auto_restart():
+    cfg = EgmControllerConfig(restart_delay=0.05, auto_restart=True)
+    ctl = EgmControllerCore(W_T_E0, cfg, now=0.0)
+    assert ctl.running and ctl.sessions == 1
+    ctl.stop_session(0.0, 'EGMStop', restart=False)
+    assert ctl.session == STOPPED and ctl.end_reason == 'EGMStop'
+    t = _run(ctl, 0.0, 1.0)
+    assert ctl.session == STOPPED and ctl.sessions == 1       # no RAPID retry after EGMStop
+    np.testing.assert_allclose(ctl.base_T_flange, W_T_E0, atol=1e-12)
+    target = _pose([0.0, 0.05, 0.0], [0.0, 0.01, 0.0]) @ W_T_E0
+    ctl.move_to(target, t)
+    _run(ctl, t, t + 0.05 + 4 * CYCLE)
+    assert ctl.running and ctl.sessions == 2
+    # a plain stop (e.g. from a fault) restarts as auto_restart says
+    ctl.stop_session(t + 0.1, 'fault')
+    _run(ctl, t + 0.1, t + 0.1 + 0.05 + 2 * CYCLE)
+    assert ctl.running and ctl.sessions == 3
+
+
 def test_move_to_jumps_or_moves_at_speed_then_starts_a_session():
     ctl = EgmControllerCore(W_T_E0, EgmControllerConfig(restart_delay=0.1), now=0.0)
     target = _pose([0.1, 0.0, 0.0], [0.01, 0.02, 0.0]) @ W_T_E0

@@ -5,8 +5,9 @@ lag (slvs_sim.egm_controller, slvs_sim.egm_server), and publishes the flange pos
 `sim/flange_pose` (geometry_msgs/PoseStamped, flange in world, m) for sim_camera.
 `sim/move_flange` (PoseStamped, flange in world) emulates RAPID's MoveL to a path point
 before an EGM session: the running session ends, the flange moves there (at once or at
-`move_linear_speed` / `move_angular_speed`) and a new session starts from there. See the
-package README, section "EGM controller emulator".
+`move_linear_speed` / `move_angular_speed`) and a new session starts from there.
+`sim/egm_stop` (std_msgs/Empty) emulates RAPID's EGMStop: the session ends and stays ended
+until the next MoveL. See the package README, section "EGM controller emulator".
 """
 
 import math
@@ -25,6 +26,7 @@ from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
 from slvs_sim.egm_server import EgmControllerServer
 from slvs_sim.nodes.node_common import (float_range, ParameterHelpers, pose_from_vector,
                                         pose_to_msg)
+from std_msgs.msg import Empty
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 # The default rig's hand-eye (slvs_phase.calibration.default_rig), as sim_camera uses it.
@@ -120,6 +122,7 @@ class SimEgmRobot(ParameterHelpers, Node):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pose_pub = self.create_publisher(PoseStamped, 'sim/flange_pose', qos)
         self.create_subscription(PoseStamped, 'sim/move_flange', self._on_move, qos)
+        self.create_subscription(Empty, 'sim/egm_stop', self._on_egm_stop, qos)
         self._n_events = 0
         self.create_timer(1.0 / self._p('publish_rate'), self._publish)
         self._server.start()
@@ -159,6 +162,10 @@ class SimEgmRobot(ParameterHelpers, Node):
                                self._p('move_angular_speed'))
         except ValueError as exc:
             self.get_logger().warning(f'sim/move_flange ignored: {exc}')
+
+    def _on_egm_stop(self, msg):
+        # RAPID's EGMStop: the session ends, the robot holds, the next MoveL starts another
+        self._core.stop_session(time.monotonic(), 'EGMStop', restart=False)
 
     def _publish(self):
         count = self._core.event_count
