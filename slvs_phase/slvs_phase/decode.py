@@ -19,6 +19,13 @@ column 0 on the left), NaN where invalid. Unit-period phases wrap at the project
 
 Three implementations share these definitions: `decode` (one batch, fused numba kernel or
 the pure-numpy reference), and `StreamingDecoder` (running sums, one frame at a time).
+
+The modulation reference of the relative threshold is the 99th percentile of B' over a
+regular subsample of about REFERENCE_SAMPLES pixels whose rows are SUBSAMPLE_ASPECT times
+further apart than its columns (reading a row costs its whole cache lines). With the numba
+backend the output arrays of a result are re-used by a later call once the caller holds
+no reference to them any more (see `decode_kernels.OutputPool`); `PhaseResult.valid` is
+computed from `reason` on first use.
 """
 
 from dataclasses import dataclass, field
@@ -393,6 +400,9 @@ def decode(frames, pattern_set, params=None):
     frames = _check_frames(frames, layout)
     saturation = _saturation_value(params, frames.dtype)
     k = _use_kernels(params)
+    if k is not None:
+        # one array layout for the kernels (a strided view would need compiles of its own)
+        frames = np.ascontiguousarray(frames)
     thresholds = _group_thresholds(frames, layout, params, saturation, k)
     if k is None:
         return _decode_numpy(frames, layout, params, saturation, thresholds)

@@ -2,23 +2,29 @@
 
 Same definitions as the numpy reference in `slvs_phase.decode` (which the tests compare
 against). The batch kernel reads every frame once, in blocks of rows, keeping the running
-sums of a block in L2: a group's frames are added in at most a few passes (frames n and
-n + N/2 of an even-N group carry opposite weights, so their difference is added), the first
-of which assigns the sums instead of adding to zeroed ones; the last group is unwrapped,
-classified, counted and written out in one loop. The streaming kernels add one frame into
-full-size float32 sums and mark saturation by poisoning the sine sum with NaN, so no extra
-per-pixel state is written.
+sums of a block in L2: a group's frames are added in as few passes as the row helpers allow
+(frames n and n + N/2 of an even-N group carry opposite weights, so their difference is
+added; 10 steps take 2 passes), the first pass assigning the sums rather than adding to
+zeroed ones; the last group is unwrapped, classified, counted (int32 lanes) and written out
+in one loop. Saturation is tested in the frames' own dtype (v > top). The streaming kernels
+add one frame into full-size float32 sums and mark saturation by poisoning the sine sum
+with NaN, so no extra per-pixel state is written.
 
-Outputs are `up` (float32), `reason` (uint8) and, when asked, the modulation (float32);
-`PhaseResult.valid` is `reason == VALID`, computed on first use. Output arrays come from
-`OutputPool` (re-used once nothing outside the pool refers to them any more), so that a
-decoder called in a loop does not fault in 50 MB of fresh pages per call.
+Outputs: `up` (float32), modulation (float32) and `reason` (uint8); `PhaseResult.valid` is
+`reason == VALID`, computed on first use, not written. The output arrays come from
+`OUTPUT_POOL` (an array is handed out again once nothing outside the pool refers to it), so
+that a decoder called in a loop does not fault in 47 MB of fresh pages per call at full
+resolution. The modulation thresholds' subsample is computed by a kernel of its own.
 
-Every parallel launch holds `slvs_phase.parallel.PARALLEL_LOCK` (numba's default threading
-layer aborts on concurrent parallel launches) and the kernels are compiled with nogil=True,
-so other Python threads run while a decode does. Compiled with cache=True (the first call in
-a fresh checkout, or after an edit of this file, compiles for about 30 s of CPU; later
-processes load the cache); `warm_up()` compiles every variant for uint8 and uint16 frames.
+Every parallel launch holds `slvs_phase.parallel.PARALLEL_LOCK` (numba's workqueue
+threading layer aborts on concurrent parallel launches) and the kernels are compiled with
+nogil=True, so other Python threads run while a decode does. Compiled with cache=True: the
+first call in a fresh checkout, or after an edit of this file, compiles for about 30 s of
+CPU, later processes load the cache; `warm_up()` compiles every kernel for uint8 and uint16.
+
+Measured (bench/bench_decode.py, 2560 x 2048, 10 + 10 steps, uint8, 2 cores, numba 0.68):
+best wall 9.9 ms (floor 5.5 ms, i.e. 1.8 x the time to read the frames once), where the
+kernels of before took 21.9 ms; one thread: 15 ms of kernel (was 30 ms).
 """
 
 from collections import OrderedDict
@@ -299,9 +305,9 @@ def _row_step(sa, ca, period, thr2, tol, u, r):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, want_m, u, r, mx, up,
-               mod, reason, counts):
-    """The last group of a row, fused with the output: up, reason (and mod) written, counted.
+def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, u, r, mx, up, mod,
+               reason, counts):
+    """The last group of a row, fused with the output: up, mod and reason written, counted.
 
     unit: the last group is group 0 (a single-group set); otherwise Eq. 5 from u and r.
     wrap > 0: the column is finally wrapped into [lo, lo + wrap) (a periodic set).
@@ -323,11 +329,10 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, want_m, u, 
             rr = _U8_SAT if mx[x] > top else rr
             up[x] = un if rr == _U8_VALID else _NAN
             reason[x] = rr
+            mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
             n0 = _inc(n0, rr == _U8_VALID)
             n1 = _inc(n1, rr == _U8_LOW)
-            if want_m:
-                mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
-    elif wrap > _ZERO and want_m:
+    elif wrap > _ZERO:
         for x in range(n):
             sv = sa[x]
             cv = ca[x]
@@ -342,19 +347,6 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, want_m, u, 
             n0 = _inc(n0, rr == _U8_VALID)
             n1 = _inc(n1, rr == _U8_LOW)
             n2 = _inc(n2, rr == _U8_ORDER)
-    elif wrap > _ZERO:
-        for x in range(n):
-            sv = sa[x]
-            cv = ca[x]
-            uc = u[x]
-            un = _step_column(sv, cv, uc, period, inv_period)
-            rr = _merge(r[x], sv * sv + cv * cv, thr2, uc, un, tol_px)
-            rr = _U8_SAT if mx[x] > top else rr
-            up[x] = _wrap(un, wrap, inv_wrap, lo) if rr == _U8_VALID else _NAN
-            reason[x] = rr
-            n0 = _inc(n0, rr == _U8_VALID)
-            n1 = _inc(n1, rr == _U8_LOW)
-            n2 = _inc(n2, rr == _U8_ORDER)
     else:
         for x in range(n):
             sv = sa[x]
@@ -365,12 +357,11 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, want_m, u, 
             rr = _merge(r[x], q, thr2, uc, un, tol_px)
             rr = _U8_SAT if mx[x] > top else rr
             up[x] = un if rr == _U8_VALID else _NAN
+            mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
             reason[x] = rr
             n0 = _inc(n0, rr == _U8_VALID)
             n1 = _inc(n1, rr == _U8_LOW)
             n2 = _inc(n2, rr == _U8_ORDER)
-            if want_m:
-                mod[x] = _NAN if rr == _U8_SAT else norm * math.sqrt(q)
     counts[0] += n0
     counts[1] += n1
     counts[2] += n2
@@ -439,7 +430,7 @@ def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
 def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol, top, wrap,
-                  n_blocks, want_m, up, mod, reason, counts):
+                  n_blocks, up, mod, reason, counts):
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
     for b in nb.prange(n_blocks):
@@ -466,7 +457,7 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
                 for j in range(rows):
                     y = y0 + j
                     _row_final(sa[j], ca[j], g == 0, norms[g], periods[g], lo, thr2[g], tol,
-                               wrap, top, want_m, u[j], r[j], mx[j], up[y], mod[y], reason[y],
+                               wrap, top, u[j], r[j], mx[j], up[y], mod[y], reason[y],
                                counts[b])
             elif g == 0:
                 for j in range(rows):
@@ -703,15 +694,13 @@ def subsample_modulation(frames, layout, strides, saturation):
     return out
 
 
-def decode_batch(frames, layout, tol, saturation, thresholds, modulation=True):
-    """Fused decode of a whole sequence: (up, modulation or None, reason, counts[4])."""
+def decode_batch(frames, layout, tol, saturation, thresholds):
+    """Fused decode of a whole sequence: (up, modulation, reason, counts[4]), from the pool."""
     _, h, w = frames.shape
     frames = np.ascontiguousarray(frames)
     up = OUTPUT_POOL.take((h, w), np.float32, _OFFSET_UP)
     reason = OUTPUT_POOL.take((h, w), np.uint8, _OFFSET_REASON)
-    # the kernel's signature takes an array either way: a 1 x 1 stand-in when not asked
-    mod = (OUTPUT_POOL.take((h, w), np.float32, _OFFSET_MOD) if modulation else
-           np.empty((1, 1), np.float32))
+    mod = OUTPUT_POOL.take((h, w), np.float32, _OFFSET_MOD)
     n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
     counts = np.zeros((n_blocks, 4), np.int64)
     with PARALLEL_LOCK, nb.parallel_chunksize(1):
@@ -719,9 +708,8 @@ def decode_batch(frames, layout, tol, saturation, thresholds, modulation=True):
                       layout.periods.astype(np.float32), layout.norm.astype(np.float32),
                       _thr2(thresholds, layout.norm), np.float32(layout.lo),
                       np.float32(tol), _top(saturation, frames.dtype),
-                      np.float32(layout.wrap), n_blocks, bool(modulation), up, mod, reason,
-                      counts)
-    return up, (mod if modulation else None), reason, counts.sum(axis=0)
+                      np.float32(layout.wrap), n_blocks, up, mod, reason, counts)
+    return up, mod, reason, counts.sum(axis=0)
 
 
 def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
@@ -758,8 +746,7 @@ def warm_up():
     layout = _Layout(ps)
     for dtype in (np.uint8, np.uint16):
         frames = np.zeros((ps.count, 2, 3), dtype)
-        for modulation in (True, False):
-            decode_batch(frames, layout, 0.25, 255, (1.0, 1.0), modulation)
+        decode_batch(frames, layout, 0.25, 255, (1.0, 1.0))
         subsample_modulation(frames, layout, (1, 1), 255)
         s_acc = np.zeros((2, 3), np.float32)
         c_acc = np.zeros((2, 3), np.float32)
