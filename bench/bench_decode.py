@@ -2,12 +2,20 @@
 
 For each image size, prints (best of several runs, ms):
 - floor: reading every frame once (a parallel max over all frames, numba), the memory bound;
-- decode: `decode()` with the numba backend (whole sequence, batch);
+- decode: `decode()` with the numba backend (whole sequence, batch); each result is dropped
+  before the next call, so its output arrays are re-used (decode_kernels.OutputPool: fresh
+  47 MB of outputs per call cost 5 to 8 ms of page faults, measured in-process);
 - stream/frame: `StreamingDecoder.add` of a frame that is not the last of its group;
 - stream/last: `add` of the last frame (completes the map: latency after the last exposure);
 - naive: a per-frame numpy loop (float64 running sums, np.arctan2, Eq. 5), same process;
 - reference: `decode()` with the numpy backend (float64).
 and the ratios naive / decode and decode / floor. Run: python bench/bench_decode.py [--quick]
+(or ./slvs bench decode).
+
+Issue 3 goals at 2560 x 2048 on 2 cores: decode <= 15 ms, >= 40 x naive, <= 2.5 x floor;
+streaming <= 1.5 ms per frame. Measured 2026-12-13 (load average 1.8, 2 cores, best wall):
+floor 5.5 ms, decode 9.9 ms (1.79 x floor, naive 800 ms = 81 x), stream/frame 0.93 ms;
+the kernels of before: decode 21.9 ms on a quiet machine.
 """
 
 import argparse
