@@ -6,12 +6,12 @@ Speed: median wall time of `extract` per method on a noisy synthetic map (exact 
 0.1 px Gaussian noise, the decoder's noise level), beside baselines measured in the same
 run: a plain pass over the map (np.isfinite(...).sum()), the paper-faithful variant
 (integer maximum, plain least squares), the default route on the numpy reference path
-('generatrix numpy', backend='numpy'; the default uses the numba kernels, warmed up
-first), on the numba kernels run serially ('... 1 thread', threads=1; the default runs
-them on all cores) and the previous serial route ('generatrix iterate 1 thread': three
-fits per row from the run's centre, debias tolerance 1e-9); the 90th percentile of the
-wall time and the process CPU time (all threads) beside, and the load average before the
-speed part (parallel kernels lose much of their gain on a loaded machine).
+('generatrix numpy', backend='numpy'; the default uses the serial numba kernels, warmed
+up first), on the parallel numba kernels ('... parallel', threads=0: all cores) and the
+previous route ('generatrix iterate': three fits per row from the run's centre, debias
+tolerance 1e-9); the 90th percentile of the wall time and the process CPU time (all
+threads) beside, and the load average before the speed part (parallel kernels lose their
+gain, and more, on a loaded machine).
 Accuracy: the simulator renders 8-bit frames (read noise 2 DN, shot noise, modulation
 80 DN, 10 + 10 steps) at 1280 x 1024, the decoder decodes them, and the errors against
 the ground truth are reported as mean and 1-sigma (std) and RMS over the renders, at the
@@ -36,12 +36,12 @@ DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 VARIANTS = {
     'generatrix': ExtractionParams(),
-    'generatrix 1 thread': ExtractionParams(threads=1),
-    'generatrix iterate 1 thread': ExtractionParams(
-        generatrix=GeneratrixParams(centring='iterate', debias_tolerance=1e-9), threads=1),
+    'generatrix parallel': ExtractionParams(threads=0),
+    'generatrix iterate': ExtractionParams(
+        generatrix=GeneratrixParams(centring='iterate', debias_tolerance=1e-9)),
     'generatrix numpy': ExtractionParams(backend='numpy'),
     'cylinder_fit': ExtractionParams(method='cylinder_fit'),
-    'cylinder_fit 1 thread': ExtractionParams(method='cylinder_fit', threads=1),
+    'cylinder_fit parallel': ExtractionParams(method='cylinder_fit', threads=0),
     'paper': ExtractionParams(generatrix=GeneratrixParams.paper()),
     'subpixel, no debias': ExtractionParams(generatrix=GeneratrixParams(debias_iterations=0)),
     'debias, plain LS': ExtractionParams(generatrix=GeneratrixParams(robust=False)),
@@ -96,8 +96,8 @@ def speed(repeat):
             base, _, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
                     f'{base * 1e3:.1f} (cpu {base_cpu * 1e3:.1f})']
-            for v in ('paper', 'generatrix', 'generatrix 1 thread', 'generatrix iterate 1 thread',
-                      'generatrix numpy', 'cylinder_fit', 'cylinder_fit 1 thread'):
+            for v in ('paper', 'generatrix', 'generatrix parallel', 'generatrix iterate',
+                      'generatrix numpy', 'cylinder_fit', 'cylinder_fit parallel'):
                 t, t90, c = median_time(lambda: extract(up, rig, VARIANTS[v]), repeat, True)
                 line.append(f'{v} {t * 1e3:.1f} ({t / base:.1f}x; p90 {t90 * 1e3:.1f}; '
                             f'cpu {c * 1e3:.1f}, {c / base_cpu:.1f}x)')
@@ -161,12 +161,12 @@ def main():
     args = ap.parse_args()
     from slvs_phase.generatrix import kernels
     if kernels('auto') is not None:
-        kernels('auto').warm_up()
+        kernels('auto').warm_up(parallel=not args.skip_speed)
     if not args.skip_speed:
         speed(args.repeat)
     if not args.skip_accuracy:
         accuracy(args.renders, [('parallel rig', default_rig(2))],
-                 [v for v in VARIANTS if not v.endswith('thread')])
+                 [v for v in VARIANTS if not v.endswith('parallel')])
         if args.rotated_renders:
             accuracy(args.rotated_renders,
                      [(f'projector rotated {a:g} deg', rotated_rig(a)) for a in (5.0, 10.0)],

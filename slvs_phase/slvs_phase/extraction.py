@@ -43,8 +43,11 @@ class ExtractionParams:
         'auto' (numba kernels when numba imports, default), 'numba' or 'numpy' (the
         reference implementation; same results to rounding, several times slower).
     threads : int
-        Most threads of the parallel numba kernels (0, default: numba's thread count,
-        one per core; 1: serial). Results do not depend on it.
+        Threads of the numba kernels: 1 (default) serial, n at most n, 0 numba's thread
+        count (one per core). Results do not depend on it. Parallel kernels are faster
+        on idle cores but wait for the process's other parallel launches (the decoder's,
+        `slvs_phase.parallel.PARALLEL_LOCK`) and, on a loaded machine, for cores: then
+        they can be several times slower than serial (bench/bench_features.py).
     """
 
     radius: float = 0.051
@@ -53,7 +56,7 @@ class ExtractionParams:
     cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
     seam: SeamParams = field(default_factory=SeamParams)
     backend: str = 'auto'
-    threads: int = 0
+    threads: int = 1
 
     def __post_init__(self):
         if self.backend not in BACKENDS:

@@ -6,18 +6,22 @@ vertex of the inverse depth (with re-centring), the model-cylinder vertex bias o
 row's own window and mask, and the seam band's per-pixel axial coordinates and off flags,
 binned along the axis.
 
-The per-row kernels run in parallel over blocks of rows (`nb.prange`); every row is
-computed exactly as by a serial loop, so results do not depend on the thread count. Each
-parallel kernel is called through a wrapper of the same name without the underscore that
-holds `slvs_phase.parallel.PARALLEL_LOCK` during the launch (numba's threading layers must
-not see two parallel launches from two threads at once: the decoder may share the
-process). All kernels release the GIL (nogil), so executor threads keep running. Compiled
-with cache=True; `warm_up()` compiles (or loads from the cache) every kernel, so the first
-phase map is not slowed by compilation.
+The per-row kernels loop over blocks of rows with `nb.prange` and are compiled twice:
+serial, and parallel (parallel=True). Each is called through a wrapper of the same name
+without the underscore: when the launching thread's numba thread count is 1 (`threads(1)`,
+what `extract` sets by default) it runs the serial build, with no lock; otherwise the
+parallel build, holding `slvs_phase.parallel.PARALLEL_LOCK` during the launch (numba's
+threading layers must not see two parallel launches from two threads at once: the
+decoder may share the process). Every row is computed as by a serial loop, so results do
+not depend on the thread count. All kernels release the GIL (nogil), so executor threads
+keep running. Compiled with cache=True; `warm_up()` compiles (or loads from the cache)
+the kernels extraction uses, so the first phase map is not slowed by compilation.
 """
 
 import contextlib
+import functools
 import math
+import types
 
 import numba as nb
 import numpy as np
@@ -29,6 +33,25 @@ _NBP = dict(_NB, parallel=True)
 # per-row helpers are inlined into the kernels' loops at numba IR level (as a call they
 # cost up to 40 % more: the loops over the row's arrays lose their context)
 _NBI = dict(_NB, inline='always')
+
+
+class _RowKernel:
+    """A kernel built serial and parallel; calls pick one by the thread's numba threads."""
+
+    def __init__(self, fn):
+        # a renamed copy, so that numba caches the two builds under different names
+        name = fn.__name__ + '_serial'
+        twin = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__)
+        twin.__qualname__ = fn.__qualname__ + '_serial'
+        self.serial = nb.njit(**_NB)(twin)
+        self.parallel = nb.njit(**_NBP)(fn)
+        functools.update_wrapper(self, fn)
+
+    def __call__(self, *args):
+        if nb.get_num_threads() == 1:
+            return self.serial(*args)
+        with PARALLEL_LOCK:
+            return self.parallel(*args)
 
 
 def _n_blocks(n):
@@ -96,7 +119,7 @@ def _pipe_run_row(up, r, cs, g, min_run, M, nxt):
     return best_s, best_s + best_len - 1, keep, n_valid
 
 
-@nb.njit(**_NBP)
+@_RowKernel
 def _pipe_runs_rows(up, row_step, cs, g, min_run, n_blocks):
     H, W = up.shape
     n = (H + row_step - 1) // row_step
@@ -122,8 +145,7 @@ def pipe_runs_rows(up, row_step, cs, g, min_run):
     of valid samples in the subsampled map (for its valid fraction).
     """
     n = (up.shape[0] + row_step - 1) // row_step
-    with PARALLEL_LOCK:
-        return _pipe_runs_rows(up, row_step, cs, g, min_run, _n_blocks(n))
+    return _pipe_runs_rows(up, row_step, cs, g, min_run, _n_blocks(n))
 
 
 @nb.njit(**_NBI)
@@ -318,7 +340,7 @@ def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_c
     return tv, qv, ok
 
 
-@nb.njit(**_NBP)
+@_RowKernel
 def _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid, u_col_cx,
                       fx, v_row, parallel, cxp, fxp, R, t, n_blocks):
     n = rows.size
@@ -347,13 +369,11 @@ def row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid
     Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
     u = (col - c_x) / f_x).
     """
-    with PARALLEL_LOCK:
-        return _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid,
-                                 u_col_cx, fx, v_row, parallel, cxp, fxp, R, t,
-                                 _n_blocks(rows.size))
+    return _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid,
+                             u_col_cx, fx, v_row, parallel, cxp, fxp, R, t, _n_blocks(rows.size))
 
 
-@nb.njit(**_NBP)
+@_RowKernel
 def _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec, radius,
                      x_o, z_o, u, w, n_blocks):
     n = rows.size
@@ -409,12 +429,11 @@ def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec
     and mask, fitted the same way. `A`, `dvec`: the axis point (x_o, 0, z_o) and unit
     direction.
     """
-    with PARALLEL_LOCK:
-        return _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec,
-                                radius, x_o, z_o, u, w, _n_blocks(rows.size))
+    return _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec,
+                            radius, x_o, z_o, u, w, _n_blocks(rows.size))
 
 
-@nb.njit(**_NBP)
+@_RowKernel
 def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp, fxp, R, t,
                pfx, pfy, pcx, pcy, pw, ph):
     n = rows.size
@@ -490,9 +509,8 @@ def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp,
     1 on the surface, 2 off; and per band row the sum, count, min and max of a over its
     seen pixels).
     """
-    with PARALLEL_LOCK:
-        return _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp,
-                          fxp, R, t, pfx, pfy, pcx, pcy, pw, ph)
+    return _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp, fxp,
+                      R, t, pfx, pfy, pcx, pcy, pw, ph)
 
 
 @nb.njit(**_NB)
@@ -586,8 +604,12 @@ def fit_line(D, robust, k_sigma, max_iter, inliers):
     return u, x_d, w, z_d, inl, rms
 
 
-def warm_up():
-    """Compile (or load from the cache) every kernel with the argument types extraction uses."""
+def warm_up(parallel=False):
+    """Compile (or load from the cache) the kernels with the argument types extraction uses.
+
+    The serial builds (what `extract` runs by default, threads=1), and with `parallel`
+    the parallel builds too.
+    """
     from slvs_phase.calibration import default_rig
     from slvs_phase.cylinder import render_phase_map
     from slvs_phase.extraction import extract, ExtractionParams
@@ -596,6 +618,8 @@ def warm_up():
     T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]   # pipe along camera y
     T[:3, 3] = [0.0, 0.0, 0.45]
     up = render_phase_map(rig, T)
-    for dtype in (np.float32, np.float64):
-        for method in ('generatrix', 'cylinder_fit'):
-            extract(up.astype(dtype), rig, ExtractionParams(method=method, backend='numba'))
+    for threads in (1, 0) if parallel else (1,):
+        for dtype in (np.float32, np.float64):
+            for method in ('generatrix', 'cylinder_fit'):
+                extract(up.astype(dtype), rig,
+                        ExtractionParams(method=method, backend='numba', threads=threads))

@@ -1,8 +1,9 @@
-"""Parallel extraction kernels: results independent of the thread count and of concurrency.
+"""Serial and parallel extraction kernels: results independent of threads and concurrency.
 
-Every row is computed as by a serial loop, so the features from threads=1 (serial), the
-default (all cores) and two extractions running at once in two Python threads (the
-launches serialised by slvs_phase.parallel.PARALLEL_LOCK) are bit-identical.
+Every row is computed as by a serial loop, so the features from threads=1 (the default:
+serial builds), 0 (all cores) or 2, 3 and from extractions running at once in two Python
+threads (parallel launches serialised by slvs_phase.parallel.PARALLEL_LOCK, serial ones
+beside them) are the same to rounding.
 """
 
 import math
@@ -40,10 +41,12 @@ def noisy_map(rig, s, seed):
 
 
 def same(a, b):
+    """Equal features to rounding: the serial and parallel builds vectorise sums apart."""
     assert a.valid and b.valid, (a.reason, b.reason)
-    assert np.array_equal(a.s, b.s)
+    np.testing.assert_allclose(a.s, b.s, rtol=0, atol=1e-12)
     assert a.points_used == b.points_used and a.seam_points_used == b.seam_points_used
-    assert a.fit_residual == b.fit_residual and a.seam_width == b.seam_width
+    assert a.fit_residual == pytest.approx(b.fit_residual, rel=1e-9)
+    assert a.seam_width == pytest.approx(b.seam_width, rel=1e-9)
 
 
 @pytest.mark.parametrize('method', ['generatrix', 'cylinder_fit'])
@@ -66,8 +69,8 @@ def test_concurrent_extractions_match_serial():
     def work(i):
         try:
             start.wait(timeout=30.0)
-            for _ in range(4):
-                results[i].append(extract(maps[i], rig))
+            for j in range(4):
+                results[i].append(extract(maps[i], rig, ExtractionParams(threads=(i + j) % 2)))
         except Exception as e:  # noqa: B902 (reported by the main thread)
             errors.append(e)
 
