@@ -241,8 +241,8 @@ def _group_thresholds(frames, layout, params, saturation, kernels=None):
     """Effective threshold of every group from a strided subsample of the frames, DN.
 
     With `kernels` (the numba backend) the subsample's modulation is computed by one
-    kernel: 0.2 ms at 2560 x 2048 with the percentiles, where numpy on the square-grid
-    subsample of before took 2 ms.
+    kernel: at 2560 x 2048, 0.7 ms on one thread with the percentiles, where numpy on the
+    square-grid subsample of before took 1.9 ms.
     """
     if params.min_modulation_rel == 0.0:
         return tuple(float(params.min_modulation_dn) for _ in range(layout.n_groups))

@@ -624,7 +624,7 @@ class OutputPool:
         Distinct (shape, dtype, offset) kept; the least recently used is forgotten.
     """
 
-    def __init__(self, per_key=2, max_keys=12):
+    def __init__(self, per_key=2, max_keys=6):
         self._per_key = int(per_key)
         self._max_keys = int(max_keys)
         self._lock = threading.Lock()
@@ -658,7 +658,8 @@ class OutputPool:
             self._arrays.clear()
 
 
-#: the pool of the batch decoder's and the streaming decoder's output arrays
+#: the pool of the batch and streaming decoders' output arrays (up, modulation, reason): at
+#: most 2 sets for each of 2 image sizes, 94 MB each at 2560 x 2048, stay allocated
 OUTPUT_POOL = OutputPool()
 
 
