@@ -14,7 +14,8 @@ Outputs: `up` (float32), modulation (float32) and `reason` (uint8); `PhaseResult
 `reason == VALID`, computed on first use, not written. The output arrays come from
 `OUTPUT_POOL` (an array is handed out again once nothing outside the pool refers to it), so
 that a decoder called in a loop does not fault in 47 MB of fresh pages per call at full
-resolution. The modulation thresholds' subsample is computed by a kernel of its own.
+resolution. The modulation thresholds' subsample is computed by a serial kernel of its own
+(a decode makes one parallel launch).
 
 Every parallel launch holds `slvs_phase.parallel.PARALLEL_LOCK` (numba's workqueue
 threading layer aborts on concurrent parallel launches) and the kernels are compiled with
@@ -486,11 +487,13 @@ def _row_sample_acc(fr, sk, ck, first, n, s, c, mx):
             mx[x] = max(mx[x], v)
 
 
-@nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
+@nb.njit(nogil=True, fastmath=_FM, cache=True)
 def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, top, out):
     """B' of every group on the subsample frames[:, ::sy, ::sx]; NaN if saturated.
 
-    out : (n_groups, ceil(H / sy), ceil(W / sx)) float32, DN.
+    out : (n_groups, ceil(H / sy), ceil(W / sx)) float32, DN. Serial: 0.2 to 0.7 ms (warm
+    or cold caches) at 2560 x 2048, where a parallel launch on a loaded machine can wait a
+    time slice for its second thread.
     """
     n_groups = norms.shape[0]
     ny = out.shape[1]
@@ -498,11 +501,11 @@ def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, top, o
     # every pixel of a sampled row, then every sx-th picked: sx times the arithmetic, but
     # vectorised (strided loads are not), several times faster
     n = (nx - 1) * sx + 1
-    for i in nb.prange(ny):
+    s = np.empty(n, np.float32)
+    c = np.empty(n, np.float32)
+    mx = np.empty(n, frames.dtype)
+    for i in range(ny):
         y = i * sy
-        s = np.empty(n, np.float32)
-        c = np.empty(n, np.float32)
-        mx = np.empty(n, frames.dtype)
         for g in range(n_groups):
             k0 = group_start[g]
             for k in range(k0, group_start[g + 1]):
@@ -688,10 +691,10 @@ def subsample_modulation(frames, layout, strides, saturation):
     _, h, w = frames.shape
     sy, sx = (int(v) for v in strides)
     out = np.empty((layout.n_groups, -(-h // sy), -(-w // sx)), np.float32)
-    with PARALLEL_LOCK:
-        _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
-                              layout.norm.astype(np.float32), sy, sx,
-                              _top(saturation, frames.dtype), out)
+    # serial (no lock needed), releases the GIL
+    _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
+                          layout.norm.astype(np.float32), sy, sx,
+                          _top(saturation, frames.dtype), out)
     return out
 
 

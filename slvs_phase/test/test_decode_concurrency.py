@@ -69,6 +69,7 @@ def test_entry_kernels_release_the_gil():
     for kernel in (K._decode_batch, K._subsample_modulation, K._accumulate,
                    K._complete_group):
         assert kernel.targetoptions.get('nogil') is True, kernel.__name__
+    for kernel in (K._decode_batch, K._accumulate, K._complete_group):
         assert kernel.targetoptions.get('parallel') is True, kernel.__name__
 
 
