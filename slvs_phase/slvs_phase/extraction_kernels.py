@@ -28,7 +28,10 @@ import numpy as np
 
 from slvs_phase.parallel import PARALLEL_LOCK
 
-_NB = {'nogil': True, 'cache': True, 'fastmath': {'nsz', 'arcp', 'contract', 'reassoc'}}
+# error_model 'numpy': a float division by zero gives inf / NaN as in the numpy reference,
+# and no per-division check (which keeps loops from vectorising) is compiled in
+_NB = {'nogil': True, 'cache': True, 'error_model': 'numpy',
+       'fastmath': {'nsz', 'arcp', 'contract', 'reassoc'}}
 _NBP = dict(_NB, parallel=True)
 # per-row helpers are inlined into the kernels' loops at numba IR level (as a call they
 # cost up to 40 % more: the loops over the row's arrays lose their context)
@@ -454,40 +457,50 @@ def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp
     Cp2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
     # q = (u_p c2 - c0) / (t_0 - u_p t_2) as RigGeometry.inverse_depth_uv; for the parallel
     # rig (R = I, t_1 = t_2 = 0) it is the same number as its (u_p - u_c) / t_0
+    # every constant in a local: array reads inside the loop may alias its stores, which
+    # keeps the serial build from vectorising
+    A0, A1, A2 = A[0], A[1], A[2]
+    d0, d1, d2 = dvec[0], dvec[1], dvec[2]
+    R00, R01, R02, R10, R11, R12 = R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2]
+    R20, R21, R22 = R[2, 0], R[2, 1], R[2, 2]
+    t0, t1, t2 = t[0], t[1], t[2]
     for i in nb.prange(n):
         r = rows[i]
         vc = v_row[r]
-        rxd0 = vc * dvec[2] - dvec[1]
-        c00 = R[0, 1] * vc + R[0, 2]
-        c20 = R[2, 1] * vc + R[2, 2]
+        rxd0 = vc * d2 - d1
+        c00 = R01 * vc + R02
+        c20 = R21 * vc + R22
         col0 = ucol0[i] - step * B
+        up_row = up[r, col0::step]
+        uc_row = u_col[col0::step]
+        a_row = a_out[i]
+        code_row = code[i]
         # branch-free per pixel, so that the loop vectorises: every test is a flag
         for j in range(nw):
-            col = col0 + step * j
-            uc = u_col[col]
-            rxd1 = dvec[0] - uc * dvec[2]
-            rxd2 = uc * dvec[1] - vc * dvec[0]
+            uc = uc_row[j]
+            rxd1 = d0 - uc * d2
+            rxd2 = uc * d1 - vc * d0
             a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
             b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
             disc = b * b - a * cc
             Zm = cc / (b + math.sqrt(max(disc, 0.0)))
             P0, P1, P2 = uc * Zm, vc * Zm, Zm
-            e0, e1, e2 = P0 - A[0], P1 - A[1], P2 - A[2]
-            ax = e0 * dvec[0] + e1 * dvec[1] + e2 * dvec[2]
-            n0, n1, n2 = e0 - ax * dvec[0], e1 - ax * dvec[1], e2 - ax * dvec[2]
-            X = R[0, 0] * P0 + R[0, 1] * P1 + R[0, 2] * P2 + t[0]
-            Y = R[1, 0] * P0 + R[1, 1] * P1 + R[1, 2] * P2 + t[1]
-            Z = R[2, 0] * P0 + R[2, 1] * P1 + R[2, 2] * P2 + t[2]
+            e0, e1, e2 = P0 - A0, P1 - A1, P2 - A2
+            ax = e0 * d0 + e1 * d1 + e2 * d2
+            n0, n1, n2 = e0 - ax * d0, e1 - ax * d1, e2 - ax * d2
+            X = R00 * P0 + R01 * P1 + R02 * P2 + t0
+            Y = R10 * P0 + R11 * P1 + R12 * P2 + t1
+            Z = R20 * P0 + R21 * P1 + R22 * P2 + t2
             Up = pfx * X / Z + pcx
             Vp = pfy * Y / Z + pcy
             seen = ((disc >= 0.0) & (abs(Zm) < np.inf)
                     & ((Cp0 - P0) * n0 + (Cp1 - P1) * n1 + (Cp2 - P2) * n2 > 0) & (Z > 0)
                     & (Up >= 1.0) & (Up <= pw - 2.0) & (Vp >= 1.0) & (Vp <= ph - 2.0))
-            up_n = (np.float64(up[r, col]) - cxp) / fxp
-            q = (up_n * (R[2, 0] * uc + c20) - (R[0, 0] * uc + c00)) / (t[0] - up_n * t[2])
+            up_n = (np.float64(up_row[j]) - cxp) / fxp
+            q = (up_n * (R20 * uc + c20) - (R00 * uc + c00)) / (t0 - up_n * t2)
             on = abs(1.0 / q - Zm) <= tol
-            a_out[i, j] = ax
-            code[i, j] = seen * (2 - on)
+            a_row[j] = ax
+            code_row[j] = seen * (2 - on)
         acc, cnt, lo, hi = 0.0, 0, np.inf, -np.inf
         for j in range(nw):
             if code[i, j]:
