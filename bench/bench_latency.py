@@ -202,7 +202,9 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
             t0 = time.perf_counter()
             pub.publish(seq[-1])
             with cond:
-                ok = cond.wait_for(lambda: any(v != last_value for _, v in twists[n0:]), 30)
+                # the first sequences may wait for numba to compile (a fresh cache: ~30 s CPU)
+                ok = cond.wait_for(lambda: any(v != last_value for _, v in twists[n0:]),
+                                   180 if i < 2 else 30)
                 if not ok:
                     raise RuntimeError(f'no new Twist after sequence {i + 1}')
                 t1, last_value = next((t, v) for t, v in twists[n0:] if v != last_value)
