@@ -76,12 +76,14 @@ def test_offsets_map_least_depth_points_onto_the_axis(s):
         assert D[2] + dz == pytest.approx(axis.z_o + axis.w * y, abs=1e-8)
 
 
-@pytest.mark.parametrize('method', ['generatrix', 'cylinder_fit'])
+@pytest.mark.parametrize('method, centring', [('generatrix', 'line'), ('cylinder_fit', 'line'),
+                                              ('generatrix', 'iterate')])
 @pytest.mark.parametrize('s', [DESIRED, INITIAL, SQUARE])
-def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method):
+def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method, centring):
     rig = default_rig(2)
     T = pose_for(s)
-    res = extract(render_phase_map(rig, T, R_PIPE), rig, ExtractionParams(method=method))
+    params = ExtractionParams(method=method, generatrix=GeneratrixParams(centring=centring))
+    res = extract(render_phase_map(rig, T, R_PIPE), rig, params)
     assert res.axis_valid, res.axis_reason
     e = res.s - truth(T) if res.valid else None
     ax = res.axis.as_array() - axis_from_pose(T)[0].as_array()
@@ -134,8 +136,9 @@ def test_simulator_truth_map_agrees():
         assert np.max(np.abs(e[[0, 2]])) < 1e-6 and np.max(np.abs(e[3:])) < 1e-6, e
 
 
-@pytest.mark.parametrize('s, step', [(DESIRED, 0), (INITIAL, 0), (INITIAL, 2)])
-def test_numba_kernels_match_numpy_reference(s, step):
+@pytest.mark.parametrize('s, step, centring', [(DESIRED, 0, 'line'), (INITIAL, 0, 'line'),
+                                               (INITIAL, 2, 'line'), (DESIRED, 0, 'iterate')])
+def test_numba_kernels_match_numpy_reference(s, step, centring):
     """The fused kernels and the numpy reference agree to rounding, stage by stage.
 
     step 2 is the column stride that 2560 px wide maps get by default.
@@ -154,7 +157,7 @@ def test_numba_kernels_match_numpy_reference(s, step):
     for name in ('rows', 'left', 'right', 'cut'):
         assert np.array_equal(getattr(runs['numpy'], name), getattr(runs['numba'], name))
     assert runs['numpy'].valid_fraction == pytest.approx(runs['numba'].valid_fraction)
-    p = g.GeneratrixParams(col_step=step)
+    p = g.GeneratrixParams(col_step=step, centring=centring)
     rv = {b: g.row_vertices(up, geom, runs['numpy'], p, b)[0] for b in ('numpy', 'numba')}
     assert np.array_equal(rv['numpy'].rows, rv['numba'].rows)
     assert np.array_equal(rv['numpy'].centre, rv['numba'].centre)
@@ -183,3 +186,32 @@ def test_numba_kernels_match_numpy_reference(s, step):
                                                 backend=b)) for b in ('numpy', 'numba')}
     assert res['numpy'].valid and res['numba'].valid
     np.testing.assert_allclose(res['numba'].s, res['numpy'].s, rtol=0, atol=1e-12)
+
+
+def test_line_centring_puts_windows_on_the_vertex():
+    """The 'line' centring fits each row once, its window within a pixel of the vertex.
+
+    It keeps (nearly) the rows of the 'iterate' centring, whose windows end further off.
+    """
+    from slvs_phase import generatrix as g
+    from slvs_phase.extraction import rig_geometry
+    rig = default_rig(2)
+    geom = rig_geometry(rig)
+    rng = np.random.default_rng(8)
+    up = render_phase_map(rig, pose_for(DESIRED), R_PIPE)
+    up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
+    runs = g.pipe_runs(up)
+    rv, _ = g.row_vertices(up, geom, runs, g.GeneratrixParams())
+    rv_it, _ = g.row_vertices(up, geom, runs, g.GeneratrixParams(centring='iterate'))
+    assert rv.rows.size >= 0.97 * rv_it.rows.size
+    rms_t = math.sqrt(np.mean(rv.t ** 2))
+    assert rms_t < 1.0 and rms_t < math.sqrt(np.mean(rv_it.t ** 2))     # px
+    # too few sample rows for the line: every row is re-centred from its run instead
+    assert g._vertex_line(np.arange(5), np.zeros(5)) is None
+
+
+def test_generatrix_params_are_checked():
+    with pytest.raises(ValueError, match='centring'):
+        GeneratrixParams(centring='middle')
+    with pytest.raises(ValueError, match='degree'):
+        GeneratrixParams(degree=5)
