@@ -13,9 +13,10 @@ and the ratios naive / decode and decode / floor. Run: python bench/bench_decode
 (or ./slvs bench decode).
 
 Issue 3 goals at 2560 x 2048 on 2 cores: decode <= 15 ms, >= 40 x naive, <= 2.5 x floor;
-streaming <= 1.5 ms per frame. Measured 2026-12-13 (load average 1.8, 2 cores, best wall):
-floor 5.5 ms, decode 9.9 ms (1.79 x floor, naive 800 ms = 81 x), stream/frame 0.93 ms;
-the kernels of before: decode 21.9 ms on a quiet machine.
+streaming <= 1.5 ms per frame. Measured 2026-12-13 (load average 1.3, 2 cores, best wall):
+floor 4.5 ms, decode 8.9 ms (1.96 x floor, naive 754 ms = 85 x), stream/frame 0.84 ms;
+1280 x 1024: floor 0.9 ms, decode 2.6 ms. The kernels of before: decode 21.9 ms at
+2560 x 2048 on a quiet machine (floor 4.9 ms).
 """
 
 import argparse

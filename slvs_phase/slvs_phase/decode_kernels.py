@@ -24,8 +24,10 @@ first call in a fresh checkout, or after an edit of this file, compiles for abou
 CPU, later processes load the cache; `warm_up()` compiles every kernel for uint8 and uint16.
 
 Measured (bench/bench_decode.py, 2560 x 2048, 10 + 10 steps, uint8, 2 cores, numba 0.68):
-best wall 9.9 ms (floor 5.5 ms, i.e. 1.8 x the time to read the frames once), where the
-kernels of before took 21.9 ms; one thread: 15 ms of kernel (was 30 ms).
+best wall 8.9 ms (floor 4.5 ms, i.e. 2.0 x the time to read the frames once), where the
+kernels of before took 21.9 ms; on one thread 15.5 ms for the whole decode (was 29.5 ms).
+Still compute-bound (about 2 vector instructions per cycle): the atan2 of both groups and
+the accumulation passes take most of it.
 """
 
 from collections import OrderedDict
