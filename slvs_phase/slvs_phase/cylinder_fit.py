@@ -110,11 +110,37 @@ class CylinderFitResult:
     iterations: int
 
 
-def fit_cylinder(P, init, radius, params=CylinderFitParams()):
+def _huber_threshold(r, huber_sigma):
+    """Huber threshold (m): huber_sigma robust sigmas (1.4826 MAD) of the residuals r."""
+    med = np.median(r)
+    return huber_sigma * max(1.4826 * np.median(np.abs(r - med)), 1e-7)
+
+
+def _normal_equations(P, p, radius, with_radius, huber_sigma, kern):
+    """Huber-weighted normal equations (H, g) at parameters p (numba kernels or numpy)."""
+    if kern is not None:
+        R = p[4] if with_radius else radius
+        r = kern.cylinder_residuals(P, p[0], p[1], p[2], p[3], R)
+        k = _huber_threshold(r, huber_sigma)
+        return kern.cylinder_normal_equations(P, p[0], p[1], p[2], p[3], R, k, with_radius)
+    r, J = _residuals_jacobian(P, p, radius, with_radius)
+    k = _huber_threshold(r, huber_sigma)
+    a = np.abs(r)
+    wt = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    JW = J * wt[:, None]
+    return JW.T @ J, JW.T @ r
+
+
+def fit_cylinder(P, init, radius, params=CylinderFitParams(), backend='auto'):
     """Robust Gauss-Newton fit of a cylinder to points P (n, 3) from the axis `init`.
 
     Returns a `CylinderFitResult` (`valid` False with a reason when it cannot fit).
+    `backend`: see `generatrix.kernels` (the numba kernels sum the normal equations in
+    one pass over the points; same result to rounding).
     """
+    from slvs_phase.generatrix import kernels
+    kern = kernels(backend)
+    P = np.ascontiguousarray(P, dtype=np.float64)
     if P.shape[0] < params.min_points:
         return CylinderFitResult(None, radius, False, f'too few surface points for the '
                                  f'cylinder fit: {P.shape[0]} (need {params.min_points})',
@@ -122,21 +148,17 @@ def fit_cylinder(P, init, radius, params=CylinderFitParams()):
     p = np.append(init.as_array(), radius) if params.fit_radius else init.as_array()
     it = 0
     for it in range(1, params.max_iterations + 1):
-        r, J = _residuals_jacobian(P, p, radius, params.fit_radius)
-        med = np.median(r)
-        sigma = max(1.4826 * np.median(np.abs(r - med)), 1e-7)
-        k = params.huber_sigma * sigma
-        a = np.abs(r)
-        wt = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-        JW = J * wt[:, None]
-        H = JW.T @ J
-        g = JW.T @ r
+        H, g = _normal_equations(P, p, radius, params.fit_radius, params.huber_sigma, kern)
         H[np.diag_indices_from(H)] *= 1.0 + 1e-9
         step = np.linalg.solve(H, -g)
         p = p + step
         if np.max(np.abs(step[:2])) < 1e-10 and np.max(np.abs(step[2:4])) < 1e-10:
             break
-    r, _ = _residuals_jacobian(P, p, radius, params.fit_radius)
+    if kern is not None:
+        r = kern.cylinder_residuals(P, p[0], p[1], p[2], p[3],
+                                    p[4] if params.fit_radius else radius)
+    else:
+        r, _ = _residuals_jacobian(P, p, radius, params.fit_radius)
     inl = np.abs(r) <= params.huber_sigma * max(1.4826 * np.median(np.abs(r)), 1e-7)
     axis = Axis.from_array(p)
     if not np.all(np.isfinite(p)) or axis.z_o <= 0:

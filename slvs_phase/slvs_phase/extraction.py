@@ -197,7 +197,7 @@ def _extract(up_map, rig, params):
     if method == 'cylinder_fit':
         t1 = time.perf_counter()
         P = surface_points(up, geom, runs, params.cylinder)
-        fit = fit_cylinder(P, gen.axis, radius, params.cylinder)
+        fit = fit_cylinder(P, gen.axis, radius, params.cylinder, backend)
         timings['cylinder_fit'] = time.perf_counter() - t1
         if not fit.valid:
             return _invalid(fit.reason, method, radius, timings=timings,

@@ -617,6 +617,63 @@ def fit_line(D, robust, k_sigma, max_iter, inliers):
     return u, x_d, w, z_d, inl, rms
 
 
+@nb.njit(**_NB)
+def cylinder_residuals(P, x_o, z_o, u, w, radius):
+    """Radial residuals dist(P_i, axis) - radius (m) of points P (n, 3), as cylinder_fit."""
+    n = P.shape[0]
+    r = np.empty(n)
+    nrm = math.sqrt(u * u + 1.0 + w * w)
+    for i in range(n):
+        e0, e1, e2 = P[i, 0] - x_o, P[i, 1], P[i, 2] - z_o
+        c0 = e1 * w - e2
+        c1 = e2 * u - e0 * w
+        c2 = e0 - e1 * u
+        r[i] = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) / nrm - radius
+    return r
+
+
+@nb.njit(**_NB)
+def cylinder_normal_equations(P, x_o, z_o, u, w, radius, k, with_radius):
+    """Huber-weighted Gauss-Newton normal equations (H, g) of the cylinder fit.
+
+    As `cylinder_fit._residuals_jacobian` and the weighting of `cylinder_fit.fit_cylinder`
+    (threshold k, m): H = J^T W J, g = J^T W r, over the features (x_o, z_o, u, w) and,
+    with `with_radius`, the radius.
+    """
+    m = 5 if with_radius else 4
+    H = np.zeros((m, m))
+    g = np.zeros(m)
+    J = np.zeros(m)
+    n2 = u * u + 1.0 + w * w
+    nrm = math.sqrt(n2)
+    for i in range(P.shape[0]):
+        e0, e1, e2 = P[i, 0] - x_o, P[i, 1], P[i, 2] - z_o
+        c0 = e1 * w - e2
+        c1 = e2 * u - e0 * w
+        c2 = e0 - e1 * u
+        cn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        dist = cn / nrm
+        r = dist - radius
+        inv = 1.0 / max(cn * nrm, 1e-300)
+        J[0] = (c1 * w - c2) * inv
+        J[1] = (c0 - c1 * u) * inv
+        J[2] = (c1 * e2 - c2 * e1) * inv - dist * u / n2
+        J[3] = (c0 * e1 - c1 * e0) * inv - dist * w / n2
+        if with_radius:
+            J[4] = -1.0
+        a = abs(r)
+        wt = 1.0 if a <= k else k / max(a, 1e-300)
+        for p in range(m):
+            wj = wt * J[p]
+            g[p] += wj * r
+            for q in range(p, m):
+                H[p, q] += wj * J[q]
+    for p in range(m):
+        for q in range(p):
+            H[p, q] = H[q, p]
+    return H, g
+
+
 def warm_up(parallel=False):
     """Compile (or load from the cache) the kernels with the argument types extraction uses.
 
