@@ -39,3 +39,20 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker('process') and not item.get_closest_marker('flaky'):
             item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=1))
+
+
+def _clean_shared_memory():
+    try:
+        from slvs_bringup.shm_clean import clean
+    except ImportError:            # not bootstrapped: nothing of ours to clean
+        return
+    clean()
+
+
+def pytest_sessionstart(session):
+    """Remove Fast DDS segments that killed processes left in /dev/shm (RAM)."""
+    _clean_shared_memory()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _clean_shared_memory()

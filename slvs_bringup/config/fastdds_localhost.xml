@@ -3,12 +3,14 @@
   Fast DDS transports for an SLVS graph on one machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
 
   scripts/env.sh points FASTRTPS_DEFAULT_PROFILES_FILE here unless it is already set.
-  - Shared memory with a 256 MiB segment and 64 MiB messages: a 2560 x 2048 32FC1 phase map
-    (21 MB) or a burst of 20 full-resolution fringe frames (105 MB) crosses processes in
-    one piece. Fast DDS's default segment is 0.5 MiB, so large images went over UDP
-    loopback in 64 KB fragments: 1280 x 1024 32FC1 ~75 ms, 2560 x 2048 ~205 ms between
-    processes; with this profile ~11 ms and ~45 ms (bench/bench_latency.py prints it).
-    tmpfs pages are only used as far as messages need them.
+  - Shared memory with a 32 MiB segment per participant and 4 MiB messages (larger ones
+    go as 4 MiB fragments through shared memory): a 1280 x 1024 32FC1 phase map crosses
+    processes in ~15 ms, a 2560 x 2048 one in ~55 ms; without this profile (rmw's localhost
+    set-up) large images went over UDP loopback: ~75 ms and ~205 ms. Measured with
+    bench/bench_latency.py, which prints it. Fast DDS touches the whole segment when a
+    participant starts (RAM per process), and a killed process leaves its segment in
+    /dev/shm: the test session and `./slvs demo` remove segments no process maps
+    (slvs_bringup.shm_clean). 256 MiB segments were no faster.
   - UDPv4 bound to 127.0.0.1 only (discovery and fallback): nothing leaves the machine.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -16,8 +18,8 @@
     <transport_descriptor>
       <transport_id>slvs_shm</transport_id>
       <type>SHM</type>
-      <segment_size>268435456</segment_size>
-      <maxMessageSize>67108864</maxMessageSize>
+      <segment_size>33554432</segment_size>
+      <maxMessageSize>4194304</maxMessageSize>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>slvs_udp_loopback</transport_id>

@@ -3,8 +3,8 @@
   Fast DDS transports for an SLVS graph that other machines see too (e.g. RViz on a
   workstation; ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET). scripts/env.sh uses it when the range
   is not LOCALHOST and FASTRTPS_DEFAULT_PROFILES_FILE is unset.
-  - Shared memory with a 256 MiB segment between the nodes on the cell PC (large images in
-    one piece, see fastdds_localhost.xml);
+  - Shared memory with a 32 MiB segment and 4 MiB messages between the nodes on the cell
+    PC (see fastdds_localhost.xml);
   - UDPv4 on every interface for discovery and for subscribers on other machines.
   Large images to another machine still go over UDP: subscribe there only to what you need.
 -->
@@ -13,8 +13,8 @@
     <transport_descriptor>
       <transport_id>slvs_shm</transport_id>
       <type>SHM</type>
-      <segment_size>268435456</segment_size>
-      <maxMessageSize>67108864</maxMessageSize>
+      <segment_size>33554432</segment_size>
+      <maxMessageSize>4194304</maxMessageSize>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>slvs_udp</transport_id>

@@ -21,7 +21,7 @@ import sys
 import time
 
 import numpy as np
-from slvs_bringup import path_io, report
+from slvs_bringup import path_io, report, shm_clean
 from slvs_bringup.path_optimizer import CellError, write_corrected_path
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
@@ -117,6 +117,7 @@ def main(argv=None):
     if ns.points < 1:
         print('slvs demo: --points must be at least 1', file=sys.stderr)
         return 2
+    shm_clean.clean()        # segments that killed runs left in /dev/shm hold RAM
     try:
         summary = run_demo(ns)
     except (CellError, RuntimeError, TimeoutError, ValueError) as exc:

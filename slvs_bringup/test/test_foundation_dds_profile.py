@@ -62,8 +62,8 @@ def test_profiles_use_a_large_shm_segment_and_no_builtin_transports(name):
     tr = _transports(path)
     shm = [d for d in tr.values() if d.find(NS + 'type').text == 'SHM']
     assert len(shm) == 1
-    assert int(shm[0].find(NS + 'segment_size').text) >= 4 * 2560 * 2048 * 4
-    assert int(shm[0].find(NS + 'maxMessageSize').text) >= 2560 * 2048 * 4 + 65536
+    assert int(shm[0].find(NS + 'segment_size').text) >= 2560 * 2048 * 4
+    assert int(shm[0].find(NS + 'maxMessageSize').text) >= 1 << 20
     root = ET.parse(path).getroot()
     assert root.find(f'.//{NS}useBuiltinTransports').text == 'false'
 
