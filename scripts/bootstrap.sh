@@ -5,7 +5,8 @@
 #     /opt/ros/jazzy exists, else the system ROS with only the Python libraries on top;
 #  2. the wheels' CMake include-path fix (their *rosidl_generator_pyExport.cmake files name
 #     the build host's /opt/python/... include dirs; point them at this interpreter's);
-#  3. colcon build of the five packages into install/ (symlinked Python sources).
+#  3. colcon build of the five packages into install/ (symlinked Python sources);
+#  4. the numba kernels compiled into their cache.
 # Each step is skipped when the inputs it depends on are unchanged (stamp files).
 set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -101,5 +102,22 @@ if [ "$(cat "$VENV/.slvs-build" 2>/dev/null)" != "$build_hash" ] || [ ! -f "$ROO
         exit 1
     fi
     echo "$build_hash" > "$VENV/.slvs-build"
+fi
+
+# 4. numba kernels ---------------------------------------------------------------------
+# Compiled once into numba's cache (~1 min CPU from an empty cache), so the first node
+# processes and tests load them in about a second instead of each compiling them.
+kernel_hash=$( (cd "$ROOT" && cat slvs_phase/slvs_phase/*kernels*.py) | sha256sum | cut -c1-32)
+if [ "$(cat "$VENV/.slvs-kernels" 2>/dev/null)" != "$kernel_hash" ]; then
+    say "compiling the numba kernels (decoder, feature extraction)"
+    if ! bash -c "source '$ROOT/scripts/env.sh' >/dev/null && python -c '
+from slvs_phase import decode_kernels, extraction_kernels
+decode_kernels.warm_up()
+extraction_kernels.warm_up()
+'"; then
+        echo "bootstrap: compiling the numba kernels failed" >&2
+        exit 1
+    fi
+    echo "$kernel_hash" > "$VENV/.slvs-kernels"
 fi
 say "ready"
