@@ -233,3 +233,14 @@ def test_outside_subscriber_gets_the_map_and_the_twin_is_dropped(composed):
         assert sum(m.header.stamp.sec == 4 for m in feats.messages) == 1
     finally:
         peer.close()
+
+
+def test_extractor_threads_parameter_is_validated(composed):
+    from rclpy.parameter import Parameter
+    ex = composed.extractor
+    assert ex.get_parameter('threads').value == 1
+    assert ex.set_parameters([Parameter('threads', value=0)])[0].successful
+    assert ex._params.threads == 0
+    bad = ex.set_parameters([Parameter('threads', value=-1)])[0]
+    assert not bad.successful
+    assert ex._params.threads == 0

@@ -14,7 +14,8 @@ Publishes (stamps carried from the phase map):
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
 
 ROS parameters:
-    radius (m, pipe outer radius), method ('generatrix' | 'cylinder_fit'),
+    radius (m, pipe outer radius), method ('generatrix' | 'cylinder_fit'), threads (kernel
+    threads: 1 serial, the default; 0 all cores),
     calibration_file (rig YAML; '' = from camera_info topics; read-only).
 
 Every map gets an answer: invalid input (wrong encoding or size, no calibration yet, no
@@ -29,7 +30,8 @@ import threading
 
 from geometry_msgs.msg import Point
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -69,13 +71,18 @@ class FeatureExtractor(Node):
             floating_point_range=[FloatingPointRange(from_value=0.001, to_value=2.0)]))
         self.declare_parameter('method', 'generatrix', ParameterDescriptor(
             description='axis extraction: generatrix (default) or cylinder_fit'))
+        self.declare_parameter('threads', 1, ParameterDescriptor(
+            description='kernel threads: 1 serial (default: steady on a loaded machine), 0 all '
+                        'cores, n (parallel kernels share a lock with the decoder)',
+            integer_range=[IntegerRange(from_value=0, to_value=256, step=1)]))
         self.declare_parameter('calibration_file', '', ParameterDescriptor(
             description="rig calibration YAML; '' takes the rig from the camera_info topics",
             read_only=True))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._params = ExtractionParams(radius=self.get_parameter('radius').value,
                                         method=self._checked_method(
-                                            self.get_parameter('method').value))
+                                            self.get_parameter('method').value),
+                                        threads=self.get_parameter('threads').value)
         self._rig = None
         self._cam_info = self._proj_info = None
         self._lock = threading.Lock()
@@ -98,7 +105,7 @@ class FeatureExtractor(Node):
         # compile (or load from numba's cache) the extraction kernels before the first map
         kernels = extraction_kernels()
         if kernels is not None:
-            kernels.warm_up()
+            kernels.warm_up(parallel=self._params.threads != 1)
         self._queue = collections.deque(maxlen=1)
         self._cond = threading.Condition()
         self._stop = False
@@ -122,6 +129,7 @@ class FeatureExtractor(Node):
 
     def _on_set_parameters(self, params):
         radius, method = self._params.radius, self._params.method
+        threads = self._params.threads
         for p in params:
             if p.name == 'radius':
                 if not (isinstance(p.value, float) and math.isfinite(p.value)
@@ -134,8 +142,13 @@ class FeatureExtractor(Node):
                     return SetParametersResult(
                         successful=False, reason=f'method must be one of {", ".join(METHODS)}')
                 method = p.value
+            elif p.name == 'threads':
+                if not (isinstance(p.value, int) and 0 <= p.value <= 256):
+                    return SetParametersResult(successful=False,
+                                               reason='threads must be an integer 0 .. 256')
+                threads = p.value
         with self._lock:
-            self._params = ExtractionParams(radius=radius, method=method)
+            self._params = ExtractionParams(radius=radius, method=method, threads=threads)
         return SetParametersResult(successful=True)
 
     def _on_info(self, msg, which):
