@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slvs_phase.calibration import default_rig, make_pose, Rig
-from slvs_phase.cylinder import render_phase_map
+from slvs_phase.cylinder import pose_for_features, render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
 from slvs_phase.generatrix import GeneratrixParams
 
@@ -46,15 +46,6 @@ VARIANTS = {
     'subpixel, no debias': ExtractionParams(generatrix=GeneratrixParams(debias_iterations=0)),
     'debias, plain LS': ExtractionParams(generatrix=GeneratrixParams(robust=False)),
 }
-
-
-def pose_for(s, roll=0.3):
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
-    return make_pose(R, [x + u * ys, ys, z + w * ys])
 
 
 def rotated_rig(angle_deg, axis=(0.4, 1.0, -0.3)):
@@ -91,7 +82,7 @@ def speed(repeat):
     for binning in (1, 2):
         rig = default_rig(binning)
         for name, s in (('desired', DESIRED), ('initial', INITIAL)):
-            up = render_phase_map(rig, pose_for(s))
+            up = render_phase_map(rig, pose_for_features(s))
             up = (up + rng.normal(0, 0.1, up.shape)).astype(np.float32)
             base, _, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '

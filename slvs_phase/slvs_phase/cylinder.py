@@ -65,6 +65,26 @@ def axis_from_pose(c_T_pipe):
     return Axis.from_point_direction(T[:3, 3], T[:3, 2]), T[:3, 3].copy()
 
 
+def pose_for_features(s, roll=0.3):
+    """A pipe pose c_T_pipe (4, 4; m) whose axis and seam give the features s.
+
+    s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md): the pipe z axis runs along (u, 1, w)
+    through the seam centre (x_o + u y_s, y_s, z_o + w y_s), rolled by `roll` rad about
+    itself (a roll changes no feature). `axis_from_pose` reads the features back.
+    """
+    x, ys, z, u, w = (float(v) for v in s)
+    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1.0 + w * w)
+    a = np.cross(d, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    c, sn = math.cos(roll), math.sin(roll)
+    R = np.stack([a, np.cross(d, a), d], axis=1) @ np.array([[c, -sn, 0.0], [sn, c, 0.0],
+                                                             [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [x + u * ys, ys, z + w * ys]
+    return T
+
+
 def generatrix_offsets(u, w, radius):
     """Offsets from the camera-facing generatrix line to the axis (exact, no division by u, w).
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slvs_phase.calibration import default_rig, make_pose, Rig
-from slvs_phase.cylinder import (Axis, axis_from_pose, generatrix_offsets,
+from slvs_phase.cylinder import (Axis, axis_from_pose, generatrix_offsets, pose_for_features,
                                  ray_cylinder_depth, render_phase_map)
 from slvs_phase.extraction import extract, ExtractionParams
 from slvs_phase.generatrix import GeneratrixParams
@@ -20,16 +20,6 @@ R_PIPE = 0.051
 DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 SQUARE = (0.0, 0.004, 0.42, 0.0, 0.0)
-
-
-def pose_for(s, roll=0.3):
-    """c_T_pipe with features s (pipe z along (u, 1, w)), rolled about the axis."""
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
-    return make_pose(R, [x + u * ys, ys, z + w * ys])
 
 
 def rotated_rig(angle_deg, axis, binning=2):
@@ -81,7 +71,7 @@ def test_offsets_map_least_depth_points_onto_the_axis(s):
 @pytest.mark.parametrize('s', [DESIRED, INITIAL, SQUARE])
 def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method, centring):
     rig = default_rig(2)
-    T = pose_for(s)
+    T = pose_for_features(s)
     params = ExtractionParams(method=method, generatrix=GeneratrixParams(centring=centring))
     res = extract(render_phase_map(rig, T, R_PIPE), rig, params)
     assert res.axis_valid, res.axis_reason
@@ -98,7 +88,7 @@ def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method, centring):
 def test_rotated_projector_same_accuracy(angle, rot_axis):
     rig = rotated_rig(angle, rot_axis)
     for s in (DESIRED, INITIAL):
-        T = pose_for(s)
+        T = pose_for_features(s)
         up = render_phase_map(rig, T, R_PIPE)
         res = extract(up, rig)
         assert res.axis_valid, res.axis_reason
@@ -109,7 +99,7 @@ def test_rotated_projector_same_accuracy(angle, rot_axis):
 def test_paper_variant_is_the_coarse_baseline():
     """Integer maxima and plain least squares: the quantisation shows (~0.1 mm or worse)."""
     rig = default_rig(2)
-    T = pose_for(DESIRED)
+    T = pose_for_features(DESIRED)
     up = render_phase_map(rig, T, R_PIPE)
     paper = extract(up, rig, ExtractionParams(generatrix=GeneratrixParams.paper()))
     fine = extract(up, rig)
@@ -150,7 +140,7 @@ def test_numba_kernels_match_numpy_reference(s, step, centring):
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(5)
-    up = render_phase_map(rig, pose_for(s), R_PIPE)
+    up = render_phase_map(rig, pose_for_features(s), R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     up[rng.random(up.shape) < 0.01] = np.nan          # dropouts: masked windows
     runs = {b: g.pipe_runs(up, backend=b) for b in ('numpy', 'numba')}
@@ -165,7 +155,7 @@ def test_numba_kernels_match_numpy_reference(s, step, centring):
     assert (rv['numpy'].k, rv['numpy'].step) == (rv['numba'].k, rv['numba'].step)
     np.testing.assert_allclose(rv['numba'].t, rv['numpy'].t, rtol=0, atol=1e-9)
     np.testing.assert_allclose(rv['numba'].q, rv['numpy'].q, rtol=1e-12)
-    axis = axis_from_pose(pose_for(s))[0]
+    axis = axis_from_pose(pose_for_features(s))[0]
     bias = {b: g.model_vertex_bias(geom, rv['numpy'], axis, R_PIPE, 2, b)
             for b in ('numpy', 'numba')}
     np.testing.assert_allclose(bias['numba'][0], bias['numpy'][0], rtol=0, atol=1e-9)
@@ -198,7 +188,7 @@ def test_line_centring_puts_windows_on_the_vertex():
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(8)
-    up = render_phase_map(rig, pose_for(DESIRED), R_PIPE)
+    up = render_phase_map(rig, pose_for_features(DESIRED), R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     runs = g.pipe_runs(up)
     rv, _ = g.row_vertices(up, geom, runs, g.GeneratrixParams())
@@ -215,3 +205,13 @@ def test_generatrix_params_are_checked():
         GeneratrixParams(centring='middle')
     with pytest.raises(ValueError, match='degree'):
         GeneratrixParams(degree=5)
+
+
+@pytest.mark.parametrize('roll', [0.0, 0.3, -1.2])
+def test_pose_for_features_reads_back_through_axis_from_pose(roll):
+    s = (0.031, -0.004, 0.47, 0.2, -0.35)
+    T = pose_for_features(s, roll)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    axis, S = axis_from_pose(T)
+    np.testing.assert_allclose([axis.x_o, S[1], axis.z_o, axis.u, axis.w], s, atol=1e-12)

@@ -1,13 +1,11 @@
 """The cylinder fit's numba normal equations agree with the numpy reference to rounding."""
 
-import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import default_rig, make_pose
-from slvs_phase.cylinder import axis_from_pose, render_phase_map
+from slvs_phase.calibration import default_rig
+from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
 from slvs_phase.extraction import rig_geometry
 from slvs_phase.generatrix import generatrix_axis, pipe_runs
@@ -17,22 +15,13 @@ pytest.importorskip('numba')
 R_PIPE = 0.051
 
 
-def pose_for(s, roll=0.3):
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
-    return make_pose(R, [x + u * ys, ys, z + w * ys])
-
-
 @pytest.mark.parametrize('fit_radius', [False, True])
 @pytest.mark.parametrize('s', [(0.05, 0.0, 0.45, 0.8, 1.0), (0.03, 0.0, 0.5, 0.5, -0.2)])
 def test_numba_fit_matches_numpy(s, fit_radius):
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(4)
-    T = pose_for(s)
+    T = pose_for_features(s)
     up = render_phase_map(rig, T, R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     runs = pipe_runs(up)

@@ -6,15 +6,13 @@ threads (parallel launches serialised by slvs_phase.parallel.PARALLEL_LOCK, seri
 beside them) are the same to rounding.
 """
 
-import math
 import threading
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import default_rig, make_pose
-from slvs_phase.cylinder import render_phase_map
+from slvs_phase.calibration import default_rig
+from slvs_phase.cylinder import pose_for_features, render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
 
 pytest.importorskip('numba')
@@ -23,18 +21,9 @@ DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 
 
-def pose_for(s, roll=0.3):
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
-    return make_pose(R, [x + u * ys, ys, z + w * ys])
-
-
 def noisy_map(rig, s, seed):
     rng = np.random.default_rng(seed)
-    up = render_phase_map(rig, pose_for(s))
+    up = render_phase_map(rig, pose_for_features(s))
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     up[rng.random(up.shape) < 0.01] = np.nan
     return up

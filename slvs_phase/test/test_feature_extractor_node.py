@@ -4,26 +4,16 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import (default_rig, make_pose, rig_to_camera_info_fields,
+from slvs_phase.calibration import (default_rig, rig_to_camera_info_fields,
                                     save_rig)
-from slvs_phase.cylinder import axis_from_pose, render_phase_map
+from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
 from slvs_phase.image_conversions import array_to_image_fields
 
 rclpy = pytest.importorskip('rclpy')
 testing = pytest.importorskip('slvs_bringup.testing')
 
 pytestmark = pytest.mark.process
-
-
-def pose_for(s, roll=0.3):
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ Rotation.from_rotvec([0, 0, roll]).as_matrix()
-    return make_pose(R, [x + u * ys, ys, z + w * ys])
 
 
 def image_msg(array, sec, encoding=None):
@@ -49,7 +39,7 @@ def run_graph(params, feed_info):
     from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
     from visualization_msgs.msg import MarkerArray
     rig = default_rig(2)
-    T = pose_for((0.05, 0.0, 0.45, 0.8, 1.0))
+    T = pose_for_features((0.05, 0.0, 0.45, 0.8, 1.0))
     up = render_phase_map(rig, T).astype(np.float32)
     with testing.NodeProcess('slvs_phase', 'feature_extractor', params=params) as proc, \
             testing.RosPeer() as peer:

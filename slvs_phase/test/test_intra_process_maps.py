@@ -5,15 +5,14 @@ Composed, the phase_decoder hands its map to the feature_extractor without the m
 map is published too, and the extractor drops the middleware twin of a map it already had.
 """
 
-import math
 import threading
 
 import numpy as np
 import pytest
 
 from slvs_phase import patterns as P
-from slvs_phase.calibration import default_rig, make_pose, save_rig
-from slvs_phase.cylinder import axis_from_pose, render_phase_map
+from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
 from slvs_phase.nodes import intra_process as ip
 
 CTX = object()
@@ -87,14 +86,6 @@ def test_subscribe_refuses_a_non_callable():
 
 
 # -- composed nodes ------------------------------------------------------------------------
-
-def _pose(s):
-    x, ys, z, u, w = s
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    return make_pose(np.stack([a, np.cross(d, a), d], axis=1), [x + u * ys, ys, z + w * ys])
-
 
 def _frames(rig, T, ps):
     up = render_phase_map(rig, T)
@@ -191,7 +182,7 @@ def _check(f, T):
 
 def test_composed_map_goes_in_process_without_an_image(composed):
     ps = P.default_pattern_set()
-    T = _pose((0.05, 0.0, 0.45, 0.01, 0.02))
+    T = pose_for_features((0.05, 0.0, 0.45, 0.01, 0.02))
     frames = _frames(composed.rig, T, ps)
     peer, feats, pub = _setup_peer(composed)
     try:
@@ -209,7 +200,7 @@ def test_outside_subscriber_gets_the_map_and_the_twin_is_dropped(composed):
     from sensor_msgs.msg import Image
     from slvs_bringup.testing import TopicProbe, wait_until
     ps = P.default_pattern_set()
-    T = _pose((0.05, 0.0, 0.45, -0.02, 0.01))
+    T = pose_for_features((0.05, 0.0, 0.45, -0.02, 0.01))
     frames = _frames(composed.rig, T, ps)
     peer, feats, pub = _setup_peer(composed)
     taken = []
