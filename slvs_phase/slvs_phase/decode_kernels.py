@@ -124,74 +124,48 @@ def _wrap(uu, wrap, inv_wrap, lo):
 # -- row helpers: small loops LLVM vectorises (runtime alias checks), called per row ----------
 # `first`: the pass assigns the sums (first pass of a group) instead of adding to them.
 
+@nb.njit(inline='always', fastmath=_FM, cache=True)
+def _put(first, acc, v):
+    """`v` if first else `acc + v` (`first` is loop-invariant: LLVM unswitches the loop)."""
+    return v if first else acc + v
+
+
 @nb.njit(fastmath=_FM, cache=True)
 def _row_acc1(f0, s0, c0, first, sa, ca, mx):
-    if first:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            mx[x] = max(mx[x], v0)
-            a = np.float32(v0)
-            sa[x] = a * s0
-            ca[x] = a * c0
-    else:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            mx[x] = max(mx[x], v0)
-            a = np.float32(v0)
-            sa[x] += a * s0
-            ca[x] += a * c0
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        mx[x] = max(mx[x], v0)
+        a = np.float32(v0)
+        sa[x] = _put(first, sa[x], a * s0)
+        ca[x] = _put(first, ca[x], a * c0)
 
 
 @nb.njit(fastmath=_FM, cache=True)
 def _row_acc2(f0, f1, s0, c0, s1, c1, first, sa, ca, mx):
-    if first:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            v1 = f1[x]
-            mx[x] = max(mx[x], max(v0, v1))
-            a = np.float32(v0)
-            b = np.float32(v1)
-            sa[x] = a * s0 + b * s1
-            ca[x] = a * c0 + b * c1
-    else:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            v1 = f1[x]
-            mx[x] = max(mx[x], max(v0, v1))
-            a = np.float32(v0)
-            b = np.float32(v1)
-            sa[x] += a * s0 + b * s1
-            ca[x] += a * c0 + b * c1
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        v1 = f1[x]
+        mx[x] = max(mx[x], max(v0, v1))
+        a = np.float32(v0)
+        b = np.float32(v1)
+        sa[x] = _put(first, sa[x], a * s0 + b * s1)
+        ca[x] = _put(first, ca[x], a * c0 + b * c1)
 
 
 @nb.njit(fastmath=_FM, cache=True)
 def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, first, sa, ca, mx):
-    if first:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            v1 = f1[x]
-            v2 = f2[x]
-            v3 = f3[x]
-            mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
-            a = np.float32(v0)
-            b = np.float32(v1)
-            d = np.float32(v2)
-            e = np.float32(v3)
-            sa[x] = (a * s0 + b * s1) + (d * s2 + e * s3)
-            ca[x] = (a * c0 + b * c1) + (d * c2 + e * c3)
-    else:
-        for x in range(f0.shape[0]):
-            v0 = f0[x]
-            v1 = f1[x]
-            v2 = f2[x]
-            v3 = f3[x]
-            mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
-            a = np.float32(v0)
-            b = np.float32(v1)
-            d = np.float32(v2)
-            e = np.float32(v3)
-            sa[x] += (a * s0 + b * s1) + (d * s2 + e * s3)
-            ca[x] += (a * c0 + b * c1) + (d * c2 + e * c3)
+    for x in range(f0.shape[0]):
+        v0 = f0[x]
+        v1 = f1[x]
+        v2 = f2[x]
+        v3 = f3[x]
+        mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
+        a = np.float32(v0)
+        b = np.float32(v1)
+        d = np.float32(v2)
+        e = np.float32(v3)
+        sa[x] = _put(first, sa[x], (a * s0 + b * s1) + (d * s2 + e * s3))
+        ca[x] = _put(first, ca[x], (a * c0 + b * c1) + (d * c2 + e * c3))
 
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
@@ -203,80 +177,44 @@ def _dif(va, vb):
 @nb.njit(fastmath=_FM, cache=True)
 def _row_dif1(fa, fb, s0, c0, first, sa, ca, mx):
     """Frames n and n + N/2 of an even-N group carry opposite weights: add their difference."""
-    if first:
-        for x in range(fa.shape[0]):
-            va = fa[x]
-            vb = fb[x]
-            mx[x] = max(mx[x], max(va, vb))
-            d = _dif(va, vb)
-            sa[x] = d * s0
-            ca[x] = d * c0
-    else:
-        for x in range(fa.shape[0]):
-            va = fa[x]
-            vb = fb[x]
-            mx[x] = max(mx[x], max(va, vb))
-            d = _dif(va, vb)
-            sa[x] += d * s0
-            ca[x] += d * c0
+    for x in range(fa.shape[0]):
+        va = fa[x]
+        vb = fb[x]
+        mx[x] = max(mx[x], max(va, vb))
+        d = _dif(va, vb)
+        sa[x] = _put(first, sa[x], d * s0)
+        ca[x] = _put(first, ca[x], d * c0)
 
 
 @nb.njit(fastmath=_FM, cache=True)
 def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, first, sa, ca, mx):
-    if first:
-        for x in range(fa0.shape[0]):
-            va0 = fa0[x]
-            vb0 = fb0[x]
-            va1 = fa1[x]
-            vb1 = fb1[x]
-            mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
-            d0 = _dif(va0, vb0)
-            d1 = _dif(va1, vb1)
-            sa[x] = d0 * s0 + d1 * s1
-            ca[x] = d0 * c0 + d1 * c1
-    else:
-        for x in range(fa0.shape[0]):
-            va0 = fa0[x]
-            vb0 = fb0[x]
-            va1 = fa1[x]
-            vb1 = fb1[x]
-            mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
-            d0 = _dif(va0, vb0)
-            d1 = _dif(va1, vb1)
-            sa[x] += d0 * s0 + d1 * s1
-            ca[x] += d0 * c0 + d1 * c1
+    for x in range(fa0.shape[0]):
+        va0 = fa0[x]
+        vb0 = fb0[x]
+        va1 = fa1[x]
+        vb1 = fb1[x]
+        mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
+        d0 = _dif(va0, vb0)
+        d1 = _dif(va1, vb1)
+        sa[x] = _put(first, sa[x], d0 * s0 + d1 * s1)
+        ca[x] = _put(first, ca[x], d0 * c0 + d1 * c1)
 
 
 @nb.njit(fastmath=_FM, cache=True)
 def _row_dif3(fa0, fb0, fa1, fb1, fa2, fb2, s0, c0, s1, c1, s2, c2, first, sa, ca, mx):
-    if first:
-        for x in range(fa0.shape[0]):
-            va0 = fa0[x]
-            vb0 = fb0[x]
-            va1 = fa1[x]
-            vb1 = fb1[x]
-            va2 = fa2[x]
-            vb2 = fb2[x]
-            mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
-            d0 = _dif(va0, vb0)
-            d1 = _dif(va1, vb1)
-            d2 = _dif(va2, vb2)
-            sa[x] = (d0 * s0 + d1 * s1) + d2 * s2
-            ca[x] = (d0 * c0 + d1 * c1) + d2 * c2
-    else:
-        for x in range(fa0.shape[0]):
-            va0 = fa0[x]
-            vb0 = fb0[x]
-            va1 = fa1[x]
-            vb1 = fb1[x]
-            va2 = fa2[x]
-            vb2 = fb2[x]
-            mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
-            d0 = _dif(va0, vb0)
-            d1 = _dif(va1, vb1)
-            d2 = _dif(va2, vb2)
-            sa[x] += (d0 * s0 + d1 * s1) + d2 * s2
-            ca[x] += (d0 * c0 + d1 * c1) + d2 * c2
+    for x in range(fa0.shape[0]):
+        va0 = fa0[x]
+        vb0 = fb0[x]
+        va1 = fa1[x]
+        vb1 = fb1[x]
+        va2 = fa2[x]
+        vb2 = fb2[x]
+        mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
+        d0 = _dif(va0, vb0)
+        d1 = _dif(va1, vb1)
+        d2 = _dif(va2, vb2)
+        sa[x] = _put(first, sa[x], (d0 * s0 + d1 * s1) + d2 * s2)
+        ca[x] = _put(first, ca[x], (d0 * c0 + d1 * c1) + d2 * c2)
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -473,20 +411,12 @@ def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol
 @nb.njit(fastmath=_FM, cache=True)
 def _row_sample_acc(fr, sk, ck, first, n, s, c, mx):
     """Weighted sums and maximum of the first n pixels of a frame row (assigned if first)."""
-    if first:
-        for x in range(n):
-            v = fr[x]
-            a = np.float32(v)
-            s[x] = a * sk
-            c[x] = a * ck
-            mx[x] = v
-    else:
-        for x in range(n):
-            v = fr[x]
-            a = np.float32(v)
-            s[x] += a * sk
-            c[x] += a * ck
-            mx[x] = max(mx[x], v)
+    for x in range(n):
+        v = fr[x]
+        a = np.float32(v)
+        s[x] = _put(first, s[x], a * sk)
+        c[x] = _put(first, c[x], a * ck)
+        mx[x] = v if first else max(mx[x], v)
 
 
 @nb.njit(nogil=True, fastmath=_FM, cache=True)
@@ -521,18 +451,11 @@ def _subsample_modulation(frames, sins, coss, group_start, norms, sy, sx, top, o
 
 @nb.njit(fastmath=_FM, cache=True)
 def _row_stream_acc(fr, s, c, top, first, sa, ca):
-    if first:
-        for x in range(fr.shape[0]):
-            v = fr[x]
-            a = np.float32(v)
-            sa[x] = a * s if v <= top else _NAN
-            ca[x] = a * c
-    else:
-        for x in range(fr.shape[0]):
-            v = fr[x]
-            a = np.float32(v)
-            sa[x] = sa[x] + a * s if v <= top else _NAN
-            ca[x] = ca[x] + a * c
+    for x in range(fr.shape[0]):
+        v = fr[x]
+        a = np.float32(v)
+        sa[x] = _put(first, sa[x], a * s) if v <= top else _NAN
+        ca[x] = _put(first, ca[x], a * c)
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
