@@ -57,18 +57,9 @@ class GraphPeer:
         else:
             self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread = threading.Thread(target=spin_until_shutdown,
+                                        args=(self.executor, self.context), daemon=True)
         self._thread.start()
-
-    def _spin(self):
-        from rclpy.executors import ExternalShutdownException
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
-        except Exception:  # the context was shut down under a waiting executor
-            if self.context.ok():
-                raise
 
     def close(self):
         import rclpy
@@ -82,6 +73,18 @@ class GraphPeer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def spin_until_shutdown(executor, context):
+    """Spin `executor` until its `context` shuts down (a thread target); errors otherwise."""
+    from rclpy.executors import ExternalShutdownException
+    try:
+        executor.spin()
+    except ExternalShutdownException:
+        pass
+    except Exception:  # the context was shut down under a waiting executor
+        if context.ok():
+            raise
 
 
 def wait_future(future, timeout):

@@ -13,6 +13,7 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
+from slvs_bringup.rosutil import spin_until_shutdown
 from slvs_msgs.msg import FringeFrame, PatternRequest
 from slvs_msgs.srv import Capture
 
@@ -77,19 +78,10 @@ class Graph:
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.executor.add_node(self.driver)
         self.executor.add_node(self.peer)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread = threading.Thread(target=spin_until_shutdown,
+                                       args=(self.executor, self.context), daemon=True)
         self.thread.start()
         assert self.client.wait_for_service(timeout_sec=10)
-
-    def _spin(self):
-        from rclpy.executors import ExternalShutdownException
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
-        except Exception:  # the context was shut down under a waiting executor
-            if self.context.ok():
-                raise
 
     def on_frame(self, msg):
         with self.cv:
