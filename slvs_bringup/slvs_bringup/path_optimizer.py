@@ -118,6 +118,10 @@ class RwsRapidLink:
         self._rws.set_rapid_variable(f'{self.module}/{var}', value, self.task)
 
 
+#: EgmStatus.mci_state of a running EGM session (EgmMCIState MCI_RUNNING)
+MCI_RUNNING = 3
+
+
 class SimRapidController:
     """The RAPID program SLVS_PathOpt emulated against sim_egm_robot (variant b).
 
@@ -205,13 +209,13 @@ class SimRapidController:
         return sent
 
     def _session_running(self):
-        return self._mci[-1][1] == 3
+        return self._mci[-1][1] == MCI_RUNNING
 
     def _egm_stop(self):
         """End the session as `EGMStop egmSlvs, EGM_STOP_HOLD` does; wait until EGM reports it."""
         asked = time.monotonic()
         self._egm_stop_pub.publish(self._empty())
-        if not wait_until(lambda: self._mci[-1][0] > asked and self._mci[-1][1] != 3,
+        if not wait_until(lambda: self._mci[-1][0] > asked and not self._session_running(),
                           self._move_timeout, 0.002):
             raise CellError(f'EGMStop: the session still runs after {self._move_timeout} s')
 
