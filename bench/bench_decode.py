@@ -29,6 +29,8 @@ from slvs_phase import decode as dec
 from slvs_phase import decode_kernels
 from slvs_phase.patterns import default_pattern_set, render_frames
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 @nb.njit(parallel=True, cache=True)
 def _read_all(frames, out):
@@ -144,6 +146,7 @@ def bench_size(h, w, repeat, ps):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repetitions')
     ap.add_argument('--threads', type=int, default=0, help='numba threads (default: all)')

@@ -27,6 +27,8 @@ from slvs_servo.egm_core import EgmBridgeCore
 from slvs_servo.egm_link import build_egm_sensor, EgmBridgeLink, parse_egm_robot
 from slvs_sim.egm_controller import EgmControllerCore
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def _echo_loop(sock, stop):
     while not stop.is_set():
@@ -111,6 +113,7 @@ def _row(name, x, base=None):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--packets', type=int, default=2000)
     ns = ap.parse_args()

@@ -32,6 +32,8 @@ from slvs_phase.cylinder import pose_for_features, render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
 from slvs_phase.generatrix import GeneratrixParams
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
 INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 VARIANTS = {
@@ -143,6 +145,7 @@ def accuracy(n, rigs, variants):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--renders', type=int, default=50)
     ap.add_argument('--rotated-renders', type=int, default=10)

@@ -68,6 +68,8 @@ _ECHO = r'''
 import sys, time, rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image
+
+from machine import print_machine  # bench/machine.py (beside this script)
 rclpy.init()
 n = rclpy.create_node('bench_echo', namespace='slvs')
 pub = n.create_publisher(Image, 'bench/back', 10)
@@ -219,6 +221,7 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--sizes', type=int, nargs='*', default=[1280, 2560])

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def capture_intervals(status, t0, t1):
     """Durations of the servo's captures in [t0, t1], s: 'capturing' until the next move/end.
@@ -42,6 +44,7 @@ def capture_intervals(status, t0, t1):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--points', type=int, default=3)

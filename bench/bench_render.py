@@ -23,6 +23,8 @@ from slvs_sim import ground_truth
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import PipeScene
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 S_DESIRED = [0.05, 0.0, 0.45, 0.8, 1.0]
 
 
@@ -78,6 +80,7 @@ def naive_frames(ps, up, shading, ambient, rng, read=2.0, e_per_dn=40.0):
 
 
 def main():
+    print_machine()
     ap = argparse.ArgumentParser(description='slvs_sim renderer benchmark')
     ap.add_argument('--quick', action='store_true', help='one run each, 1280 x 1024 only')
     a = ap.parse_args()

@@ -51,6 +51,8 @@ from slvs_sim.motion import integrate_twist  # noqa: E402
 from slvs_sim.render import Noise, Renderer  # noqa: E402
 from slvs_sim.scene import PipeScene  # noqa: E402
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 S_STAR = np.array([0.05, 0.0, 0.45, 0.8, 1.0])
 S_0 = np.array([0.03, 0.0, 0.5, 0.5, -0.2])
 PAPER_POS_TOL = 1e-5
@@ -296,6 +298,7 @@ def _summary(run):
 
 
 def main(argv=None):
+    print_machine()
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('out', nargs='?', default='reports/fig8/')
     ap.add_argument('--quick', action='store_true',

@@ -19,6 +19,8 @@ from slvs_phase.acquisition.base import Frame, FrameSource, Projector
 from slvs_phase.acquisition.sequencer import Sequencer, SequencerConfig
 from slvs_phase.patterns import default_pattern_set
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def best(fn, repeat=7):
     times = []
@@ -55,6 +57,7 @@ class Instant(Projector, FrameSource):
 
 
 def main():
+    print_machine()
     image = np.random.default_rng(0).integers(0, 255, (2048, 2560), dtype=np.uint8)
     base = best(lambda: image.copy())
     one = best(lambda: fill_one_copy(image))
