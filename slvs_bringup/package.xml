@@ -18,6 +18,11 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <!-- pip-only: rosdep pip keys (python3-<name>-pip); the bootstrap installs them into the venv -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-abb-robot-client-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

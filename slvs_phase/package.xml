@@ -21,6 +21,14 @@
   <exec_depend>python3-yaml</exec_depend>
   <!-- optional: the full-screen projector window backend -->
   <exec_depend>python3-pygame</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-usb</exec_depend>
+  <!-- pip-only: rosdep pip keys (python3-<name>-pip); the bootstrap installs them into the venv -->
+  <!-- genicam backend only -->
+  <exec_depend>python3-harvesters-pip</exec_depend>
+  <!-- lightcrafter projector only -->
+  <exec_depend>python3-pycrafter4500-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

@@ -20,6 +20,8 @@
   <exec_depend>python3-protobuf</exec_depend>
   <exec_depend>slvs_phase</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <!-- pip-only: rosdep pip keys (python3-<name>-pip); the bootstrap installs them into the venv -->
+  <exec_depend>python3-abb-robot-client-pip</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

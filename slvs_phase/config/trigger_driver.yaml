@@ -1,49 +1,42 @@
-# trigger_driver parameters (ros2 run slvs_phase trigger_driver --ros-args --params-file this).
-# SI units: seconds, pixels where named. Read-only parameters take effect at start-up only.
+# trigger_driver parameters, generated from slvs_phase.nodes.trigger_driver.PARAMETER_CLASSES
+# (python slvs_bringup/test/test_architecture_params.py --update).
+# ros2 run slvs_phase trigger_driver --ros-args --params-file this
 /**:
   ros__parameters:
-    backend: sim                 # sim | files | genicam
-    projector: none              # with genicam: none | window | lightcrafter
-    mode: on_demand              # on_demand (service 'capture') | free_running
-    free_running:
-      period: 0.0                # shortest time between sequence starts, s
-    frame_id: camera_optical_frame
-    projector_frame_id: projector_optical_frame
-    pattern:                     # slvs_phase.patterns.dual_frequency / triple_frequency
-      frequencies: 2             # 2: unit + high; 3: unit + medium + high
-      steps: [10]                # phase steps: one for all groups, or one per group
-      fringes: [16.0]            # fringes across the width of each non-unit group
-      width: 912                 # projector px (LightCrafter 4500)
-      height: 1140
-    timing:
-      settle: 0.0                # display -> trigger delay, s
-      frame_timeout: 2.0         # per frame, s
-      max_retries: 2             # extra attempts per frame, then the sequence aborts
-      sequence_timeout: 0.0      # default deadline of a sequence, s (0: none)
-    camera:
-      width: 0                   # required frame size, px (0: any, constant per sequence)
-      height: 0
-    files:
-      path: ''                   # recording folder with manifest.yaml
-      loop: true
-      stamps: recorded           # recorded | now
-    genicam:
-      cti: ''                    # GenTL producer; '' = GENICAM_GENTL64_PATH
-      device: ''                 # serial / id / user name / model; '' = first
-      pixel_format: Mono8        # Mono8 | Mono10 | Mono12 | Mono16
-      trigger_mode: 'off'        # off | software | hardware
-      trigger_source: Line0
-      trigger_selector: FrameStart
-      trigger_activation: RisingEdge
-      trigger_delay: 0.0         # s (0: leave)
-      exposure_time: 0.0         # s (0: leave)
-      features: ['']             # further 'Name=value' GenICam settings
-      skip_frames: 0             # frames dropped after each trigger when streaming
-      timestamps: aligned        # aligned | camera
-    window:
-      display: 1                 # SDL display index of the projector
-      fullscreen: true
-      video_driver: ''           # '' = SDL default; dummy = headless
-    lightcrafter:
-      mode: video                # video | pattern (hardware trigger via TRIG_OUT_1)
-      exposure: 0.016666         # pattern-mode exposure, s
+    backend: 'sim'  # camera/projector backend; one of sim, files, genicam; read-only
+    projector: 'none'  # projector with the genicam backend; one of none, window, lightcrafter; read-only
+    mode: 'on_demand'  # on_demand (capture service) or free_running; one of on_demand, free_running; read-only
+    free_running.period: 0.0  # free running: shortest time between sequence starts [s]; 0 .. 3600 s
+    frame_id: 'camera_optical_frame'  # frame_id of the fringe frames
+    projector_frame_id: 'projector_optical_frame'  # frame_id of the pattern requests (sim)
+    pattern.frequencies: 2  # frequency groups: 2 (dual) or 3 (triple); 2 .. 3
+    pattern.steps: [10]  # phase steps per group (one value for all groups, or one per group); <= 1000
+    pattern.fringes: [16.0]  # fringes across the projector width of each non-unit group (frequencies - 1 values); 1 .. 10000
+    pattern.width: 912  # projector width [px]; 1 .. 16384 px
+    pattern.height: 1140  # projector height [px]; 1 .. 16384 px
+    timing.settle: 0.0  # delay between showing a pattern and triggering [s]; 0 .. 10 s
+    timing.frame_timeout: 2.0  # longest wait for one frame [s]; 0.001 .. 60 s
+    timing.max_retries: 2  # extra attempts per frame; 0 .. 100
+    timing.sequence_timeout: 0.0  # default deadline of a sequence; 0: none [s]; 0 .. 3600 s
+    camera.width: 0  # required frame width; 0: any [px]; 0 .. 65535 px
+    camera.height: 0  # required frame height; 0: any [px]; 0 .. 65535 px
+    files.path: ''  # recording folder (manifest.yaml); read-only
+    files.loop: true  # replay the recording again after its last sequence; read-only
+    files.stamps: 'recorded'  # stamps of the replayed frames; one of recorded, now; read-only
+    genicam.cti: ''  # GenTL producer .cti; empty: GENICAM_GENTL64_PATH; read-only
+    genicam.device: ''  # serial, id, user name or model; empty: first; read-only
+    genicam.pixel_format: 'Mono8'  # PixelFormat; one of Mono8, Mono10, Mono12, Mono16; read-only
+    genicam.trigger_mode: 'off'  # trigger mode; one of off, software, hardware; read-only
+    genicam.trigger_source: 'Line0'  # hardware trigger input; read-only
+    genicam.trigger_selector: 'FrameStart'  # TriggerSelector; read-only
+    genicam.trigger_activation: 'RisingEdge'  # TriggerActivation; read-only
+    genicam.trigger_delay: 0.0  # TriggerDelay; 0: leave [s]; 0 .. 10 s; read-only
+    genicam.exposure_time: 0.0  # ExposureTime; 0: leave [s]; 0 .. 10 s; read-only
+    genicam.features: ['']  # further GenICam features, 'Name=value'; read-only
+    genicam.skip_frames: 0  # frames dropped after each trigger when streaming; 0 .. 100; read-only
+    genicam.timestamps: 'aligned'  # 'aligned' (device clock on host epoch) or 'camera' (raw device clock); one of aligned, camera; read-only
+    window.display: 1  # SDL display index of the projector; 0 .. 16; read-only
+    window.fullscreen: true  # full-screen window (must match the pattern size); read-only
+    window.video_driver: ''  # SDL video driver; '' default, 'dummy' headless; read-only
+    lightcrafter.mode: 'video'  # 'video' or 'pattern' (hardware trigger out); one of video, pattern; read-only
+    lightcrafter.exposure: 0.016666666666666666  # pattern-mode exposure [s]; 0.0001 .. 1 s; read-only

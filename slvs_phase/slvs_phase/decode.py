@@ -36,6 +36,7 @@ from typing import Optional
 
 import numpy as np
 
+from slvs_phase.parameters import check_fields, param
 from slvs_phase.patterns import PatternSet
 
 #: `PhaseResult.reason` codes, in order of precedence for a pixel that fails several tests
@@ -68,41 +69,43 @@ class DecoderParams:
     min_modulation_rel : float
         Relative modulation threshold, fraction of the group's reference modulation (the
         99th percentile of B' over a regular subsample of the image's unsaturated
-        pixels); in [0, 1). The effective threshold of a group is the larger of the two.
+        pixels); in [0, 0.99]. The effective threshold of a group is the larger of the two.
     saturation_dn : int or None
         A pixel with any frame at or above this value is saturated (invalid). None: the
         maximum of the frames' dtype (255 for uint8, 65535 for uint16).
     order_tolerance : float
         Largest allowed |U' - U| between the coarser and the unwrapped estimate, fraction
-        of the finer group's period; in (0, 0.5) (0.5 disables the check).
+        of the finer group's period; in [0.01, 0.5] (0.5 disables the check).
     backend : str
         'numba' (fused kernels), 'numpy' (reference) or 'auto' (numba when importable).
+
+    The fields are the phase_decoder's parameters (`slvs_phase.parameters.param`: unit,
+    range and description in their metadata).
     """
 
-    min_modulation_dn: float = 4.0
-    min_modulation_rel: float = 0.05
-    saturation_dn: Optional[int] = None
-    order_tolerance: float = 0.25
-    backend: str = 'auto'
+    min_modulation_dn: float = param(
+        4.0, "absolute modulation threshold B' (of the frames); lower is background", 'DN',
+        lo=0.0, hi=65535.0)
+    min_modulation_rel: float = param(
+        0.05, "relative modulation threshold, fraction of the 99th percentile B' of the "
+        'image', lo=0.0, hi=0.99)
+    saturation_dn: Optional[int] = param(
+        None, 'a pixel with any frame >= this is saturated; 0: the dtype maximum (255 or '
+        '65535); e.g. 4095 for a 12-bit camera in mono16', 'DN', lo=0, hi=65535,
+        none_value=0, kind='int')
+    order_tolerance: float = param(
+        0.25, 'largest |coarse - unwrapped| column difference, fraction of the finer '
+        'period; 0.5 disables the fringe-order check', lo=0.01, hi=0.5)
+    backend: str = param('auto', 'decoder implementation: auto (numba if importable), '
+                         'numba or numpy', choices=BACKENDS, read_only=True)
 
     def __post_init__(self):
-        if not (math.isfinite(self.min_modulation_dn) and self.min_modulation_dn >= 0):
-            raise ValueError(f'min_modulation_dn must be a finite number >= 0 DN, '
-                             f'got {self.min_modulation_dn!r}')
-        if not (0.0 <= self.min_modulation_rel < 1.0):
-            raise ValueError(f'min_modulation_rel must be in [0, 1), '
-                             f'got {self.min_modulation_rel!r}')
+        check_fields(self)
         if self.saturation_dn is not None and not (
                 isinstance(self.saturation_dn, (int, np.integer))
                 and not isinstance(self.saturation_dn, bool) and self.saturation_dn >= 1):
             raise ValueError(f'saturation_dn must be None or an integer >= 1 DN, '
                              f'got {self.saturation_dn!r}')
-        if not (0.0 < self.order_tolerance <= 0.5):
-            raise ValueError(f'order_tolerance must be in (0, 0.5] fringe periods, '
-                             f'got {self.order_tolerance!r}')
-        if self.backend not in BACKENDS:
-            raise ValueError(f'backend must be one of {", ".join(BACKENDS)}, '
-                             f'got {self.backend!r}')
 
 
 @dataclass

@@ -21,6 +21,7 @@ import numpy as np
 
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
 from slvs_phase.generatrix import BACKENDS, generatrix_axis, GeneratrixParams, kernels, pipe_runs
+from slvs_phase.parameters import check_fields, param
 from slvs_phase.seam import find_seam, SeamParams
 from slvs_phase.triangulation import RigGeometry, undistort_phase_map
 
@@ -50,28 +51,22 @@ class ExtractionParams:
         they can be several times slower than serial (bench/bench_features.py).
     """
 
-    radius: float = 0.051
-    method: str = 'generatrix'
+    radius: float = param(0.051, 'pipe outer radius', 'm', lo=0.001, hi=2.0)
+    method: str = param('generatrix', 'axis extraction: generatrix (default) or '
+                        'cylinder_fit', choices=METHODS)
     generatrix: GeneratrixParams = field(default_factory=GeneratrixParams)
     cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
     seam: SeamParams = field(default_factory=SeamParams)
     backend: str = 'auto'
-    threads: int = 1
+    threads: int = param(1, 'kernel threads: 1 serial (default: steady on a loaded machine), '
+                         '0 all cores, n (parallel kernels share a lock with the decoder)',
+                         lo=0, hi=256)
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
             raise ValueError(f'extraction backend must be one of {", ".join(BACKENDS)}, '
                              f'got {self.backend!r}')
-        if not (isinstance(self.radius, (int, float)) and math.isfinite(self.radius)
-                and 0.001 <= self.radius <= 2.0):
-            raise ValueError(f'pipe radius must be between 0.001 and 2 m, got {self.radius!r}')
-        if not (isinstance(self.threads, (int, np.integer)) and not isinstance(self.threads, bool)
-                and 0 <= self.threads <= 256):
-            raise ValueError(f'extraction threads must be an integer in [0, 256], '
-                             f'got {self.threads!r}')
-        if self.method not in METHODS:
-            raise ValueError(f'extraction method must be one of {", ".join(METHODS)}, '
-                             f'got {self.method!r}')
+        check_fields(self)
 
 
 @dataclass

@@ -8,7 +8,7 @@ import pytest
 from slvs_phase.calibration import (default_rig, rig_to_camera_info_fields,
                                     save_rig)
 from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
-from slvs_phase.image_conversions import array_to_image_fields
+from slvs_phase.ros.conversions import array_to_image_fields
 
 rclpy = pytest.importorskip('rclpy')
 testing = pytest.importorskip('slvs_bringup.testing')

@@ -17,7 +17,7 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, WaitTimeout
 from slvs_msgs.msg import FringeFrame
 
 from slvs_phase import patterns as P
-from slvs_phase.image_conversions import image_to_array
+from slvs_phase.ros.conversions import image_fields_to_array as image_to_array
 
 H, W = 24, 32
 PS = P.default_pattern_set()

@@ -19,9 +19,10 @@ from slvs_msgs.srv import Capture
 
 from slvs_phase.acquisition.base import Frame
 from slvs_phase.acquisition.files_backend import write_recording
-from slvs_phase.image_conversions import array_to_image_fields, image_to_array
 from slvs_phase.nodes.trigger_driver import build_pattern_set, TriggerDriver
 from slvs_phase.patterns import dual_frequency, Pattern
+from slvs_phase.ros.conversions import (
+    array_to_image_fields, image_fields_to_array as image_to_array)
 
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.steps': [3],
@@ -328,8 +329,9 @@ def test_installed_config_file_declares_valid_parameters():
                 yield f'{prefix}{k}', v
 
     values = dict(flat(params))
-    from slvs_phase.nodes.trigger_driver import PARAMETERS
-    assert set(values) == set(PARAMETERS)
+    from slvs_phase.nodes.trigger_driver import PARAMETER_CLASSES
+    from slvs_phase.parameters import defaults
+    assert set(values) == set(defaults(*PARAMETER_CLASSES))
     context = rclpy.Context()
     rclpy.init(context=context, args=['--ros-args', '--disable-rosout-logs'])
     try:

@@ -14,8 +14,8 @@ from slvs_msgs.srv import Capture
 from slvs_phase.acquisition.base import Frame
 from slvs_phase.acquisition.files_backend import write_recording
 from slvs_phase.calibration import default_rig, save_rig
-from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set, dual_frequency, from_metadata
+from slvs_phase.ros.conversions import image_fields_to_array as image_to_array
 
 RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 S0 = [0.03, 0.0, 0.5, 0.5, -0.2]

@@ -18,9 +18,10 @@ import math
 from typing import Callable, Optional
 
 import numpy as np
+from slvs_phase.parameters import check_fields, param
 
 from slvs_servo import features as F
-from slvs_servo.gains import ConstantGain
+from slvs_servo.gains import AdaptiveGain, ConstantGain
 from slvs_servo.interaction import (DegenerateFeaturesError, interaction_matrix,
                                     MAX_CONDITION, MIN_AXIS_COS_Y, MIN_SEAM_DEPTH,
                                     pseudo_inverse)
@@ -251,6 +252,61 @@ class ControlLaw:
 
 
 @dataclass(frozen=True)
+class ServoLawParams:
+    """The servo_controller's law parameters, from which `law()` builds the ControlLaw.
+
+    Defaults are the node's (they differ from ControlLaw's: the MEAN interaction matrix
+    and finite acceleration limits). 0 for an acceleration limit means none.
+    """
+
+    interaction: str = param(
+        'mean', 'where L is evaluated: current (L(s)), desired (L(s*)), mean ((L(s) + L(s*)) '
+        '/ 2) or mean_features (L((s + s*) / 2))',
+        choices=tuple(c.value for c in InteractionChoice))
+    gain: float = param(0.5, 'constant gain lambda (used when adaptive_gain is false)', '1/s',
+                        lo=1e-3, hi=100.0)
+    adaptive_gain: bool = param(
+        False, "ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf)) + linf instead "
+        'of the constant gain')
+    gain_at_zero: float = param(1.0, 'adaptive gain l0 at zero error', '1/s', lo=1e-3,
+                                hi=100.0)
+    gain_at_infinity: float = param(0.3, 'adaptive gain linf for large errors (<= '
+                                    'gain_at_zero)', '1/s', lo=1e-3, hi=100.0)
+    gain_slope_at_zero: float = param(5.0, "adaptive gain l0', minus its slope at zero error",
+                                      lo=0.0, hi=1e4)
+    max_linear_speed: float = param(DEFAULT_MAX_LINEAR_SPEED,
+                                    '|v| limit (the whole twist is scaled)', 'm/s', lo=1e-5,
+                                    hi=1.0)
+    max_angular_speed: float = param(DEFAULT_MAX_ANGULAR_SPEED,
+                                     '|omega| limit (the whole twist is scaled)', 'rad/s',
+                                     lo=1e-5, hi=math.pi)
+    max_linear_acceleration: float = param(
+        0.1, 'limit on the change of v between commands (0: none)', 'm/s^2', lo=0.0,
+        hi=100.0)
+    max_angular_acceleration: float = param(
+        0.5, 'limit on the change of omega between commands (0: none)', 'rad/s^2', lo=0.0,
+        hi=100.0)
+
+    def __post_init__(self):
+        check_fields(self)
+        if self.gain_at_infinity > self.gain_at_zero:
+            raise ValueError(f'gain_at_infinity ({self.gain_at_infinity}) must not exceed '
+                             f'gain_at_zero ({self.gain_at_zero})')
+
+    def law(self):
+        """The ControlLaw of these parameters."""
+        if self.adaptive_gain:
+            gain = AdaptiveGain(self.gain_at_zero, self.gain_at_infinity,
+                                self.gain_slope_at_zero)
+        else:
+            gain = ConstantGain(self.gain)
+        return ControlLaw(InteractionChoice.parse(self.interaction), gain,
+                          self.max_linear_speed, self.max_angular_speed,
+                          self.max_linear_acceleration or math.inf,
+                          self.max_angular_acceleration or math.inf)
+
+
+@dataclass(frozen=True)
 class StopCriteria:
     """When a goal ends.
 
@@ -271,12 +327,21 @@ class StopCriteria:
         Abort after this many consecutive invalid feature sets.
     """
 
-    position_tolerance: float = DEFAULT_POSITION_TOLERANCE
-    angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE
-    max_iterations: int = 200
-    divergence_iterations: int = 5
-    divergence_ratio: float = 1.5
-    max_lost: int = 3
+    position_tolerance: float = param(
+        DEFAULT_POSITION_TOLERANCE, 'converged when max(|e_x|, |e_y|, |e_z|) is below (goal '
+        'may override)', 'm', lo=1e-9, hi=0.1)
+    angle_tolerance: float = param(
+        DEFAULT_ANGLE_TOLERANCE, 'converged when the axis direction error is below (goal may '
+        'override)', 'rad', lo=1e-9, hi=0.5)
+    max_iterations: int = param(200, 'abort after this many moves (goal may override)', lo=1,
+                                hi=1000000)
+    divergence_iterations: int = param(
+        5, 'abort when the error grew on this many consecutive iterations ...', lo=1,
+        hi=1000)
+    divergence_ratio: float = param(1.5, '... and exceeds this factor times its minimum',
+                                    lo=1.0, hi=1e6)
+    max_lost: int = param(3, 'abort after this many consecutive invalid, stale or missing '
+                          'feature sets', lo=1, hi=1000, name='max_lost_features')
 
     def __post_init__(self):
         if not (self.position_tolerance > 0.0 and self.angle_tolerance > 0.0):

@@ -37,6 +37,7 @@ import threading
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from slvs_phase.parameters import param
 
 
 def pose_from_vector(values, what='pose'):
@@ -168,15 +169,27 @@ class EgmLimits:
         Half sizes of the workspace box along the base axes, m, centred on the anchor.
     max_rotation : float
         Largest rotation from the anchor orientation, rad.
+
+    The fields are egm_bridge parameters (`slvs_phase.parameters.param`: the ranges a
+    node accepts; this class itself only requires positive finite values).
     """
 
-    command_timeout: float = 0.1
-    max_linear_speed: float = 0.05
-    max_angular_speed: float = math.radians(10.0)
-    max_linear_acceleration: float = 0.5
-    max_angular_acceleration: float = math.radians(100.0)
-    workspace_half_extent: tuple = (0.05, 0.05, 0.05)
-    max_rotation: float = math.radians(10.0)
+    command_timeout: float = param(0.1, 'a twist older than this is stale: zero speed and '
+                                   'hold', 's', lo=0.004, hi=2.0)
+    max_linear_speed: float = param(0.05, 'tool linear speed limit', 'm/s', lo=1e-4, hi=0.5)
+    max_angular_speed: float = param(math.radians(10.0), 'tool angular speed limit', 'rad/s',
+                                     lo=1e-4, hi=2.0)
+    max_linear_acceleration: float = param(
+        0.5, 'limit on the change of the commanded linear velocity', 'm/s^2', lo=1e-3,
+        hi=20.0)
+    max_angular_acceleration: float = param(
+        math.radians(100.0), 'limit on the change of the commanded angular velocity',
+        'rad/s^2', lo=1e-3, hi=50.0)
+    workspace_half_extent: tuple = param(
+        (0.05, 0.05, 0.05), 'half sizes of the workspace box (base axes) around the pose '
+        'where servoing started', 'm', lo=0.0, hi=10.0, length=3)
+    max_rotation: float = param(math.radians(10.0), 'largest rotation from the orientation '
+                                'where servoing started', 'rad', lo=0.0, hi=math.pi)
 
     def __post_init__(self):
         for name in ('command_timeout', 'max_linear_speed', 'max_angular_speed',

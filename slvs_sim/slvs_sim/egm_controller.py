@@ -35,6 +35,7 @@ from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+from slvs_phase.parameters import param
 
 RUNNING, STOPPED, MOVING = 'running', 'stopped', 'moving'
 
@@ -132,19 +133,29 @@ class EgmControllerConfig:
         The EGM tool in the flange frame (identity: tool0).
     """
 
-    cycle: float = 0.004
-    lag: float = 0.03
-    position_gain: float = 20.0
-    pos_corr_gain: float = 1.0
-    comm_timeout: float = 1.0
-    cond_time: float = 0.0
-    convergence_linear: float = 1e-4
-    convergence_angular: float = math.radians(0.1)
+    cycle: float = param(0.004, 'EGM sample time', 's', lo=0.004, hi=0.1, read_only=True)
+    lag: float = param(0.03, 'delay before a received reference acts', 's', lo=0.0, hi=1.0,
+                       read_only=True)
+    position_gain: float = param(20.0, 'position correction gain', '1/s', lo=0.1, hi=200.0,
+                                 read_only=True)
+    pos_corr_gain: float = param(1.0, '\\PosCorrGain (0: speed only)', lo=0.0, hi=1.0,
+                                 read_only=True)
+    comm_timeout: float = param(1.0, '\\CommTimeout', 's', lo=0.01, hi=60.0,
+                                read_only=True)
+    cond_time: float = param(0.0, '\\CondTime (0: sessions never end on convergence)', 's',
+                             lo=0.0, hi=1e6, read_only=True)
+    convergence_linear: float = param(1e-4, 'convergence bound per axis', 'm', lo=1e-7,
+                                      hi=1.0, read_only=True)
+    convergence_angular: float = param(math.radians(0.1), 'convergence bound per '
+                                       'rotation-vector component', 'rad', lo=1e-7, hi=1.0,
+                                       read_only=True)
     max_linear_speed: float = 1.0
     max_angular_speed: float = math.pi
-    restart_delay: float = 0.5
-    auto_restart: bool = True
-    joints_deg: tuple = (0.0, 0.0, 0.0, 0.0, 30.0, 0.0)
+    restart_delay: float = param(0.5, 'pause before an ended session restarts', 's', lo=0.0,
+                                 hi=60.0, read_only=True)
+    auto_restart: bool = param(True, 'restart ended sessions', read_only=True)
+    joints_deg: tuple = param((0.0, 0.0, 0.0, 0.0, 30.0, 0.0), 'placeholder joint positions '
+                              'sent in feedBack.joints', 'deg', read_only=True)
     e_T_tool: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self):

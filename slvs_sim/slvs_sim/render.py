@@ -31,6 +31,7 @@ import math
 import numpy as np
 from scipy.special import ndtri
 from slvs_phase.calibration import Rig
+from slvs_phase.parameters import param
 from slvs_phase.patterns import Pattern, PatternSet
 
 from .scene import PipeScene
@@ -70,14 +71,20 @@ class Radiometry:
         Quantise pattern values to this many bits (0: no quantisation).
     """
 
-    projector_dn: float = 160.0
-    ambient_dn: float = 15.0
-    reference_distance: float = 0.0
-    gamma: float = 1.0
-    gain: float = 1.0
+    projector_dn: float = param(160.0, 'signal of a white projector pixel at normal '
+                                'incidence (8-bit scale)', 'DN', lo=0.0, hi=1e4,
+                                read_only=True)
+    ambient_dn: float = param(15.0, 'ambient signal on the pipe', 'DN', lo=0.0, hi=1e4,
+                              read_only=True)
+    reference_distance: float = param(0.0, 'inverse-square fall-off reference distance (0: '
+                                      'off)', 'm', lo=0.0, hi=10.0, read_only=True)
+    gamma: float = param(1.0, 'projector gamma', lo=0.1, hi=5.0, read_only=True)
+    gain: float = param(1.0, 'camera gain', lo=0.01, hi=100.0, read_only=True)
     albedo: float = 1.0
-    black_level_dn: float = 0.0
-    bit_depth: int = 8
+    black_level_dn: float = param(0.0, 'dark offset', 'DN', lo=0.0, hi=255.0,
+                                  read_only=True)
+    bit_depth: int = param(8, '8 (mono8) or 12 (mono16, 0 .. 4095)', choices=(8, 12),
+                           read_only=True)
     pixelated_projector: bool = False
     projector_bits: int = 0
 
@@ -119,8 +126,10 @@ class Noise:
         (DN^2) for a signal S (DN). 0 or inf disables shot noise.
     """
 
-    read_noise_dn: float = 2.0
-    electrons_per_dn: float = 40.0
+    read_noise_dn: float = param(2.0, 'read noise std', 'DN', lo=0.0, hi=100.0,
+                                 read_only=True)
+    electrons_per_dn: float = param(40.0, 'e-/DN at gain 1 (0: no shot noise)', lo=0.0,
+                                    hi=1e6, read_only=True)
 
     def __post_init__(self):
         if not (math.isfinite(self.read_noise_dn) and self.read_noise_dn >= 0):

@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 from slvs_phase.calibration import pose_from_dict, pose_to_dict
+from slvs_phase.parameters import param
 import yaml
 
 #: number of plane waves of the roughness field
@@ -44,12 +45,15 @@ class PipeScene:
         Pose of the pipe frame in the world.
     """
 
-    radius: float = 0.051
-    gap: float = 0.002
-    length: float = 0.5
-    roughness: float = 0.0
-    roughness_length: float = 0.002
-    roughness_seed: int = 0
+    radius: float = param(0.051, 'pipe outer radius', 'm', lo=0.005, hi=1.0, read_only=True)
+    gap: float = param(0.002, 'I-groove gap', 'm', lo=0.0, hi=0.05, read_only=True)
+    length: float = param(0.5, 'length of each pipe', 'm', lo=0.01, hi=10.0, read_only=True)
+    roughness: float = param(0.0, 'RMS radial surface deviation', 'm', lo=0.0, hi=1e-3,
+                             read_only=True)
+    roughness_length: float = param(0.002, 'roughness correlation length', 'm', lo=1e-5,
+                                    hi=1.0, read_only=True)
+    roughness_seed: int = param(0, 'seed of the roughness field', lo=0, hi=2**32 - 1,
+                                read_only=True)
     w_T_pipe: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self):

@@ -13,10 +13,9 @@ Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
 
-ROS parameters:
-    radius (m, pipe outer radius), method ('generatrix' | 'cylinder_fit'), threads (kernel
-    threads: 1 serial, the default; 0 all cores),
-    calibration_file (rig YAML; '' = from camera_info topics; read-only).
+ROS parameters: `PARAMETER_CLASSES` (ExtractionParams: radius, method, threads;
+FeatureExtractorNodeParams: calibration_file); the package README's table is generated
+from them.
 
 Every map gets an answer: invalid input (wrong encoding or size, no calibration yet, no
 pipe, ...) is published as invalid features with the reason, never as numbers. Extraction
@@ -25,29 +24,40 @@ the executor.
 """
 
 import collections
-import math
+from dataclasses import dataclass
 import threading
 
 from geometry_msgs.msg import Point
 import numpy as np
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 # (flake8 google order, slvs_phase counted as third party: one alphabetical block)
 from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
-from slvs_phase.extraction import extract, ExtractionParams, METHODS, rig_geometry
+from slvs_phase.extraction import extract, ExtractionParams, rig_geometry
 from slvs_phase.generatrix import kernels as extraction_kernels_for
-from slvs_phase.image_conversions import image_to_array
 from slvs_phase.nodes import intra_process
+from slvs_phase.parameters import param
+from slvs_phase.ros.conversions import (
+    array_to_features, cylinder_axis_msg, image_to_array, ns_to_stamp, seam_center_msg)
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-NAN = float('nan')
+
+@dataclass(frozen=True)
+class FeatureExtractorNodeParams:
+    """The feature_extractor's parameters that belong to no core (the rest: ExtractionParams)."""
+
+    calibration_file: str = param(
+        '', "rig calibration YAML; '' takes the rig from the camera_info topics",
+        read_only=True)
+
+
+#: the parameter classes of this node, in declaration order (README table, YAML tests)
+PARAMETER_CLASSES = (ExtractionParams, FeatureExtractorNodeParams)
 
 
 def extraction_kernels():
@@ -66,27 +76,13 @@ class FeatureExtractor(Node):
 
     def __init__(self, **kwargs):
         super().__init__('feature_extractor', namespace='slvs', **kwargs)
-        self.declare_parameter('radius', 0.051, ParameterDescriptor(
-            description='pipe outer radius, m',
-            floating_point_range=[FloatingPointRange(from_value=0.001, to_value=2.0)]))
-        self.declare_parameter('method', 'generatrix', ParameterDescriptor(
-            description='axis extraction: generatrix (default) or cylinder_fit'))
-        self.declare_parameter('threads', 1, ParameterDescriptor(
-            description='kernel threads: 1 serial (default: steady on a loaded machine), 0 all '
-                        'cores, n (parallel kernels share a lock with the decoder)',
-            integer_range=[IntegerRange(from_value=0, to_value=256, step=1)]))
-        self.declare_parameter('calibration_file', '', ParameterDescriptor(
-            description="rig calibration YAML; '' takes the rig from the camera_info topics",
-            read_only=True))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._params = ExtractionParams(radius=self.get_parameter('radius').value,
-                                        method=self._checked_method(
-                                            self.get_parameter('method').value),
-                                        threads=self.get_parameter('threads').value)
+        self._lock = threading.Lock()
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
+                                         on_change=self._on_parameters_changed)
+        self._params = self.parameters.build(ExtractionParams)
         self._rig = None
         self._cam_info = self._proj_info = None
-        self._lock = threading.Lock()
-        path = self.get_parameter('calibration_file').value
+        path = self.parameters['calibration_file']
         if path:
             self._rig = load_rig(path)  # ValueError names what is wrong: fail at start
             rig_geometry(self._rig)
@@ -118,38 +114,17 @@ class FeatureExtractor(Node):
         self._local_seen = intra_process.SeenStamps()
         self._local_sub = intra_process.subscribe(self.context, self._map_sub.topic_name,
                                                   self._on_local_map, also_middleware=True)
+        self.get_logger().info(
+            f'feature_extractor ready: phase/map -> features ({self._params.method}, '
+            f'radius {self._params.radius} m, rig from '
+            f'{path or "camera_info topics"})')
 
     # -- parameters and calibration ------------------------------------------------------
 
-    @staticmethod
-    def _checked_method(method):
-        if method not in METHODS:
-            raise ValueError(f'method must be one of {", ".join(METHODS)}, got {method!r}')
-        return method
-
-    def _on_set_parameters(self, params):
-        radius, method = self._params.radius, self._params.method
-        threads = self._params.threads
-        for p in params:
-            if p.name == 'radius':
-                if not (isinstance(p.value, float) and math.isfinite(p.value)
-                        and 0.001 <= p.value <= 2.0):
-                    return SetParametersResult(successful=False,
-                                               reason='radius must be 0.001 .. 2 m')
-                radius = p.value
-            elif p.name == 'method':
-                if p.value not in METHODS:
-                    return SetParametersResult(
-                        successful=False, reason=f'method must be one of {", ".join(METHODS)}')
-                method = p.value
-            elif p.name == 'threads':
-                if not (isinstance(p.value, int) and 0 <= p.value <= 256):
-                    return SetParametersResult(successful=False,
-                                               reason='threads must be an integer 0 .. 256')
-                threads = p.value
+    def _on_parameters_changed(self, changed):
+        params = self.parameters.build(ExtractionParams)
         with self._lock:
-            self._params = ExtractionParams(radius=radius, method=method, threads=threads)
-        return SetParametersResult(successful=True)
+            self._params = params
 
     def _on_info(self, msg, which):
         if which == 'camera':
@@ -202,7 +177,7 @@ class FeatureExtractor(Node):
             rig, params = self._rig, self._params
         if isinstance(msg, intra_process.LocalImage):
             header = Header(frame_id=msg.frame_id)
-            header.stamp.sec, header.stamp.nanosec = divmod(msg.stamp_ns, 10**9)
+            ns_to_stamp(msg.stamp_ns, header.stamp)
         else:
             header = msg.header
         frame_id = header.frame_id or (rig.camera_frame if rig else 'camera_optical_frame')
@@ -214,8 +189,7 @@ class FeatureExtractor(Node):
             up = msg.data
         else:
             try:
-                up = image_to_array(msg.height, msg.width, msg.encoding, msg.is_bigendian,
-                                    msg.step, msg.data, accept=('32FC1',))
+                up = image_to_array(msg, accept=('32FC1',))
             except ValueError as exc:
                 self.get_logger().warning(f'phase map refused: {exc}',
                                           throttle_duration_sec=5.0)
@@ -235,37 +209,16 @@ class FeatureExtractor(Node):
         self._publish(header, frame_id, res, params)
 
     def _publish(self, header, frame_id, res, params):
-        stamp = header.stamp
-        axis = CylinderAxis()
-        axis.header.stamp, axis.header.frame_id = stamp, frame_id
-        axis.method = res.method or params.method
-        axis.valid, axis.reason = bool(res.axis_valid), res.axis_reason
-        if res.axis_valid:
-            a = res.axis
-            axis.point = Point(x=a.x_o, y=0.0, z=a.z_o)
-            axis.u, axis.w = a.u, a.w
-            axis.radius, axis.fit_residual = float(res.radius), float(res.fit_residual)
-            axis.points_used = int(res.points_used)
-        else:
-            axis.point = Point(x=NAN, y=NAN, z=NAN)
-            axis.u = axis.w = axis.radius = axis.fit_residual = NAN
-        seam = SeamCenter()
-        seam.header.stamp, seam.header.frame_id = stamp, frame_id
-        seam.valid = bool(res.seam_valid)
-        seam.reason = res.seam_reason if not res.seam_valid else ''
-        if res.seam_valid:
-            S = res.seam_point
-            seam.point = Point(x=float(S[0]), y=float(S[1]), z=float(S[2]))
-            seam.width, seam.points_used = float(res.seam_width), int(res.seam_points_used)
-        else:
-            seam.point = Point(x=NAN, y=NAN, z=NAN)
-            seam.width = NAN
-        feat = ServoFeatures()
-        feat.header.stamp, feat.header.frame_id = stamp, frame_id
-        feat.valid, feat.reason = bool(res.valid), res.reason
-        s = res.s if res.valid else np.full(5, np.nan)
-        feat.x_o, feat.y_s, feat.z_o, feat.u, feat.w = (float(v) for v in s)
-        feat.axis_stamp = feat.seam_stamp = stamp
+        header = Header(stamp=header.stamp, frame_id=frame_id)
+        a = res.axis if res.axis_valid else None
+        axis = cylinder_axis_msg(
+            header, res.method or params.method, res.axis_valid, res.axis_reason,
+            point=None if a is None else (a.x_o, 0.0, a.z_o),
+            u=np.nan if a is None else a.u, w=np.nan if a is None else a.w,
+            radius=res.radius, fit_residual=res.fit_residual, points_used=res.points_used)
+        seam = seam_center_msg(header, res.seam_valid, res.seam_reason, point=res.seam_point,
+                               width=res.seam_width, points_used=res.seam_points_used)
+        feat = array_to_features(res.s, header, valid=res.valid, reason=res.reason)
         self._pub_features.publish(feat)       # first: the servo loop waits on it
         self._pub_axis.publish(axis)
         self._pub_seam.publish(seam)
@@ -319,18 +272,9 @@ class FeatureExtractor(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = FeatureExtractor()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the feature_extractor (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(FeatureExtractor, args, name='feature_extractor')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

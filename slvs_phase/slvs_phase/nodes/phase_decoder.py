@@ -20,79 +20,46 @@ one frame after the last exposure. A broken sequence (missing, duplicate, out-of
 mismatched frame, unreadable image) is dropped whole with a diagnostic: nothing is
 published on phase/map for it.
 
-Parameters: see the package README ("Phase decoding").
+Parameters: `PARAMETER_CLASSES` (DecoderParams and PhaseDecoderNodeParams); the table in
+the package README ("Phase decoding") is generated from them.
 """
 
-import array
 from collections import deque
+from dataclasses import dataclass
 import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult)
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import Image
 from slvs_msgs.msg import FringeFrame
 
-from slvs_phase.decode import BACKENDS, DecoderParams, kernels_available
+from slvs_phase.decode import DecoderParams, kernels_available
 from slvs_phase.decode_sequence import FrameMeta, SequenceAssembler
-from slvs_phase.image_conversions import image_to_array
 from slvs_phase.nodes import intra_process
+from slvs_phase.parameters import param
+from slvs_phase.ros.conversions import array_to_image, image_to_array
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
 
 
-def _float(desc, lo, hi, read_only=False):
-    return ParameterDescriptor(
-        type=ParameterType.PARAMETER_DOUBLE, description=desc, read_only=read_only,
-        floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi)])
+@dataclass(frozen=True)
+class PhaseDecoderNodeParams:
+    """The phase_decoder's parameters that belong to no core (the rest: DecoderParams)."""
+
+    sequence_timeout: float = param(
+        5.0, 'drop a sequence in progress when no frame came for this long (0: never)', 's',
+        lo=0.0, hi=3600.0)
+    publish_modulation: bool = param(True, 'publish phase/modulation')
+    queue_depth: int = param(
+        64, 'frames buffered between the subscription and the decoder (drop oldest); also '
+        'the subscription depth', lo=1, hi=4096, read_only=True)
 
 
-def _int(desc, lo, hi, read_only=False):
-    return ParameterDescriptor(
-        type=ParameterType.PARAMETER_INTEGER, description=desc, read_only=read_only,
-        integer_range=[IntegerRange(from_value=lo, to_value=hi, step=1)])
-
-
-PARAMETERS = {
-    'min_modulation_dn': (4.0, _float(
-        "absolute modulation threshold B' (DN of the frames); lower is background", 0.0,
-        65535.0)),
-    'min_modulation_rel': (0.05, _float(
-        "relative modulation threshold, fraction of the 99th percentile B' of the image",
-        0.0, 0.99)),
-    'saturation_dn': (0, _int(
-        'a pixel with any frame >= this is saturated (DN); 0: the dtype maximum (255 or '
-        '65535); e.g. 4095 for a 12-bit camera in mono16', 0, 65535)),
-    'order_tolerance': (0.25, _float(
-        'largest |coarse - unwrapped| column difference, fraction of the finer period; '
-        '0.5 disables the fringe-order check', 0.01, 0.5)),
-    'sequence_timeout': (5.0, _float(
-        'drop a sequence in progress when no frame came for this long, s (0: never)', 0.0,
-        3600.0)),
-    'publish_modulation': (True, ParameterDescriptor(
-        type=ParameterType.PARAMETER_BOOL, description='publish phase/modulation')),
-    'backend': ('auto', ParameterDescriptor(
-        type=ParameterType.PARAMETER_STRING, read_only=True,
-        description='decoder implementation: auto (numba if importable), numba or numpy',
-        additional_constraints='one of ' + ', '.join(BACKENDS))),
-    'queue_depth': (64, _int('frames buffered between the subscription and the decoder '
-                             '(drop oldest); also the subscription depth', 1, 4096,
-                             read_only=True)),
-}
-
-
-def _params_from(values):
-    """Build the DecoderParams of node parameter values (ValueError with the reason)."""
-    sat = int(values['saturation_dn'])
-    return DecoderParams(min_modulation_dn=float(values['min_modulation_dn']),
-                         min_modulation_rel=float(values['min_modulation_rel']),
-                         saturation_dn=sat if sat > 0 else None,
-                         order_tolerance=float(values['order_tolerance']),
-                         backend=str(values['backend']))
+#: the parameter classes of this node, in declaration order (README table, YAML tests)
+PARAMETER_CLASSES = (DecoderParams, PhaseDecoderNodeParams)
 
 
 def _meta(msg):
@@ -109,9 +76,7 @@ def _meta(msg):
 
 def _image(msg):
     """The frame's pixels as a (H, W) uint8 / uint16 view of the message buffer."""
-    im = msg.image
-    return image_to_array(im.height, im.width, im.encoding, im.is_bigendian, im.step,
-                          im.data, accept=('mono8', 'mono16'))
+    return image_to_array(msg.image, accept=('mono8', 'mono16'))
 
 
 class PhaseDecoder(Node):
@@ -119,14 +84,11 @@ class PhaseDecoder(Node):
 
     def __init__(self, **kwargs):
         super().__init__('phase_decoder', namespace='slvs', **kwargs)
-        for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, desc)
-        self._values = {n: self.get_parameter(n).value for n in PARAMETERS}
-        if self._values['backend'] not in BACKENDS:
-            raise ValueError(f'parameter backend must be one of {", ".join(BACKENDS)}, '
-                             f'got {self._values["backend"]!r}')
-        self._assembler = SequenceAssembler(_params_from(self._values))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._cond = threading.Condition()
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
+                                         on_change=self._on_parameters_changed)
+        self._values = self.parameters.values
+        self._assembler = SequenceAssembler(self.parameters.build(DecoderParams))
 
         depth = int(self._values['queue_depth'])
         reliable_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(depth, 50),
@@ -142,7 +104,6 @@ class PhaseDecoder(Node):
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
 
         self._queue = deque(maxlen=depth)
-        self._cond = threading.Condition()
         self._stop = False
         self._counts = {'published': 0, 'dropped': 0, 'frames_ignored': 0, 'queue_overflows': 0}
         self._worker = threading.Thread(target=self._work, name='phase_decoder', daemon=True)
@@ -163,21 +124,10 @@ class PhaseDecoder(Node):
 
     # -- parameters --------------------------------------------------------------------
 
-    def _on_set_parameters(self, params):
-        values = dict(self._values)
-        for p in params:
-            if p.name in values:
-                values[p.name] = p.value
-        try:
-            decoder_params = _params_from(values)
-            if values['sequence_timeout'] < 0:
-                raise ValueError('sequence_timeout must be >= 0 s')
-        except (TypeError, ValueError) as e:
-            return SetParametersResult(successful=False, reason=str(e))
+    def _on_parameters_changed(self, changed):
         with self._cond:
-            self._values = values
-            self._assembler.set_params(decoder_params)
-        return SetParametersResult(successful=True)
+            self._values = self.parameters.values
+            self._assembler.set_params(self.parameters.build(DecoderParams))
 
     # -- executor side: enqueue only ---------------------------------------------------
 
@@ -234,18 +184,8 @@ class PhaseDecoder(Node):
             self.get_logger().warning(ev.reason, throttle_duration_sec=2.0)
 
     def _image_msg(self, ev, array2d):
-        m = Image()
-        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(ev.stamp_ns), 10**9)
-        m.header.frame_id = ev.frame_id
-        a = np.ascontiguousarray(array2d, np.float32)
-        m.height, m.width = a.shape
-        m.encoding = '32FC1'
-        m.is_bigendian = 0
-        m.step = a.shape[1] * 4
-        data = array.array('B')
-        data.frombytes(memoryview(a).cast('B'))  # one copy, no per-element checks
-        m.data = data
-        return m
+        return array_to_image(np.asarray(array2d, np.float32), int(ev.stamp_ns), ev.frame_id,
+                              encoding='32FC1')
 
     def _publish_map(self, ev):
         r = ev.result
@@ -301,18 +241,9 @@ class PhaseDecoder(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PhaseDecoder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the phase_decoder (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(PhaseDecoder, args, name='phase_decoder')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

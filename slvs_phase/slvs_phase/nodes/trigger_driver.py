@@ -17,21 +17,15 @@ Interfaces (relative to the node's namespace, /slvs by default):
   'camera/image_raw' (sensor_msgs/Image, in), answered by sim_camera with the request's
   stamp.
 
-Parameters: see the package README ("Trigger driver and backends") and
-config/trigger_driver.yaml.
+Parameters: `TriggerDriverParams`; the package README's table ("Trigger driver and
+backends") and config/trigger_driver.yaml are generated from it.
 """
 
-import array
+from dataclasses import dataclass
 import math
-import sys
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-import numpy as np
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
@@ -42,23 +36,17 @@ from slvs_phase.acquisition.base import DeviceError, Projector
 from slvs_phase.acquisition.sequencer import SequencerConfig
 from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
-from slvs_phase.image_conversions import image_to_array
+from slvs_phase.parameters import check_fields, param
 from slvs_phase.patterns import (
     dual_frequency, PROJECTOR_HEIGHT, PROJECTOR_WIDTH, triple_frequency)
+from slvs_phase.ros.conversions import array_to_image, image_to_array, ns_to_stamp, stamp_to_ns
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
 
 BACKENDS = ('sim', 'files', 'genicam')
 PROJECTORS = ('none', 'window', 'lightcrafter')
 MODES = ('on_demand', 'free_running')
 MIN_QUEUE_DEPTH = 50
-
-
-def _ns_to_time(ns, msg):
-    msg.sec, msg.nanosec = divmod(int(ns), 10**9)
-    return msg
-
-
-def _time_to_ns(t):
-    return int(t.sec) * 10**9 + int(t.nanosec)
 
 
 def build_pattern_set(frequencies, steps, fringes, width, height):
@@ -88,86 +76,121 @@ class _NoProjector(Projector):
         pass
 
 
-def _desc(text, read_only=False, lo=None, hi=None, integer=False):
-    d = ParameterDescriptor(description=text, read_only=read_only)
-    if lo is not None:
-        if integer:
-            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
-                                                         to_value=float(hi), step=0.0)]
-    return d
+@dataclass(frozen=True)
+class TriggerDriverParams:
+    """The trigger_driver's parameters (ROS names in `name=`).
+
+    Read-only ones configure devices at start-up. The node's own dataclass: the pattern
+    set, the sequencer's timing and the backends' settings are spread over several cores
+    with other names and defaults.
+    """
+
+    backend: str = param('sim', 'camera/projector backend', choices=BACKENDS, read_only=True)
+    projector: str = param('none', 'projector with the genicam backend', choices=PROJECTORS,
+                           read_only=True)
+    mode: str = param('on_demand', 'on_demand (capture service) or free_running',
+                      choices=MODES, read_only=True)
+    free_running_period: float = param(
+        0.0, 'free running: shortest time between sequence starts', 's', lo=0.0, hi=3600.0,
+        name='free_running.period')
+    frame_id: str = param('camera_optical_frame', 'frame_id of the fringe frames')
+    projector_frame_id: str = param('projector_optical_frame',
+                                    'frame_id of the pattern requests (sim)')
+    pattern_frequencies: int = param(2, 'frequency groups: 2 (dual) or 3 (triple)', lo=2,
+                                     hi=3, name='pattern.frequencies')
+    pattern_steps: tuple = param(
+        (10,), 'phase steps per group (one value for all groups, or one per group)',
+        hi=1000, name='pattern.steps')
+    pattern_fringes: tuple = param(
+        (16.0,), 'fringes across the projector width of each non-unit group (frequencies - '
+        '1 values)', lo=1.0, hi=1e4, name='pattern.fringes')
+    pattern_width: int = param(PROJECTOR_WIDTH, 'projector width', 'px', lo=1, hi=16384,
+                               name='pattern.width')
+    pattern_height: int = param(PROJECTOR_HEIGHT, 'projector height', 'px', lo=1,
+                                hi=16384, name='pattern.height')
+    timing_settle: float = param(0.0, 'delay between showing a pattern and triggering', 's',
+                                 lo=0.0, hi=10.0, name='timing.settle')
+    timing_frame_timeout: float = param(2.0, 'longest wait for one frame', 's', lo=0.001,
+                                        hi=60.0, name='timing.frame_timeout')
+    timing_max_retries: int = param(2, 'extra attempts per frame', lo=0, hi=100,
+                                    name='timing.max_retries')
+    timing_sequence_timeout: float = param(
+        0.0, 'default deadline of a sequence; 0: none', 's', lo=0.0, hi=3600.0,
+        name='timing.sequence_timeout')
+    camera_width: int = param(0, 'required frame width; 0: any', 'px', lo=0, hi=65535,
+                              name='camera.width')
+    camera_height: int = param(0, 'required frame height; 0: any', 'px', lo=0, hi=65535,
+                               name='camera.height')
+    files_path: str = param('', 'recording folder (manifest.yaml)', read_only=True,
+                            name='files.path')
+    files_loop: bool = param(True, 'replay the recording again after its last sequence',
+                             read_only=True, name='files.loop')
+    files_stamps: str = param('recorded', 'stamps of the replayed frames',
+                              choices=('recorded', 'now'), read_only=True, name='files.stamps')
+    genicam_cti: str = param('', 'GenTL producer .cti; empty: GENICAM_GENTL64_PATH',
+                             read_only=True, name='genicam.cti')
+    genicam_device: str = param('', 'serial, id, user name or model; empty: first',
+                                read_only=True, name='genicam.device')
+    genicam_pixel_format: str = param('Mono8', 'PixelFormat',
+                                      choices=('Mono8', 'Mono10', 'Mono12', 'Mono16'),
+                                      read_only=True, name='genicam.pixel_format')
+    genicam_trigger_mode: str = param('off', 'trigger mode',
+                                      choices=('off', 'software', 'hardware'),
+                                      read_only=True, name='genicam.trigger_mode')
+    genicam_trigger_source: str = param('Line0', 'hardware trigger input', read_only=True,
+                                        name='genicam.trigger_source')
+    genicam_trigger_selector: str = param('FrameStart', 'TriggerSelector', read_only=True,
+                                          name='genicam.trigger_selector')
+    genicam_trigger_activation: str = param('RisingEdge', 'TriggerActivation',
+                                            read_only=True, name='genicam.trigger_activation')
+    genicam_trigger_delay: float = param(0.0, 'TriggerDelay; 0: leave', 's', lo=0.0,
+                                         hi=10.0, read_only=True, name='genicam.trigger_delay')
+    genicam_exposure_time: float = param(0.0, 'ExposureTime; 0: leave', 's', lo=0.0,
+                                         hi=10.0, read_only=True,
+                                         name='genicam.exposure_time')
+    genicam_features: tuple = param(('',), "further GenICam features, 'Name=value'",
+                                    read_only=True, name='genicam.features')
+    genicam_skip_frames: int = param(0, 'frames dropped after each trigger when streaming',
+                                     lo=0, hi=100, read_only=True,
+                                     name='genicam.skip_frames')
+    genicam_timestamps: str = param(
+        'aligned', "'aligned' (device clock on host epoch) or 'camera' (raw device clock)",
+        choices=('aligned', 'camera'), read_only=True, name='genicam.timestamps')
+    window_display: int = param(1, 'SDL display index of the projector', lo=0, hi=16,
+                                read_only=True, name='window.display')
+    window_fullscreen: bool = param(True, 'full-screen window (must match the pattern size)',
+                                    read_only=True, name='window.fullscreen')
+    window_video_driver: str = param('', "SDL video driver; '' default, 'dummy' headless",
+                                     read_only=True, name='window.video_driver')
+    lightcrafter_mode: str = param('video', "'video' or 'pattern' (hardware trigger out)",
+                                   choices=('video', 'pattern'), read_only=True,
+                                   name='lightcrafter.mode')
+    lightcrafter_exposure: float = param(1 / 60, 'pattern-mode exposure', 's', lo=0.0001,
+                                         hi=1.0, read_only=True, name='lightcrafter.exposure')
+
+    def __post_init__(self):
+        check_fields(self)
+        self.pattern_set()
+        if (self.camera_height == 0) != (self.camera_width == 0):
+            raise ValueError('camera.width and camera.height must both be 0 (any) or both '
+                             'set')
+        if self.backend != 'genicam' and self.projector != 'none':
+            raise ValueError(f'projector {self.projector!r} works with the genicam backend '
+                             f'only; the {self.backend} backend is its own projector')
+        if self.backend == 'files' and not self.files_path:
+            raise ValueError('the files backend needs files.path (a recording folder)')
+        for text in self.genicam_features:
+            if text and '=' not in text:
+                raise ValueError(f"genicam.features entries are 'Name=value', got {text!r}")
+
+    def pattern_set(self):
+        """The PatternSet of the pattern.* parameters (ValueError naming what is wrong)."""
+        return build_pattern_set(self.pattern_frequencies, self.pattern_steps,
+                                 self.pattern_fringes, self.pattern_width, self.pattern_height)
 
 
-#: name -> (default, descriptor); read-only ones configure devices at start-up
-PARAMETERS = {
-    'backend': ('sim', _desc('camera/projector backend: sim, files or genicam', read_only=True)),
-    'projector': ('none', _desc(
-        'projector with the genicam backend: none, window or lightcrafter', read_only=True)),
-    'mode': ('on_demand', _desc('on_demand (capture service) or free_running', read_only=True)),
-    'free_running.period': (0.0, _desc(
-        'free running: shortest time between sequence starts, s', lo=0.0, hi=3600.0)),
-    'frame_id': ('camera_optical_frame', _desc('frame_id of the fringe frames')),
-    'projector_frame_id': ('projector_optical_frame', _desc(
-        'frame_id of the pattern requests (sim)')),
-    'pattern.frequencies': (2, _desc(
-        'frequency groups: 2 (dual) or 3 (triple)', lo=2, hi=3, integer=True)),
-    'pattern.steps': ([10], _desc(
-        'phase steps per group (one value for all groups, or one per group)')),
-    'pattern.fringes': ([16.0], _desc(
-        'fringes across the projector width of each non-unit group (frequencies - 1 values)')),
-    'pattern.width': (PROJECTOR_WIDTH, _desc(
-        'projector width, px', lo=1, hi=16384, integer=True)),
-    'pattern.height': (PROJECTOR_HEIGHT, _desc(
-        'projector height, px', lo=1, hi=16384, integer=True)),
-    'timing.settle': (0.0, _desc(
-        'delay between showing a pattern and triggering, s', lo=0.0, hi=10.0)),
-    'timing.frame_timeout': (2.0, _desc('longest wait for one frame, s', lo=0.001, hi=60.0)),
-    'timing.max_retries': (2, _desc('extra attempts per frame', lo=0, hi=100, integer=True)),
-    'timing.sequence_timeout': (0.0, _desc(
-        'default deadline of a sequence, s; 0: none', lo=0.0, hi=3600.0)),
-    'camera.width': (0, _desc('required frame width, px; 0: any', lo=0, hi=65535, integer=True)),
-    'camera.height': (0, _desc(
-        'required frame height, px; 0: any', lo=0, hi=65535, integer=True)),
-    'files.path': ('', _desc('recording folder (manifest.yaml)', read_only=True)),
-    'files.loop': (True, _desc(
-        'replay the recording again after its last sequence', read_only=True)),
-    'files.stamps': ('recorded', _desc("stamps: 'recorded' or 'now'", read_only=True)),
-    'genicam.cti': ('', _desc(
-        'GenTL producer .cti; empty: GENICAM_GENTL64_PATH', read_only=True)),
-    'genicam.device': ('', _desc('serial, id, user name or model; empty: first', read_only=True)),
-    'genicam.pixel_format': ('Mono8', _desc('Mono8, Mono10, Mono12 or Mono16', read_only=True)),
-    'genicam.trigger_mode': ('off', _desc('off, software or hardware', read_only=True)),
-    'genicam.trigger_source': ('Line0', _desc('hardware trigger input', read_only=True)),
-    'genicam.trigger_selector': ('FrameStart', _desc('TriggerSelector', read_only=True)),
-    'genicam.trigger_activation': ('RisingEdge', _desc('TriggerActivation', read_only=True)),
-    'genicam.trigger_delay': (0.0, _desc(
-        'TriggerDelay, s; 0: leave', read_only=True, lo=0.0, hi=10.0)),
-    'genicam.exposure_time': (0.0, _desc(
-        'ExposureTime, s; 0: leave', read_only=True, lo=0.0, hi=10.0)),
-    'genicam.features': ([''], _desc("further GenICam features, 'Name=value'", read_only=True)),
-    'genicam.skip_frames': (0, _desc(
-        'frames dropped after each trigger when streaming',
-        read_only=True, lo=0, hi=100, integer=True)),
-    'genicam.timestamps': ('aligned', _desc(
-        "'aligned' (device clock on host epoch) or 'camera' (raw device clock)", read_only=True)),
-    'window.display': (1, _desc(
-        'SDL display index of the projector', read_only=True, lo=0, hi=16, integer=True)),
-    'window.fullscreen': (True, _desc(
-        'full-screen window (must match the pattern size)', read_only=True)),
-    'window.video_driver': ('', _desc(
-        "SDL video driver; '' default, 'dummy' headless", read_only=True)),
-    'lightcrafter.mode': ('video', _desc(
-        "'video' or 'pattern' (hardware trigger out)", read_only=True)),
-    'lightcrafter.exposure': (1 / 60, _desc(
-        'pattern-mode exposure, s', read_only=True, lo=0.0001, hi=1.0)),
-}
-
-_CHOICES = {'backend': BACKENDS, 'projector': PROJECTORS, 'mode': MODES,
-            'files.stamps': ('recorded', 'now'),
-            'genicam.trigger_mode': ('off', 'software', 'hardware'),
-            'genicam.timestamps': ('aligned', 'camera'),
-            'lightcrafter.mode': ('video', 'pattern')}
+#: the parameter classes of this node (README table, config/trigger_driver.yaml, tests)
+PARAMETER_CLASSES = (TriggerDriverParams,)
 
 
 class TriggerDriver(Node):
@@ -175,12 +198,11 @@ class TriggerDriver(Node):
 
     def __init__(self, **kwargs):
         super().__init__('trigger_driver', namespace='slvs', **kwargs)
-        self._values = {}
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, desc)
-        self._values = {n: self.get_parameter(n).value for n in PARAMETERS}
-        self._check(self._values)
+        self._depth = None
+        self._worker = None
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES, check=self._check,
+                                         on_change=self._on_parameters_changed)
+        self._values = self.parameters.values
         p = self._values
         self._backend = p['backend']
         self._depth = max(MIN_QUEUE_DEPTH, self._pattern_set(p).count)
@@ -221,40 +243,16 @@ class TriggerDriver(Node):
                                  p['pattern.fringes'], p['pattern.width'], p['pattern.height'])
 
     def _check(self, p):
-        for name, choices in _CHOICES.items():
-            if p[name] not in choices:
-                raise ValueError(f'{name} must be one of {", ".join(choices)}, '
-                                 f'got {p[name]!r}')
+        """Constraints on the node's state (TriggerDriverParams checks the rest)."""
         count = self._pattern_set(p).count
-        depth = getattr(self, '_depth', None)
-        if depth is not None and count > depth:
+        if self._depth is not None and count > self._depth:
             raise ValueError(f'a sequence of {count} frames exceeds the fringe/frames queue '
-                             f'depth {depth} fixed at start-up; restart the node')
-        shape = (p['camera.height'], p['camera.width'])
-        if (shape[0] == 0) != (shape[1] == 0):
-            raise ValueError('camera.width and camera.height must both be 0 (any) or both '
-                             'set')
-        if p['backend'] != 'genicam' and p['projector'] != 'none':
-            raise ValueError(f"projector {p['projector']!r} works with the genicam backend "
-                             f"only; the {p['backend']} backend is its own projector")
-        if p['backend'] == 'files' and not p['files.path']:
-            raise ValueError('the files backend needs files.path (a recording folder)')
-        for text in p['genicam.features']:
-            if text and '=' not in text:
-                raise ValueError(f"genicam.features entries are 'Name=value', got {text!r}")
+                             f'depth {self._depth} fixed at start-up; restart the node')
 
-    def _on_set_parameters(self, params):
-        if not self._values:  # declaration: the full set is checked in __init__
-            return SetParametersResult(successful=True)
-        proposed = dict(self._values)
-        proposed.update({p.name: p.value for p in params})
-        try:
-            self._check(proposed)
-        except (ValueError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self._values = proposed
-        self._worker.period_s = proposed['free_running.period']
-        return SetParametersResult(successful=True)
+    def _on_parameters_changed(self, changed):
+        self._values = self.parameters.values
+        if self._worker is not None:
+            self._worker.period_s = self._values['free_running.period']
 
     def _settings(self):
         p = self._values
@@ -309,7 +307,7 @@ class TriggerDriver(Node):
 
     def _send_pattern_request(self, stamp_ns, sequence_id, index, count, pattern, pattern_set):
         msg = PatternRequest()
-        _ns_to_time(stamp_ns, msg.header.stamp)
+        ns_to_stamp(stamp_ns, msg.header.stamp)
         msg.header.frame_id = self._values['projector_frame_id']
         msg.sequence_id = int(sequence_id)
         msg.index = int(index)
@@ -320,10 +318,13 @@ class TriggerDriver(Node):
         self._pattern_pub.publish(msg)
 
     def _on_image(self, msg):
-        stamp = _time_to_ns(msg.header.stamp)
         try:
-            image = image_to_array(msg.height, msg.width, msg.encoding, msg.is_bigendian,
-                                   msg.step, msg.data, accept=('mono8', 'mono16'))
+            stamp = stamp_to_ns(msg.header.stamp, 'camera image stamp')
+        except ValueError as exc:
+            self.get_logger().warning(f'dropped a camera image: {exc}')
+            return
+        try:
+            image = image_to_array(msg, accept=('mono8', 'mono16'))
         except ValueError as exc:
             if not self._sim.on_image(stamp, error=str(exc)):
                 self.get_logger().warning(f'dropped an unusable camera image: {exc}')
@@ -351,7 +352,7 @@ class TriggerDriver(Node):
         msgs = []
         for cf in result.frames:
             msg = FringeFrame()
-            _ns_to_time(cf.frame.stamp_ns, msg.header.stamp)
+            ns_to_stamp(cf.frame.stamp_ns, msg.header.stamp)
             msg.header.frame_id = frame_id
             msg.sequence_id = result.sequence_id
             msg.index = cf.pattern.index
@@ -359,15 +360,7 @@ class TriggerDriver(Node):
             msg.pattern = self._pattern_msg(cf.pattern, pattern_set)
             msg.group_periods_px = periods
             msg.group_steps = steps
-            image = np.ascontiguousarray(cf.frame.image)
-            msg.image.header = msg.header
-            msg.image.height, msg.image.width = image.shape
-            msg.image.encoding = 'mono8' if image.dtype == np.uint8 else 'mono16'
-            msg.image.is_bigendian = int(image.dtype.byteorder == '>')
-            msg.image.step = image.shape[1] * image.itemsize
-            data = array.array('B')
-            data.frombytes(image.data.cast('B'))  # one copy, no per-element checks
-            msg.image.data = data
+            array_to_image(cf.frame.image, header=msg.header, msg=msg.image)
             msgs.append(msg)
         for msg in msgs:
             self._frames_pub.publish(msg)
@@ -414,27 +407,9 @@ class TriggerDriver(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    executor = None
-    try:
-        try:
-            node = TriggerDriver()
-        except ValueError as exc:  # bad parameters: say which, without a traceback
-            rclpy.logging.get_logger('trigger_driver').fatal(str(exc))
-            sys.exit(2)
-        executor = MultiThreadedExecutor(num_threads=3)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the trigger_driver (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(TriggerDriver, args, threads=3, name='trigger_driver')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

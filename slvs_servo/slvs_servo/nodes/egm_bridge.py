@@ -9,34 +9,80 @@ twists, publishes state on timers and applies parameter changes. See the package
 section "EGM bridge", and docs/egm/.
 """
 
+from dataclasses import dataclass
 import math
 import time
 
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rcl_interfaces.msg import SetParametersResult
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from slvs_msgs.msg import EgmStatus
+from slvs_phase.parameters import param
+from slvs_phase.ros.conversions import matrix_to_pose, twist_to_array, vector_to_matrix
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
 
-from slvs_servo.egm_core import EgmBridgeCore, EgmLimits, pose_from_vector
+from slvs_servo.egm_core import EgmBridgeCore, EgmLimits
 from slvs_servo.egm_link import EgmBridgeLink
 
 # The default rig's hand-eye (slvs_phase.calibration.default_rig): camera 5 cm along -x.
-DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-LIMIT_PARAMS = ('command_timeout', 'max_linear_speed', 'max_angular_speed',
-                'max_linear_acceleration', 'max_angular_acceleration',
-                'workspace_half_extent', 'max_rotation')
+DEFAULT_E_T_C = (-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+IDENTITY_POSE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+LIMIT_PARAMS = tuple(f.name for f in EgmLimits.__dataclass_fields__.values())
 
 
-def _float_range(lo, hi):
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+@dataclass(frozen=True)
+class EgmBridgeNodeParams:
+    """The egm_bridge's socket, frame and rate parameters (the limits: EgmLimits)."""
+
+    bind_address: str = param('127.0.0.1', 'local address of the EGM UDP socket',
+                              read_only=True)
+    port: int = param(6511, 'local UDP port (the UdpUc remote port in the controller)',
+                      lo=0, hi=65535, read_only=True)
+    controller_address: str = param('127.0.0.1',
+                                    'the only address accepted as the robot controller',
+                                    read_only=True)
+    controller_port: int = param(0, 'if non-zero, the only source port accepted from the '
+                                 'controller', lo=0, hi=65535, read_only=True)
+    rig_calibration: str = param('', 'rig calibration YAML; if set, its e_T_c replaces the '
+                                 'e_T_c parameter', read_only=True)
+    e_T_c: tuple = param(DEFAULT_E_T_C, 'hand-eye: camera optical frame in the flange, [x, y, '
+                         'z, qx, qy, qz, qw]', 'm', length=7, read_only=True)
+    e_T_tool: tuple = param(IDENTITY_POSE, 'the EGM tool (\\Tool of EGMActPose) in the '
+                            'flange, [x, y, z, qx, qy, qz, qw]; identity for tool0', 'm',
+                            length=7, read_only=True)
+    tool_from_rig: bool = param(
+        False, "true: the EGM tool is the rig's torch TCP (rig_calibration's e_T_t, as "
+        '\\Tool:=tSlvsTorch in docs/rapid/SLVS_PathOpt.mod); replaces e_T_tool',
+        read_only=True)
+    base_frame: str = param('world', 'frame_id of robot/pose (the EGM base frame)',
+                            read_only=True)
+    joint_names: tuple = param(('joint_1', 'joint_2', 'joint_3', 'joint_4', 'joint_5',
+                                'joint_6'), 'names for robot/joint_states', read_only=True)
+    session_timeout: float = param(0.5, 'controller silence after which the link is down and '
+                                   'the next packet starts a new session', 's', lo=0.01,
+                                   hi=10.0, read_only=True)
+    reanchor_distance: float = param(
+        0.01, 'a fed-back pose this far from the reference means the robot was moved '
+        'between sessions unseen: re-anchor there', 'm', lo=1e-3, hi=1.0, read_only=True)
+    reanchor_angle: float = param(math.radians(3.0), 'the same for the orientation', 'rad',
+                                  lo=1e-3, hi=math.pi, read_only=True)
+    state_rate: float = param(100.0, 'rate of robot/pose and robot/joint_states', 'Hz',
+                              lo=1.0, hi=250.0, read_only=True)
+    status_rate: float = param(10.0, 'rate of robot/egm_status', 'Hz', lo=0.1, hi=100.0,
+                               read_only=True)
+
+    def __post_init__(self):
+        vector_to_matrix(self.e_T_c, 'e_T_c')
+        vector_to_matrix(self.e_T_tool, 'e_T_tool')
+        if self.tool_from_rig and not self.rig_calibration:
+            raise ValueError('tool_from_rig needs rig_calibration (the file holding e_T_t)')
+
+
+#: the parameter classes of this node, in declaration order (README table, YAML tests)
+PARAMETER_CLASSES = (EgmBridgeNodeParams, EgmLimits)
 
 
 class EgmBridge(Node):
@@ -44,70 +90,10 @@ class EgmBridge(Node):
 
     def __init__(self, **kwargs):
         super().__init__('egm_bridge', namespace='slvs', **kwargs)
-        ro = {'read_only': True}
-        self._declare('bind_address', '127.0.0.1', 'local address of the EGM UDP socket', **ro)
-        self._declare('port', 6511, 'local UDP port (the UdpUc remote port in the controller)',
-                      integer_range=[IntegerRange(from_value=0, to_value=65535, step=1)], **ro)
-        self._declare('controller_address', '127.0.0.1',
-                      'the only address accepted as the robot controller', **ro)
-        self._declare('controller_port', 0,
-                      'if non-zero, the only source port accepted from the controller',
-                      integer_range=[IntegerRange(from_value=0, to_value=65535, step=1)], **ro)
-        self._declare('rig_calibration', '',
-                      'rig calibration YAML; if set, its e_T_c replaces the e_T_c parameter',
-                      **ro)
-        self._declare('e_T_c', DEFAULT_E_T_C,
-                      'hand-eye: camera optical frame in the flange, [x, y, z, qx, qy, qz, qw] '
-                      '(m)', **ro)
-        self._declare('e_T_tool', IDENTITY_POSE,
-                      'the EGM tool (\\Tool of EGMActPose) in the flange, [x, y, z, qx, qy, qz, '
-                      'qw] (m); identity for tool0', **ro)
-        self._declare('tool_from_rig', False,
-                      "true: the EGM tool is the rig's torch TCP (rig_calibration's e_T_t, "
-                      'as \\Tool:=tSlvsTorch in docs/rapid/SLVS_PathOpt.mod); replaces e_T_tool',
-                      **ro)
-        self._declare('base_frame', 'world', 'frame_id of robot/pose (the EGM base frame)', **ro)
-        self._declare('joint_names', ['joint_1', 'joint_2', 'joint_3', 'joint_4', 'joint_5',
-                                      'joint_6'], 'names for robot/joint_states', **ro)
-        self._declare('session_timeout', 0.5,
-                      'controller silence (s) after which the link is down and the next '
-                      'packet starts a new session', floating_point_range=_float_range(0.01, 10),
-                      **ro)
-        self._declare('reanchor_distance', 0.01,
-                      'a fed-back pose this far (m) from the reference means the robot was '
-                      'moved between sessions unseen: re-anchor there', **ro,
-                      floating_point_range=_float_range(1e-3, 1.0))
-        self._declare('reanchor_angle', math.radians(3.0),
-                      'the same for the orientation, rad', **ro,
-                      floating_point_range=_float_range(1e-3, math.pi))
-        self._declare('state_rate', 100.0, 'rate of robot/pose and robot/joint_states, Hz',
-                      floating_point_range=_float_range(1, 250), **ro)
-        self._declare('status_rate', 10.0, 'rate of robot/egm_status, Hz',
-                      floating_point_range=_float_range(0.1, 100), **ro)
-        d = EgmLimits()
-        self._declare('command_timeout', d.command_timeout,
-                      'a twist older than this (s) is stale: zero speed and hold',
-                      floating_point_range=_float_range(0.004, 2.0))
-        self._declare('max_linear_speed', d.max_linear_speed, 'tool linear speed limit, m/s',
-                      floating_point_range=_float_range(1e-4, 0.5))
-        self._declare('max_angular_speed', d.max_angular_speed,
-                      'tool angular speed limit, rad/s',
-                      floating_point_range=_float_range(1e-4, 2))
-        self._declare('max_linear_acceleration', d.max_linear_acceleration,
-                      'limit on the change of the commanded linear velocity, m/s^2',
-                      floating_point_range=_float_range(1e-3, 20))
-        self._declare('max_angular_acceleration', d.max_angular_acceleration,
-                      'limit on the change of the commanded angular velocity, rad/s^2',
-                      floating_point_range=_float_range(1e-3, 50))
-        self._declare('workspace_half_extent', list(d.workspace_half_extent),
-                      'half sizes of the workspace box (base axes) around the pose where '
-                      'servoing started, m')
-        self._declare('max_rotation', d.max_rotation,
-                      'largest rotation from the orientation where servoing started, rad',
-                      floating_point_range=_float_range(0.0, math.pi))
-
-        e_T_c = pose_from_vector(self._p('e_T_c'), 'e_T_c')
-        e_T_tool = pose_from_vector(self._p('e_T_tool'), 'e_T_tool')
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
+                                         on_change=self._on_parameters_changed)
+        e_T_c = vector_to_matrix(self._p('e_T_c'), 'e_T_c')
+        e_T_tool = vector_to_matrix(self._p('e_T_tool'), 'e_T_tool')
         rig_path = self._p('rig_calibration')
         if rig_path:
             from slvs_phase.calibration import load_rig
@@ -115,16 +101,13 @@ class EgmBridge(Node):
             e_T_c = rig.e_T_c
             if self._p('tool_from_rig'):
                 e_T_tool = rig.e_T_t
-        elif self._p('tool_from_rig'):
-            raise ValueError('tool_from_rig needs rig_calibration (the file holding e_T_t)')
-        self._core = EgmBridgeCore(e_T_c, e_T_tool, self._limits_from({}))
+        self._core = EgmBridgeCore(e_T_c, e_T_tool, self.parameters.build(EgmLimits))
         self._link = EgmBridgeLink(
             self._core, self._p('bind_address'), self._p('port'),
             self._p('controller_address'), self._p('controller_port'),
             self._p('session_timeout'), reanchor_distance=self._p('reanchor_distance'),
             reanchor_angle=self._p('reanchor_angle'))
         self._tool_T_e = np.linalg.inv(e_T_tool)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pose_pub = self.create_publisher(PoseStamped, 'robot/pose', qos)
@@ -143,33 +126,16 @@ class EgmBridge(Node):
             f'controller at {self._p("controller_address")}')
 
     # -- parameters ----------------------------------------------------------------------
-    def _declare(self, name, default, description, read_only=False, **ranges):
-        self.declare_parameter(name, default, ParameterDescriptor(
-            description=description, read_only=read_only, **ranges))
-
     def _p(self, name):
-        return self.get_parameter(name).value
+        return self.parameters[name]
 
-    def _limits_from(self, overrides):
-        values = {n: overrides.get(n, self._p(n)) for n in LIMIT_PARAMS}
-        values['workspace_half_extent'] = tuple(values['workspace_half_extent'])
-        return EgmLimits(**values)
-
-    def _on_set_parameters(self, params):
-        overrides = {p.name: p.value for p in params if p.name in LIMIT_PARAMS}
-        if not overrides:
-            return SetParametersResult(successful=True)
-        try:
-            limits = self._limits_from(overrides)
-        except (ValueError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self._core.limits = limits
-        return SetParametersResult(successful=True)
+    def _on_parameters_changed(self, changed):
+        if set(changed) & set(LIMIT_PARAMS):
+            self._core.limits = self.parameters.build(EgmLimits)
 
     # -- ROS side ------------------------------------------------------------------------
     def _on_twist(self, msg):
-        twist = (msg.linear.x, msg.linear.y, msg.linear.z,
-                 msg.angular.x, msg.angular.y, msg.angular.z)
+        twist = twist_to_array(msg)
         try:
             self._core.set_twist(twist, time.monotonic())
         except ValueError as exc:
@@ -185,11 +151,7 @@ class EgmBridge(Node):
         base_T_e = sample.base_T_tool @ self._tool_T_e
         pose = PoseStamped()
         pose.header.stamp, pose.header.frame_id = stamp, frame
-        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (
-            float(v) for v in base_T_e[:3, 3])
-        q = Rotation.from_matrix(base_T_e[:3, :3]).as_quat()
-        o = pose.pose.orientation
-        o.x, o.y, o.z, o.w = (float(v) for v in q)
+        matrix_to_pose(base_T_e, pose.pose)
         self._pose_pub.publish(pose)
         if sample.joints is not None:
             js = JointState()
@@ -247,18 +209,9 @@ class EgmBridge(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = EgmBridge()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the egm_bridge (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(EgmBridge, args, name='egm_bridge')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

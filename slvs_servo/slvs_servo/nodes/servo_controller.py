@@ -24,43 +24,32 @@ pool thread on an Event; under a single-threaded executor it falls back to await
 Future, which works but keeps that executor polling. One lock guards the goal state.
 """
 
+from dataclasses import dataclass
 import math
 import threading
 
 from geometry_msgs.msg import Twist
 import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
-import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.task import Future
 from rclpy.time import Time
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
-from slvs_servo.control import (ControlLaw, InteractionChoice, ServoSession, SessionState,
-                                StopCriteria)
+from slvs_phase.parameters import param
+from slvs_phase.ros.conversions import (
+    array_to_features, array_to_twist as twist_to_msg, features_to_array)
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
+from slvs_servo.control import ServoLawParams, ServoSession, SessionState, StopCriteria
 from slvs_servo.features import as_features
-from slvs_servo.gains import AdaptiveGain, ConstantGain
 from slvs_servo.interaction import check_features, DegenerateFeaturesError
 
 MODES = ('step', 'continuous')
-
-
-def features_to_array(msg):
-    """Convert a ServoFeatures message to a (5,) float64 array [x_o, y_s, z_o, u, w]."""
-    return np.array([msg.x_o, msg.y_s, msg.z_o, msg.u, msg.w], dtype=np.float64)
-
-
-def twist_to_msg(twist):
-    msg = Twist()
-    msg.linear.x, msg.linear.y, msg.linear.z = (float(v) for v in twist[:3])
-    msg.angular.x, msg.angular.y, msg.angular.z = (float(v) for v in twist[3:])
-    return msg
 
 
 def _locked(method):
@@ -73,63 +62,34 @@ def _locked(method):
     return wrapper
 
 
-def _range_f(lo, hi):
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+@dataclass(frozen=True)
+class ServoControllerNodeParams:
+    """The servo_controller's sequencing parameters.
+
+    The law's are ServoLawParams, the stop criteria's StopCriteria.
+    """
+
+    mode: str = param('step', "'step' (move step_time, stop, capture, as in the paper) or "
+                      "'continuous' (one iteration per new valid feature set)", choices=MODES)
+    feature_max_age: float = param(
+        2.0, 'features older than this (now - header.stamp) never move the robot', 's',
+        lo=0.01, hi=60.0)
+    step_time: float = param(0.2, 'step mode: duration of each move', 's', lo=0.001,
+                             hi=60.0)
+    settle_time: float = param(0.05, 'step mode: wait after each stop before capturing', 's',
+                               lo=0.0, hi=60.0)
+    capture_timeout: float = param(
+        10.0, 'step mode: longest wait from a capture request to its features (then counted '
+        'as lost)', 's', lo=0.1, hi=600.0)
+    republish_rate: float = param(
+        50.0, 'rate at which the current twist is republished while moving (downstream '
+        'stops 0.1 s after the last Twist)', 'Hz', lo=10.0, hi=1000.0, read_only=True)
+    camera_frame: str = param('camera_optical_frame', 'frame_id of the status header',
+                              read_only=True)
 
 
-def _range_i(lo, hi):
-    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-
-
-# name: (default, description, float range, int range, read_only)
-PARAMETERS = {
-    'mode': ('step', "'step' (move step_time, stop, capture, as in the paper) or "
-             "'continuous' (one iteration per new valid feature set)", None, None, False),
-    'interaction': ('mean', 'where L is evaluated: current (L(s)), desired (L(s*)), mean '
-                    '((L(s) + L(s*)) / 2) or mean_features (L((s + s*) / 2))',
-                    None, None, False),
-    'gain': (0.5, 'constant gain lambda, 1/s (used when adaptive_gain is false)',
-             (1e-3, 100.0), None, False),
-    'adaptive_gain': (False, "ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf))"
-                      ' + linf instead of the constant gain', None, None, False),
-    'gain_at_zero': (1.0, 'adaptive gain l0 at zero error, 1/s', (1e-3, 100.0), None, False),
-    'gain_at_infinity': (0.3, 'adaptive gain linf for large errors, 1/s (<= gain_at_zero)',
-                         (1e-3, 100.0), None, False),
-    'gain_slope_at_zero': (5.0, "adaptive gain l0', minus its slope at zero error",
-                           (0.0, 1e4), None, False),
-    'max_linear_speed': (0.020, '|v| limit, m/s (the whole twist is scaled)',
-                         (1e-5, 1.0), None, False),
-    'max_angular_speed': (math.radians(5.0), '|omega| limit, rad/s (the whole twist is '
-                          'scaled)', (1e-5, math.pi), None, False),
-    'max_linear_acceleration': (0.1, 'limit on the change of v between commands, m/s^2 '
-                                '(0: none)', (0.0, 100.0), None, False),
-    'max_angular_acceleration': (0.5, 'limit on the change of omega between commands, '
-                                 'rad/s^2 (0: none)', (0.0, 100.0), None, False),
-    'position_tolerance': (1e-5, 'converged when max(|e_x|, |e_y|, |e_z|) is below, m '
-                           '(goal may override)', (1e-9, 0.1), None, False),
-    'angle_tolerance': (math.radians(0.01), 'converged when the axis direction error is '
-                        'below, rad (goal may override)', (1e-9, 0.5), None, False),
-    'max_iterations': (200, 'abort after this many moves (goal may override)', None,
-                       (1, 1000000), False),
-    'divergence_iterations': (5, 'abort when the error grew on this many consecutive '
-                              'iterations ...', None, (1, 1000), False),
-    'divergence_ratio': (1.5, '... and exceeds this factor times its minimum', (1.0, 1e6),
-                         None, False),
-    'max_lost_features': (3, 'abort after this many consecutive invalid, stale or missing '
-                          'feature sets', None, (1, 1000), False),
-    'feature_max_age': (2.0, 'features older than this (now - header.stamp) never move the '
-                        'robot, s', (0.01, 60.0), None, False),
-    'step_time': (0.2, 'step mode: duration of each move, s', (0.001, 60.0), None, False),
-    'settle_time': (0.05, 'step mode: wait after each stop before capturing, s',
-                    (0.0, 60.0), None, False),
-    'capture_timeout': (10.0, 'step mode: longest wait from a capture request to its '
-                        'features, s (then counted as lost)', (0.1, 600.0), None, False),
-    'republish_rate': (50.0, 'rate at which the current twist is republished while moving, '
-                       'Hz (downstream stops 0.1 s after the last Twist)', (10.0, 1000.0),
-                       None, True),
-    'camera_frame': ('camera_optical_frame', 'frame_id of the status header', None, None,
-                     True),
-}
+#: the parameter classes of this node, in declaration order (README table, YAML tests)
+PARAMETER_CLASSES = (ServoControllerNodeParams, ServoLawParams, StopCriteria)
 
 
 class _Goal:
@@ -158,20 +118,7 @@ class ServoController(Node):
 
     def __init__(self, **kwargs):
         super().__init__('servo_controller', namespace='slvs', **kwargs)
-        for name, (default, text, frange, irange, read_only) in PARAMETERS.items():
-            d = ParameterDescriptor(description=text, read_only=read_only)
-            if frange is not None:
-                d.floating_point_range = _range_f(*frange)
-            if irange is not None:
-                d.integer_range = _range_i(*irange)
-            self.declare_parameter(name, default, d)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        refused = self._check_parameters({n: self.get_parameter(n).value for n in PARAMETERS})
-        if not refused and self._p('gain_at_infinity') > self._p('gain_at_zero'):
-            refused = (f"gain_at_infinity ({self._p('gain_at_infinity')}) must not exceed "
-                       f"gain_at_zero ({self._p('gain_at_zero')})")
-        if refused:
-            raise ValueError(f'servo_controller: invalid parameters: {refused}')
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES)
 
         self._cmd_pub = self.create_publisher(Twist, 'cmd_vel', 10)
         self._status_pub = self.create_publisher(ServoStatus, 'servo/status', 10)
@@ -193,48 +140,18 @@ class ServoController(Node):
         self._state = ServoStatus.IDLE
         self._step_timer = None      # step mode: ends a move after step_time
         self._settle_timer = None    # step mode: capture after settle_time
-        rate = self.get_parameter('republish_rate').value
+        rate = self._p('republish_rate')
         self._tick = self.create_timer(1.0 / rate, self._on_tick)
         self._publish_status('ready')
+        self.get_logger().info(f'servo_controller ready ({self._p("mode")} mode)')
 
     # -- parameters --------------------------------------------------------------------------
 
     def _p(self, name):
-        return self.get_parameter(name).value
-
-    @staticmethod
-    def _check_parameters(values):
-        if 'mode' in values and values['mode'] not in MODES:
-            return f"mode must be one of {MODES}, got {values['mode']!r}"
-        if 'interaction' in values:
-            try:
-                InteractionChoice.parse(values['interaction'])
-            except ValueError as exc:
-                return str(exc)
-        return ''
-
-    def _on_set_parameters(self, params):
-        values = {p.name: p.value for p in params}
-        reason = self._check_parameters(values)
-        lo = values.get('gain_at_infinity', self._p('gain_at_infinity')) \
-            if self.has_parameter('gain_at_infinity') else None
-        hi = values.get('gain_at_zero', self._p('gain_at_zero')) \
-            if self.has_parameter('gain_at_zero') else None
-        if lo is not None and hi is not None and lo > hi and not reason:
-            reason = f'gain_at_infinity ({lo}) must not exceed gain_at_zero ({hi})'
-        return SetParametersResult(successful=not reason, reason=reason)
+        return self.parameters[name]
 
     def _make_law(self):
-        if self._p('adaptive_gain'):
-            gain = AdaptiveGain(self._p('gain_at_zero'), self._p('gain_at_infinity'),
-                                self._p('gain_slope_at_zero'))
-        else:
-            gain = ConstantGain(self._p('gain'))
-        a_lin = self._p('max_linear_acceleration') or math.inf
-        a_ang = self._p('max_angular_acceleration') or math.inf
-        return ControlLaw(InteractionChoice.parse(self._p('interaction')), gain,
-                          self._p('max_linear_speed'), self._p('max_angular_speed'),
-                          a_lin, a_ang)
+        return self.parameters.build(ServoLawParams).law()
 
     def _make_criteria(self, goal):
         return StopCriteria(goal.position_tolerance or self._p('position_tolerance'),
@@ -334,11 +251,7 @@ class ServoController(Node):
             response.message = f'not taught: {reason}'
             self.get_logger().warning(response.message)
             return response
-        taught = ServoFeatures()
-        taught.header = msg.header
-        taught.x_o, taught.y_s, taught.z_o, taught.u, taught.w = \
-            (float(v) for v in features_to_array(msg))
-        taught.valid = True
+        taught = array_to_features(features_to_array(msg), msg.header)
         self._taught = taught
         response.success = True
         response.features = taught
@@ -663,19 +576,12 @@ class ServoController(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ServoController()
-        # >= 2 threads: the action's execute callback blocks one while a goal runs
-        rclpy.spin(node, executor=MultiThreadedExecutor(num_threads=3))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the servo_controller (exit status: 0, or 2 for a refused start-up parameter).
+
+    >= 2 executor threads: the action's execute callback blocks one while a goal runs.
+    """
+    return run_node(ServoController, args, threads=3, name='servo_controller')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

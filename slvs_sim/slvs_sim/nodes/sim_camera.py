@@ -19,119 +19,117 @@ geometry is ray-traced once per pose and cached. See the package README.
 """
 
 from collections import deque
+from dataclasses import dataclass
 import math
-import sys
 import threading
 import time
 
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
-from rcl_interfaces.msg import IntegerRange, SetParametersResult
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import PatternRequest, ServoFeatures
 from slvs_phase.calibration import default_rig, load_rig, rig_to_camera_info_fields
-from slvs_phase.image_conversions import array_to_image_fields
+from slvs_phase.parameters import param
 from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
+from slvs_phase.ros.conversions import (
+    array_to_features, array_to_image, matrix_to_pose, pose_to_matrix, twist_to_array,
+    vector_to_matrix)
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
 
 from slvs_sim import ground_truth
 from slvs_sim.motion import TwistIntegrator
-from slvs_sim.nodes.node_common import (float_range, ParameterHelpers, pose_from_msg,
-                                        pose_from_vector, pose_to_msg)
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import load_scene, PipeScene
 
-PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
-IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+PAPER_INITIAL_FEATURES = (0.03, 0.0, 0.5, 0.5, -0.2)
+IDENTITY_POSE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 MOTION_SOURCES = ('twist', 'flange_pose')
 QUEUE_DEPTH = 64
+#: cmd_vel bounds: a Twist with |v| above MAX_TWIST_LINEAR_SPEED (m/s) or |omega| above
+#: MAX_TWIST_ANGULAR_SPEED (rad/s), or a non-finite component, is dropped with a warning
+#: (finite but huge values, 1e300, overflowed the pose integration and lost the pose).
+#: Far above any welding robot (~2 m/s, ~10 rad/s at the flange).
+MAX_TWIST_LINEAR_SPEED = 10.0
+MAX_TWIST_ANGULAR_SPEED = 100.0
 
 
-class SimCamera(ParameterHelpers, Node):
+@dataclass(frozen=True)
+class SimCameraNodeParams:
+    """The sim_camera's own parameters (the rest: PipeScene, Radiometry, Noise)."""
+
+    rig_file: str = param('', 'rig calibration YAML (empty: default_rig(binning))',
+                          read_only=True)
+    binning: int = param(2, 'default rig: 2 = 1280 x 1024, 1 = 2560 x 2048', choices=(1, 2),
+                         read_only=True)
+    scene_file: str = param('', 'pipe scene YAML (empty: the scene parameters)',
+                            read_only=True)
+    pipe_pose: tuple = param(IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, qw]; '
+                             'origin at the seam centre, z along the axis', 'm', length=7,
+                             read_only=True)
+    initial_pose_from: str = param(
+        'features', "'features' (initial_features + initial_roll) or 'camera_pose' "
+        '(initial_camera_pose)', choices=('features', 'camera_pose'), read_only=True)
+    initial_features: tuple = param(PAPER_INITIAL_FEATURES, 'initial [x_o, y_s, z_o, u, w] '
+                                    '(m, m, m, -, -)', length=5, read_only=True)
+    initial_roll: float = param(0.0, 'initial roll about the pipe axis', 'rad',
+                                lo=-math.pi, hi=math.pi, read_only=True)
+    initial_camera_pose: tuple = param(IDENTITY_POSE, 'initial camera in world [x, y, z, qx, '
+                                       'qy, qz, qw]', 'm', length=7, read_only=True)
+    amplitude_offset: float = param(0.5, 'pattern offset A, fraction of full scale', lo=0.0,
+                                    hi=1.0, read_only=True)
+    amplitude: float = param(0.5, 'pattern amplitude B, fraction of full scale', lo=0.0,
+                             hi=1.0, read_only=True)
+    noise: bool = param(True, 'add read and shot noise', read_only=True)
+    seed: int = param(-1, 'noise seed (-1: from the OS)', lo=-1, hi=2**32 - 1,
+                      read_only=True)
+    motion_source: str = param('twist', "'twist' (cmd_vel) or 'flange_pose' "
+                               '(sim/flange_pose)', choices=MOTION_SOURCES, read_only=True)
+    cmd_timeout: float = param(0.1, 'a cmd_vel command holds this long', 's', lo=0.001,
+                               hi=10.0)
+    integration_rate: float = param(100.0, 'pose update and ground-truth publish rate', 'Hz',
+                                    lo=1.0, hi=1000.0, read_only=True)
+    freeze_pose_per_sequence: bool = param(
+        True, 'render all frames of a sequence at the pose of its first request (one ray '
+        'trace per sequence)')
+    world_frame: str = param('world', 'frame_id of poses in the world', read_only=True)
+
+    def __post_init__(self):
+        vector_to_matrix(self.pipe_pose, 'pipe_pose')
+        vector_to_matrix(self.initial_camera_pose, 'initial_camera_pose')
+
+
+#: the parameter classes of this node, in declaration order (README table, YAML tests)
+PARAMETER_CLASSES = (SimCameraNodeParams, PipeScene, Radiometry, Noise)
+
+
+def twist_from_msg(msg):
+    """The (6,) twist of a cmd_vel message; ValueError when not finite or beyond the bounds."""
+    xi = twist_to_array(msg)
+    if not np.all(np.isfinite(xi)):
+        raise ValueError(f'twist components must be finite, got {xi.tolist()}')
+    v, w = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
+    if v > MAX_TWIST_LINEAR_SPEED or w > MAX_TWIST_ANGULAR_SPEED:
+        raise ValueError(f'twist |v| = {v:.3g} m/s, |omega| = {w:.3g} rad/s beyond the '
+                         f'bounds {MAX_TWIST_LINEAR_SPEED} m/s, {MAX_TWIST_ANGULAR_SPEED} '
+                         f'rad/s')
+    return xi
+
+
+class SimCamera(Node):
     """sim_camera: see the module docstring and the package README."""
 
     def __init__(self, **kwargs):
         super().__init__('sim_camera', namespace='slvs', **kwargs)
-        ro = {'read_only': True}
-        rd, nd, sd = Radiometry(), Noise(), PipeScene()
-        self._declare('rig_file', '', 'rig calibration YAML (empty: default_rig(binning))',
-                      **ro)
-        self._declare('binning', 2, 'default rig: 2 = 1280 x 1024, 1 = 2560 x 2048', **ro,
-                      integer_range=[IntegerRange(from_value=1, to_value=2, step=1)])
-        self._declare('scene_file', '', 'pipe scene YAML (empty: the scene parameters below)',
-                      **ro)
-        self._declare('radius', sd.radius, 'pipe outer radius, m', **ro,
-                      floating_point_range=float_range(0.005, 1.0))
-        self._declare('gap', sd.gap, 'I-groove gap, m', **ro,
-                      floating_point_range=float_range(0.0, 0.05))
-        self._declare('length', sd.length, 'length of each pipe, m', **ro,
-                      floating_point_range=float_range(0.01, 10.0))
-        self._declare('roughness', sd.roughness, 'RMS radial surface deviation, m', **ro,
-                      floating_point_range=float_range(0.0, 1e-3))
-        self._declare('roughness_length', sd.roughness_length, 'roughness correlation '
-                      'length, m', **ro, floating_point_range=float_range(1e-5, 1.0))
-        self._declare('roughness_seed', 0, 'seed of the roughness field', **ro)
-        self._declare('pipe_pose', IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, '
-                      'qw] (m); origin at the seam centre, z along the axis', **ro)
-        self._declare('initial_pose_from', 'features', "'features' (initial_features + "
-                      "initial_roll) or 'camera_pose' (initial_camera_pose)", **ro)
-        self._declare('initial_features', PAPER_INITIAL_FEATURES, 'initial [x_o, y_s, z_o, u, '
-                      'w] (m, m, m, -, -)', **ro)
-        self._declare('initial_roll', 0.0, 'initial roll about the pipe axis, rad', **ro)
-        self._declare('initial_camera_pose', IDENTITY_POSE, 'initial camera in world [x, y, z, '
-                      'qx, qy, qz, qw] (m)', **ro)
-        self._declare('amplitude_offset', 0.5, 'pattern offset A, fraction of full scale', **ro,
-                      floating_point_range=float_range(0.0, 1.0))
-        self._declare('amplitude', 0.5, 'pattern amplitude B, fraction of full scale', **ro,
-                      floating_point_range=float_range(0.0, 1.0))
-        self._declare('projector_dn', rd.projector_dn, 'signal of a white projector pixel at '
-                      'normal incidence, DN (8-bit scale)', **ro,
-                      floating_point_range=float_range(0.0, 1e4))
-        self._declare('ambient_dn', rd.ambient_dn, 'ambient signal on the pipe, DN', **ro,
-                      floating_point_range=float_range(0.0, 1e4))
-        self._declare('reference_distance', rd.reference_distance, 'inverse-square fall-off '
-                      'reference distance, m (0: off)', **ro,
-                      floating_point_range=float_range(0.0, 10.0))
-        self._declare('gamma', rd.gamma, 'projector gamma', **ro,
-                      floating_point_range=float_range(0.1, 5.0))
-        self._declare('gain', rd.gain, 'camera gain', **ro,
-                      floating_point_range=float_range(0.01, 100.0))
-        self._declare('black_level_dn', rd.black_level_dn, 'dark offset, DN', **ro,
-                      floating_point_range=float_range(0.0, 255.0))
-        self._declare('bit_depth', rd.bit_depth, '8 (mono8) or 12 (mono16, 0 .. 4095)', **ro,
-                      integer_range=[IntegerRange(from_value=8, to_value=12, step=4)])
-        self._declare('noise', True, 'add read and shot noise', **ro)
-        self._declare('read_noise_dn', nd.read_noise_dn, 'read noise std, DN', **ro,
-                      floating_point_range=float_range(0.0, 100.0))
-        self._declare('electrons_per_dn', nd.electrons_per_dn, 'e-/DN at gain 1 (0: no shot '
-                      'noise)', **ro, floating_point_range=float_range(0.0, 1e6))
-        self._declare('seed', -1, 'noise seed (-1: from the OS)', **ro)
-        self._declare('motion_source', 'twist', "'twist' (cmd_vel) or 'flange_pose' "
-                      '(sim/flange_pose)', **ro)
-        self._declare('cmd_timeout', 0.1, 'a cmd_vel command holds this long, s',
-                      floating_point_range=float_range(0.001, 10.0))
-        self._declare('integration_rate', 100.0, 'pose update and ground-truth publish rate, '
-                      'Hz', **ro, floating_point_range=float_range(1.0, 1000.0))
-        self._declare('freeze_pose_per_sequence', True, 'render all frames of a sequence at '
-                      'the pose of its first request (one ray trace per sequence)')
-        self._declare('world_frame', 'world', 'frame_id of poses in the world', **ro)
-
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
+                                         on_change=self._on_parameters_changed)
         self._rig = self._load_rig()
         self._scene = self._load_scene()
-        self._radiometry = Radiometry(
-            projector_dn=self._p('projector_dn'), ambient_dn=self._p('ambient_dn'),
-            reference_distance=self._p('reference_distance'), gamma=self._p('gamma'),
-            gain=self._p('gain'), black_level_dn=self._p('black_level_dn'),
-            bit_depth=self._p('bit_depth'))
-        noise = Noise(self._p('read_noise_dn'), self._p('electrons_per_dn')) \
-            if self._p('noise') else None
+        self._radiometry = self.parameters.build(Radiometry)
+        noise = self.parameters.build(Noise) if self._p('noise') else None
         self._motion_source = self._p('motion_source')
-        if self._motion_source not in MOTION_SOURCES:
-            raise ValueError(f'motion_source must be one of {", ".join(MOTION_SOURCES)}, '
-                             f'got {self._motion_source!r}')
         # the amplitudes matter; the set's groups are only a placeholder for the renderer
         pw = self._rig.projector.width
         self._pattern_set = PatternSet((PatternGroup(float(pw), 3),), pw,
@@ -145,7 +143,6 @@ class SimCamera(ParameterHelpers, Node):
         self._lock = threading.Lock()
         self._integrator = TwistIntegrator(self._initial_pose(), self._p('cmd_timeout'),
                                            time.monotonic())
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -188,16 +185,13 @@ class SimCamera(ParameterHelpers, Node):
 
     # -- parameters ------------------------------------------------------------------------
 
-    def _on_set_parameters(self, params):
-        for p in params:
-            if p.name == 'cmd_timeout':
-                if not (isinstance(p.value, float) and math.isfinite(p.value)
-                        and p.value > 0):
-                    return SetParametersResult(successful=False,
-                                               reason='cmd_timeout must be a number > 0 s')
-                with self._lock:
-                    self._integrator.timeout = p.value
-        return SetParametersResult(successful=True)
+    def _p(self, name):
+        return self.parameters[name]
+
+    def _on_parameters_changed(self, changed):
+        if 'cmd_timeout' in changed:
+            with self._lock:
+                self._integrator.timeout = changed['cmd_timeout']
 
     def _load_rig(self):
         path = self._p('rig_file')
@@ -207,11 +201,8 @@ class SimCamera(ParameterHelpers, Node):
         path = self._p('scene_file')
         if path:
             return load_scene(path)
-        return PipeScene(radius=self._p('radius'), gap=self._p('gap'),
-                         length=self._p('length'), roughness=self._p('roughness'),
-                         roughness_length=self._p('roughness_length'),
-                         roughness_seed=self._p('roughness_seed'),
-                         w_T_pipe=pose_from_vector(self._p('pipe_pose'), 'pipe_pose'))
+        return self.parameters.build(
+            PipeScene, w_T_pipe=vector_to_matrix(self._p('pipe_pose'), 'pipe_pose'))
 
     def _initial_pose(self):
         mode = self._p('initial_pose_from')
@@ -220,16 +211,15 @@ class SimCamera(ParameterHelpers, Node):
                                                              self._p('initial_roll'))
             return ground_truth.world_camera_pose(self._scene.w_T_pipe, c_T_pipe)
         if mode == 'camera_pose':
-            return pose_from_vector(self._p('initial_camera_pose'), 'initial_camera_pose')
+            return vector_to_matrix(self._p('initial_camera_pose'), 'initial_camera_pose')
         raise ValueError(f"initial_pose_from must be 'features' or 'camera_pose', "
                          f'got {mode!r}')
 
     # -- motion ----------------------------------------------------------------------------
 
     def _on_twist(self, msg):
-        xi = [msg.linear.x, msg.linear.y, msg.linear.z,
-              msg.angular.x, msg.angular.y, msg.angular.z]
         try:
+            xi = twist_from_msg(msg)
             with self._lock:
                 self._integrator.command(xi, time.monotonic())
         except ValueError as exc:
@@ -237,7 +227,7 @@ class SimCamera(ParameterHelpers, Node):
 
     def _on_flange(self, msg):
         try:
-            w_T_e = pose_from_msg(msg.pose, 'sim/flange_pose')
+            w_T_e = pose_to_matrix(msg.pose, 'sim/flange_pose')
         except ValueError as exc:
             self.get_logger().warning(f'sim/flange_pose ignored: {exc}')
             return
@@ -246,7 +236,7 @@ class SimCamera(ParameterHelpers, Node):
 
     def _on_set_pose(self, msg):
         try:
-            w_T_c = pose_from_msg(msg.pose, 'sim/set_camera_pose')
+            w_T_c = pose_to_matrix(msg.pose, 'sim/set_camera_pose')
         except ValueError as exc:
             self.get_logger().warning(f'sim/set_camera_pose ignored: {exc}')
             return
@@ -274,18 +264,13 @@ class SimCamera(ParameterHelpers, Node):
         pose = PoseStamped()
         pose.header.stamp = stamp
         pose.header.frame_id = self._p('world_frame')
-        pose_to_msg(w_T_c, pose.pose)
+        matrix_to_pose(w_T_c, pose.pose)
         self._pose_pub.publish(pose)
         s, reason = self._features_of(w_T_c)
         gt = ServoFeatures()
         gt.header.stamp = stamp
         gt.header.frame_id = self._rig.camera_frame
-        if not reason:
-            gt.x_o, gt.y_s, gt.z_o, gt.u, gt.w = (float(v) for v in s)
-        gt.valid = not reason
-        gt.reason = reason
-        gt.axis_stamp = stamp
-        gt.seam_stamp = stamp
+        array_to_features(s, valid=not reason, reason=reason, msg=gt)
         self._gt_pub.publish(gt)
 
     # -- camera ----------------------------------------------------------------------------
@@ -362,9 +347,7 @@ class SimCamera(ParameterHelpers, Node):
             msg = Image()
             msg.header.stamp = stamp
             msg.header.frame_id = self._rig.camera_frame
-            f = array_to_image_fields(img)
-            msg.height, msg.width, msg.encoding = f['height'], f['width'], f['encoding']
-            msg.is_bigendian, msg.step, msg.data = f['is_bigendian'], f['step'], f['data']
+            array_to_image(img, header=msg.header, msg=msg)
             try:
                 self._image_pub.publish(msg)
             except Exception as exc:           # the context may be shutting down
@@ -380,21 +363,9 @@ class SimCamera(ParameterHelpers, Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimCamera()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:               # a bad rig / scene file or parameter value
-        print(f'sim_camera: {exc}', file=sys.stderr)
-        return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the sim_camera (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(SimCamera, args, name='sim_camera')
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    raise SystemExit(main())

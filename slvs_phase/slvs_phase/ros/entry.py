@@ -1,0 +1,119 @@
+"""`run_node`: the one main() of every SLVS node.
+
+    def main(args=None):
+        return run_node(PhaseDecoder, args)
+
+rclpy init with `args`, node construction, spin, and the Jazzy shutdown idiom (except
+KeyboardInterrupt / ExternalShutdownException; finally destroy_node and try_shutdown),
+with two guarantees:
+
+- a bad value given at start-up (ParameterError, or any ValueError / TypeError raised
+  while the node is built: a malformed rig file, a missing path) prints ONE line,
+  '<node>: <sentence naming the parameter, the value and what is allowed>', on stderr
+  and the process exits with status 2;
+- SIGINT (Ctrl-C) and SIGTERM end the process with status 0 whatever it is doing. rclpy's
+  handler shuts the context down; Python's own handlers are replaced by a flag, so no
+  KeyboardInterrupt lands in the middle of construction or destroy_node, and the
+  executor's race with the shutdown (an RCLError 'failed to initialize wait set: the
+  given context is not valid' from a wait set built just after the handler ran) is
+  recognised by the context no longer being ok and taken as the shutdown it is.
+
+Console scripts call `sys.exit(main())`, so the returned status is the exit code.
+"""
+
+import signal
+import sys
+
+import rclpy
+from rclpy.executors import (
+    ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor)
+
+#: exit status for a refused start-up parameter (as argparse uses for bad arguments)
+EXIT_BAD_PARAMETER = 2
+
+
+class _Signals:
+    """Python-level SIGINT / SIGTERM handlers that only record (rclpy does the shutdown)."""
+
+    def __init__(self):
+        self.received = None
+        self._old = {}
+
+    def install(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        self.received = signum
+        # before rclpy.init (or after its handlers were removed) nobody else shuts down
+        try:
+            rclpy.try_shutdown()
+        except Exception:  # noqa: B902 - a signal handler must not raise
+            pass
+
+    def restore(self):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def run_node(node_factory, args=None, threads=None, name=None):
+    """Run one node until SIGINT / SIGTERM or an external shutdown; returns the exit status.
+
+    Parameters
+    ----------
+    node_factory : callable
+        Builds the node (usually the Node subclass), called after rclpy.init.
+    args : list of str, optional
+        Command line (rclpy.init's args; None: sys.argv).
+    threads : int, optional
+        None: a SingleThreadedExecutor; n: a MultiThreadedExecutor with n threads.
+    name : str, optional
+        Name printed before a start-up error (default: the factory's name).
+
+    Returns
+    -------
+    int
+        0 after a shutdown, 2 (EXIT_BAD_PARAMETER) when the node refused its start-up
+        parameters. Any other error propagates (a traceback, status 1).
+    """
+    label = name or getattr(node_factory, '__name__', 'node')
+    signals = _Signals()
+    signals.install()
+    rclpy.init(args=args)
+    context = rclpy.get_default_context()
+    node = executor = None
+    status = 0
+    try:
+        try:
+            node = node_factory()
+        except (ValueError, TypeError) as exc:
+            if not context.ok():
+                return 0                  # a signal came during construction
+            print(f'{label}: {exc}', file=sys.stderr, flush=True)
+            status = EXIT_BAD_PARAMETER
+            return status
+        if signals.received is not None or not context.ok():
+            return 0
+        if threads:
+            executor = MultiThreadedExecutor(num_threads=threads, context=context)
+        else:
+            executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # noqa: B902 - re-raised unless it is the shutdown race
+        if context.ok():
+            raise
+    finally:
+        if executor is not None:
+            try:
+                executor.shutdown(timeout_sec=2.0)
+            except Exception:  # noqa: B902 - the context may be gone already
+                if context.ok():
+                    raise
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        signals.restore()
+    return status
