@@ -19,9 +19,13 @@ def message_type(name):
     pkg, kind, cls = parts
     try:
         module = importlib.import_module(f'{pkg}.{kind}')
-        if not hasattr(module, cls) and '_' in cls:  # srv / action parts: ServoTo_Goal
-            outer, part = cls.rsplit('_', 1)
-            return getattr(getattr(module, outer), part)
+        if not hasattr(module, cls) and '_' in cls:
+            # srv / action parts: Capture_Request -> Capture.Request, ServoTo_Goal ->
+            # ServoTo.Goal, ServoTo_FeedbackMessage -> ServoTo.Impl.FeedbackMessage (the
+            # type of the action's feedback topic)
+            outer, part = cls.split('_', 1)
+            outer = getattr(module, outer)
+            return getattr(outer, part) if hasattr(outer, part) else getattr(outer.Impl, part)
         return getattr(module, cls)
     except (ImportError, AttributeError) as exc:
         raise ValueError(f'unknown message type {name!r}: {exc}') from exc

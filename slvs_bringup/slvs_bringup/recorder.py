@@ -9,6 +9,17 @@ stamped with the receive time. The bag is a rosbag2 version 9 bag with MCAP stor
 message definition (the .msg files of slvs_msgs from the ament index, the standard ones
 from rosbags' Jazzy type store) and its RIHS01 type hash.
 
+QoS: each topic is subscribed with a profile compatible with its publishers (best effort if
+any publisher is, transient local if all are, so latched topics such as camera_info are
+recorded whichever starts first, the recorder or the graph); when publishers appear or
+change, the subscription is re-made to match (a latched message re-delivered by that is
+written once). Every publisher's offered QoS goes into the bag (MCAP channel metadata and
+metadata.yaml `offered_qos_profiles`, as rosbag2 writes them), so `ros2 bag play` can
+re-latch. Action topics (`<action>/_action/feedback` and `status`) are recorded with their
+definitions. SIGINT and SIGTERM close the bag cleanly in any process state (also when a
+script starts the recorder in the background, where SIGINT arrives ignored); the bag's
+`custom_data` says how the recording ended and `info` prints it.
+
 Interruptions: the recorder closes the current MCAP chunk every `chunk_period` seconds
 and flushes it to disk. A recorder killed without cleanup leaves an MCAP file without its
 summary and no metadata.yaml; `repair` (run automatically by info / echo) keeps every
@@ -16,8 +27,11 @@ complete chunk and rewrites a proper bag, so the bag is readable up to its last 
 """
 
 import argparse
+import collections
 import glob
+import hashlib
 import os
+import re
 import shutil
 import signal
 import struct
@@ -27,15 +41,18 @@ import threading
 import time
 
 _MAGIC = b'\x89MCAP0\r\n'
+_BUILTIN_TYPES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
+                  'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'}
+_ACTION_PARTS = ('Goal', 'Result', 'Feedback')
 
 
-def slvs_msg_dirs():
-    """Folders of .msg files of the SLVS interface packages in the ament index."""
+def slvs_msg_dirs(kind='msg'):
+    """Folders of .msg (or .action: kind='action') files of the SLVS interface packages."""
     from ament_index_python.packages import get_package_share_directory, PackageNotFoundError
     out = []
     for pkg in ('slvs_msgs',):
         try:
-            d = os.path.join(get_package_share_directory(pkg), 'msg')
+            d = os.path.join(get_package_share_directory(pkg), kind)
         except PackageNotFoundError:
             continue
         if os.path.isdir(d):
@@ -43,8 +60,43 @@ def slvs_msg_dirs():
     return out
 
 
+def _qualify(text, pkg):
+    """Field types of a .action part made absolute ('ServoFeatures' -> 'pkg/ServoFeatures').
+
+    A relative type inside pkg/action/X would otherwise resolve to pkg/action/Type.
+    """
+    out = []
+    for line in text.splitlines():
+        m = re.match(r'^(\s*)([A-Za-z]\w*)(\S*)(\s.*)?$', line)
+        if m and m.group(2) not in _BUILTIN_TYPES and not m.group(3).startswith('/'):
+            line = f'{m.group(1)}{pkg}/{m.group(2)}{m.group(3)}{m.group(4) or ""}'
+        out.append(line)
+    return '\n'.join(out)
+
+
+def action_types(text, pkg, name):
+    """Type definitions (rosbags) of an action's parts and of its feedback topic's message.
+
+    `text` is the .action file; returns {'pkg/action/Name_Goal': ..., '_Result', '_Feedback',
+    '_FeedbackMessage'} (the feedback topic carries Name_FeedbackMessage: the goal id and
+    the feedback, as rosidl generates it).
+    """
+    from rosbags.typesys import get_types_from_msg
+    parts = re.split(r'^---[ \t]*$', text, flags=re.M)
+    if len(parts) != 3:
+        raise ValueError(f'{pkg}/action/{name}: expected 3 parts separated by ---, '
+                         f'found {len(parts)}')
+    out = {}
+    for part, body in zip(_ACTION_PARTS, parts):
+        out.update(get_types_from_msg(_qualify(body, pkg), f'{pkg}/action/{name}_{part}'))
+    out.update(get_types_from_msg(
+        f'unique_identifier_msgs/UUID goal_id\n{pkg}/action/{name}_Feedback feedback',
+        f'{pkg}/action/{name}_FeedbackMessage'))
+    return out
+
+
 def build_typestore():
-    """Build the Jazzy type store of rosbags plus every slvs_msgs message (.msg files)."""
+    """The Jazzy type store of rosbags plus every slvs_msgs message and action."""
     from rosbags.typesys import get_types_from_msg, get_typestore, Stores
     store = get_typestore(Stores.ROS2_JAZZY)
     add = {}
@@ -53,7 +105,63 @@ def build_typestore():
             with open(f) as fh:
                 add.update(get_types_from_msg(fh.read(), f'{pkg}/msg/{os.path.basename(f)[:-4]}'))
     store.register(add)
+    for pkg, d in slvs_msg_dirs('action'):
+        for f in sorted(glob.glob(os.path.join(d, '*.action'))):
+            with open(f) as fh:
+                store.register(action_types(fh.read(), pkg, os.path.basename(f)[:-7]))
     return store
+
+
+def message_definition(store, msgtype):
+    """(ros2msg definition text, RIHS01 hash) of `msgtype` as rosbag2 stores them.
+
+    rosbags generates definitions for 'pkg/msg/Type' names only; an action type is
+    generated under a stand-in msg name and the names put back.
+    """
+    rihs01 = store.hash_rihs01(msgtype)
+    if '/msg/' in msgtype:
+        return store.generate_msgdef(msgtype, ros_version=2)[0], rihs01
+    shadow = {}
+    for name, fields in store.fielddefs.items():
+        if '/action/' in name:
+            consts, items = fields
+            shadow[name.replace('/action/', '/msg/')] = (consts, [
+                (n, _shadow_desc(d)) for n, d in items])
+    store.register(shadow)
+    text = store.generate_msgdef(msgtype.replace('/action/', '/msg/'), ros_version=2)[0]
+    pkg = msgtype.split('/')[0]
+    return re.sub(rf'\b{pkg}/(\w+_(?:{"|".join(_ACTION_PARTS)}|FeedbackMessage))\b',
+                  rf'{pkg}/action/\1', text), rihs01
+
+
+def _shadow_desc(desc):
+    """A rosbags field description with every action type name moved to /msg/."""
+    if isinstance(desc, str):
+        return desc.replace('/action/', '/msg/')
+    if isinstance(desc, tuple):
+        return tuple(_shadow_desc(d) for d in desc)
+    return desc
+
+
+def offered_qos(info):
+    """A publisher's QoS (rclpy TopicEndpointInfo) as a rosbags Qos for the bag metadata."""
+    from rosbags.rosbag2.metadata import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                          QosReliability, QosTime)
+    q = info.qos_profile
+
+    def enum(cls, policy):
+        try:
+            return cls[policy.name.upper()]
+        except KeyError:
+            return cls.UNKNOWN
+
+    def dur(d):
+        ns = d.nanoseconds
+        return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
+    return Qos(enum(QosHistory, q.history), int(q.depth),
+               enum(QosReliability, q.reliability), enum(QosDurability, q.durability),
+               dur(q.deadline), dur(q.lifespan), enum(QosLiveliness, q.liveliness),
+               dur(q.liveliness_lease_duration), bool(q.avoid_ros_namespace_conventions))
 
 
 def _msgtype(name):
@@ -73,13 +181,18 @@ class BagRecorder:
         Bag folder to create (must not exist).
     topics : dict
         {topic: 'pkg/msg/Type' or None}; None types are taken from the graph once a
-        publisher appears (`poll_graph()` retries).
+        publisher appears (`poll_graph()` retries). Empty: record every topic seen.
     chunk_period : float
         Seconds between forced chunk flushes (the most an interruption loses).
     """
 
+    _DEPTH = 100
+    _RECENT = 32        # messages per topic remembered to drop re-delivered latched ones
+
     def __init__(self, node, bag_path, topics, chunk_period=1.0, typestore=None):
+        from rclpy.qos import DurabilityPolicy
         from rosbags.rosbag2 import StoragePlugin, Writer
+        self._transient_local = DurabilityPolicy.TRANSIENT_LOCAL
         self.node = node
         self.bag_path = os.fspath(bag_path)
         self.typestore = typestore or build_typestore()
@@ -89,8 +202,13 @@ class BagRecorder:
         self._writer.open()
         self._pending = {self._absolute(t): ty for t, ty in topics.items()}
         self.record_all = not topics
-        self._subs = {}
-        self._conns = {}
+        self._subs = {}          # topic -> (subscription, class, (reliability, durability))
+        self._types = {}         # topic -> 'pkg/msg/Type'
+        self._conns = {}         # topic -> rosbags Connection (made once a publisher is known)
+        self._qos_seen = {}      # topic -> set of offered profiles already in the metadata
+        self._recent = {}        # topic -> deque of digests of the last messages
+        self._latched = {}       # topic -> a publisher is transient local
+        self._skipped = set()    # topics not recordable here (warned once)
         self.counts = {}
         self._closed = False
         self._last_flush = time.monotonic()
@@ -102,12 +220,11 @@ class BagRecorder:
         return expand_topic_name(topic, self.node.get_name(), self.node.get_namespace())
 
     def poll_graph(self):
-        """Subscribe to pending topics whose type is now known (and, with --all, new ones)."""
-        from slvs_bringup import graph
+        """Subscribe to topics whose type is now known; match QoS to current publishers."""
         known = dict(self.node.get_topic_names_and_types())
         if self.record_all:
             for t in known:
-                if t not in self._subs and t not in self._pending \
+                if t not in self._subs and t not in self._pending and t not in self._skipped \
                         and not t.endswith(('/rosout', '/parameter_events')):
                     self._pending[t] = None
         for topic, ty in list(self._pending.items()):
@@ -116,37 +233,105 @@ class BagRecorder:
                 if not types:
                     continue
                 ty = types[0]
-            ty = _msgtype(ty)
             del self._pending[topic]
-            if ty not in self.typestore.fielddefs:
-                self.node.get_logger().warning(f'not recording {topic}: type {ty} has no '
-                                               f'message definition here')
-                continue
+            self._start(topic, _msgtype(ty))
+        for topic in list(self._subs):
+            self._match_publishers(topic)
+
+    def _start(self, topic, ty):
+        from slvs_bringup import graph
+        reason = None
+        if ty not in self.typestore.fielddefs:
+            reason = f'type {ty} has no message definition here'
+        else:
             try:
                 cls = graph.message_type(ty)
             except ValueError as exc:
-                self.node.get_logger().warning(f'not recording {topic}: {exc}')
-                continue
-            with self._lock:
-                self._conns[topic] = self._writer.add_connection(topic, ty,
-                                                                 typestore=self.typestore)
-                self.counts[topic] = 0
-            qos = graph.qos_for_topic(self.node, topic, depth=100)
-            self._subs[topic] = self.node.create_subscription(
-                cls, topic, lambda data, t=topic: self._on_msg(t, data), qos, raw=True)
-            self.node.get_logger().info(f'recording {topic} [{ty}]')
+                reason = str(exc)
+        if reason is not None:
+            self._skipped.add(topic)
+            self.node.get_logger().warning(f'not recording {topic}: {reason}')
+            return
+        with self._lock:
+            self._types[topic] = ty
+            self.counts[topic] = 0
+            self._recent[topic] = collections.deque(maxlen=self._RECENT)
+        self._subscribe(topic, cls)
+        self.node.get_logger().info(f'recording {topic} [{ty}]')
 
-    def _on_msg(self, topic, data):
-        stamp = self.node.get_clock().now().nanoseconds
+    def _subscribe(self, topic, cls):
+        from slvs_bringup import graph
+        qos = graph.qos_for_topic(self.node, topic, depth=self._DEPTH)
+        sub = self.node.create_subscription(
+            cls, topic, lambda data, t=topic: self._on_msg(t, data), qos, raw=True)
+        self._subs[topic] = (sub, cls, (qos.reliability, qos.durability))
+
+    def _match_publishers(self, topic):
+        """Re-subscribe when the publishers need another QoS; note their offered profiles."""
+        from slvs_bringup import graph
+        infos = self.node.get_publishers_info_by_topic(topic)
+        if not infos:
+            return
+        self._note_qos(topic, infos)
+        sub, cls, policies = self._subs[topic]
+        want = graph.qos_for_topic(self.node, topic, depth=self._DEPTH)
+        if (want.reliability, want.durability) != policies:
+            self.node.destroy_subscription(sub)
+            self._subscribe(topic, cls)
+            self.node.get_logger().info(
+                f'{topic}: subscription re-made for its publishers '
+                f'({want.reliability.name.lower()}, {want.durability.name.lower()})')
+
+    def _note_qos(self, topic, infos):
+        """Make the topic's connection (with the offered QoS) or add new publishers' QoS."""
+        profiles = [offered_qos(i) for i in infos]
+        self._latched[topic] = any(i.qos_profile.durability == self._transient_local
+                                   for i in infos)
         with self._lock:
             if self._closed:
                 return
-            self._writer.write(self._conns[topic], stamp, data)
+            conn = self._conns.get(topic)
+            if conn is None:
+                self._conns[topic] = self._connect(topic, profiles)
+                self._qos_seen[topic] = set(profiles)
+                return
+            for q in profiles:
+                if q not in self._qos_seen[topic]:
+                    # metadata.yaml is written from this list at close
+                    conn.ext.offered_qos_profiles.append(q)
+                    self._qos_seen[topic].add(q)
+
+    def _connect(self, topic, profiles):
+        ty = self._types[topic]
+        msgdef, rihs01 = message_definition(self.typestore, ty)
+        unique = list(dict.fromkeys(profiles))
+        return self._writer.add_connection(topic, ty, msgdef=msgdef, rihs01=rihs01,
+                                           offered_qos_profiles=unique)
+
+    def _on_msg(self, topic, data):
+        stamp = self.node.get_clock().now().nanoseconds
+        if topic not in self._conns:
+            self._note_qos(topic, self.node.get_publishers_info_by_topic(topic))
+        # a latched topic's history is re-delivered when its subscription is re-made
+        latched = self._latched.get(topic, False)
+        digest = hashlib.blake2b(memoryview(data), digest_size=16).digest() if latched else None
+        with self._lock:
+            if self._closed:
+                return
+            if latched:
+                recent = self._recent[topic]
+                if digest in recent:
+                    return
+                recent.append(digest)
+            conn = self._conns.get(topic)
+            if conn is None:           # publisher gone already: record it without a profile
+                conn = self._conns[topic] = self._connect(topic, [])
+                self._qos_seen[topic] = set()
+            self._writer.write(conn, stamp, data)
             self.counts[topic] += 1
 
     def _tick(self):
-        if self._pending or self.record_all:
-            self.poll_graph()
+        self.poll_graph()
         if time.monotonic() - self._last_flush >= self.chunk_period:
             self.flush()
 
@@ -162,15 +347,16 @@ class BagRecorder:
             os.fsync(storage.bio.fileno())
             self._last_flush = time.monotonic()
 
-    def close(self):
-        """Unsubscribe and finish the bag (summary, metadata.yaml)."""
+    def close(self, stopped_by='close'):
+        """Unsubscribe and finish the bag (summary, metadata.yaml with `stopped_by`)."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
         self._timer.cancel()
-        for sub in self._subs.values():
+        for sub, _, _ in self._subs.values():
             self.node.destroy_subscription(sub)
+        self._writer.set_custom_data('slvs.stopped_by', str(stopped_by))
         self._writer.close()
 
 
@@ -327,8 +513,16 @@ def _cmd_record(ns):
         return 1
     context = rclpy.Context()
     rclpy.init(context=context, args=['--ros-args', '--disable-rosout-logs'])
-    # SIGTERM closes the bag like Ctrl-C does
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown(context=context))
+    # Our own handlers for both signals: a script that starts the recorder in the background
+    # hands it SIGINT ignored, and rclpy installs none for a non-default context.
+    stop = threading.Event()
+    stopped_by = ['duration' if ns.duration else 'close']
+
+    def on_signal(signum, _frame):
+        stopped_by[0] = signal.Signals(signum).name
+        stop.set()
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     node = rclpy.create_node(f'slvs_bag_recorder_{os.getpid()}', namespace=ns.namespace,
                              context=context, start_parameter_services=False)
     ex = SingleThreadedExecutor(context=context)
@@ -337,17 +531,27 @@ def _cmd_record(ns):
     print(f'recording to {out} (Ctrl-C to stop)', flush=True)
     end = time.monotonic() + ns.duration if ns.duration else None
     try:
-        while context.ok() and (end is None or time.monotonic() < end):
+        while not stop.is_set() and context.ok() and (end is None or time.monotonic() < end):
             ex.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        stopped_by[0] = 'SIGINT'
     finally:
-        rec.close()
+        rec.close(stopped_by[0])
+        ex.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     total = sum(rec.counts.values())
-    print(f'wrote {total} messages on {len(rec.counts)} topics to {out}', flush=True)
+    print(f'wrote {total} messages on {len(rec.counts)} topics to {out} '
+          f'(stopped by {stopped_by[0]})', flush=True)
     return 0
+
+
+def _custom_data(bag_path):
+    """The `custom_data` of a bag's metadata.yaml ({} when there is none)."""
+    import yaml
+    with open(os.path.join(bag_path, 'metadata.yaml')) as f:
+        meta = yaml.safe_load(f) or {}
+    return meta.get('rosbag2_bagfile_information', {}).get('custom_data') or {}
 
 
 def _cmd_info(ns):
@@ -361,9 +565,14 @@ def _cmd_info(ns):
         print('storage:  mcap')
         print(f'duration: {r.duration / 1e9:.3f} s')
         print(f'messages: {r.message_count}')
+        custom = _custom_data(ns.bag)
+        print(f'stopped:  {custom.get("slvs.stopped_by", "unknown (no clean stop recorded)")}')
         for c in sorted(r.connections, key=lambda c: c.topic):
             has_def = 'definition' if c.msgdef.data else 'NO definition'
-            print(f'  {c.topic} [{c.msgtype}] {c.msgcount} messages, {has_def}')
+            qos = ', '.join(f'{q.reliability.name.lower()}/{q.durability.name.lower()}'
+                            for q in c.ext.offered_qos_profiles) or 'none recorded'
+            print(f'  {c.topic} [{c.msgtype}] {c.msgcount} messages, {has_def}; '
+                  f'offered QoS: {qos}')
     return 0
 
 

@@ -145,3 +145,163 @@ def test_killed_recorder_leaves_a_bag_readable_up_to_the_last_chunk(tmp_path):
                           '/slvs/features', '--count', '2'],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and 'x_o: 0.01' in out.stdout, out.stderr
+
+
+def _latched_qos():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def _info(k):
+    from sensor_msgs.msg import CameraInfo
+    return CameraInfo(height=1024, width=1280 + k, distortion_model='plumb_bob',
+                      d=[0.0] * 5, k=[1.0] * 9)
+
+
+def _metadata_topics(bag):
+    import yaml
+    with open(os.path.join(bag, 'metadata.yaml')) as f:
+        meta = yaml.safe_load(f)['rosbag2_bagfile_information']
+    return {t['topic_metadata']['name']: t for t in meta['topics_with_message_count']}, meta
+
+
+@pytest.mark.process
+@pytest.mark.parametrize('order', ['graph_first', 'recorder_first'])
+def test_record_all_gets_latched_topics_and_their_offered_qos(tmp_path, order):
+    """`--all` records a transient-local topic whichever starts first (issue 17)."""
+    from sensor_msgs.msg import CameraInfo
+    bag = str(tmp_path / 'latched')
+    with RosPeer('bag_latched') as peer:
+        rc = None
+        if order == 'recorder_first':
+            rc = _RecorderContext(bag, {})
+            # a subscriber alone makes the topic known before any publisher exists
+            peer.node.create_subscription(CameraInfo, 'camera/camera_info', lambda m: None, 1)
+            rc.spin_until(lambda: '/slvs/camera/camera_info' in rc.rec.counts, 10.0)
+        pub = peer.node.create_publisher(CameraInfo, 'camera/camera_info', _latched_qos())
+        pub.publish(_info(0))
+        vel = peer.node.create_publisher(Twist, 'cmd_vel', 10)
+        try:
+            if rc is None:
+                rc = _RecorderContext(bag, {})
+            rc.spin_until(lambda: rc.rec.counts.get('/slvs/camera/camera_info', 0) >= 1
+                          and '/slvs/cmd_vel' in rc.rec.counts, 15.0)
+            rc.spin_until(lambda: vel.get_subscription_count() >= 1, 10.0)
+            vel.publish(Twist())
+            rc.spin_until(lambda: rc.rec.counts.get('/slvs/cmd_vel', 0) >= 1, 10.0)
+            # more graph polls (every 0.2 s here): a re-made subscription must not record
+            # the latched message twice
+            polls = [0]
+            rc.node.create_timer(0.2, lambda: polls.__setitem__(0, polls[0] + 1))
+            rc.spin_until(lambda: polls[0] >= 5, 10.0)
+        finally:
+            if rc is not None:
+                rc.close()
+    topics, meta = _metadata_topics(bag)
+    info = topics['/slvs/camera/camera_info']
+    assert info['message_count'] == 1
+    profiles = info['topic_metadata']['offered_qos_profiles']
+    assert profiles and profiles[0]['durability'] == 'transient_local'
+    assert profiles[0]['reliability'] == 'reliable'
+    assert topics['/slvs/cmd_vel']['topic_metadata']['offered_qos_profiles'][0][
+        'durability'] == 'volatile'
+    assert meta['custom_data'] == {'slvs.stopped_by': 'close'}
+    # the MCAP channel carries the same profiles (what ros2 bag play reads to re-latch)
+    _, channels, msgs = recorder.scan_mcap(glob.glob(os.path.join(bag, '*.mcap'))[0])
+    chan = {c[1]: c[3] for c in channels.values()}
+    assert 'transient_local' in chan['/slvs/camera/camera_info']['offered_qos_profiles']
+    got = [deserialize_message(d, CameraInfo) for cid, _, d in msgs
+           if channels[cid][1] == '/slvs/camera/camera_info']
+    assert got == [_info(0)]
+
+
+def test_action_types_match_what_rosidl_generated():
+    """Action feedback can be recorded: its types hash as rosidl hashed them."""
+    store = recorder.build_typestore()
+    share = get_package_share_directory('slvs_msgs')
+    with open(os.path.join(share, 'action', 'ServoTo.json')) as f:
+        want = {t['type_name']: t['hash_string'] for t in json.load(f)['type_hashes']}
+    for part in ('Goal', 'Result', 'Feedback', 'FeedbackMessage'):
+        name = f'slvs_msgs/action/ServoTo_{part}'
+        msgdef, rihs01 = recorder.message_definition(store, name)
+        assert rihs01 == want[name]
+        assert msgdef.strip()
+    msgdef, _ = recorder.message_definition(store, 'slvs_msgs/action/ServoTo_FeedbackMessage')
+    assert msgdef.startswith('unique_identifier_msgs/UUID goal_id\n'
+                             'slvs_msgs/action/ServoTo_Feedback feedback')
+    assert 'MSG: slvs_msgs/action/ServoTo_Feedback' in msgdef
+    assert 'MSG: geometry_msgs/Twist' in msgdef
+    with pytest.raises(ValueError, match='3 parts'):
+        recorder.action_types('int32 a\n---\nint32 b', 'p', 'Bad')
+
+
+@pytest.mark.process
+def test_action_feedback_and_status_are_recorded(tmp_path):
+    from action_msgs.msg import GoalStatusArray
+    from slvs_msgs.action import ServoTo
+    bag = str(tmp_path / 'action')
+    topic = '/slvs/servo/servo_to/_action/feedback'
+    with RosPeer('bag_action') as peer:
+        fb = peer.node.create_publisher(ServoTo.Impl.FeedbackMessage, topic, 10)
+        st = peer.node.create_publisher(GoalStatusArray, '/slvs/servo/servo_to/_action/status',
+                                        _latched_qos())
+        st.publish(GoalStatusArray())
+        rc = _RecorderContext(bag, {})
+        try:
+            rc.spin_until(lambda: topic in rc.rec.counts, 15.0)
+            rc.spin_until(lambda: fb.get_subscription_count() >= 1, 10.0)
+            msg = ServoTo.Impl.FeedbackMessage()
+            msg.feedback.iteration = 7
+            msg.feedback.twist.linear.x = 0.001
+            fb.publish(msg)
+            rc.spin_until(lambda: rc.rec.counts.get(topic, 0) >= 1
+                          and rc.rec.counts.get('/slvs/servo/servo_to/_action/status', 0), 10.0)
+        finally:
+            rc.close()
+    got = [deserialize_message(bytes(d), ServoTo.Impl.FeedbackMessage)
+           for t, _, _, d in recorder.read_bag(bag, [topic])]
+    assert [m.feedback.iteration for m in got] == [7]
+    assert got[0].feedback.twist.linear.x == 0.001
+
+
+@pytest.mark.process
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_recorder_started_in_the_background_stops_on_signal(tmp_path, sig):
+    """A script's background job gets SIGINT ignored; the recorder still closes its bag."""
+    bag = str(tmp_path / 'bg')
+    cmd = [sys.executable, '-m', 'slvs_bringup.recorder', 'record', '-o', bag,
+           'features:slvs_msgs/msg/ServoFeatures']
+
+    def ignore_sigint():            # what a non-interactive shell does for `cmd &`
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            preexec_fn=ignore_sigint)
+    try:
+        with RosPeer('bag_pub_bg') as peer:
+            pub = peer.node.create_publisher(ServoFeatures, 'features', 10)
+            peer.wait_for_subscribers(pub, 1, 20.0)
+            pub.publish(_features(2))
+            mcap = os.path.join(bag, 'bg.mcap')
+            # the recorder flushes a chunk every second: wait for the message on disk
+
+            def flushed():
+                try:
+                    return len(recorder.scan_mcap(mcap)[2]) >= 1
+                except (OSError, ValueError):      # not created or not flushed yet
+                    return False
+            wait_until(flushed, 20.0, what='the message on disk')
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0
+    assert f'stopped by {sig.name}' in out
+    assert recorder.bag_is_complete(bag)
+    info = subprocess.run([sys.executable, '-m', 'slvs_bringup.recorder', 'info', bag],
+                          capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0, info.stderr
+    assert f'stopped:  {sig.name}' in info.stdout
+    assert 'offered QoS: reliable/volatile' in info.stdout
