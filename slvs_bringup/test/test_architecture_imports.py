@@ -31,7 +31,8 @@ KNOWN_KERNEL_CIRCLES = {
 #: slvs_bringup modules that are ROS tools by nature (graph start-up, recording, the
 #: path optimiser's ROS client, test harness); everything else in the project is a core
 ROS_TOOLS = {
-    'slvs_bringup.cli', 'slvs_bringup.graph', 'slvs_bringup.path_optimizer',
+    'slvs_bringup.cli', 'slvs_bringup.fuzz', 'slvs_bringup.graph',
+    'slvs_bringup.path_optimizer',
     'slvs_bringup.recorder', 'slvs_bringup.rosutil', 'slvs_bringup.simrun',
     'slvs_bringup.supervisor', 'slvs_bringup.testing', 'slvs_bringup.bringup',
     'slvs_bringup.demo',
