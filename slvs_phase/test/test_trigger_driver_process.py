@@ -138,7 +138,7 @@ def test_bad_start_up_parameters_exit_with_the_reason():
 
 def _decoder_node_landed():
     from slvs_phase.nodes import phase_decoder
-    return hasattr(phase_decoder, 'PARAMETERS')
+    return hasattr(phase_decoder, 'PhaseDecoder')
 
 
 @pytest.mark.process
