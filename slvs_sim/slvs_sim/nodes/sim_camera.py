@@ -110,11 +110,15 @@ def twist_from_msg(msg):
     xi = twist_to_array(msg)
     if not np.all(np.isfinite(xi)):
         raise ValueError(f'twist components must be finite, got {xi.tolist()}')
-    v, w = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
+    # components first: the norm of 1e300s overflows
+    v = float(np.max(np.abs(xi[:3])))
+    w = float(np.max(np.abs(xi[3:])))
+    if v <= MAX_TWIST_LINEAR_SPEED and w <= MAX_TWIST_ANGULAR_SPEED:
+        v, w = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
     if v > MAX_TWIST_LINEAR_SPEED or w > MAX_TWIST_ANGULAR_SPEED:
-        raise ValueError(f'twist |v| = {v:.3g} m/s, |omega| = {w:.3g} rad/s beyond the '
-                         f'bounds {MAX_TWIST_LINEAR_SPEED} m/s, {MAX_TWIST_ANGULAR_SPEED} '
-                         f'rad/s')
+        raise ValueError(f'twist beyond the bounds |v| <= {MAX_TWIST_LINEAR_SPEED} m/s, '
+                         f'|omega| <= {MAX_TWIST_ANGULAR_SPEED} rad/s (largest: {v:.3g} m/s, '
+                         f'{w:.3g} rad/s)')
     return xi
 
 
