@@ -35,9 +35,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from slvs_bringup import path_io, rapid
 from slvs_bringup.result_store import PointResultStore
-from slvs_bringup.rosutil import (GraphPeer, matrix_to_pose_msg, pose_msg_to_matrix,
-                                  wait_future, wait_until)
+from slvs_bringup.rosutil import GraphPeer, wait_future, wait_until
 from slvs_phase.calibration import atomic_write_text, load_rig, pose_to_dict
+from slvs_phase.ros.conversions import (matrix_to_pose as matrix_to_pose_msg,
+                                        pose_to_matrix as pose_msg_to_matrix)
 import yaml
 
 

@@ -1,45 +1,13 @@
 """Small rclpy helpers of the bringup package.
 
-A private-context peer node, pose conversions, bounded waits on futures.
+A private-context peer node and bounded waits on futures (message conversions:
+slvs_phase.ros.conversions).
 """
 
 import threading
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
-
-def pose_to_vector(T):
-    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose (the layout of the sim parameters)."""
-    T = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return [float(v) for v in T[:3, 3]] + [float(v) for v in q]
-
-
-def pose_from_vector(v):
-    v = np.asarray(v, dtype=np.float64)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:7] / np.linalg.norm(v[3:7])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
-def pose_msg_to_matrix(pose):
-    """geometry_msgs/Pose -> 4 x 4."""
-    p, q = pose.position, pose.orientation
-    return pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w])
-
-
-def matrix_to_pose_msg(T, pose=None):
-    """4 x 4 -> geometry_msgs/Pose (filled in place when given)."""
-    from geometry_msgs.msg import Pose
-    pose = Pose() if pose is None else pose
-    v = pose_to_vector(T)
-    pose.position.x, pose.position.y, pose.position.z = v[:3]
-    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
-     pose.orientation.w) = v[3:]
-    return pose
 
 
 class GraphPeer:

@@ -16,9 +16,11 @@ from slvs_bringup import bringup, evaluation, path_io
 from slvs_bringup.path_optimizer import (_LatestPose, CellError, PathOptimizer, pose_close,
                                          RapidCell, ServoClient, SimCameraCell,
                                          SimRapidController)
-from slvs_bringup.rosutil import GraphPeer, matrix_to_pose_msg, pose_to_vector, wait_until
+from slvs_bringup.rosutil import GraphPeer, wait_until
 from slvs_bringup.supervisor import Supervisor
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.ros.conversions import (matrix_to_pose as matrix_to_pose_msg,
+                                        matrix_to_vector as pose_to_vector)
 
 
 def demo_path(n_points, step_deg=5.0):
