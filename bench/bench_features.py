@@ -27,10 +27,12 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import default_rig, make_pose, Rig
-from slvs_phase.cylinder import pose_for_features, render_phase_map
+from slvs_phase.calibration import default_rig, Rig
+from slvs_phase.cylinder import render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.features import pose_from_features
 from slvs_phase.generatrix import GeneratrixParams
+from slvs_phase.geometry import make_pose
 
 from machine import print_machine  # bench/machine.py (beside this script)
 
@@ -84,7 +86,7 @@ def speed(repeat):
     for binning in (1, 2):
         rig = default_rig(binning)
         for name, s in (('desired', DESIRED), ('initial', INITIAL)):
-            up = render_phase_map(rig, pose_for_features(s))
+            up = render_phase_map(rig, pose_from_features(s))
             up = (up + rng.normal(0, 0.1, up.shape)).astype(np.float32)
             base, _, base_cpu = median_time(lambda: int(np.isfinite(up).sum()), repeat, True)
             line = [f'{rig.camera.width} x {rig.camera.height} {name}: plain pass '
@@ -111,7 +113,7 @@ def accuracy(n, rigs, variants):
         ren = Renderer(rig, PipeScene(), ps, noise=Noise())
         for pose_name, s in (('desired', DESIRED), ('initial', INITIAL)):
             rng = np.random.default_rng(2024)
-            T = gt.camera_pose_for_features(s, roll=0.3)
+            T = pose_from_features(s, roll=0.3)
             geom = ren.geometry(T)
             true = gt.features(T)
             d0 = np.array([true[3], 1.0, true[4]])

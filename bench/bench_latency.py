@@ -34,8 +34,8 @@ import numpy as np
 
 def render_sequences(binning):
     from slvs_phase.calibration import default_rig
+    from slvs_phase.features import pose_from_features
     from slvs_phase.patterns import default_pattern_set
-    from slvs_sim.ground_truth import camera_pose_for_features
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
     rig = default_rig(binning)
@@ -46,7 +46,7 @@ def render_sequences(binning):
     s_b = s_a + [0.002, 0.001, -0.002, 0.01, -0.01]
     seqs = []
     for s in (s_a, s_b):
-        _, frames = renderer.render(camera_pose_for_features(s), rng)
+        _, frames = renderer.render(pose_from_features(s), rng)
         seqs.append(frames)
     return rig, ps, seqs, s_a
 

@@ -68,8 +68,8 @@ def main():
     from slvs_bringup.simrun import SimRun
     from slvs_phase.decode import decode
     from slvs_phase.extraction import extract
+    from slvs_phase.features import pose_from_features
     from slvs_phase.patterns import default_pattern_set
-    from slvs_sim.ground_truth import camera_pose_for_features
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
 
@@ -80,7 +80,7 @@ def main():
     rig = sim.scenario.rig_nominal
     ps = default_pattern_set()
     frames = Renderer(rig, PipeScene(), ps).render(
-        camera_pose_for_features([0.05, 0.0, 0.45, 0.0, 0.0]), np.random.default_rng(0))[1]
+        pose_from_features([0.05, 0.0, 0.45, 0.0, 0.0]), np.random.default_rng(0))[1]
     decode(frames, ps)
     t = []
     for _ in range(3):

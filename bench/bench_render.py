@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 from slvs_phase.calibration import default_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.patterns import default_pattern_set
-from slvs_sim import ground_truth
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import PipeScene
 
@@ -87,7 +87,7 @@ def main():
     repeat = 1 if a.quick else 3
     ps = default_pattern_set()
     scene = PipeScene()
-    c_T_pipe = ground_truth.camera_pose_for_features(S_DESIRED)
+    c_T_pipe = pose_from_features(S_DESIRED)
     print(f'slvs_sim renderer, {ps.count} frames, desired pose, best of {repeat} (ms)')
     for binning in ((2,) if a.quick else (2, 1)):
         rig = default_rig(binning)

@@ -30,23 +30,23 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 
 import matplotlib
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from slvs_phase.calibration import atomic_write_text, default_rig  # noqa: E402
+from slvs_phase import atomic  # noqa: E402
+from slvs_phase.calibration import default_rig  # noqa: E402
 from slvs_phase.decode import decode  # noqa: E402
 from slvs_phase.extraction import extract, ExtractionParams  # noqa: E402
+from slvs_phase.features import angle_error, axis_direction, pose_from_features  # noqa: E402
 from slvs_phase.patterns import default_pattern_set  # noqa: E402
 from slvs_servo.control import (ControlLaw, InteractionChoice, ServoSession,  # noqa: E402
                                 SessionState, StopCriteria)
-from slvs_servo.features import angle_error, axis_direction  # noqa: E402
 from slvs_servo.gains import ConstantGain  # noqa: E402
-from slvs_sim.ground_truth import (camera_pipe_pose, camera_pose_for_features,  # noqa: E402
-                                   features, torch_errors, world_camera_pose)
+from slvs_sim.ground_truth import (camera_pipe_pose, features, torch_errors,  # noqa: E402
+                                   world_camera_pose)
 from slvs_sim.motion import integrate_twist  # noqa: E402
 from slvs_sim.render import Noise, Renderer  # noqa: E402
 from slvs_sim.scene import PipeScene  # noqa: E402
@@ -107,7 +107,7 @@ def run_servo(pipeline, choice, config, criteria, s0=S_0, s_star=S_STAR):
                      config['max_angular_speed'])
     session = ServoSession(s_star, law, criteria)
     w_T_pipe = pipeline.scene.w_T_pipe
-    w_T_c = world_camera_pose(w_T_pipe, camera_pose_for_features(s0))
+    w_T_c = world_camera_pose(w_T_pipe, pose_from_features(s0))
     curves = {k: [] for k in ('e_measured', 'e_true', 'twist', 'camera_position',
                               'torch_distance', 'torch_angle_error', 'angle_error_true')}
     while True:
@@ -155,7 +155,7 @@ def overshoot(e):
 
 def feature_noise(pipeline, s_star=S_STAR, n=12):
     """Standard deviation of each measured feature at s* and the RMS angle noise (rad)."""
-    c_T_pipe = camera_pose_for_features(s_star)
+    c_T_pipe = pose_from_features(s_star)
     samples = []
     for _ in range(n):
         s, valid, reason = pipeline.measure(c_T_pipe)
@@ -175,9 +175,9 @@ def pipeline_jacobian(pipeline, s, h_lin=1e-3, h_ang=math.radians(0.2)):
 
     Returns (J (5, 6), L (5, 6), relative error max|J - L| / max|L|, per-column errors).
     """
+    from slvs_phase.geometry import se3_exp
     from slvs_servo.interaction import interaction_matrix
-    from slvs_sim.motion import se3_exp
-    c_T_pipe = camera_pose_for_features(s)
+    c_T_pipe = pose_from_features(s)
     J = np.zeros((5, 6))
     for i in range(6):
         h = h_lin if i < 3 else h_ang
@@ -193,16 +193,7 @@ def pipeline_jacobian(pipeline, s, h_lin=1e-3, h_ang=math.radians(0.2)):
 
 
 def _save(fig, path):
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix='.tmp-', suffix='.png', dir=d)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic.write(path, lambda f: fig.savefig(f, format='png', dpi=110))
     plt.close(fig)
 
 
@@ -258,7 +249,7 @@ def plot_trajectory(runs, path, title):
         ax.plot(p[:, 0], p[:, 1], p[:, 2], '.-', ms=3, label=f"L {run['choice']}")
     p0 = np.array(runs[0]['camera_position'][0]) * 1e3
     ax.scatter(*p0, color='k', marker='o', label='start')
-    goal = world_camera_pose(np.eye(4), camera_pose_for_features(S_STAR))[:3, 3] * 1e3
+    goal = world_camera_pose(np.eye(4), pose_from_features(S_STAR))[:3, 3] * 1e3
     ax.scatter(*goal, color='r', marker='*', s=80, label='a desired pose (roll free)')
     ax.set_xlabel('x, mm')
     ax.set_ylabel('y, mm')
@@ -396,7 +387,7 @@ def main(argv=None):
     plot_best(rows, os.path.join(args.out, 'best_vs_paper.png'))
     report['part_b'] = part_b
     report['seconds'] = time.perf_counter() - t_start
-    atomic_write_text(os.path.join(args.out, 'fig8.json'), json.dumps(report, indent=1))
+    atomic.write_text(os.path.join(args.out, 'fig8.json'), json.dumps(report, indent=1))
     os.chmod(os.path.join(args.out, 'fig8.json'), 0o644)
     print(f'wrote {args.out} in {report["seconds"]:.0f} s')
     return 0

@@ -16,25 +16,8 @@ from dataclasses import dataclass, field, replace
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-from slvs_phase.calibration import default_rig, make_pose, pose_from_dict, pose_to_dict, Rig
-
-
-def features_from_c_T_pipe(c_T_pipe):
-    """Features s = [x_o, y_s, z_o, u, w] of the pipe pose in the camera frame.
-
-    See docs/CONVENTIONS.md.
-
-    Raises ValueError when the pipe axis is parallel to the camera plane y = 0 (d_y = 0),
-    where the parametrisation has no meaning.
-    """
-    T = np.asarray(c_T_pipe, dtype=np.float64)
-    P, d = T[:3, 3], T[:3, 2]
-    if abs(d[1]) < 1e-9:
-        raise ValueError('the pipe axis is perpendicular to the camera y axis; the features '
-                         '(u, w per unit y) are undefined')
-    u, w = d[0] / d[1], d[2] / d[1]
-    return np.array([P[0] - u * P[1], P[1], P[2] - w * P[1], u, w])
+from slvs_phase.calibration import default_rig, pose_from_dict, pose_to_dict, Rig
+from slvs_phase.geometry import make_pose, rotation_exp
 
 
 def line_measures(p_torch, d_torch, p_pipe, d_pipe):
@@ -109,7 +92,7 @@ def perturb_pose(T, rng, position, angle, keep_z=False):
     z = T[:3, 2] if keep_z else None
     out = T.copy()
     axis = random_vector(rng, 1.0, perpendicular_to=(0.0, 0.0, 1.0) if keep_z else None)
-    out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(axis * angle).as_matrix()
+    out[:3, :3] = T[:3, :3] @ rotation_exp(axis * angle)
     out[:3, 3] = T[:3, 3] + random_vector(rng, position, perpendicular_to=z)
     return out
 

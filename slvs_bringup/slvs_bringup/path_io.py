@@ -29,8 +29,10 @@ import math
 import os
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-from slvs_phase.calibration import atomic_write_text, make_pose, pose_from_dict, pose_to_dict
+from slvs_phase.atomic import write_text
+from slvs_phase.calibration import pose_from_dict, pose_to_dict
+from slvs_phase.geometry import matrix_to_quaternion
+from slvs_phase.torch_pose import torch_pose_on_pipe
 import yaml
 
 CSV_FIELDS = ('name', 'angle', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
@@ -81,26 +83,16 @@ class TorchPath:
         return self.points[k]
 
     def fingerprint(self):
-        """A short text that changes when any pose changes (for resume safety)."""
+        """A short text that changes when any pose changes (for resume safety).
+
+        Values are rounded to 1e-9 and -0.0 counted as 0.0, so that a path read back from
+        its file (quaternions, rounding ~1e-16) has the fingerprint of the path written.
+        """
         h = hashlib.sha256()
         for p in self.points:
             h.update(p.name.encode())
-            h.update(np.round(np.append(p.pipe_T_t.ravel(), p.angle), 9).tobytes())
+            h.update((np.round(np.append(p.pipe_T_t.ravel(), p.angle), 9) + 0.0).tobytes())
         return f'{len(self.points)}:{h.hexdigest()[:16]}'
-
-
-def torch_pose_at(angle, tcp_axis_distance=0.0):
-    """The ideal torch pose `pipe_T_t` at `angle` (rad) about the pipe axis.
-
-    The TCP sits `tcp_axis_distance` (m) from the axis on the radial line at `angle` in the
-    seam plane z = 0; its z axis points radially inward (at the axis), its y axis along
-    the pipe axis (+z of the pipe), so the pipe runs along the camera's image columns.
-    """
-    c, s = math.cos(angle), math.sin(angle)
-    z_t = np.array([-c, -s, 0.0])
-    y_t = np.array([0.0, 0.0, 1.0])
-    x_t = np.cross(y_t, z_t)
-    return make_pose(np.column_stack([x_t, y_t, z_t]), -tcp_axis_distance * z_t)
 
 
 def circumferential_path(n_points, step=math.radians(5.0), start=0.0, tcp_axis_distance=0.0):
@@ -110,7 +102,7 @@ def circumferential_path(n_points, step=math.radians(5.0), start=0.0, tcp_axis_d
     pts = []
     for k in range(n_points):
         a = start + k * step
-        pts.append(PathPoint(f'p{k:03d}', a, torch_pose_at(a, tcp_axis_distance)))
+        pts.append(PathPoint(f'p{k:03d}', a, torch_pose_on_pipe(a, tcp_axis_distance)))
     return TorchPath(pts)
 
 
@@ -185,7 +177,7 @@ def poses_to_csv_text(names, angles, poses, extra=None):
     w = csv.writer(out, lineterminator='\n')
     w.writerow(CSV_FIELDS + tuple(extra))
     for k, (n, a, T) in enumerate(zip(names, angles, poses)):
-        q = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()
+        q = matrix_to_quaternion(np.asarray(T)[:3, :3])
         w.writerow([n, repr(float(a))] + [repr(float(v)) for v in np.asarray(T)[:3, 3]]
                    + [repr(float(v)) for v in q] + [extra[c][k] for c in extra])
     return out.getvalue()
@@ -199,4 +191,4 @@ def save_path(filename, path):
                                  [p.pipe_T_t for p in path])
     else:
         text = yaml.safe_dump(path_to_dict(path), sort_keys=False)
-    atomic_write_text(filename, text)
+    write_text(filename, text)

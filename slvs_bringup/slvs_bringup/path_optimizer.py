@@ -37,7 +37,8 @@ from slvs_bringup import path_io, rapid
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.rosutil import (GraphPeer, matrix_to_pose_msg, pose_msg_to_matrix,
                                   wait_future, wait_until)
-from slvs_phase.calibration import atomic_write_text, load_rig, pose_to_dict
+from slvs_phase.atomic import write_text as atomic_write_text
+from slvs_phase.calibration import load_rig, pose_to_dict
 import yaml
 
 

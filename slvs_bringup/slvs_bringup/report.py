@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 from slvs_bringup.evaluation import PAPER_IMPROVEMENT
-from slvs_phase.calibration import atomic_write_text
+from slvs_phase import atomic
 
 
 def _mm(v):
@@ -131,12 +131,8 @@ def plot_convergence(filename, trace, title='one path point'):
 
 
 def _save(fig, filename):
-    """Save a figure atomically (temp name + rename)."""
-    d = os.path.dirname(os.path.abspath(filename))
-    os.makedirs(d, exist_ok=True)
-    tmp = os.path.join(d, '.' + os.path.basename(filename) + '.tmp.png')
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, filename)
+    """Save a figure atomically (slvs_phase.atomic), as PNG."""
+    atomic.write(filename, lambda f: fig.savefig(f, format='png', dpi=110))
 
 
 def _jsonable(x):
@@ -169,7 +165,7 @@ def write_report(folder, names, rows, summary, trace=None, trace_name='', meta=N
     data = {'meta': meta or {}, 'summary': summary,
             'points': [dict(name=n, **r) for n, r in zip(names, rows)],
             'paper_improvement': PAPER_IMPROVEMENT}
-    atomic_write_text(out['json'], json.dumps(_jsonable(data), indent=1) + '\n')
+    atomic.write_text(out['json'], json.dumps(_jsonable(data), indent=1) + '\n')
     imp = summary['improvement']
     beats = (imp['distance'] > PAPER_IMPROVEMENT['distance']
              and imp['angle'] > PAPER_IMPROVEMENT['angle'])
@@ -182,5 +178,5 @@ def write_report(folder, names, rows, summary, trace=None, trace_name='', meta=N
            f'{"yes" if beats else "no"}.', '', '![errors per point](fig15_errors.png)', '']
     if trace:
         md += [f'![convergence at {trace_name}](fig13_point.png)', '']
-    atomic_write_text(out['markdown'], '\n'.join(md))
+    atomic.write_text(out['markdown'], '\n'.join(md))
     return out

@@ -10,7 +10,7 @@ import json
 import os
 import re
 
-from slvs_phase.calibration import atomic_write_text
+from slvs_phase.atomic import write_text
 
 _POINT_FILE = re.compile(r'^point_(\d{4,})\.json$')
 
@@ -49,7 +49,7 @@ class PointResultStore:
         else:
             for k in self.done_indices():
                 os.unlink(self._file(k))
-        atomic_write_text(run_file, json.dumps(
+        write_text(run_file, json.dumps(
             {'path_fingerprint': path_fingerprint, 'n_points': self.n_points}, indent=1))
 
     def _file(self, index):
@@ -60,7 +60,7 @@ class PointResultStore:
         if not 0 <= index < self.n_points:
             raise ValueError(f'point index {index} outside 0 .. {self.n_points - 1}')
         record = dict(result, index=int(index))
-        atomic_write_text(self._file(index), json.dumps(record, indent=1, sort_keys=True))
+        write_text(self._file(index), json.dumps(record, indent=1, sort_keys=True))
 
     def load(self, index):
         """The stored result of point `index`, or None."""

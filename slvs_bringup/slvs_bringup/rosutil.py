@@ -7,28 +7,18 @@ import threading
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from slvs_phase import geometry
 
 
 def pose_to_vector(T):
-    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose (the layout of the sim parameters)."""
-    T = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return [float(v) for v in T[:3, 3]] + [float(v) for v in q]
+    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose as a list of float (a parameter value)."""
+    return [float(v) for v in geometry.pose_to_vector(T)]
 
 
-def pose_from_vector(v):
-    v = np.asarray(v, dtype=np.float64)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:7] / np.linalg.norm(v[3:7])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
-def pose_msg_to_matrix(pose):
-    """geometry_msgs/Pose -> 4 x 4."""
+def pose_msg_to_matrix(pose, what='pose'):
+    """geometry_msgs/Pose -> 4 x 4; ValueError if it is not finite or its quaternion is 0."""
     p, q = pose.position, pose.orientation
-    return pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+    return geometry.pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w], what)
 
 
 def matrix_to_pose_msg(T, pose=None):

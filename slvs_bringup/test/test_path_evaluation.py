@@ -8,6 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from slvs_bringup import evaluation as ev
 from slvs_bringup import path_io, report
+from slvs_phase.features import features_from_pose
 
 
 def test_line_measures_known_geometry():
@@ -42,7 +43,7 @@ def test_line_distance_matches_brute_force():
         assert d == pytest.approx(dist.min(), abs=1e-3)
 
 
-def test_features_from_c_T_pipe_conventions():
+def test_features_from_pose_conventions():
     # the paper's desired features from an explicit pose
     d = np.array([0.8, 1.0, 1.0]) / np.linalg.norm([0.8, 1.0, 1.0])
     x = np.cross([0, 0, 1.0], d)
@@ -50,11 +51,11 @@ def test_features_from_c_T_pipe_conventions():
     T = np.eye(4)
     T[:3, :3] = np.column_stack([x, np.cross(d, x), d])
     T[:3, 3] = [0.05, 0.0, 0.45]
-    np.testing.assert_allclose(ev.features_from_c_T_pipe(T), [0.05, 0, 0.45, 0.8, 1.0])
+    np.testing.assert_allclose(features_from_pose(T), [0.05, 0, 0.45, 0.8, 1.0])
     # sliding the seam point along the axis changes y_s only
     T2 = T.copy()
     T2[:3, 3] += 0.01 * d
-    s2 = ev.features_from_c_T_pipe(T2)
+    s2 = features_from_pose(T2)
     np.testing.assert_allclose(s2[[0, 2, 3, 4]], [0.05, 0.45, 0.8, 1.0], atol=1e-12)
     assert s2[1] == pytest.approx(0.01 * d[1])
 

@@ -38,6 +38,14 @@ def test_path_file_round_trip(tmp_path, ext):
         np.testing.assert_allclose(back.world_T_pipe, path.world_T_pipe, atol=1e-12)
 
 
+@pytest.mark.parametrize('ext', ['yaml', 'csv'])
+def test_fingerprint_survives_a_file_round_trip(tmp_path, ext):
+    # the generated poses hold -0.0 where the read-back ones hold +-1e-16: one fingerprint
+    path = path_io.circumferential_path(3, tcp_axis_distance=0.01)
+    path_io.save_path(tmp_path / f'p.{ext}', path)
+    assert path_io.load_path(tmp_path / f'p.{ext}').fingerprint() == path.fingerprint()
+
+
 def test_circumferential_path_points_torch_at_axis():
     path = path_io.circumferential_path(8, math.radians(5), tcp_axis_distance=0.06)
     for p in path:

@@ -11,7 +11,8 @@ from slvs_bringup.evaluation import default_world_T_pipe
 from slvs_bringup.path_optimizer import (CellError, parse_robtarget, PathOptimizer, RapidCell,
                                          write_corrected_path)
 from slvs_bringup.result_store import PointResultStore
-from slvs_phase.calibration import make_pose
+from slvs_phase.geometry import make_pose
+from slvs_phase.torch_pose import torch_pose_on_pipe
 
 
 class FakeServo:
@@ -142,7 +143,7 @@ def test_rapid_cell_handshake_returns_the_stored_flange_pose():
     rng = np.random.default_rng(1)
     tcp = []
     for _ in range(3):
-        T = path_io.torch_pose_at(rng.uniform(-1, 1), 0.05)
+        T = torch_pose_on_pipe(rng.uniform(-1, 1), 0.05)
         T[:3, 3] += rng.normal(scale=0.2, size=3)
         tcp.append(T)
     fake = FakeRapid(tcp)

@@ -19,21 +19,11 @@ Optical frames follow REP 103: z forward, x right, y down.
 """
 
 from dataclasses import dataclass, field
-import os
-import tempfile
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from slvs_phase.atomic import write_text
+from slvs_phase.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 import yaml
-
-
-def make_pose(rotation=None, translation=(0.0, 0.0, 0.0)):
-    """A 4 x 4 pose from a 3 x 3 rotation matrix (or None for identity) and a translation (m)."""
-    T = np.eye(4)
-    if rotation is not None:
-        T[:3, :3] = np.asarray(rotation, dtype=np.float64)
-    T[:3, 3] = np.asarray(translation, dtype=np.float64)
-    return T
 
 
 def pose_from_dict(d, what='pose'):
@@ -46,12 +36,12 @@ def pose_from_dict(d, what='pose'):
             or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-9:
         raise ValueError(f'{what}: translation must be 3 finite numbers (m) and rotation a '
                          f'non-zero quaternion [qx, qy, qz, qw]; got {d!r}')
-    return make_pose(Rotation.from_quat(q / np.linalg.norm(q)).as_matrix(), t)
+    return make_pose(quaternion_to_matrix(q), t)
 
 
 def pose_to_dict(T):
     """Inverse of `pose_from_dict`."""
-    q = Rotation.from_matrix(np.asarray(T)[:3, :3]).as_quat()
+    q = matrix_to_quaternion(np.asarray(T)[:3, :3])
     return {'translation': [float(v) for v in np.asarray(T)[:3, 3]],
             'rotation': [float(v) for v in q]}
 
@@ -214,26 +204,8 @@ def load_rig(path):
 
 
 def save_rig(rig, path):
-    """Write a rig calibration YAML file atomically (temp file + rename)."""
-    atomic_write_text(path, yaml.safe_dump(rig.to_dict(), sort_keys=False))
-
-
-def atomic_write_text(path, text):
-    """Write `text` to `path` so that readers see the old or the new file, never a part."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix='.' + os.path.basename(path) + '.', dir=d)
-    try:
-        with os.fdopen(fd, 'w') as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write a rig calibration YAML file atomically (slvs_phase.atomic)."""
+    write_text(path, yaml.safe_dump(rig.to_dict(), sort_keys=False))
 
 
 def camera_info_fields(intr, R=None, P=None, frame_id=''):

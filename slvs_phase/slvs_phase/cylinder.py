@@ -3,6 +3,7 @@
 The axis is the line (x_o + u y, y, z_o + w y) of docs/CONVENTIONS.md: point A = (x_o, 0, z_o)
 on the plane y = 0, direction d = (u, 1, w). Camera rays are r = (u_c, v_c, 1) in normalised
 coordinates, points on them Z r (Z the depth, m). Everything is float64, metres.
+The feature vector itself (and the pipe pose for given features) is `slvs_phase.features`.
 
 `render_phase_map` is the exact U_p map of an ideal cylinder (pinhole camera and projector,
 no noise, pixel centres sampled): the reference for tests and benchmarks that do not need
@@ -13,6 +14,8 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
+
+from slvs_phase.features import axis_direction, features_from_point_direction
 
 
 @dataclass(frozen=True)
@@ -32,8 +35,7 @@ class Axis:
     @property
     def direction(self):
         """Unit direction along (u, 1, w)."""
-        d = np.array([self.u, 1.0, self.w])
-        return d / np.linalg.norm(d)
+        return axis_direction((self.x_o, 0.0, self.z_o, self.u, self.w))
 
     def at_y(self, y):
         """Axis points at camera y (array-like, m): shape (..., 3)."""
@@ -48,41 +50,20 @@ class Axis:
         return cls(float(p[0]), float(p[1]), float(p[2]), float(p[3]))
 
     @classmethod
+    def from_features(cls, s):
+        """The axis of a feature vector s = [x_o, y_s, z_o, u, w] (y_s is dropped)."""
+        return cls(float(s[0]), float(s[2]), float(s[3]), float(s[4]))
+
+    @classmethod
     def from_point_direction(cls, P, d):
         """The axis through P (3,) along d (3,); ValueError when d is parallel to y = 0."""
-        P = np.asarray(P, dtype=np.float64)
-        d = np.asarray(d, dtype=np.float64)
-        if abs(d[1]) < 1e-9 * np.linalg.norm(d):
-            raise ValueError('the axis is parallel to the camera plane y = 0: the features '
-                             '(x_o, z_o, u, w) are undefined')
-        u, w = d[0] / d[1], d[2] / d[1]
-        return cls(float(P[0] - u * P[1]), float(P[2] - w * P[1]), float(u), float(w))
+        return cls.from_features(features_from_point_direction(P, d))
 
 
 def axis_from_pose(c_T_pipe):
     """The pipe axis (pipe frame z axis) in the camera frame, and the seam centre S (3,)."""
     T = np.asarray(c_T_pipe, dtype=np.float64)
     return Axis.from_point_direction(T[:3, 3], T[:3, 2]), T[:3, 3].copy()
-
-
-def pose_for_features(s, roll=0.3):
-    """A pipe pose c_T_pipe (4, 4; m) whose axis and seam give the features s.
-
-    s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md): the pipe z axis runs along (u, 1, w)
-    through the seam centre (x_o + u y_s, y_s, z_o + w y_s), rolled by `roll` rad about
-    itself (a roll changes no feature). `axis_from_pose` reads the features back.
-    """
-    x, ys, z, u, w = (float(v) for v in s)
-    d = np.array([u, 1.0, w]) / math.sqrt(u * u + 1.0 + w * w)
-    a = np.cross(d, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    c, sn = math.cos(roll), math.sin(roll)
-    R = np.stack([a, np.cross(d, a), d], axis=1) @ np.array([[c, -sn, 0.0], [sn, c, 0.0],
-                                                             [0.0, 0.0, 1.0]])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = [x + u * ys, ys, z + w * ys]
-    return T
 
 
 def generatrix_offsets(u, w, radius):

@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import default_rig, make_pose, Rig
-from slvs_phase.cylinder import (Axis, axis_from_pose, generatrix_offsets, pose_for_features,
+from slvs_phase.calibration import default_rig, Rig
+from slvs_phase.cylinder import (Axis, axis_from_pose, generatrix_offsets,
                                  ray_cylinder_depth, render_phase_map)
 from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.features import pose_from_features
 from slvs_phase.generatrix import GeneratrixParams
+from slvs_phase.geometry import make_pose
 
 R_PIPE = 0.051
 DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)
@@ -71,7 +73,7 @@ def test_offsets_map_least_depth_points_onto_the_axis(s):
 @pytest.mark.parametrize('s', [DESIRED, INITIAL, SQUARE])
 def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method, centring):
     rig = default_rig(2)
-    T = pose_for_features(s)
+    T = pose_from_features(s)
     params = ExtractionParams(method=method, generatrix=GeneratrixParams(centring=centring))
     res = extract(render_phase_map(rig, T, R_PIPE), rig, params)
     assert res.axis_valid, res.axis_reason
@@ -88,7 +90,7 @@ def test_noiseless_parallel_rig_recovers_axis_below_1um(s, method, centring):
 def test_rotated_projector_same_accuracy(angle, rot_axis):
     rig = rotated_rig(angle, rot_axis)
     for s in (DESIRED, INITIAL):
-        T = pose_for_features(s)
+        T = pose_from_features(s)
         up = render_phase_map(rig, T, R_PIPE)
         res = extract(up, rig)
         assert res.axis_valid, res.axis_reason
@@ -99,7 +101,7 @@ def test_rotated_projector_same_accuracy(angle, rot_axis):
 def test_paper_variant_is_the_coarse_baseline():
     """Integer maxima and plain least squares: the quantisation shows (~0.1 mm or worse)."""
     rig = default_rig(2)
-    T = pose_for_features(DESIRED)
+    T = pose_from_features(DESIRED)
     up = render_phase_map(rig, T, R_PIPE)
     paper = extract(up, rig, ExtractionParams(generatrix=GeneratrixParams.paper()))
     fine = extract(up, rig)
@@ -119,7 +121,7 @@ def test_simulator_truth_map_agrees():
     ren = render.Renderer(rig, scene.PipeScene(radius=R_PIPE), default_pattern_set(),
                           noise=None)
     for s in (DESIRED, INITIAL):
-        T = gt.camera_pose_for_features(s, roll=0.2)
+        T = pose_from_features(s, roll=0.2)
         res = extract(ren.geometry(T).U_p, rig)
         assert res.valid, res.reason
         e = res.s - gt.features(T)
@@ -140,7 +142,7 @@ def test_numba_kernels_match_numpy_reference(s, step, centring):
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(5)
-    up = render_phase_map(rig, pose_for_features(s), R_PIPE)
+    up = render_phase_map(rig, pose_from_features(s), R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     up[rng.random(up.shape) < 0.01] = np.nan          # dropouts: masked windows
     runs = {b: g.pipe_runs(up, backend=b) for b in ('numpy', 'numba')}
@@ -155,7 +157,7 @@ def test_numba_kernels_match_numpy_reference(s, step, centring):
     assert (rv['numpy'].k, rv['numpy'].step) == (rv['numba'].k, rv['numba'].step)
     np.testing.assert_allclose(rv['numba'].t, rv['numpy'].t, rtol=0, atol=1e-9)
     np.testing.assert_allclose(rv['numba'].q, rv['numpy'].q, rtol=1e-12)
-    axis = axis_from_pose(pose_for_features(s))[0]
+    axis = axis_from_pose(pose_from_features(s))[0]
     bias = {b: g.model_vertex_bias(geom, rv['numpy'], axis, R_PIPE, 2, b)
             for b in ('numpy', 'numba')}
     np.testing.assert_allclose(bias['numba'][0], bias['numpy'][0], rtol=0, atol=1e-9)
@@ -188,7 +190,7 @@ def test_line_centring_puts_windows_on_the_vertex():
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(8)
-    up = render_phase_map(rig, pose_for_features(DESIRED), R_PIPE)
+    up = render_phase_map(rig, pose_from_features(DESIRED), R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     runs = g.pipe_runs(up)
     rv, _ = g.row_vertices(up, geom, runs, g.GeneratrixParams())
@@ -210,7 +212,7 @@ def test_generatrix_params_are_checked():
 @pytest.mark.parametrize('roll', [0.0, 0.3, -1.2])
 def test_pose_for_features_reads_back_through_axis_from_pose(roll):
     s = (0.031, -0.004, 0.47, 0.2, -0.35)
-    T = pose_for_features(s, roll)
+    T = pose_from_features(s, roll)
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
     assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
     axis, S = axis_from_pose(T)

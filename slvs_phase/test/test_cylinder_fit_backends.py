@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from slvs_phase.calibration import default_rig
-from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
+from slvs_phase.cylinder import axis_from_pose, render_phase_map
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
 from slvs_phase.extraction import rig_geometry
+from slvs_phase.features import pose_from_features
 from slvs_phase.generatrix import generatrix_axis, pipe_runs
 
 pytest.importorskip('numba')
@@ -21,7 +22,7 @@ def test_numba_fit_matches_numpy(s, fit_radius):
     rig = default_rig(2)
     geom = rig_geometry(rig)
     rng = np.random.default_rng(4)
-    T = pose_for_features(s)
+    T = pose_from_features(s)
     up = render_phase_map(rig, T, R_PIPE)
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     runs = pipe_runs(up)

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from slvs_phase.calibration import default_rig
-from slvs_phase.cylinder import pose_for_features, render_phase_map
+from slvs_phase.cylinder import render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.features import pose_from_features
 from slvs_phase.generatrix import GeneratrixParams
 
 RIG = default_rig(2)
@@ -46,14 +47,14 @@ def test_speckle_noise_only_is_no_pipe():
 
 def test_pipe_cut_by_the_border():
     # the pipe runs down the left image border: its left silhouette is outside the image
-    up = render_phase_map(RIG, pose_for_features((-0.2, 0.0, 0.45, 0.0, 0.0)))
+    up = render_phase_map(RIG, pose_from_features((-0.2, 0.0, 0.45, 0.0, 0.0)))
     up[:, 700:] = np.nan
     res = extract(up, RIG)
     assert_invalid(res, 'border')
 
 
 def test_too_few_rows():
-    up = render_phase_map(RIG, pose_for_features((0.0, 0.0, 0.45, 0.0, 0.0)))
+    up = render_phase_map(RIG, pose_from_features((0.0, 0.0, 0.45, 0.0, 0.0)))
     up[:, :] = np.where((np.arange(up.shape[0]) % 100 == 0)[:, None], up, np.nan)
     res = extract(up, RIG, ExtractionParams(generatrix=GeneratrixParams(min_rows=30)))
     assert_invalid(res)
@@ -61,7 +62,7 @@ def test_too_few_rows():
 
 
 def test_no_seam_gives_valid_axis_invalid_features():
-    T = pose_for_features((0.0, 0.0, 0.45, 0.0, 0.0))
+    T = pose_from_features((0.0, 0.0, 0.45, 0.0, 0.0))
     res = extract(render_phase_map(RIG, T, gap=0.0), RIG)
     assert res.axis_valid
     assert not res.seam_valid and 'no seam' in res.seam_reason
@@ -69,7 +70,7 @@ def test_no_seam_gives_valid_axis_invalid_features():
 
 
 def test_seam_out_of_view():
-    T = pose_for_features((0.0, 0.4, 0.45, 0.0, 0.0))  # the seam 0.4 m below the optical axis
+    T = pose_from_features((0.0, 0.4, 0.45, 0.0, 0.0))  # the seam 0.4 m below the optical axis
     res = extract(render_phase_map(RIG, T), RIG)
     assert res.axis_valid
     assert_invalid(res, 'no seam')

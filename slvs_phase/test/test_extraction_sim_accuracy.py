@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slvs_phase.calibration import default_rig, make_pose, Rig
+from slvs_phase.calibration import default_rig, Rig
 from slvs_phase.decode import decode
 from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.features import pose_from_features
+from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import default_pattern_set
 
 render = pytest.importorskip('slvs_sim.render')
@@ -40,7 +42,7 @@ def errors(rig, s, n, seed, method='generatrix'):
     ps = default_pattern_set()
     ren = render.Renderer(rig, scene.PipeScene(), ps, noise=render.Noise())
     rng = np.random.default_rng(seed)
-    T = gt.camera_pose_for_features(s, roll=0.3)
+    T = pose_from_features(s, roll=0.3)
     geom = ren.geometry(T)
     true = gt.features(T)
     d0 = np.array([true[3], 1.0, true[4]]) / math.hypot(1.0, math.hypot(true[3], true[4]))
@@ -93,7 +95,7 @@ def test_features_follow_small_camera_motions():
     """Move the camera by small twists: the extracted features move as the truth does."""
     rig = default_rig(2)
     ren = render.Renderer(rig, scene.PipeScene(), default_pattern_set(), noise=None)
-    T0 = gt.camera_pose_for_features(DESIRED, roll=0.3)
+    T0 = pose_from_features(DESIRED, roll=0.3)
     s0 = extract(ren.geometry(T0).U_p, rig).s
     twists = np.diag([1e-3, 1e-3, 1e-3, 3e-3, 3e-3, 3e-3])
     for xi in list(twists) + [np.array([0.5e-3, -0.7e-3, 0.4e-3, 2e-3, -1e-3, 2.5e-3])]:

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from slvs_phase.calibration import default_rig
-from slvs_phase.cylinder import pose_for_features, render_phase_map
+from slvs_phase.cylinder import render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
+from slvs_phase.features import pose_from_features
 
 pytest.importorskip('numba')
 
@@ -23,7 +24,7 @@ INITIAL = (0.03, 0.0, 0.5, 0.5, -0.2)
 
 def noisy_map(rig, s, seed):
     rng = np.random.default_rng(seed)
-    up = render_phase_map(rig, pose_for_features(s))
+    up = render_phase_map(rig, pose_from_features(s))
     up = (up + rng.normal(0.0, 0.1, up.shape)).astype(np.float32)
     up[rng.random(up.shape) < 0.01] = np.nan
     return up

@@ -7,7 +7,8 @@ import pytest
 
 from slvs_phase.calibration import (default_rig, rig_to_camera_info_fields,
                                     save_rig)
-from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
+from slvs_phase.cylinder import axis_from_pose, render_phase_map
+from slvs_phase.features import pose_from_features
 from slvs_phase.image_conversions import array_to_image_fields
 
 rclpy = pytest.importorskip('rclpy')
@@ -39,7 +40,7 @@ def run_graph(params, feed_info):
     from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
     from visualization_msgs.msg import MarkerArray
     rig = default_rig(2)
-    T = pose_for_features((0.05, 0.0, 0.45, 0.8, 1.0))
+    T = pose_from_features((0.05, 0.0, 0.45, 0.8, 1.0))
     up = render_phase_map(rig, T).astype(np.float32)
     with testing.NodeProcess('slvs_phase', 'feature_extractor', params=params) as proc, \
             testing.RosPeer() as peer:

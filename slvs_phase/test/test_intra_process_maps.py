@@ -12,7 +12,8 @@ import pytest
 
 from slvs_phase import patterns as P
 from slvs_phase.calibration import default_rig, save_rig
-from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
+from slvs_phase.cylinder import axis_from_pose, render_phase_map
+from slvs_phase.features import pose_from_features
 from slvs_phase.nodes import intra_process as ip
 
 CTX = object()
@@ -182,7 +183,7 @@ def _check(f, T):
 
 def test_composed_map_goes_in_process_without_an_image(composed):
     ps = P.default_pattern_set()
-    T = pose_for_features((0.05, 0.0, 0.45, 0.01, 0.02))
+    T = pose_from_features((0.05, 0.0, 0.45, 0.01, 0.02))
     frames = _frames(composed.rig, T, ps)
     peer, feats, pub = _setup_peer(composed)
     try:
@@ -200,7 +201,7 @@ def test_outside_subscriber_gets_the_map_and_the_twin_is_dropped(composed):
     from sensor_msgs.msg import Image
     from slvs_bringup.testing import TopicProbe, wait_until
     ps = P.default_pattern_set()
-    T = pose_for_features((0.05, 0.0, 0.45, -0.02, 0.01))
+    T = pose_from_features((0.05, 0.0, 0.45, -0.02, 0.01))
     frames = _frames(composed.rig, T, ps)
     peer, feats, pub = _setup_peer(composed)
     taken = []

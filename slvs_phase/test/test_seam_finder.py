@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from slvs_phase.calibration import default_rig
-from slvs_phase.cylinder import axis_from_pose, pose_for_features, render_phase_map
+from slvs_phase.cylinder import axis_from_pose, render_phase_map
 from slvs_phase.extraction import extract
+from slvs_phase.features import pose_from_features
 
 RIG = default_rig(2)
 
@@ -15,7 +16,7 @@ RIG = default_rig(2)
                                (0.0, 0.013, 0.45, 0.1, 0.3), (0.01, -0.02, 0.47, -0.2, 0.0)])
 @pytest.mark.parametrize('gap', [0.001, 0.002, 0.004])
 def test_seam_centre_and_width(s, gap):
-    T = pose_for_features(s)
+    T = pose_from_features(s)
     res = extract(render_phase_map(RIG, T, gap=gap), RIG)
     assert res.valid, res.reason
     _, S = axis_from_pose(T)
@@ -28,7 +29,7 @@ def test_seam_centre_and_width(s, gap):
 def test_noise_holes_are_not_a_seam():
     """Dropouts (random invalid pixels, a small blob) do not make a gap; the real gap wins."""
     rng = np.random.default_rng(7)
-    T = pose_for_features((0.0, 0.01, 0.45, 0.2, 0.1))
+    T = pose_from_features((0.0, 0.01, 0.45, 0.2, 0.1))
     up = render_phase_map(RIG, T, gap=0.002)
     up[rng.random(up.shape) < 0.03] = np.nan
     # a 5 x 5 px hole on the generatrix 0.1 m away from the seam
@@ -45,7 +46,7 @@ def test_noise_holes_are_not_a_seam():
 
 def test_noise_only_gives_no_seam():
     rng = np.random.default_rng(8)
-    T = pose_for_features((0.0, 0.0, 0.45, 0.0, 0.0))
+    T = pose_from_features((0.0, 0.0, 0.45, 0.0, 0.0))
     up = render_phase_map(RIG, T, gap=0.0)
     up[rng.random(up.shape) < 0.03] = np.nan
     res = extract(up, RIG)

@@ -14,6 +14,7 @@ from slvs_msgs.srv import Capture
 from slvs_phase.acquisition.base import Frame
 from slvs_phase.acquisition.files_backend import write_recording
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set, dual_frequency, from_metadata
 
@@ -38,7 +39,6 @@ def sequence(probe, sequence_id, count, timeout=20.0):
 @pytest.mark.process
 def test_sim_end_to_end_gives_the_true_phase_map(tmp_path):
     from slvs_phase.decode import decode
-    from slvs_sim import ground_truth as gt
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
 
@@ -84,7 +84,7 @@ def test_sim_end_to_end_gives_the_true_phase_map(tmp_path):
     assert stack.shape == (ps.count, rig.camera.height, rig.camera.width)
     result = decode(stack, pset)
     truth = Renderer(rig, PipeScene(), ps, noise=None).geometry(
-        gt.camera_pose_for_features(S0, ROLL)).U_p
+        pose_from_features(S0, ROLL)).U_p
     lit = np.isfinite(truth)
     both = lit & result.valid
     assert lit.sum() > 0.1 * lit.size  # the pipe fills part of the view
@@ -146,7 +146,6 @@ def test_full_graph_driver_sim_camera_phase_decoder(tmp_path):
     if not _decoder_node_landed():
         pytest.skip('phase_decoder is still the placeholder node')
     from sensor_msgs.msg import Image
-    from slvs_sim import ground_truth as gt
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
 
@@ -185,7 +184,7 @@ def test_full_graph_driver_sim_camera_phase_decoder(tmp_path):
     up = image_to_array(up_msg.height, up_msg.width, up_msg.encoding, up_msg.is_bigendian,
                         up_msg.step, up_msg.data).astype(np.float64)
     truth = Renderer(rig, PipeScene(), ps, noise=None).geometry(
-        gt.camera_pose_for_features(S0, ROLL)).U_p
+        pose_from_features(S0, ROLL)).U_p
     lit = np.isfinite(truth)
     both = lit & np.isfinite(up)
     assert both.sum() > 0.9 * lit.sum()

@@ -2,7 +2,7 @@
 
 Twists are (6,) float64 arrays [v_x, v_y, v_z, omega_x, omega_y, omega_z] (m/s, rad/s): the
 camera velocity in the camera optical frame (what goes on `cmd_vel`). Features and errors
-are as in `slvs_servo.features`.
+are as in `slvs_phase.features`.
 
 Layers (as in ViSP, without its getters-after-compute state):
 - `ControlLaw`: one evaluation of the law, with saturation and an acceleration limit;
@@ -18,8 +18,8 @@ import math
 from typing import Callable, Optional
 
 import numpy as np
+from slvs_phase import features as F
 
-from slvs_servo import features as F
 from slvs_servo.gains import ConstantGain
 from slvs_servo.interaction import (DegenerateFeaturesError, interaction_matrix,
                                     MAX_CONDITION, MIN_AXIS_COS_Y, MIN_SEAM_DEPTH,

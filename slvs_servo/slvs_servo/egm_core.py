@@ -36,120 +36,8 @@ import math
 import threading
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
-
-def pose_from_vector(values, what='pose'):
-    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m, unit quaternion x-y-z-w).
-
-    Raises
-    ------
-    ValueError
-        If `values` is not 7 finite numbers with a non-zero quaternion.
-    """
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] '
-                         f'(m, non-zero quaternion); got {list(np.atleast_1d(values))!r}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
-def pose_to_vector(T):
-    """Inverse of `pose_from_vector`: [x, y, z, qx, qy, qz, qw]."""
-    T = np.asarray(T, dtype=np.float64)
-    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()])
-
-
-def check_pose(T, what='pose'):
-    """`T` as a float 4 x 4 rigid transform; ValueError if it is not one."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
-            or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
-            or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
-        raise ValueError(f'{what} must be a finite 4 x 4 rigid transform (rotation block '
-                         f'orthonormal, last row 0 0 0 1)')
-    return T
-
-
-def hat(w):
-    """The 3 x 3 skew matrix [w]x with [w]x a = w x a."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def twist_transform(b_T_a):
-    """The 6 x 6 b_V_a mapping a twist [v; w] of frame a (in a) to the one of frame b (in b).
-
-    For frames on one rigid body, with (R, t) = b_T_a: w_b = R w_a and
-    v_b = R v_a + t x (R w_a) (the velocity of b's origin, which sits at -t from a's).
-    """
-    T = check_pose(b_T_a, 'b_T_a')
-    R, t = T[:3, :3], T[:3, 3]
-    V = np.zeros((6, 6))
-    V[:3, :3] = R
-    V[:3, 3:] = hat(t) @ R
-    V[3:, 3:] = R
-    return V
-
-
-def rotation_exp(rotvec):
-    """The rotation matrix of a rotation vector (rad), by Rodrigues' formula."""
-    r = np.asarray(rotvec, dtype=np.float64)
-    th = math.sqrt(float(r @ r))
-    if th < 1e-12:
-        return np.eye(3) + hat(r)
-    K = hat(r / th)
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
-
-
-def rotation_log(R):
-    """The rotation vector (rad, |.| <= pi) of a rotation matrix."""
-    R = np.asarray(R, dtype=np.float64)
-    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
-    th = math.acos(c)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-6:
-        return 0.5 * axis
-    if math.pi - th < 1e-3:  # near pi the antisymmetric part vanishes
-        return Rotation.from_matrix(R).as_rotvec()
-    return (th / (2.0 * math.sin(th))) * axis
-
-
-def quaternion_to_matrix(q_xyzw):
-    """The rotation matrix of a quaternion [x, y, z, w] (normalised here)."""
-    x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / np.linalg.norm(q_xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def matrix_to_quaternion(R):
-    """The unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def orthonormalise(R):
-    """The rotation nearest to R (one Gram-Schmidt-free polar step, for drift removal)."""
-    return 1.5 * R - 0.5 * (R @ R.T @ R)
+from slvs_phase.geometry import check_pose, matrix_to_quaternion_wxyz, orthonormalise
+from slvs_phase.geometry import rotation_exp, rotation_log, twist_transform
 
 
 @dataclass(frozen=True)
@@ -223,10 +111,10 @@ class EgmCommand:
 
         The speed is [vx, vy, vz] in mm/s then [wx, wy, wz] in deg/s (speedRef.cartesians).
         """
-        q = matrix_to_quaternion(self.base_T_tool[:3, :3])
         speed = np.concatenate([self.linear_velocity * 1000.0,
                                 np.degrees(self.angular_velocity)])
-        return self.base_T_tool[:3, 3] * 1000.0, np.array([q[3], q[0], q[1], q[2]]), speed
+        return (self.base_T_tool[:3, 3] * 1000.0,
+                matrix_to_quaternion_wxyz(self.base_T_tool[:3, :3]), speed)
 
 
 class EgmBridgeCore:

@@ -21,8 +21,9 @@ import time
 from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 import numpy as np
+from slvs_phase.geometry import matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix
 
-from slvs_servo.egm_core import EgmCommand, matrix_to_quaternion, quaternion_to_matrix
+from slvs_servo.egm_core import EgmCommand
 
 MCI_UNDEFINED, MCI_ERROR, MCI_STOPPED, MCI_RUNNING = 0, 1, 2, 3
 
@@ -39,13 +40,13 @@ def egm_pose_to_matrix(pose, what='pose'):
     if not (pose.HasField('pos') and pose.HasField('orient')):
         raise ValueError(f'{what}: an EgmPose needs both pos and orient')
     p = np.array([pose.pos.x, pose.pos.y, pose.pos.z]) / 1000.0
-    q = np.array([pose.orient.u1, pose.orient.u2, pose.orient.u3, pose.orient.u0])
+    q = np.array([pose.orient.u0, pose.orient.u1, pose.orient.u2, pose.orient.u3])
     n = np.linalg.norm(q)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and abs(n - 1.0) < 1e-2):
         raise ValueError(f'{what}: position must be finite and the quaternion of unit length '
                          f'(|q| = {n:.4g})')
     T = np.eye(4)
-    T[:3, :3] = quaternion_to_matrix(q)
+    T[:3, :3] = quaternion_wxyz_to_matrix(q)
     T[:3, 3] = p
     return T
 
@@ -53,10 +54,9 @@ def egm_pose_to_matrix(pose, what='pose'):
 def fill_egm_pose(pose, T):
     """Write a 4 x 4 pose (m) into an egm_pb2.EgmPose (mm, quaternion u0 = w)."""
     T = np.asarray(T, dtype=np.float64)
-    q = matrix_to_quaternion(T[:3, :3])  # w >= 0: a reader comparing numbers sees no flips
+    q = matrix_to_quaternion_wxyz(T[:3, :3])  # w >= 0: a reader comparing numbers sees no flips
     pose.pos.x, pose.pos.y, pose.pos.z = (float(v) for v in T[:3, 3] * 1000.0)
-    pose.orient.u0, pose.orient.u1 = float(q[3]), float(q[0])
-    pose.orient.u2, pose.orient.u3 = float(q[1]), float(q[2])
+    pose.orient.u0, pose.orient.u1, pose.orient.u2, pose.orient.u3 = (float(v) for v in q)
 
 
 @dataclass

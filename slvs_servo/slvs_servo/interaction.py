@@ -27,8 +27,7 @@ behind the camera are refused with the named errors below.
 import math
 
 import numpy as np
-
-from slvs_servo.features import as_features
+from slvs_phase.features import as_features
 
 
 class DegenerateFeaturesError(ValueError):

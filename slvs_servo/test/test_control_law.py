@@ -5,9 +5,9 @@ import math
 from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
+from slvs_phase.features import angle_error, features_from_pose, pose_from_features
 from slvs_servo.control import (ControlLaw, InteractionChoice, limit_acceleration,
                                 saturate_twist, ServoSession, SessionState, StopCriteria)
-from slvs_servo.features import angle_error, features_from_pose, pose_from_features
 from slvs_servo.gains import AdaptiveGain, ConstantGain, make_gain
 from slvs_servo.interaction import interaction_matrix, pseudo_inverse
 

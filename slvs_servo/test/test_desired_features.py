@@ -5,10 +5,12 @@ import math
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from slvs_phase.calibration import default_rig, make_pose
+from slvs_phase.calibration import default_rig
+from slvs_phase.features import features_from_pose, pose_from_features
+from slvs_phase.geometry import invert_pose, make_pose
+from slvs_phase.torch_pose import torch_pose_on_pipe
 from slvs_servo.desired import (camera_pose_for_torch_pose, desired_features,
-                                desired_features_for_rig, invert_pose, torch_pose_on_pipe)
-from slvs_servo.features import features_from_pose, pose_from_features
+                                desired_features_for_rig)
 
 
 def test_default_rig_nominal_pose_gives_the_stand_off_point():

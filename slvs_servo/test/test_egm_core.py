@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
-from slvs_servo.egm_core import EgmBridgeCore, EgmLimits, pose_from_vector, rotation_exp
-from slvs_servo.egm_core import matrix_to_quaternion, quaternion_to_matrix, rotation_log
-from slvs_servo.egm_core import twist_transform
+from slvs_phase.geometry import matrix_to_quaternion, pose_from_vector, quaternion_to_matrix
+from slvs_phase.geometry import rotation_exp, rotation_log, twist_transform
+from slvs_servo.egm_core import EgmBridgeCore, EgmLimits
 from slvs_servo.egm_link import build_egm_sensor, PacketTracker, parse_egm_robot
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore, parse_egm_sensor
 

@@ -15,7 +15,8 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 from slvs_bringup.testing import wait_until
-from slvs_servo.egm_core import EgmBridgeCore, EgmCommand, EgmLimits, rotation_log
+from slvs_phase.geometry import rotation_log
+from slvs_servo.egm_core import EgmBridgeCore, EgmCommand, EgmLimits
 from slvs_servo.egm_link import build_egm_sensor, EgmBridgeLink, MCI_RUNNING, MCI_STOPPED
 from slvs_servo.egm_link import PacketTracker, parse_egm_robot, RobotSample
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore, parse_egm_sensor

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
-from slvs_servo.features import features_from_pose, pose_from_features
+from slvs_phase.features import features_from_pose, pose_from_features
 from slvs_servo.interaction import (AxisAcrossImageError, DegenerateFeaturesError,
                                     interaction_matrix, pseudo_inverse, RankDeficientError,
                                     SeamBehindCameraError)

@@ -21,7 +21,7 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
-from slvs_servo.features import features_from_pose, pose_from_features
+from slvs_phase.features import features_from_pose, pose_from_features
 
 S_STAR = [0.05, 0.0, 0.45, 0.8, 1.0]
 S_0 = [0.03, 0.0, 0.5, 0.5, -0.2]

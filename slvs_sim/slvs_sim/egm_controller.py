@@ -35,67 +35,10 @@ from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+from slvs_phase.geometry import check_pose, matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix
+from slvs_phase.geometry import orthonormalise, rotation_exp, rotation_log
 
 RUNNING, STOPPED, MOVING = 'running', 'stopped', 'moving'
-
-
-def _hat(w):
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def _exp(r):
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    th = math.sqrt(float(r @ r))
-    if th < 1e-12:
-        return np.eye(3) + _hat(r)
-    K = _hat(r / th)
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
-
-
-def _rotvec(R):
-    """Rotation vector of a rotation matrix."""
-    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
-    th = math.acos(c)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-6:
-        return 0.5 * axis
-    if math.pi - th < 1e-3:
-        return Rotation.from_matrix(R).as_rotvec()
-    return (th / (2.0 * math.sin(th))) * axis
-
-
-def _quat_to_matrix(x, y, z, w):
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _matrix_to_quat(R):
-    """[x, y, z, w] with w >= 0 (Shepperd)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q) / math.sqrt(sum(v * v for v in q))
-    return -q if q[3] < 0 else q
-
-
-def _pose(T, what):
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
-            or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-        raise ValueError(f'{what} must be a finite 4 x 4 rigid transform')
-    return T.copy()
 
 
 @dataclass(frozen=True)
@@ -158,7 +101,7 @@ class EgmControllerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f'{name} must be a non-negative finite number, got {v!r}')
-        object.__setattr__(self, 'e_T_tool', _pose(self.e_T_tool, 'e_T_tool'))
+        object.__setattr__(self, 'e_T_tool', check_pose(self.e_T_tool, 'e_T_tool'))
         j = np.asarray(self.joints_deg, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(j)):
             raise ValueError(f'joints_deg must be finite numbers, got {self.joints_deg!r}')
@@ -197,12 +140,12 @@ def parse_egm_sensor(data):
         if not (c.HasField('pos') and c.HasField('orient')):
             raise ValueError('planned.cartesian needs pos and orient')
         p = np.array([c.pos.x, c.pos.y, c.pos.z]) / 1000.0
-        q = np.array([c.orient.u1, c.orient.u2, c.orient.u3, c.orient.u0])
+        q = np.array([c.orient.u0, c.orient.u1, c.orient.u2, c.orient.u3])
         n = np.linalg.norm(q)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and abs(n - 1.0) < 1e-2):
             raise ValueError('planned.cartesian: finite position and unit quaternion needed')
         T = np.eye(4)
-        T[:3, :3] = _quat_to_matrix(*(q / n))
+        T[:3, :3] = quaternion_wxyz_to_matrix(q)
         T[:3, 3] = p
         out.base_T_tool = T
     if msg.HasField('speedRef') and msg.speedRef.HasField('cartesians'):
@@ -235,7 +178,7 @@ class EgmControllerCore:
         self.config = EgmControllerConfig() if config is None else config
         self._lock = threading.RLock()
         self._tool_T_e = np.linalg.inv(self.config.e_T_tool)
-        self._T = _pose(base_T_flange, 'base_T_flange') @ self.config.e_T_tool
+        self._T = check_pose(base_T_flange, 'base_T_flange') @ self.config.e_T_tool
         self._t = float(now)
         self._t0 = float(now)
         self._seqno = 0
@@ -335,7 +278,7 @@ class EgmControllerCore:
             MoveL speeds, m/s and rad/s; the move takes as long as the slower of the two
             needs. 0 (either) jumps there.
         """
-        target = _pose(base_T_flange, 'base_T_flange') @ self.config.e_T_tool
+        target = check_pose(base_T_flange, 'base_T_flange') @ self.config.e_T_tool
         if not (math.isfinite(linear_speed) and math.isfinite(angular_speed)
                 and linear_speed >= 0 and angular_speed >= 0):
             raise ValueError('MoveL speeds must be non-negative finite numbers (m/s, rad/s)')
@@ -348,7 +291,7 @@ class EgmControllerCore:
                 self._finish_move(t)
                 return
             dist = np.linalg.norm(target[:3, 3] - self._T[:3, 3])
-            angle = np.linalg.norm(_rotvec(target[:3, :3] @ self._T[:3, :3].T))
+            angle = np.linalg.norm(rotation_log(target[:3, :3] @ self._T[:3, :3].T))
             duration = max(dist / linear_speed, angle / angular_speed, 1e-9)
             slerp = Slerp([0.0, 1.0], Rotation.from_matrix([self._T[:3, :3], target[:3, :3]]))
             self._move = (t, duration, self._T[:3, 3].copy(), target[:3, 3].copy(), slerp)
@@ -410,17 +353,17 @@ class EgmControllerCore:
             T_ref, v_ff, w_ff = self._ref
             k = cfg.pos_corr_gain * cfg.position_gain
             v = v_ff + k * (T_ref[:3, 3] - self._T[:3, 3])
-            w = w_ff + k * _rotvec(T_ref[:3, :3] @ self._T[:3, :3].T)
+            w = w_ff + k * rotation_log(T_ref[:3, :3] @ self._T[:3, :3].T)
             vn, wn = np.linalg.norm(v), np.linalg.norm(w)
             if vn > cfg.max_linear_speed:
                 v = v * (cfg.max_linear_speed / vn)
             if wn > cfg.max_angular_speed:
                 w = w * (cfg.max_angular_speed / wn)
             self._T[:3, 3] += v * dt
-            R = _exp(w * dt) @ self._T[:3, :3]
-            self._T[:3, :3] = 1.5 * R - 0.5 * (R @ R.T @ R)
+            R = rotation_exp(w * dt) @ self._T[:3, :3]
+            self._T[:3, :3] = orthonormalise(R)
             e_p = T_ref[:3, 3] - self._T[:3, 3]
-            e_r = _rotvec(T_ref[:3, :3] @ self._T[:3, :3].T)
+            e_r = rotation_log(T_ref[:3, :3] @ self._T[:3, :3].T)
             self.converged = bool(np.all(np.abs(e_p) <= cfg.convergence_linear)
                                   and np.all(np.abs(e_r) <= cfg.convergence_angular))
         else:
@@ -464,7 +407,6 @@ class EgmControllerCore:
 
 
 def _fill_pose(pose, T):
-    q = _matrix_to_quat(T[:3, :3])
+    q = matrix_to_quaternion_wxyz(T[:3, :3])
     pose.pos.x, pose.pos.y, pose.pos.z = (float(v) for v in T[:3, 3] * 1000.0)
-    pose.orient.u0, pose.orient.u1 = float(q[3]), float(q[0])
-    pose.orient.u2, pose.orient.u3 = float(q[1]), float(q[2])
+    pose.orient.u0, pose.orient.u1, pose.orient.u2, pose.orient.u3 = (float(v) for v in q)

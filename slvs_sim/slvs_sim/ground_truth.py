@@ -1,70 +1,46 @@
-"""Exact servo features and torch errors from a known camera-pipe pose.
+"""The simulator's ground truth: exact features and torch errors from a known camera-pipe pose.
 
 Features s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md), camera optical frame: the pipe
 axis is the line (x_o + u y, y, z_o + w y), the seam centre S = c_T_pipe[:3, 3] has camera
 y = y_s. Poses are 4 x 4 homogeneous matrices, `c_T_pipe` the pipe frame in the camera.
+
+`features` is on purpose a second, independent implementation of the feature definition
+whose one home is `slvs_phase.features` (`features_from_pose`, and `pose_from_features`,
+which the simulator uses to place its camera): it works from two pipe-frame points mapped
+through the pose instead of the pose's columns, so that a slip in the shared definition
+shows up as a disagreement with the simulator's truth (test_sim_ground_truth checks that
+both agree to 1e-12 on random poses) instead of cancelling out in every test that compares
+a measurement with the truth.
 """
 
 import numpy as np
-
-
-def _check_pose(T, what):
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
-            or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-        raise ValueError(f'{what} must be a finite 4 x 4 rigid transform')
-    return T
+from slvs_phase.geometry import check_pose, invert_pose
 
 
 def features(c_T_pipe):
     """The true features s = [x_o, y_s, z_o, u, w] (m, m, m, -, -) of a camera-pipe pose.
 
+    The independent check of `slvs_phase.features.features_from_pose` (module docstring):
+    the seam centre S and the axis point A one metre along the pipe z axis are mapped into
+    the camera; (x_o, 0, z_o) is where the line S A crosses the plane y = 0 and (u, 1, w)
+    is A - S scaled to a unit y step.
+
     Raises
     ------
     ValueError
-        When the pipe axis is (nearly) perpendicular to the camera y axis, where u and w
-        are undefined.
+        When the pose is not a rigid transform, or the pipe axis is (nearly) perpendicular
+        to the camera y axis, where u and w are undefined.
     """
-    T = _check_pose(c_T_pipe, 'c_T_pipe')
-    P, d = T[:3, 3], T[:3, 2]
-    if abs(d[1]) < 1e-9:
+    T = check_pose(c_T_pipe, 'c_T_pipe')
+    S = T @ np.array([0.0, 0.0, 0.0, 1.0])
+    A = T @ np.array([0.0, 0.0, 1.0, 1.0])
+    step = A[:3] - S[:3]
+    if abs(step[1]) < 1e-9:
         raise ValueError('the pipe axis is perpendicular to the camera y axis: the features '
                          'u = d_x / d_y and w = d_z / d_y are undefined')
-    u, w = d[0] / d[1], d[2] / d[1]
-    return np.array([P[0] - u * P[1], P[1], P[2] - w * P[1], u, w])
-
-
-def camera_pose_for_features(s, roll=0.0):
-    """A pose c_T_pipe whose features are `s`, with a free roll about the pipe axis.
-
-    The pipe z axis points along (u, 1, w) (down the image). At roll 0 the pipe x axis is
-    the perpendicular from the seam centre towards the camera centre; `roll` (rad) turns the
-    pipe frame about its own z axis.
-
-    Raises
-    ------
-    ValueError
-        Wrong shape or non-finite values, or the camera centre on the axis line.
-    """
-    s = np.asarray(s, dtype=np.float64).reshape(-1)
-    if s.shape != (5,) or not np.all(np.isfinite(s)) or not np.isfinite(roll):
-        raise ValueError(f'features must be 5 finite numbers [x_o, y_s, z_o, u, w], got {s}')
-    x_o, y_s, z_o, u, w = s
-    d = np.array([u, 1.0, w]) / np.sqrt(u * u + 1.0 + w * w)
-    S = np.array([x_o + u * y_s, y_s, z_o + w * y_s])
-    to_cam = -S - np.dot(-S, d) * d
-    n = np.linalg.norm(to_cam)
-    if n < 1e-9:
-        raise ValueError('the camera centre lies on the pipe axis for these features')
-    x0 = to_cam / n
-    y0 = np.cross(d, x0)
-    c, sn = np.cos(roll), np.sin(roll)
-    T = np.eye(4)
-    T[:3, 0] = c * x0 + sn * y0
-    T[:3, 1] = -sn * x0 + c * y0
-    T[:3, 2] = d
-    T[:3, 3] = S
-    return T
+    per_y = step / step[1]                    # (u, 1, w)
+    crossing = S[:3] - S[1] * per_y           # the axis point with y = 0
+    return np.array([crossing[0], S[1], crossing[2], per_y[0], per_y[2]])
 
 
 def _line_distance(p1, d1, p2, d2):
@@ -95,8 +71,8 @@ def torch_errors(c_T_pipe, rig):
         Angle between the two lines in [0, pi / 2], rad; desired pi / 2 (the angle error
         is |angle - pi / 2|).
     """
-    T = _check_pose(c_T_pipe, 'c_T_pipe')
-    c_T_t = np.linalg.inv(rig.e_T_c) @ rig.e_T_t
+    T = check_pose(c_T_pipe, 'c_T_pipe')
+    c_T_t = invert_pose(rig.e_T_c) @ rig.e_T_t
     pt, dt = c_T_t[:3, 3], c_T_t[:3, 2]
     pp, dp = T[:3, 3], T[:3, 2]
     cosang = min(1.0, abs(float(np.dot(dt, dp))) / (np.linalg.norm(dt) * np.linalg.norm(dp)))
@@ -105,9 +81,9 @@ def torch_errors(c_T_pipe, rig):
 
 def world_camera_pose(w_T_pipe, c_T_pipe):
     """The camera pose in the world, w_T_c = w_T_pipe inv(c_T_pipe)."""
-    return np.asarray(w_T_pipe, np.float64) @ np.linalg.inv(_check_pose(c_T_pipe, 'c_T_pipe'))
+    return np.asarray(w_T_pipe, np.float64) @ invert_pose(check_pose(c_T_pipe, 'c_T_pipe'))
 
 
 def camera_pipe_pose(w_T_c, w_T_pipe):
     """The pipe pose in the camera, c_T_pipe = inv(w_T_c) w_T_pipe."""
-    return np.linalg.inv(_check_pose(w_T_c, 'w_T_c')) @ np.asarray(w_T_pipe, np.float64)
+    return invert_pose(check_pose(w_T_c, 'w_T_c')) @ np.asarray(w_T_pipe, np.float64)

@@ -6,32 +6,7 @@ camera coordinates (the visual-servoing convention; DESIGN.md, `cmd_vel`).
 """
 
 import numpy as np
-
-
-def _hat(w):
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def se3_exp(xi):
-    """The 4 x 4 pose exp([xi]) of a twist xi = [v, w] (closed form, Rodrigues)."""
-    xi = np.asarray(xi, dtype=np.float64).reshape(-1)
-    v, w = xi[:3], xi[3:]
-    th = float(np.linalg.norm(w))
-    W = _hat(w)
-    W2 = W @ W
-    if th < 1e-8:
-        R = np.eye(3) + W + 0.5 * W2
-        V = np.eye(3) + 0.5 * W + W2 / 6.0
-    else:
-        a = np.sin(th) / th
-        b = (1.0 - np.cos(th)) / th ** 2
-        c = (th - np.sin(th)) / th ** 3
-        R = np.eye(3) + a * W + b * W2
-        V = np.eye(3) + b * W + c * W2
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = V @ v
-    return T
+from slvs_phase.geometry import orthonormalise, se3_exp
 
 
 def integrate_twist(w_T_c, twist6, dt):
@@ -61,8 +36,7 @@ def integrate_twist(w_T_c, twist6, dt):
     if not (np.isfinite(dt) and dt >= 0):
         raise ValueError(f'dt must be a non-negative number of seconds, got {dt!r}')
     out = T @ se3_exp(xi * dt)
-    u, _, vt = np.linalg.svd(out[:3, :3])
-    out[:3, :3] = u @ vt
+    out[:3, :3] = orthonormalise(out[:3, :3])
     return out
 
 

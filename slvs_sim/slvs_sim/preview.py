@@ -11,14 +11,14 @@ width, black where no lit pipe), with the groove in white. The PNG is written at
 import argparse
 import os
 import sys
-import tempfile
 
 import cv2
 import numpy as np
+from slvs_phase.atomic import write_bytes
 from slvs_phase.calibration import default_rig, load_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.patterns import default_pattern_set
 
-from slvs_sim import ground_truth
 from slvs_sim.render import Renderer
 from slvs_sim.scene import PipeScene
 
@@ -31,7 +31,7 @@ def preview_image(rig, features, roll=0.0, frame=15, seed=0):
     if not 0 <= frame < ps.count:
         raise ValueError(f'frame must be 0 .. {ps.count - 1}, got {frame}')
     r = Renderer(rig, PipeScene(), ps)
-    g = r.geometry(ground_truth.camera_pose_for_features(features, roll))
+    g = r.geometry(pose_from_features(features, roll))
     img = r.frame(g, ps.patterns()[frame], np.random.default_rng(seed))
     if img.dtype != np.uint8:
         img = (img >> 4).astype(np.uint8)
@@ -53,25 +53,11 @@ def preview_image(rig, features, roll=0.0, frame=15, seed=0):
 
 
 def write_png(path, image):
-    """Write a PNG atomically (temp file in the same directory, then rename)."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
+    """Write a PNG atomically (slvs_phase.atomic)."""
     ok, buf = cv2.imencode('.png', image)
     if not ok:
-        raise ValueError(f'cannot encode a PNG for {path}')
-    fd, tmp = tempfile.mkstemp(prefix='.preview.', suffix='.png', dir=d)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            f.write(buf.tobytes())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        raise ValueError(f'cannot encode a PNG for {os.fspath(path)}')
+    write_bytes(path, buf.tobytes())
 
 
 def main(argv=None):

@@ -9,6 +9,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe
 from slvs_msgs.msg import PatternRequest, ServoFeatures
 from slvs_phase.calibration import default_rig, rig_from_camera_info_fields, save_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set
 from slvs_sim import ground_truth as gt
@@ -61,7 +62,7 @@ def test_pattern_requests_get_images_with_their_stamps(small_rig_file):
         assert [m.header.stamp for m in got] == [r.header.stamp for r, _ in requests]
         # noise-free images equal what the renderer makes of the same pose
         ref = Renderer(rig, PipeScene(), ps, noise=None)
-        g = ref.geometry(gt.camera_pose_for_features(S0, 0.2))
+        g = ref.geometry(pose_from_features(S0, 0.2))
         for m, (_, p) in zip(got, requests):
             assert m.encoding == 'mono8' and m.header.frame_id == rig.camera_frame
             img = image_to_array(m.height, m.width, m.encoding, m.is_bigendian, m.step, m.data)
@@ -122,7 +123,7 @@ def test_twist_moves_the_camera_for_the_command_timeout(small_rig_file):
                                    gt.features(gt.camera_pipe_pose(expect, np.eye(4))),
                                    atol=1e-9)
         # placing the camera
-        target = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(
+        target = gt.world_camera_pose(np.eye(4), pose_from_features(
             [0.05, 0.0, 0.45, 0.8, 1.0]))
         place = PoseStamped()
         pose_to_msg(target, place.pose)
@@ -142,7 +143,7 @@ def test_flange_pose_drives_the_camera(small_rig_file):
         poses = TopicProbe(PoseStamped, 'sim/camera_pose', RELIABLE, peer=peer)
         pub = peer.node.create_publisher(PoseStamped, 'sim/flange_pose', 10)
         peer.wait_for_subscribers(pub, timeout=20.0)
-        w_T_e = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(S0, 0.5))
+        w_T_e = gt.world_camera_pose(np.eye(4), pose_from_features(S0, 0.5))
         msg = PoseStamped()
         pose_to_msg(w_T_e, msg.pose)
         pub.publish(msg)

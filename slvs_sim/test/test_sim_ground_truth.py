@@ -2,9 +2,11 @@
 
 import numpy as np
 import pytest
-from slvs_phase.calibration import default_rig, make_pose
+from slvs_phase.calibration import default_rig
+from slvs_phase.features import pose_from_features
+from slvs_phase.geometry import make_pose, se3_exp
 from slvs_sim import ground_truth as gt
-from slvs_sim.motion import integrate_twist, se3_exp, TwistIntegrator
+from slvs_sim.motion import integrate_twist, TwistIntegrator
 
 S_DESIRED = np.array([0.05, 0.0, 0.45, 0.8, 1.0])
 S_INITIAL = np.array([0.03, 0.0, 0.5, 0.5, -0.2])
@@ -20,25 +22,25 @@ def test_features_round_trip_any_roll():
     for _ in range(50):
         s = random_features(rng)
         roll = rng.uniform(-np.pi, np.pi)
-        T = gt.camera_pose_for_features(s, roll)
+        T = pose_from_features(s, roll)
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
         assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
         np.testing.assert_allclose(gt.features(T), s, atol=1e-12)
 
 
 def test_roll_zero_points_pipe_x_at_camera():
-    T = gt.camera_pose_for_features(S_DESIRED, 0.0)
+    T = pose_from_features(S_DESIRED, 0.0)
     to_cam = -T[:3, 3]
     to_cam -= np.dot(to_cam, T[:3, 2]) * T[:3, 2]
     np.testing.assert_allclose(T[:3, 0], to_cam / np.linalg.norm(to_cam), atol=1e-12)
-    T2 = gt.camera_pose_for_features(S_DESIRED, 0.3)
+    T2 = pose_from_features(S_DESIRED, 0.3)
     Rz = [[np.cos(.3), -np.sin(.3), 0], [np.sin(.3), np.cos(.3), 0], [0, 0, 1]]
     np.testing.assert_allclose(T2, T @ make_pose(Rz), atol=1e-12)
 
 
 def test_features_describe_the_axis_and_seam():
     rng = np.random.default_rng(2)
-    T = gt.camera_pose_for_features(S_INITIAL, 1.0)
+    T = pose_from_features(S_INITIAL, 1.0)
     T[:3, 3] += 0.01 * T[:3, 2]                 # move the seam along the axis
     x_o, y_s, z_o, u, w = gt.features(T)
     for zp in rng.uniform(-0.3, 0.3, 10):       # points of the axis, pipe frame
@@ -49,7 +51,7 @@ def test_features_describe_the_axis_and_seam():
 
 
 def test_features_follow_a_pipe_translation():
-    T = gt.camera_pose_for_features(S_DESIRED, 0.4)
+    T = pose_from_features(S_DESIRED, 0.4)
     s = gt.features(T)
     h = 1e-4
     for k, expect in ((0, [h, 0, 0, 0, 0]), (2, [0, 0, h, 0, 0])):
@@ -83,7 +85,7 @@ def feature_rate(T, xi):
 @pytest.mark.parametrize('s', [S_DESIRED, S_INITIAL])
 def test_features_match_finite_difference_camera_motion(s):
     rng = np.random.default_rng(3)
-    T = gt.camera_pose_for_features(s, 0.7)
+    T = pose_from_features(s, 0.7)
     h = 1e-5
     for _ in range(10):
         xi = rng.normal(size=6) * [0.05, 0.05, 0.05, 0.3, 0.3, 0.3]
@@ -98,9 +100,9 @@ def test_features_reject_axis_perpendicular_to_y():
     with pytest.raises(ValueError, match='perpendicular'):
         gt.features(T)
     with pytest.raises(ValueError, match='5 finite'):
-        gt.camera_pose_for_features([1, 2, 3])
+        pose_from_features([1, 2, 3])
     with pytest.raises(ValueError, match='on the pipe axis'):
-        gt.camera_pose_for_features([0.0, 0.0, 0.0, 0.0, 0.0])
+        pose_from_features([0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 def test_torch_errors_zero_when_the_torch_hits_the_axis_square():
@@ -122,7 +124,7 @@ def test_torch_errors_zero_when_the_torch_hits_the_axis_square():
 
 def test_torch_errors_at_the_paper_poses_are_reported():
     rig = default_rig()
-    dist, ang = gt.torch_errors(gt.camera_pose_for_features(S_DESIRED), rig)
+    dist, ang = gt.torch_errors(pose_from_features(S_DESIRED), rig)
     # the default rig's torch axis passes through (x*, 0, z*): no distance error there
     assert dist == pytest.approx(0.0, abs=1e-12)
     assert 0.0 < ang <= np.pi / 2
@@ -130,7 +132,7 @@ def test_torch_errors_at_the_paper_poses_are_reported():
 
 def test_integrate_twist_matches_small_steps_and_inverts():
     rng = np.random.default_rng(4)
-    T0 = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(S_INITIAL))
+    T0 = gt.world_camera_pose(np.eye(4), pose_from_features(S_INITIAL))
     xi = rng.normal(size=6) * [0.02, 0.02, 0.02, 0.2, 0.2, 0.2]
     T = T0.copy()
     for _ in range(1000):
@@ -158,7 +160,7 @@ def test_integrate_twist_rejects_bad_input():
 
 
 def test_twist_integrator_applies_each_command_for_its_timeout():
-    T0 = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(S_INITIAL))
+    T0 = gt.world_camera_pose(np.eye(4), pose_from_features(S_INITIAL))
     ig = TwistIntegrator(T0, timeout=0.1, now=10.0)
     xi = np.array([0.01, 0.0, -0.02, 0.0, 0.1, 0.0])
     ig.command(xi, 10.0)
@@ -178,3 +180,23 @@ def test_twist_integrator_applies_each_command_for_its_timeout():
     np.testing.assert_allclose(ig.advance(14.0), T0, atol=1e-12)
     with pytest.raises(ValueError, match='timeout'):
         ig.timeout = 0.0
+
+
+def test_independent_truth_agrees_with_the_shared_definition():
+    # ground_truth.features is a second implementation on purpose (module docstring); it
+    # must agree with slvs_phase.features to 1e-12 (m and -) on poses in the working range
+    # and round trip through the shared pose_from_features at any roll
+    from scipy.spatial.transform import Rotation
+    from slvs_phase.features import features_from_pose
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        R = Rotation.from_rotvec([-np.pi / 2, 0.0, 0.0]) * Rotation.from_rotvec(
+            rng.normal(0.0, 0.5, 3))
+        T = make_pose(R.as_matrix(), [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1),
+                                      rng.uniform(0.3, 0.6)])
+        if abs(T[1, 2]) < 0.3:
+            continue
+        np.testing.assert_allclose(gt.features(T), features_from_pose(T), rtol=0, atol=1e-12)
+        s = random_features(rng)
+        np.testing.assert_allclose(gt.features(pose_from_features(s, rng.uniform(-3, 3))), s,
+                                   rtol=0, atol=1e-12)

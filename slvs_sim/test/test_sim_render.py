@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 import pytest
 from scipy.optimize import brentq
-from slvs_phase.calibration import default_rig, make_pose, Rig
+from slvs_phase.calibration import default_rig, Rig
+from slvs_phase.features import pose_from_features
+from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import default_pattern_set, dual_frequency
-from slvs_sim import ground_truth as gt
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import load_scene, PipeScene
 
@@ -62,7 +63,7 @@ def pixel_truth(rig, scene, c_T_pipe, U, V):
 def test_true_projector_column_matches_per_pixel_root_finding(small_rig, s, roll):
     scene = PipeScene()
     r = Renderer(small_rig, scene, default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(s, roll)
+    T = pose_from_features(s, roll)
     g = r.geometry(T)
     rng = np.random.default_rng(5)
     H, W = g.shape
@@ -108,7 +109,7 @@ def _reference_decode(frames, pattern_set):
 def test_decoded_phase_matches_true_column(small_rig, s):
     ps = default_pattern_set()
     r = Renderer(small_rig, PipeScene(), ps)
-    g, frames = r.render(gt.camera_pose_for_features(s), np.random.default_rng(6))
+    g, frames = r.render(pose_from_features(s), np.random.default_rng(6))
     # well-lit pixels away from the silhouette and from the projector's last columns, where
     # the unit-period phase wraps (its noise there is the decoder's business, not ours)
     ok = g.lit_mask & (g.shading > 40.0) & (g.U_p < ps.width - 40)
@@ -121,7 +122,7 @@ def test_decoded_phase_by_slvs_phase_decoder(small_rig):
     decode = pytest.importorskip('slvs_phase.decode')
     ps = default_pattern_set()
     r = Renderer(small_rig, PipeScene(), ps)
-    g, frames = r.render(gt.camera_pose_for_features(S_DESIRED), np.random.default_rng(7))
+    g, frames = r.render(pose_from_features(S_DESIRED), np.random.default_rng(7))
     res = decode.decode(frames, ps)
     good = g.lit_mask & (g.shading > 40.0) & (g.U_p < ps.width - 40)
     ok = res.valid & good
@@ -135,7 +136,7 @@ def test_decoded_phase_by_slvs_phase_decoder(small_rig):
 def test_noise_free_frames_follow_the_pattern_formula(small_rig):
     ps = dual_frequency(steps=4, fringes=8)
     r = Renderer(small_rig, PipeScene(), ps, noise=None)
-    g, frames = r.render(gt.camera_pose_for_features(S_DESIRED))
+    g, frames = r.render(pose_from_features(S_DESIRED))
     lit = g.lit_mask
     for p in ps.patterns():
         expect = g.ambient + g.shading * ps.intensity(p, np.nan_to_num(g.U_p))
@@ -154,7 +155,7 @@ def test_paper_poses_show_the_pipe_and_the_seam(s):
     rig = default_rig(2)
     ps = default_pattern_set()
     r = Renderer(rig, PipeScene(), ps)
-    g, frames = r.render(gt.camera_pose_for_features(s), np.random.default_rng(8))
+    g, frames = r.render(pose_from_features(s), np.random.default_rng(8))
     assert g.lit_mask.mean() > 0.1
     # the groove crosses the image and lit pipe lies on both sides of it
     rows = np.flatnonzero(g.groove_mask.any(axis=1))
@@ -174,7 +175,7 @@ def test_shot_and_read_noise_statistics(small_rig):
     noise = Noise(read_noise_dn=2.0, electrons_per_dn=40.0)
     r = Renderer(small_rig, PipeScene(), ps, noise=noise,
                  radiometry=Radiometry(bit_depth=12))
-    g = r.geometry(gt.camera_pose_for_features(S_DESIRED))
+    g = r.geometry(pose_from_features(S_DESIRED))
     p = ps.patterns()[13]
     sig = r.signal(g, p).astype(np.float64)
     a = r.frame(g, p, np.random.default_rng(9)).astype(np.float64) / (4095 / 255)
@@ -190,7 +191,7 @@ def test_shot_and_read_noise_statistics(small_rig):
 
 def test_bit_depth_gain_and_saturation(small_rig):
     ps = default_pattern_set()
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     r8 = Renderer(small_rig, PipeScene(), ps, noise=None)
     r12 = Renderer(small_rig, PipeScene(), ps, noise=None, radiometry=Radiometry(bit_depth=12))
     p = ps.patterns()[5]  # phase shift pi: bright in the projector's middle, on the pipe
@@ -209,7 +210,7 @@ def test_camera_and_projector_distortion_match_opencv():
     rig.camera = rig.camera.scaled(2)
     rig.projector = dataclasses.replace(rig.projector, dist=np.array([0.05, -0.02, 0, 0, 0]))
     r = Renderer(rig, PipeScene(), default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     g = r.geometry(T)
     V, U = np.nonzero(g.lit_mask)
     pick = np.random.default_rng(11).choice(U.size, 200, replace=False)
@@ -237,7 +238,7 @@ def test_rotated_projector_pose(small_rig):
               make_pose(cv2.Rodrigues(np.array([0.0, -0.15, 0.02]))[0], (0.1, 0.01, 0.02)))
     scene = PipeScene()
     r = Renderer(rig, scene, default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(S_DESIRED, 0.2)
+    T = pose_from_features(S_DESIRED, 0.2)
     g = r.geometry(T)
     assert g.lit_mask.mean() > 0.05
     V, U = np.nonzero(g.lit_mask)
@@ -249,7 +250,7 @@ def test_rotated_projector_pose(small_rig):
 def test_roughness_moves_points_to_the_rough_surface(small_rig):
     smooth = PipeScene()
     rough = PipeScene(roughness=20e-6, roughness_length=0.003, roughness_seed=3)
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     gs = Renderer(small_rig, smooth, default_pattern_set()).geometry(T)
     gr = Renderer(small_rig, rough, default_pattern_set()).geometry(T)
     V, U = np.nonzero(gr.lit_mask & gs.lit_mask)
@@ -323,7 +324,7 @@ def test_any_pattern_set_renders_in_its_order(small_rig):
     from slvs_phase.patterns import triple_frequency
     ps = triple_frequency()
     r = Renderer(small_rig, PipeScene(), ps, noise=None)
-    g, frames = r.render(gt.camera_pose_for_features(S_INITIAL))
+    g, frames = r.render(pose_from_features(S_INITIAL))
     assert frames.shape == (ps.count,) + g.shape and frames.dtype == np.uint8
     lit = g.lit_mask
     for p in ps.patterns():

@@ -27,11 +27,11 @@ temporary file and rename), e.g. from captured frames.
 """
 
 import os
-import tempfile
 import time
 
 import cv2
 import numpy as np
+from slvs_phase import atomic
 from slvs_phase.acquisition.base import (
     check_image, CLOCK_HOST, CLOCK_RECORDED, DeviceError, Frame, FrameSource, Projector)
 from slvs_phase.patterns import PatternGroup, PatternSet
@@ -72,21 +72,6 @@ def _read_image(path):
     return image
 
 
-def _atomic_write(path, write):
-    folder = os.path.dirname(path) or '.'
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.tmp_', suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_recording(folder, pattern_set, sequences, image_format='png'):
     """Write a recording folder the files backend replays.
 
@@ -118,12 +103,12 @@ def write_recording(folder, pattern_set, sequences, image_format='png'):
             rel = f'{sub}/frame_{pattern.index:03d}.{image_format}'
             path = os.path.join(folder, rel)
             if image_format == 'npy':
-                _atomic_write(path, lambda f, a=image: np.save(f, a, allow_pickle=False))
+                atomic.write(path, lambda f, a=image: np.save(f, a, allow_pickle=False))
             else:
                 ok, buf = cv2.imencode('.png', image)
                 if not ok:
                     raise ValueError(f'PNG encoding failed for {rel}')
-                _atomic_write(path, lambda f, b=buf: f.write(b.tobytes()))
+                atomic.write_bytes(path, buf.tobytes())
             frames.append({'file': rel, 'group': int(pattern.group), 'step': int(pattern.step),
                            'stamp_ns': int(frame.stamp_ns)})
         entries.append({'frames': frames})
@@ -131,7 +116,7 @@ def write_recording(folder, pattern_set, sequences, image_format='png'):
                 'pattern_set': pattern_set_to_dict(pattern_set), 'sequences': entries}
     path = os.path.join(folder, MANIFEST)
     text = yaml.safe_dump(manifest, sort_keys=False).encode()
-    _atomic_write(path, lambda f: f.write(text))
+    atomic.write_bytes(path, text)
     return path
 
 

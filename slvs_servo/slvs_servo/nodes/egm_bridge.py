@@ -20,11 +20,11 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from slvs_msgs.msg import EgmStatus
+from slvs_phase.geometry import matrix_to_quaternion, pose_from_vector
 
-from slvs_servo.egm_core import EgmBridgeCore, EgmLimits, pose_from_vector
+from slvs_servo.egm_core import EgmBridgeCore, EgmLimits
 from slvs_servo.egm_link import EgmBridgeLink
 
 # The default rig's hand-eye (slvs_phase.calibration.default_rig): camera 5 cm along -x.
@@ -187,7 +187,7 @@ class EgmBridge(Node):
         pose.header.stamp, pose.header.frame_id = stamp, frame
         pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (
             float(v) for v in base_T_e[:3, 3])
-        q = Rotation.from_matrix(base_T_e[:3, :3]).as_quat()
+        q = matrix_to_quaternion(base_T_e[:3, :3])
         o = pose.pose.orientation
         o.x, o.y, o.z, o.w = (float(v) for v in q)
         self._pose_pub.publish(pose)

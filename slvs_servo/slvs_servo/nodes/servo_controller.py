@@ -42,9 +42,9 @@ from rclpy.time import Time
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
+from slvs_phase.features import as_features
 from slvs_servo.control import (ControlLaw, InteractionChoice, ServoSession, SessionState,
                                 StopCriteria)
-from slvs_servo.features import as_features
 from slvs_servo.gains import AdaptiveGain, ConstantGain
 from slvs_servo.interaction import check_features, DegenerateFeaturesError
 

@@ -1,20 +1,11 @@
-"""Helpers shared by the simulator's nodes: poses, parameter declaration and ranges."""
+"""Helpers shared by the simulator's nodes: pose messages, parameter declaration and ranges.
 
-import numpy as np
+The pose maths is slvs_phase.geometry's; `pose_from_vector` is imported here so that the
+nodes can take it from one place with the message helpers.
+"""
+
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
-from scipy.spatial.transform import Rotation
-
-
-def pose_from_vector(values, what):
-    """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
-                         f'non-zero quaternion), got {list(values)!r}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
+from slvs_phase.geometry import matrix_to_quaternion, pose_from_vector
 
 
 def pose_from_msg(pose, what):
@@ -26,7 +17,7 @@ def pose_from_msg(pose, what):
 def pose_to_msg(T, msg):
     """Fill a geometry_msgs/Pose from a 4 x 4 pose; returns it."""
     msg.position.x, msg.position.y, msg.position.z = (float(v) for v in T[:3, 3])
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    q = matrix_to_quaternion(T[:3, :3])
     o = msg.orientation
     o.x, o.y, o.z, o.w = (float(v) for v in q)
     return msg

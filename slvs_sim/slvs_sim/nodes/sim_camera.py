@@ -34,6 +34,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import PatternRequest, ServoFeatures
 from slvs_phase.calibration import default_rig, load_rig, rig_to_camera_info_fields
+from slvs_phase.features import pose_from_features
 from slvs_phase.image_conversions import array_to_image_fields
 from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
 
@@ -216,8 +217,8 @@ class SimCamera(ParameterHelpers, Node):
     def _initial_pose(self):
         mode = self._p('initial_pose_from')
         if mode == 'features':
-            c_T_pipe = ground_truth.camera_pose_for_features(self._p('initial_features'),
-                                                             self._p('initial_roll'))
+            c_T_pipe = pose_from_features(self._p('initial_features'),
+                                          self._p('initial_roll'))
             return ground_truth.world_camera_pose(self._scene.w_T_pipe, c_T_pipe)
         if mode == 'camera_pose':
             return pose_from_vector(self._p('initial_camera_pose'), 'initial_camera_pose')

@@ -20,6 +20,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from slvs_phase.features import pose_from_features
 
 from slvs_sim import ground_truth
 from slvs_sim.egm_controller import EgmControllerConfig, EgmControllerCore
@@ -138,8 +139,8 @@ class SimEgmRobot(ParameterHelpers, Node):
         if mode == 'flange_pose':
             return pose_from_vector(self._p('initial_flange_pose'), 'initial_flange_pose')
         if mode == 'features':
-            c_T_pipe = ground_truth.camera_pose_for_features(self._p('initial_features'),
-                                                             self._p('initial_roll'))
+            c_T_pipe = pose_from_features(self._p('initial_features'),
+                                          self._p('initial_roll'))
             w_T_c = ground_truth.world_camera_pose(
                 pose_from_vector(self._p('pipe_pose'), 'pipe_pose'), c_T_pipe)
             return w_T_c @ np.linalg.inv(pose_from_vector(self._p('e_T_c'), 'e_T_c'))
