@@ -316,10 +316,11 @@ class ExtractorInputs(Target):
         from slvs_bringup.testing import TopicProbe
         from slvs_msgs.msg import ServoFeatures
         from slvs_phase.calibration import rig_to_camera_info_fields
-        from slvs_phase.cylinder import pose_for_features, render_phase_map
+        from slvs_phase.cylinder import render_phase_map
+        from slvs_phase.features import pose_from_features
         self.peer = peer
         rig = small_rig()
-        self.up = render_phase_map(rig, pose_for_features((0.05, 0.0, 0.45, 0.8, 1.0))
+        self.up = render_phase_map(rig, pose_from_features((0.05, 0.0, 0.45, 0.8, 1.0))
                                    ).astype(np.float32)
         cam, prj = rig_to_camera_info_fields(rig)
         self.infos = [self._info(cam), self._info(prj)]
