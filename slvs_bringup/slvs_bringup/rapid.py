@@ -10,7 +10,7 @@ import math
 import re
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from slvs_phase.geometry import matrix_to_quaternion_wxyz
 
 _IDENT = re.compile(r'^[A-Za-z][A-Za-z0-9_]{0,31}$')
 _EXTAX = '[9E+09,9E+09,9E+09,9E+09,9E+09,9E+09]'
@@ -37,10 +37,7 @@ def pose_to_rapid(T):
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f'expected a 4 x 4 pose, got shape {T.shape}')
-    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    q = np.array([w, x, y, z])
-    if q[0] < 0:
-        q = -q
+    q = matrix_to_quaternion_wxyz(T[:3, :3])  # RAPID order [w, x, y, z], q1 >= 0
     trans = '[' + ','.join(_num(v * 1000.0) for v in T[:3, 3]) + ']'
     rot = '[' + ','.join(_num(round(v, 9)) for v in q) + ']'
     return trans, rot
