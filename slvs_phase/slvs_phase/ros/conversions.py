@@ -16,9 +16,9 @@ import array
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, Transform, Twist
 import numpy as np
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
+from slvs_phase import geometry
 
 NAN = float('nan')
 NS_PER_S = 10**9
@@ -175,23 +175,14 @@ def ns_to_stamp(ns, msg=None):
 def vector_to_matrix(values, what='pose'):
     """A 4 x 4 pose from [x, y, z, qx, qy, qz, qw] (m); ValueError if malformed.
 
-    The quaternion is normalised; it must not be zero.
+    The quaternion is normalised; it must not be zero (slvs_phase.geometry.pose_from_vector).
     """
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'{what} must be 7 finite numbers [x, y, z, qx, qy, qz, qw] (m, '
-                         f'non-zero quaternion), got {list(np.asarray(values).ravel())!r}')
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(v[3:] / np.linalg.norm(v[3:])).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
+    return geometry.pose_from_vector(values, what)
 
 
 def matrix_to_vector(T):
-    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose (the layout of the pose parameters)."""
-    T = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return [float(v) for v in T[:3, 3]] + [float(v) for v in q]
+    """[x, y, z, qx, qy, qz, qw] (m, qw >= 0) of a 4 x 4 pose, as a list of float."""
+    return [float(v) for v in geometry.pose_to_vector(T)]
 
 
 def pose_to_matrix(pose, what='pose'):

@@ -40,13 +40,13 @@ from rclpy.time import Time
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
+from slvs_phase.features import as_features
 from slvs_phase.parameters import param
 from slvs_phase.ros.conversions import (
     array_to_features, array_to_twist as twist_to_msg, features_to_array)
 from slvs_phase.ros.entry import run_node
 from slvs_phase.ros.params import NodeParameters
 from slvs_servo.control import ServoLawParams, ServoSession, SessionState, StopCriteria
-from slvs_servo.features import as_features
 from slvs_servo.interaction import check_features, DegenerateFeaturesError
 
 MODES = ('step', 'continuous')

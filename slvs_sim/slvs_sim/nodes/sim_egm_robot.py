@@ -18,6 +18,7 @@ from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from slvs_phase.features import pose_from_features
 from slvs_phase.parameters import param
 from slvs_phase.ros.conversions import matrix_to_pose, pose_to_matrix, vector_to_matrix
 from slvs_phase.ros.entry import run_node
@@ -124,8 +125,8 @@ class SimEgmRobot(Node):
         if mode == 'flange_pose':
             return vector_to_matrix(self._p('initial_flange_pose'), 'initial_flange_pose')
         if mode == 'features':
-            c_T_pipe = ground_truth.camera_pose_for_features(self._p('initial_features'),
-                                                             self._p('initial_roll'))
+            c_T_pipe = pose_from_features(self._p('initial_features'),
+                                          self._p('initial_roll'))
             w_T_c = ground_truth.world_camera_pose(
                 vector_to_matrix(self._p('pipe_pose'), 'pipe_pose'), c_T_pipe)
             return w_T_c @ np.linalg.inv(vector_to_matrix(self._p('e_T_c'), 'e_T_c'))
