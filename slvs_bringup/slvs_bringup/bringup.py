@@ -18,6 +18,7 @@ cleanly; a node that dies is reported and the robot is stopped (slvs_bringup.sup
 
 import argparse
 import os
+import random
 import socket
 import sys
 
@@ -58,11 +59,34 @@ def config_dir():
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config')
 
 
-def free_udp_port():
-    """A UDP port on 127.0.0.1 that is free now (for the simulated EGM link)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
+def _ephemeral_range():
+    try:
+        with open('/proc/sys/net/ipv4/ip_local_port_range') as f:
+            low, high = (int(v) for v in f.read().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_udp_port(address='127.0.0.1', rng=None):
+    """A UDP port on `address` that is free now (for the simulated EGM link).
+
+    Taken below the kernel's ephemeral range: a port the kernel handed out for port 0 and
+    that was released again is the first it hands out next, so the EGM emulator's own
+    socket (bound to port 0) would take the bridge's port.
+    """
+    rng = rng or random.Random()
+    low, _ = _ephemeral_range()
+    top = max(low, 20001)
+    for _ in range(200):
+        port = rng.randrange(20000, top)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((address, port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f'no free UDP port on {address} in 20000..{top - 1}')
 
 
 def node_specs(variant, params_files=(), overrides=None, nodes=None):
@@ -118,13 +142,22 @@ def main(argv=None):
     p.add_argument('--record', metavar='BAG', help='also record to this MCAP bag')
     p.add_argument('--topics', nargs='*', default=None,
                    help='topics to record (default: all)')
+    p.add_argument('--nodes', nargs='+', default=None, metavar='NODE',
+                   help="start only these of the variant's nodes (one PC of a cell split "
+                   'over several: README "Running on two PCs")')
     ns = p.parse_args(sys.argv[1:] if argv is None else argv)
     run_dir = ns.run_dir or os.path.join('/tmp', f'slvs-bringup-{os.getpid()}')
     try:
-        specs = node_specs(ns.variant, ns.params_file)
+        if ns.nodes:
+            unknown = set(ns.nodes) - set(VARIANTS[ns.variant])
+            if unknown:
+                raise ValueError(f'--nodes: {sorted(unknown)} not in {ns.variant} '
+                                 f'({", ".join(VARIANTS[ns.variant])})')
+        specs = node_specs(ns.variant, ns.params_file, nodes=ns.nodes)
     except ValueError as exc:
         print(f'bringup: {exc}', file=sys.stderr)
         return 2
+    _warn_socket_buffers()
     sup = Supervisor(specs, run_dir, composed=ns.composed, echo=True,
                      on_death='keep' if ns.keep_on_death else 'shutdown')
     print(f'[bringup] {ns.variant}: {", ".join(s.name for s in specs)} '
@@ -152,6 +185,20 @@ def main(argv=None):
         for name, c in codes.items():
             print(f'[bringup] {name} exited with code {c}', flush=True)
     return code
+
+
+def _warn_socket_buffers():
+    """Say so when the DDS profile asks for socket buffers the kernel caps (network use)."""
+    from slvs_bringup import netsetup
+    profile = os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE')
+    if not profile or os.path.basename(profile) == 'fastdds_localhost.xml':
+        return
+    try:
+        warnings = netsetup.check_socket_buffers(profile)
+    except (OSError, ValueError) as exc:
+        warnings = [f'cannot read the DDS profile {profile}: {exc}']
+    for w in warnings:
+        print(f'[bringup] warning: {w}', file=sys.stderr, flush=True)
 
 
 class _RecorderThread:

@@ -3,9 +3,9 @@
 `python -m slvs_bringup.linkprobe sub --count N --topic T` waits for a publisher, then
 prints one JSON line {"received", "latency_ms": [...], "bytes"} after N frames or its
 timeout; `... pub --size 1280x1024 --count N --period 0.05` publishes N mono8 frames
-(reliable, keep last 2, like fringe frames) stamped with the wall clock once a subscriber
-matched. Both PCs must share a clock for the latency (one machine here; PTP/chrony in a
-cell).
+(reliable, keep last 64: a whole fringe sequence, as trigger_driver sends them) stamped
+with the wall clock once a subscriber matched. Both PCs must share a clock for the
+latency (one machine here; PTP or chrony in a cell).
 """
 
 import argparse
@@ -18,7 +18,7 @@ import numpy as np
 
 def _qos():
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                       reliability=ReliabilityPolicy.RELIABLE)
 
 

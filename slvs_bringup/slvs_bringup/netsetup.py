@@ -103,7 +103,10 @@ def profile_xml(address, buffer_bytes=DEFAULT_BUFFER, shm=True, name='slvs_cell_
 
 def profile_buffers(path):
     """The largest socket buffer sizes (send, receive) a profile file asks for, bytes."""
-    root = ET.parse(path).getroot()
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise ValueError(f'{path} is not a valid XML profile: {exc}') from exc
     send = recv = 0
     for el in root.iter():
         tag = el.tag.split('}')[-1]
@@ -160,8 +163,8 @@ def _main(argv=None):
     try:
         if a.cmd == 'profile':
             text = profile_xml(a.address, a.buffer, shm=not a.no_shm)
-            from slvs_phase.calibration import atomic_write_text
-            atomic_write_text(a.output, text)
+            from slvs_phase.atomic import write_text
+            write_text(a.output, text)
             print(f'wrote {a.output}; start every node of this PC with:')
             print(f'  export FASTRTPS_DEFAULT_PROFILES_FILE={os.path.abspath(a.output)}')
             for k, v in static_peers_env(a.peer).items():
@@ -179,7 +182,7 @@ def _main(argv=None):
         if not warnings:
             print(f'{a.profile}: the kernel allows its socket buffers')
         return 1 if warnings else 0
-    except (ValueError, OSError, ET.ParseError) as exc:
+    except (ValueError, OSError) as exc:
         print(f'netsetup {a.cmd}: {exc}', file=sys.stderr)
         return 2
 

@@ -26,8 +26,12 @@ pytestmark = pytest.mark.process
 REASON = netns.unavailable()
 DESIRED = (0.05, 0.0, 0.45, 0.8, 1.0)          # the paper's s*
 INITIAL = (0.0506, 0.0004, 0.4506, 0.8, 1.0)   # ~0.8 mm from it
+GRAPH = ('trigger_driver', 'sim_camera', 'phase_decoder', 'feature_extractor',
+         'servo_controller')
+# frames cross the link: only the camera side on the cell PC
 CELL_NODES = ('trigger_driver', 'sim_camera')
-COMPUTE_NODES = ('phase_decoder', 'feature_extractor', 'servo_controller')
+# the recommended split: frames stay on the PC with the camera; features and cmd_vel cross
+FRAMES_LOCAL = ('trigger_driver', 'sim_camera', 'phase_decoder', 'feature_extractor')
 CLIENT = os.path.join(os.path.dirname(__file__), 'two_pcs_client.py')
 
 
@@ -94,10 +98,11 @@ def test_frames_cross_the_link_without_loss_beside_loopback(net):
               f'{mb:.1f} |')
 
 
-def _start_graph(net, run_dir, overrides):
+def _start_graph(net, run_dir, overrides, cell_nodes):
     specs = {s.name: s for s in node_specs('sim_twist', overrides=overrides)}
     procs = {}
-    for host, names in ((net.cell, CELL_NODES), (net.compute, COMPUTE_NODES)):
+    compute_nodes = [n for n in GRAPH if n not in cell_nodes]
+    for host, names in ((net.cell, cell_nodes), (net.compute, compute_nodes)):
         for name in names:
             spec = specs[name]
             params = run_dir / f'{name}.yaml'
@@ -128,8 +133,8 @@ def _stop_graph(procs):
     return codes
 
 
-def _run_goal(net, run_dir, drop=None, timeout=240.0):
-    """Run one goal with the graph split over the two PCs; drop=(after_s, for_s) cuts the link."""
+def _run_goal(net, run_dir, drop=None, timeout=240.0, cell_nodes=CELL_NODES):
+    """One goal with the graph split over the PCs; drop=(after_s, for_s) cuts the link."""
     from slvs_phase.calibration import default_rig, save_rig
     rig = default_rig(1)
     rig.camera = rig.camera.scaled(4)               # 640 x 512: quick captures
@@ -137,8 +142,9 @@ def _run_goal(net, run_dir, drop=None, timeout=240.0):
     save_rig(rig, rig_file)
     overrides = {'sim_camera': {'rig_file': rig_file, 'initial_features': list(INITIAL)},
                  'servo_controller': {'capture_timeout': 8.0, 'max_lost_features': 3}}
-    procs = _start_graph(net, run_dir, overrides)
+    procs = _start_graph(net, run_dir, overrides, cell_nodes)
     cut = {}
+    c0 = net.compute.counters()
     try:
         client = net.compute.popen([sys.executable, CLIENT, ','.join(map(str, DESIRED)),
                                     str(timeout)], env=net.env[net.compute.ns],
@@ -167,21 +173,26 @@ def _run_goal(net, run_dir, drop=None, timeout=240.0):
     finally:
         net.compute.link(True)
         codes = _stop_graph(procs)
+    c1 = net.compute.counters()
     result = json.loads(out.strip().splitlines()[-1])
+    result['link_mb'] = (c1[0] - c0[0] + c1[1] - c0[1]) / 1e6
     result['t_accept'] = t_accept
     result.update(cut)
     result['codes'] = codes
     return result
 
 
-def test_one_servo_goal_converges_across_the_link(net, tmp_path):
-    r = _run_goal(net, tmp_path)
+@pytest.mark.parametrize('cell_nodes', [CELL_NODES, FRAMES_LOCAL],
+                         ids=['frames_cross', 'frames_local'])
+def test_one_servo_goal_converges_across_the_link(net, tmp_path, cell_nodes):
+    r = _run_goal(net, tmp_path, cell_nodes=cell_nodes)
     assert r['error'] is None, r['error']
     assert r['converged'], r['message']
-    assert r['maps'], 'no phase map crossed to the compute PC'
+    if cell_nodes is CELL_NODES:
+        assert r['maps'], 'no phase map on the compute PC'
     assert all(c == 0 for c in r['codes'].values()), r['codes']
-    print(f"\nconverged in {r['iterations']} iterations, "
-          f"{r['maps'][-1][0] - r['t_accept']:.1f} s, final error {r['final_error']}")
+    print(f"\n{'+'.join(cell_nodes)} on the cell PC: converged in {r['iterations']} "
+          f"iterations, {r['link_mb']:.1f} MB over the link (640 x 512 camera)")
 
 
 def test_link_down_for_two_seconds_holds_zero_velocity(net, tmp_path):
