@@ -1,0 +1,91 @@
+"""High-dynamic-range phase maps: the exposures of one pose fused per pixel.
+
+Steel's specular highlight saturates a short exposure's neighbours-to-be-seen and leaves the
+rest of the pipe dark in a long one; no single exposure covers the pipe. Each exposure set
+is decoded on its own (slvs_phase.decode), then every pixel takes its projector column from
+the set where it is valid (unsaturated, above the modulation threshold, order-consistent)
+with the highest modulation B', the usual fusion rule of HDR fringe projection: the phase
+noise is sigma_n sqrt(2 / N) / B', so the largest unsaturated B' gives the best phase.
+
+Pure numpy; no rclpy.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class FusedPhase:
+    """A fused phase map.
+
+    Attributes
+    ----------
+    up : ndarray, (H, W) float32
+        Projector column U_p, projector pixels; NaN where no exposure is valid.
+    modulation : ndarray, (H, W) float32
+        B' of the chosen exposure, DN of that exposure; NaN where none is valid.
+    source : ndarray, (H, W) int8
+        Index of the exposure each pixel came from, -1 where none is valid.
+    counts : tuple of int
+        Pixels taken from each exposure.
+    """
+
+    up: np.ndarray
+    modulation: np.ndarray
+    source: np.ndarray
+    counts: tuple
+
+    @property
+    def valid(self):
+        """(H, W) bool: True where some exposure gave the pixel."""
+        return self.source >= 0
+
+    @property
+    def n_valid(self):
+        """Pixels with a projector column."""
+        return int(sum(self.counts))
+
+
+def fuse(results):
+    """Fuse decoded exposures of one pose (list of PhaseResult-like objects).
+
+    Parameters
+    ----------
+    results : sequence
+        Decoded maps of the same pose, each with `up` (H, W) float, `modulation` (H, W)
+        and `valid` (H, W) bool; at least one, all of one shape.
+
+    Returns
+    -------
+    FusedPhase
+
+    Raises
+    ------
+    ValueError
+        No results, or maps of different shapes.
+    """
+    results = list(results)
+    if not results:
+        raise ValueError('fuse needs at least one decoded exposure')
+    shape = np.shape(results[0].up)
+    for k, r in enumerate(results):
+        if np.shape(r.up) != shape or np.shape(r.modulation) != shape:
+            raise ValueError(f'exposure {k} is {np.shape(r.up)}, exposure 0 is {shape}: '
+                             f'the exposures of one pose must have one image size')
+    best = np.full(shape, -np.inf, np.float32)
+    source = np.full(shape, -1, np.int8)
+    for k, r in enumerate(results):
+        mod = np.where(r.valid, np.nan_to_num(np.asarray(r.modulation, np.float32),
+                                              nan=-np.inf), -np.inf)
+        take = mod > best
+        best[take] = mod[take]
+        source[take] = k
+    up = np.full(shape, np.nan, np.float32)
+    counts = []
+    for k, r in enumerate(results):
+        sel = source == k
+        up[sel] = np.asarray(r.up, np.float32)[sel]
+        counts.append(int(np.count_nonzero(sel)))
+    modulation = np.where(source >= 0, best, np.nan).astype(np.float32)
+    return FusedPhase(up, modulation, source, tuple(counts))
