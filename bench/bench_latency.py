@@ -31,6 +31,8 @@ import time
 
 import numpy as np
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def render_sequences(binning):
     from slvs_phase.calibration import default_rig
@@ -68,8 +70,6 @@ _ECHO = r'''
 import sys, time, rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-
-from machine import print_machine  # bench/machine.py (beside this script)
 rclpy.init()
 n = rclpy.create_node('bench_echo', namespace='slvs')
 pub = n.create_publisher(Image, 'bench/back', 10)
