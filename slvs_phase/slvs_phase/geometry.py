@@ -27,6 +27,8 @@ import numpy as np
 
 #: Below this rotation angle (rad) exp/log use their Taylor series (error < 1e-17).
 _SMALL_ANGLE = 1e-4
+_I3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def make_pose(rotation=None, translation=(0.0, 0.0, 0.0)):
@@ -38,6 +40,12 @@ def make_pose(rotation=None, translation=(0.0, 0.0, 0.0)):
     return T
 
 
+def _det3(R):
+    return (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1])
+            - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+            + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+
+
 def check_rotation(R, what='rotation', atol=1e-6):
     """`R` as a float64 3 x 3 proper rotation (a copy); ValueError if it is not one.
 
@@ -46,7 +54,7 @@ def check_rotation(R, what='rotation', atol=1e-6):
     R = np.array(R, dtype=np.float64)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise ValueError(f'{what} must be a finite 3 x 3 rotation matrix, got shape {R.shape}')
-    if not np.allclose(R @ R.T, np.eye(3), atol=atol) or np.linalg.det(R) <= 0.0:
+    if np.max(np.abs(R @ R.T - _I3)) > atol or _det3(R) <= 0.0:
         raise ValueError(f'{what} is not a rotation: its 3 x 3 block must be orthonormal with '
                          f'determinant +1')
     return R
@@ -63,7 +71,7 @@ def check_pose(T, what='pose', atol=1e-6):
     if not np.all(np.isfinite(T)):
         raise ValueError(f'{what} must be a finite 4 x 4 rigid transform, got non-finite '
                          f'values')
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+    if np.max(np.abs(T[3] - _LAST_ROW)) > atol:
         raise ValueError(f'{what} must be a finite 4 x 4 rigid transform (last row 0 0 0 1), '
                          f'got last row {T[3].tolist()}')
     check_rotation(T[:3, :3], f'{what} (rotation block)', atol)
@@ -122,13 +130,14 @@ def rotation_log(R):
     accurate at every angle: near 0 (where the trace formula loses digits) and near pi
     (where the antisymmetric part of R vanishes).
     """
-    q = matrix_to_quaternion(R)
-    v, w = q[:3], q[3]
-    n = math.sqrt(float(v @ v))
+    x, y, z, w = matrix_to_quaternion(R).tolist()
+    n = math.sqrt(x * x + y * y + z * z)
     if n < _SMALL_ANGLE:
         # 2 atan2(n, w) / n = (2 / w) (1 - n^2 / (3 w^2) + ...); w ~ 1 here
-        return (2.0 / w) * (1.0 - n * n / (3.0 * w * w)) * v
-    return (2.0 * math.atan2(n, w) / n) * v
+        k = (2.0 / w) * (1.0 - n * n / (3.0 * w * w))
+    else:
+        k = 2.0 * math.atan2(n, w) / n
+    return np.array([k * x, k * y, k * z])
 
 
 def rotation_angle(R):
@@ -166,9 +175,25 @@ def se3_exp(xi):
 
 
 def orthonormalise(R):
-    """The rotation nearest to R in the Frobenius norm (SVD; det +1), for drift removal."""
-    u, _, vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    if np.linalg.det(u @ vt) < 0.0:
+    """The rotation nearest to R in the Frobenius norm, for drift removal; (3, 3) float64.
+
+    Near a rotation (max |R^T R - I| < 1e-3 and det R > 0, the drift of integrated
+    rotations) Newton's polar iteration R <- R (3 I - R^T R) / 2, whose error squares each
+    step, until R^T R = I to 1e-15; otherwise the SVD, U V^T with det +1.
+    """
+    R = np.array(R, dtype=np.float64)
+    for _ in range(6):
+        E = R.T @ R - _I3
+        err = float(np.max(np.abs(E)))
+        if err <= 1e-15:
+            return R
+        if err > 1e-3 or _det3(R) <= 0.0:
+            break
+        R = R - 0.5 * (R @ E)
+    else:
+        return R
+    u, _, vt = np.linalg.svd(R)
+    if _det3(u @ vt) < 0.0:
         u[:, -1] = -u[:, -1]
     return u @ vt
 
@@ -197,24 +222,25 @@ def matrix_to_quaternion(R):
     largest of trace, R_00, R_11, R_22) and the others from off-diagonal sums, so no
     square root of a tiny number is divided by.
     """
-    R = np.asarray(R, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
-    if k == 0:
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=np.float64)[
+        :3, :3].tolist()
+    tr = r00 + r11 + r22
+    if tr >= r00 and tr >= r11 and tr >= r22:
         s = 2.0 * math.sqrt(max(tr + 1.0, 0.0))
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    elif k == 1:
-        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
-        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
-    elif k == 2:
-        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))
-        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+        q = [(r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, s / 4]
+    elif r00 >= r11 and r00 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 0.0))
+        q = [s / 4, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s]
+    elif r11 >= r22:
+        s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 0.0))
+        q = [(r01 + r10) / s, s / 4, (r12 + r21) / s, (r02 - r20) / s]
     else:
-        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))
-        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+        s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 0.0))
+        q = [(r02 + r20) / s, (r12 + r21) / s, s / 4, (r10 - r01) / s]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[3] < 0:
+        n = -n
+    return np.array([q[0] / n, q[1] / n, q[2] / n, q[3] / n])
 
 
 def quaternion_wxyz_to_matrix(q_wxyz):

@@ -154,3 +154,16 @@ def test_orthonormalise_returns_the_nearest_rotation():
     np.testing.assert_allclose(Q @ Q.T, np.eye(3), rtol=0, atol=1e-15)
     assert np.linalg.det(Q) > 0
     assert np.linalg.norm(Q - R) < 1e-5
+
+
+def test_orthonormalise_far_from_a_rotation_and_for_a_reflection():
+    rng = np.random.default_rng(12)
+    for M in (rng.normal(size=(3, 3)), np.diag([1.0, 1.0, -1.0]) + 1e-9):
+        Q = G.orthonormalise(M)
+        np.testing.assert_allclose(Q @ Q.T, np.eye(3), rtol=0, atol=1e-15)
+        assert np.linalg.det(Q) > 0
+    # the polar steps agree with the SVD answer near a rotation
+    R = Rotation.random(random_state=13).as_matrix()
+    noisy = R + 1e-5 * rng.normal(size=(3, 3))
+    u, _, vt = np.linalg.svd(noisy)
+    np.testing.assert_allclose(G.orthonormalise(noisy), u @ vt, rtol=0, atol=1e-14)
