@@ -160,8 +160,8 @@ def _main(argv=None):
     try:
         if a.cmd == 'profile':
             text = profile_xml(a.address, a.buffer, shm=not a.no_shm)
-            from slvs_phase.calibration import atomic_write_text
-            atomic_write_text(a.output, text)
+            from slvs_phase.atomic import write_text
+            write_text(a.output, text)
             print(f'wrote {a.output}; start every node of this PC with:')
             print(f'  export FASTRTPS_DEFAULT_PROFILES_FILE={os.path.abspath(a.output)}')
             for k, v in static_peers_env(a.peer).items():
