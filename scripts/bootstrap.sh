@@ -107,14 +107,20 @@ fi
 # 4. numba kernels ---------------------------------------------------------------------
 # Compiled once into numba's cache (~1 min CPU from an empty cache), so the first node
 # processes and tests load them in about a second instead of each compiling them.
-kernel_hash=$( (cd "$ROOT" && cat slvs_phase/slvs_phase/*kernels*.py) | sha256sum | cut -c1-32)
+# slvs_phase.warmup calls every kernel module's warm_up(). The stamp covers the kernel
+# modules and the modules they take constants from (reason codes, the parallel lock):
+# numba's cache notices edits of a kernel module but not of those, so a change there
+# clears the kernels' cache before the warm-up.
+deps_hash=$(cd "$ROOT/slvs_phase/slvs_phase" && cat decode_layout.py parallel.py warmup.py |
+            sha256sum | cut -c1-32)
+kernel_hash=$(cd "$ROOT/slvs_phase/slvs_phase" && cat ./*kernels*.py | sha256sum | cut -c1-32)
+kernel_hash=$kernel_hash-$deps_hash
 if [ "$(cat "$VENV/.slvs-kernels" 2>/dev/null)" != "$kernel_hash" ]; then
+    if [ "$(cut -d- -f2 "$VENV/.slvs-kernels" 2>/dev/null)" != "$deps_hash" ]; then
+        rm -f "$ROOT"/slvs_phase/slvs_phase/__pycache__/*kernels*.nb[ic]
+    fi
     say "compiling the numba kernels (decoder, feature extraction)"
-    if ! bash -c "source '$ROOT/scripts/env.sh' >/dev/null && python -c '
-from slvs_phase import decode_kernels, extraction_kernels
-decode_kernels.warm_up()
-extraction_kernels.warm_up()
-'"; then
+    if ! bash -c "source '$ROOT/scripts/env.sh' >/dev/null && python -m slvs_phase.warmup"; then
         echo "bootstrap: compiling the numba kernels failed" >&2
         exit 1
     fi

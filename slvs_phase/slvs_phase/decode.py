@@ -17,33 +17,35 @@ step by step); maps (H, W) float32, U_p in projector pixels (pixel centres at in
 column 0 on the left), NaN where invalid. Unit-period phases wrap at the projector column
 -0.5 - (T_0 - width) / 2, i.e. in the middle of the columns the projector does not have.
 
-Three implementations share these definitions: `decode` (one batch, fused numba kernel or
-the pure-numpy reference), and `StreamingDecoder` (running sums, one frame at a time).
+Two backends implement these definitions, chosen once per decoder by `backend()`: the numpy
+reference (`slvs_phase.decode_numpy`, float64) and the numba kernels
+(`slvs_phase.decode_kernels`, float32, fused, parallel). `decode` decodes a whole sequence
+at once, `StreamingDecoder` folds the frames into running sums as they arrive. Reason
+codes and the pattern layout live in `slvs_phase.decode_layout`, below both backends.
 
 The modulation reference of the relative threshold is the 99th percentile of B' over a
 regular subsample of about REFERENCE_SAMPLES pixels whose rows are SUBSAMPLE_ASPECT times
 further apart than its columns (reading a row costs its whole cache lines). With the numba
 backend the output arrays of a result are re-used by a later call once the caller holds
-no reference to them any more (see `decode_kernels.OutputPool`); `PhaseResult.valid` is
+no reference to them any more (`decode_kernels.OutputPool`); `PhaseResult.valid` is
 computed from `reason` on first use.
 """
 
 from dataclasses import dataclass, field
 import functools
 import math
-import threading
 from typing import Optional
 
 import numpy as np
 
-from slvs_phase.patterns import PatternSet
+from slvs_phase.decode_layout import layout_of, Reason
+from slvs_phase.decode_numpy import NumpyBackend
 
-#: `PhaseResult.reason` codes, in order of precedence for a pixel that fails several tests
-#: (saturation overrides; otherwise the first failing test in group order wins).
-VALID = 0
-LOW_MODULATION = 1
-ORDER_INCONSISTENT = 2
-SATURATED = 3
+#: `PhaseResult.reason` codes (see `Reason`), here for the decoder's users
+VALID = Reason.VALID
+LOW_MODULATION = Reason.LOW_MODULATION
+ORDER_INCONSISTENT = Reason.ORDER_INCONSISTENT
+SATURATED = Reason.SATURATED
 
 #: percentile of the subsampled modulation that `min_modulation_rel` is relative to
 REFERENCE_PERCENTILE = 99.0
@@ -153,48 +155,6 @@ class PhaseResult:
         return self.n_valid / max(self.n_pixels, 1)
 
 
-class _Layout:
-    """Per-frame weights and per-group constants of a pattern set, as the kernels use them."""
-
-    def __init__(self, pattern_set):
-        if not isinstance(pattern_set, PatternSet):
-            raise TypeError(f'pattern_set must be a slvs_phase.patterns.PatternSet, '
-                            f'got {type(pattern_set).__name__}')
-        self.pattern_set = pattern_set
-        shifts = np.array([p.phase_shift for p in pattern_set.patterns()])
-        self.sin = np.sin(shifts).astype(np.float32)
-        self.cos = np.cos(shifts).astype(np.float32)
-        steps = [g.steps for g in pattern_set.groups]
-        self.group_start = np.concatenate([[0], np.cumsum(steps)]).astype(np.int64)
-        self.group_of = np.repeat(np.arange(len(steps)), steps)
-        self.periods = np.array([g.period_px for g in pattern_set.groups], np.float64)
-        self.norm = np.array([2.0 / n for n in steps], np.float64)
-        # unit-period phases land in [lo, lo + T_0): the wrap sits in the missing columns
-        self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.width)
-        self.count = pattern_set.count
-        self.n_groups = len(steps)
-        # a set whose unit period is a whole multiple of every other period is periodic in
-        # T_0: the final column is wrapped into [lo, lo + T_0) too, which removes the
-        # ambiguity of the unit phase's wrap for columns at the projector's edges
-        ratios = self.periods[0] / self.periods[1:]
-        periodic = self.n_groups > 1 and np.allclose(ratios, np.round(ratios), rtol=0,
-                                                     atol=1e-9 * ratios.max())
-        self.wrap = float(self.periods[0]) if periodic else 0.0
-
-
-@functools.lru_cache(maxsize=16)
-def _cached_layout(pattern_set):
-    return _Layout(pattern_set)
-
-
-def _layout_of(pattern_set):
-    """The (shared, not to be modified) _Layout of a pattern set: built once per set."""
-    if not isinstance(pattern_set, PatternSet):
-        raise TypeError(f'pattern_set must be a slvs_phase.patterns.PatternSet, '
-                        f'got {type(pattern_set).__name__}')
-    return _cached_layout(pattern_set)
-
-
 def _saturation_value(params, dtype):
     if params.saturation_dn is not None:
         return int(params.saturation_dn)
@@ -237,51 +197,18 @@ def _threshold(params, reference):
     return max(float(params.min_modulation_dn), float(params.min_modulation_rel) * reference)
 
 
-def _group_thresholds(frames, layout, params, saturation, kernels=None):
+def _group_thresholds(frames, layout, params, saturation, backend):
     """Effective threshold of every group from a strided subsample of the frames, DN.
 
-    With `kernels` (the numba backend) the subsample's modulation is computed by one
-    kernel: at 2560 x 2048, 0.7 ms on one thread with the percentiles, where numpy on the
-    square-grid subsample of before took 1.9 ms.
+    With the numba backend the subsample's modulation is one serial kernel: at 2560 x 2048,
+    0.7 ms with the percentiles, where numpy on the square-grid subsample of before took
+    1.9 ms.
     """
     if params.min_modulation_rel == 0.0:
         return tuple(float(params.min_modulation_dn) for _ in range(layout.n_groups))
-    sy, sx = subsample_strides(frames.shape[1], frames.shape[2])
-    if kernels is not None:
-        m = kernels.subsample_modulation(frames, layout, (sy, sx), saturation)
-        return tuple(_threshold(params, _reference(mg)) for mg in m)
-    out = []
-    for g in range(layout.n_groups):
-        k0, k1 = layout.group_start[g], layout.group_start[g + 1]
-        sub = frames[k0:k1, ::sy, ::sx].astype(np.float32)
-        s = np.tensordot(layout.sin[k0:k1], sub, axes=1)
-        c = np.tensordot(layout.cos[k0:k1], sub, axes=1)
-        m = layout.norm[g] * np.hypot(s, c)
-        m[(sub >= saturation).any(axis=0)] = np.nan
-        out.append(_threshold(params, _reference(m)))
-    return tuple(out)
-
-
-def unwrap_unit(phase, period_px, lo):
-    """Projector column of a unit-period wrapped phase (rad), in [lo, lo + period_px)."""
-    u = np.asarray(phase) * (period_px / (2.0 * np.pi))
-    return u - period_px * np.floor((u - lo) / period_px)
-
-
-def unwrap_step(up_coarse, phase, period_px):
-    """Eq. 5: the column from a coarser estimate (px) and a wrapped phase (rad) of period T.
-
-    Returns
-    -------
-    up : ndarray
-        (k + phase / 2 pi) T with k = round(up_coarse / T - phase / 2 pi), pixels.
-    mismatch : ndarray
-        |up_coarse - up| / T, fringe periods (the order-consistency measure, <= 0.5).
-    """
-    t = np.asarray(phase) / (2.0 * np.pi)
-    k = np.floor(up_coarse / period_px - t + 0.5)
-    up = (k + t) * period_px
-    return up, np.abs(up_coarse - up) / period_px
+    strides = subsample_strides(frames.shape[1], frames.shape[2])
+    m = backend.subsample_modulation(frames, layout, strides, saturation)
+    return tuple(_threshold(params, _reference(mg)) for mg in m)
 
 
 def _check_frames(frames, layout):
@@ -305,68 +232,39 @@ def _result(up, modulation, reason, counts, thresholds):
                        n_saturated=int(counts[SATURATED]), thresholds_dn=tuple(thresholds))
 
 
-def _decode_numpy(frames, layout, params, saturation, thresholds):
-    """The reference implementation (float64 sums, exact atan2)."""
-    _, h, w = frames.shape
-    reason = np.zeros((h, w), np.uint8)
-    up = None
-    m = None
-    for g in range(layout.n_groups):
-        k0, k1 = layout.group_start[g], layout.group_start[g + 1]
-        s = np.zeros((h, w))
-        c = np.zeros((h, w))
-        for k in range(k0, k1):
-            f = frames[k].astype(np.float64)
-            s += layout.sin[k] * f
-            c += layout.cos[k] * f
-        phase = np.arctan2(s, c)
-        m = layout.norm[g] * np.hypot(s, c)
-        reason[(reason == VALID) & (m < thresholds[g])] = LOW_MODULATION
-        if g == 0:
-            up = unwrap_unit(phase, layout.periods[0], layout.lo)
-        else:
-            up, mismatch = unwrap_step(up, phase, layout.periods[g])
-            reason[(reason == VALID) & ~(mismatch <= params.order_tolerance)] = \
-                ORDER_INCONSISTENT
-    if layout.wrap > 0:
-        up = up - layout.wrap * np.floor((up - layout.lo) / layout.wrap)
-    saturated = (frames >= saturation).any(axis=0)
-    reason[saturated] = SATURATED
-    up = up.astype(np.float32)
-    up[reason != VALID] = np.nan
-    m = m.astype(np.float32)
-    m[saturated] = np.nan
-    return _result(up, m, reason, np.bincount(reason.ravel(), minlength=4), thresholds)
+@functools.lru_cache(maxsize=None)
+def backend(name='auto'):
+    """The decoder backend called `name`: 'numpy', 'numba' or 'auto' (numba if importable).
+
+    One object per backend and process (this cached factory is the only state the module
+    keeps): the numba backend owns the pool of output arrays that decodes re-use. Both have
+    the methods of `slvs_phase.decode_numpy.NumpyBackend`; `.name` says which one it is.
+
+    Raises
+    ------
+    ValueError
+        An unknown name, or 'numba' when numba cannot be imported.
+    """
+    if name not in BACKENDS:
+        raise ValueError(f'backend must be one of {", ".join(BACKENDS)}, got {name!r}')
+    if name == 'auto':
+        return backend('numba' if kernels_available() else 'numpy')
+    if name == 'numpy':
+        return NumpyBackend()
+    if not kernels_available():
+        raise ValueError('backend "numba" was asked for but numba cannot be imported')
+    from slvs_phase import decode_kernels
+    return decode_kernels.NumbaBackend()
 
 
-_kernels = None
-_kernels_lock = threading.Lock()
-
-
+@functools.lru_cache(maxsize=None)
 def kernels_available():
     """True when the numba kernels can be imported (numba installed)."""
-    return _load_kernels() is not None
-
-
-def _load_kernels():
-    global _kernels
-    if _kernels is None:
-        try:
-            from slvs_phase import decode_kernels
-        except ImportError:
-            _kernels = False
-        else:
-            _kernels = decode_kernels
-    return _kernels or None
-
-
-def _use_kernels(params):
-    if params.backend == 'numpy':
-        return None
-    k = _load_kernels()
-    if k is None and params.backend == 'numba':
-        raise ValueError('backend "numba" was asked for but numba cannot be imported')
-    return k
+    try:
+        from slvs_phase import decode_kernels  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def decode(frames, pattern_set, params=None):
@@ -396,18 +294,13 @@ def decode(frames, pattern_set, params=None):
     params = DecoderParams() if params is None else params
     if not isinstance(params, DecoderParams):
         raise TypeError(f'params must be a DecoderParams, got {type(params).__name__}')
-    layout = _layout_of(pattern_set)
+    layout = layout_of(pattern_set)
     frames = _check_frames(frames, layout)
     saturation = _saturation_value(params, frames.dtype)
-    k = _use_kernels(params)
-    if k is not None:
-        # one array layout for the kernels (a strided view would need compiles of its own)
-        frames = np.ascontiguousarray(frames)
-    thresholds = _group_thresholds(frames, layout, params, saturation, k)
-    if k is None:
-        return _decode_numpy(frames, layout, params, saturation, thresholds)
-    up, m, reason, counts = k.decode_batch(frames, layout, params.order_tolerance, saturation,
-                                           thresholds)
+    be = backend(params.backend)
+    thresholds = _group_thresholds(frames, layout, params, saturation, be)
+    up, m, reason, counts = be.decode_batch(frames, layout, params.order_tolerance,
+                                            saturation, thresholds)
     return _result(up, m, reason, counts, thresholds)
 
 
@@ -431,14 +324,13 @@ class StreamingDecoder:
         self._params = DecoderParams() if params is None else params
         if not isinstance(self._params, DecoderParams):
             raise TypeError(f'params must be a DecoderParams, got {type(self._params).__name__}')
-        self._layout = _layout_of(pattern_set)
+        self._layout = layout_of(pattern_set)
         if not (int(height) == height and int(width) == width and height >= 1 and width >= 1):
             raise ValueError(f'image size must be positive integers, got {width} x {height}')
         self.height, self.width = int(height), int(width)
-        self._kernels = _use_kernels(self._params)
+        self._backend = backend(self._params.backend)
         self._strides = subsample_strides(self.height, self.width)
-        self._s = self._c = self._up = self._reason = self._mod = None
-        self._sat_group = self._sat_any = None
+        self._sums = None
         self.reset()
 
     @property
@@ -474,7 +366,6 @@ class StreamingDecoder:
         self._broken = None
         self._result = None
         self._thresholds = []
-        self._counts = None
 
     def _fail(self, reason):
         self._broken = reason
@@ -524,18 +415,26 @@ class StreamingDecoder:
         if self._dtype is None:
             self._dtype = frame.dtype
             self._saturation = _saturation_value(self._params, frame.dtype)
-            self._allocate()
         elif frame.dtype != self._dtype:
             self._fail(f'frame {index} is {frame.dtype} but the sequence started as '
                        f'{self._dtype}')
-        self._accumulate(index, frame)
+        if self._sums is None:
+            self._sums = self._backend.streaming_sums(self._layout, (self.height, self.width))
+        lay = self._layout
+        if index + 1 not in lay.group_start:
+            self._sums.add(index, frame, self._saturation)
+        else:
+            self._thresholds.append(self._sums.complete_group(
+                index, frame, self._saturation, self._strides, self._threshold_of,
+                self._params.order_tolerance))
         self._next = index + 1
         if self._next == count:
-            self._result = _result(self._up, self._mod, self._reason, self._counts,
-                                   self._thresholds)
-            # the result owns these arrays now; the next sequence gets others (from the
-            # output pool: those of a result nobody holds any more)
-            self._up = self._mod = self._reason = None
+            # the result owns the outputs now; the next sequence gets others
+            up, mod, reason, counts = self._sums.take_outputs()
+            self._result = _result(up, mod, reason, counts, self._thresholds)
+
+    def _threshold_of(self, modulation_sample):
+        return _threshold(self._params, _reference(modulation_sample))
 
     def finish(self):
         """The decoded map of the complete sequence.
@@ -551,106 +450,3 @@ class StreamingDecoder:
             raise ValueError(f'the sequence is incomplete: {self._next} of '
                              f'{self._layout.count} frames arrived')
         return self._result
-
-    # -- internals ---------------------------------------------------------------------
-
-    def _allocate(self):
-        shape = (self.height, self.width)
-        k = self._kernels
-        if k is not None:
-            # offsets apart modulo 4 KiB: see decode_kernels.aligned_empty
-            if self._s is None or self._s.dtype != np.float32:
-                self._s = k.aligned_empty(shape, np.float32, k._OFFSET_S)
-                self._c = k.aligned_empty(shape, np.float32, k._OFFSET_C)
-            if self._up is None:
-                self._up = k.OUTPUT_POOL.take(shape, np.float32, k._OFFSET_UP)
-                self._reason = k.OUTPUT_POOL.take(shape, np.uint8, k._OFFSET_REASON)
-                self._mod = k.OUTPUT_POOL.take(shape, np.float32, k._OFFSET_MOD)
-        else:
-            if self._s is None or self._s.dtype != np.float64:
-                self._s = np.empty(shape)
-                self._c = np.empty(shape)
-            if self._up is None:
-                self._up = np.empty(shape)
-                self._reason = np.zeros(shape, np.uint8)
-                self._mod = np.empty(shape, np.float32)
-        if self._kernels is None:
-            self._sat_group = np.empty(shape, bool)
-            self._sat_any = np.zeros(shape, bool)
-
-    def _accumulate(self, index, frame):
-        lay = self._layout
-        g = int(lay.group_of[index])
-        k0, k1 = lay.group_start[g], lay.group_start[g + 1]
-        s, c = lay.sin[index], lay.cos[index]
-        first, last_of_group = index == k0, index == k1 - 1
-        if self._kernels is not None:
-            if not last_of_group:
-                self._kernels.accumulate(frame, s, c, self._saturation, first, self._s, self._c)
-                return
-            thr = self._group_threshold_kernel(frame, s, c, g)
-            last = g == lay.n_groups - 1
-            counts = self._kernels.complete_group(
-                frame, s, c, self._saturation, self._s, self._c, g, last, lay.norm[g],
-                lay.periods[g], lay.lo, thr, self._params.order_tolerance, lay.wrap,
-                self._up, self._reason, self._mod)
-            self._thresholds.append(thr)
-            if last:
-                self._counts = counts
-            return
-        f = frame.astype(np.float64)
-        saturated = frame >= self._saturation
-        if first:
-            np.multiply(f, s, out=self._s)
-            np.multiply(f, c, out=self._c)
-            self._sat_group[...] = saturated
-        else:
-            self._s += s * f
-            self._c += c * f
-            self._sat_group |= saturated
-        self._sat_any |= saturated
-        if last_of_group:
-            self._complete_numpy(g)
-
-    def _group_threshold_kernel(self, frame, s, c, g):
-        """Threshold of the group being completed, from a subsample of the float32 sums."""
-        p = self._params
-        if p.min_modulation_rel == 0.0:
-            return float(p.min_modulation_dn)
-        sub = np.s_[::self._strides[0], ::self._strides[1]]
-        f = frame[sub]
-        sv = self._s[sub] + f.astype(np.float32) * s
-        cv = self._c[sub] + f.astype(np.float32) * c
-        m = np.float32(self._layout.norm[g]) * np.hypot(sv, cv)
-        m[f >= self._saturation] = np.nan
-        return _threshold(p, _reference(m))
-
-    def _complete_numpy(self, g):
-        lay = self._layout
-        sub = np.s_[::self._strides[0], ::self._strides[1]]
-        phase = np.arctan2(self._s, self._c)
-        m = lay.norm[g] * np.hypot(self._s, self._c)
-        sample = m[sub].copy()
-        sample[self._sat_group[sub]] = np.nan
-        thr = _threshold(self._params, _reference(sample))
-        self._thresholds.append(thr)
-        reason = self._reason
-        if g == 0:
-            reason[...] = VALID
-        reason[(reason == VALID) & (m < thr)] = LOW_MODULATION
-        if g == 0:
-            self._up[...] = unwrap_unit(phase, lay.periods[0], lay.lo)
-        else:
-            self._up[...], mismatch = unwrap_step(self._up, phase, lay.periods[g])
-            reason[(reason == VALID) & ~(mismatch <= self._params.order_tolerance)] = \
-                ORDER_INCONSISTENT
-        if g == lay.n_groups - 1:
-            if lay.wrap > 0:
-                self._up -= lay.wrap * np.floor((self._up - lay.lo) / lay.wrap)
-            reason[self._sat_any] = SATURATED
-            up = self._up.astype(np.float32)
-            up[reason != VALID] = np.nan
-            self._up = up
-            self._mod[...] = m
-            self._mod[self._sat_any] = np.nan
-            self._counts = np.bincount(reason.ravel(), minlength=4)

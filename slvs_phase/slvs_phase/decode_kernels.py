@@ -1,8 +1,11 @@
 """Numba kernels of `slvs_phase.decode`: fused, row-parallel, float32, polynomial atan2.
 
-Same definitions as the numpy reference in `slvs_phase.decode` (which the tests compare
-against). The batch kernel reads every frame once, in blocks of rows, keeping the running
-sums of a block in L2: a group's frames are added in as few passes as the row helpers allow
+Same definitions as the numpy reference `slvs_phase.decode_numpy` (which the tests compare
+against); `NumbaBackend` offers them to `slvs_phase.decode` with the reference's methods.
+This module imports only the modules below it (decode_layout, parallel, patterns).
+
+The batch kernel reads every frame once, in blocks of rows, keeping the running sums of a
+block in L2: a group's frames are added in as few passes as the row helpers allow
 (frames n and n + N/2 of an even-N group carry opposite weights, so their difference is
 added; 10 steps take 2 passes), the first pass assigning the sums rather than adding to
 zeroed ones; the last group is unwrapped, classified, counted (int32 lanes) and written out
@@ -11,10 +14,10 @@ add one frame into full-size float32 sums and mark saturation by poisoning the s
 with NaN, so no extra per-pixel state is written.
 
 Outputs: `up` (float32), modulation (float32) and `reason` (uint8); `PhaseResult.valid` is
-`reason == VALID`, computed on first use, not written. The output arrays come from
-`OUTPUT_POOL` (an array is handed out again once nothing outside the pool refers to it), so
-that a decoder called in a loop does not fault in 47 MB of fresh pages per call at full
-resolution. The modulation thresholds' subsample is computed by a serial kernel of its own
+`reason == VALID`, computed on first use, not written. The output arrays come from the
+backend's `OutputPool` (an array is handed out again once nothing outside the pool refers
+to it), so that a decoder called in a loop does not fault in 47 MB of fresh pages per call
+at full resolution. The modulation thresholds' subsample is computed by a serial kernel of its own
 (a decode makes one parallel launch).
 
 Every parallel launch holds `slvs_phase.parallel.PARALLEL_LOCK` (numba's workqueue
@@ -38,7 +41,9 @@ import threading
 import numba as nb
 import numpy as np
 
+from slvs_phase.decode_layout import layout_of, Reason
 from slvs_phase.parallel import PARALLEL_LOCK
+from slvs_phase.patterns import PatternGroup, PatternSet
 
 # fast-math without 'nnan' / 'ninf': NaN marks saturated and invalid pixels
 _FM = {'nsz', 'arcp', 'contract', 'afn', 'reassoc'}
@@ -61,7 +66,11 @@ _A12 = np.float32(0.0429096138)
 _A14 = np.float32(-0.0161657367)
 _A16 = np.float32(0.0028662257)
 
-_U8_VALID, _U8_LOW, _U8_ORDER, _U8_SAT = (np.uint8(v) for v in range(4))
+# the reason codes as uint8 constants (frozen into the compiled kernels)
+_U8_VALID = np.uint8(Reason.VALID)
+_U8_LOW = np.uint8(Reason.LOW_MODULATION)
+_U8_ORDER = np.uint8(Reason.ORDER_INCONSISTENT)
+_U8_SAT = np.uint8(Reason.SATURATED)
 #: rows per block of the batch kernel (sums of a block stay in L2; frames read in runs)
 _BLOCK_ROWS = 16
 #: offsets modulo 4 KiB of the large arrays (outputs, streaming sums) and of the batch
@@ -586,11 +595,6 @@ class OutputPool:
             self._arrays.clear()
 
 
-#: the pool of the batch and streaming decoders' output arrays (up, modulation, reason): at
-#: most 2 sets for each of 2 image sizes, 94 MB each at 2560 x 2048, stay allocated
-OUTPUT_POOL = OutputPool()
-
-
 def _top(saturation, dtype):
     """The largest unsaturated value (saturation - 1, at most the dtype's maximum) as dtype.
 
@@ -606,61 +610,124 @@ def _thr2(thresholds, norms):
     return (t * t).astype(np.float32)
 
 
-def subsample_modulation(frames, layout, strides, saturation):
-    """B' of every group on frames[:, ::sy, ::sx], NaN where saturated, DN.
+class NumbaBackend:
+    """The numba backend of `slvs_phase.decode`: the methods of `decode_numpy.NumpyBackend`.
 
-    Returns
-    -------
-    ndarray, (n_groups, ceil(H / sy), ceil(W / sx)) float32
+    One instance per process (`slvs_phase.decode.backend` caches it): it owns the pool of
+    output arrays (up, modulation, reason) that batch and streaming decodes re-use, at most
+    2 sets for each of 3 image sizes (47 MB a set at 2560 x 2048).
     """
-    _, h, w = frames.shape
-    sy, sx = (int(v) for v in strides)
-    out = np.empty((layout.n_groups, -(-h // sy), -(-w // sx)), np.float32)
-    # serial (no lock needed), releases the GIL
-    _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
-                          layout.norm.astype(np.float32), sy, sx,
-                          _top(saturation, frames.dtype), out)
-    return out
+
+    name = 'numba'
+
+    def __init__(self):
+        self.pool = OutputPool()
+
+    def _outputs(self, shape):
+        return (self.pool.take(shape, np.float32, _OFFSET_UP),
+                self.pool.take(shape, np.float32, _OFFSET_MOD),
+                self.pool.take(shape, np.uint8, _OFFSET_REASON))
+
+    def subsample_modulation(self, frames, layout, strides, saturation):
+        """B' of every group on frames[:, ::sy, ::sx], NaN where saturated, DN.
+
+        Returns
+        -------
+        ndarray, (n_groups, ceil(H / sy), ceil(W / sx)) float32
+        """
+        frames = np.ascontiguousarray(frames)
+        _, h, w = frames.shape
+        sy, sx = (int(v) for v in strides)
+        out = np.empty((layout.n_groups, -(-h // sy), -(-w // sx)), np.float32)
+        # serial (no lock needed), releases the GIL
+        _subsample_modulation(frames, layout.sin, layout.cos, layout.group_start,
+                              layout.norm.astype(np.float32), sy, sx,
+                              _top(saturation, frames.dtype), out)
+        return out
+
+    def decode_batch(self, frames, layout, tol, saturation, thresholds):
+        """Fused decode of a whole sequence: (up, modulation, reason, counts[4]), pooled."""
+        frames = np.ascontiguousarray(frames)
+        _, h, w = frames.shape
+        up, mod, reason = self._outputs((h, w))
+        n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
+        counts = np.zeros((n_blocks, 4), np.int64)
+        with PARALLEL_LOCK, nb.parallel_chunksize(1):
+            _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
+                          layout.periods.astype(np.float32), layout.norm.astype(np.float32),
+                          _thr2(thresholds, layout.norm), np.float32(layout.lo),
+                          np.float32(tol), _top(saturation, frames.dtype),
+                          np.float32(layout.wrap), n_blocks, up, mod, reason, counts)
+        return up, mod, reason, counts.sum(axis=0)
+
+    def streaming_sums(self, layout, shape):
+        """Running sums of one streaming decoder (`NumbaSums`), for frames of `shape`."""
+        return NumbaSums(self, layout, shape)
 
 
-def decode_batch(frames, layout, tol, saturation, thresholds):
-    """Fused decode of a whole sequence: (up, modulation, reason, counts[4]), from the pool."""
-    _, h, w = frames.shape
-    frames = np.ascontiguousarray(frames)
-    up = OUTPUT_POOL.take((h, w), np.float32, _OFFSET_UP)
-    reason = OUTPUT_POOL.take((h, w), np.uint8, _OFFSET_REASON)
-    mod = OUTPUT_POOL.take((h, w), np.float32, _OFFSET_MOD)
-    n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
-    counts = np.zeros((n_blocks, 4), np.int64)
-    with PARALLEL_LOCK, nb.parallel_chunksize(1):
-        _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
-                      layout.periods.astype(np.float32), layout.norm.astype(np.float32),
-                      _thr2(thresholds, layout.norm), np.float32(layout.lo),
-                      np.float32(tol), _top(saturation, frames.dtype),
-                      np.float32(layout.wrap), n_blocks, up, mod, reason, counts)
-    return up, mod, reason, counts.sum(axis=0)
+class NumbaSums:
+    """float32 running sums of a streamed sequence; the protocol of `decode_numpy.NumpySums`.
 
+    A saturated pixel poisons the sine sum of its group with NaN, so no per-pixel state
+    beyond the two sums is written per frame.
+    """
 
-def accumulate(frame, s, c, saturation, first, s_acc, c_acc):
-    """Add one frame (weights s, c) into the float32 sums; NaN in s_acc marks saturation."""
-    with PARALLEL_LOCK:
-        _accumulate(frame, np.float32(s), np.float32(c), _top(saturation, frame.dtype),
-                    bool(first), s_acc, c_acc)
+    def __init__(self, backend, layout, shape):
+        self._backend = backend
+        self._layout = layout
+        self._shape = tuple(shape)
+        # offsets apart modulo 4 KiB: see aligned_empty
+        self._s = aligned_empty(self._shape, np.float32, _OFFSET_S)
+        self._c = aligned_empty(self._shape, np.float32, _OFFSET_C)
+        self._up = self._mod = self._reason = self._counts = None
 
+    def add(self, index, frame, saturation):
+        """Fold frame `index` (not the last of its group) into the sums of its group."""
+        lay = self._layout
+        first = index == lay.group_start[lay.group_of[index]]
+        with PARALLEL_LOCK:
+            _accumulate(frame, lay.sin[index], lay.cos[index], _top(saturation, frame.dtype),
+                        bool(first), self._s, self._c)
 
-def complete_group(frame, s, c, saturation, s_acc, c_acc, g, last, norm, period, lo, thr,
-                   tol, wrap, up, reason, mod):
-    """Add the last frame of group g and fold it into up / reason (/ mod if last): counts."""
-    h, w = frame.shape
-    n_blocks = max(1, min(h, 16 * nb.get_num_threads()))
-    counts = np.zeros((n_blocks, 4), np.int64)
-    with PARALLEL_LOCK, nb.parallel_chunksize(1):
-        _complete_group(frame, np.float32(s), np.float32(c),
-                        _top(saturation, frame.dtype), s_acc, c_acc, int(g),
-                        bool(last), np.float32(norm), np.float32(period), np.float32(lo),
-                        _thr2([thr], [norm])[0], np.float32(tol), np.float32(wrap), n_blocks,
-                        up, reason, mod, counts)
-    return counts.sum(axis=0)
+    def _group_threshold(self, index, frame, saturation, strides, threshold_of):
+        """Threshold of the group being completed, from a subsample of the float32 sums."""
+        lay = self._layout
+        g = lay.group_of[index]
+        sub = np.s_[::strides[0], ::strides[1]]
+        f = frame[sub]
+        sv = self._s[sub] + f.astype(np.float32) * lay.sin[index]
+        cv = self._c[sub] + f.astype(np.float32) * lay.cos[index]
+        m = np.float32(lay.norm[g]) * np.hypot(sv, cv)
+        m[f >= saturation] = np.nan
+        return threshold_of(m)
+
+    def complete_group(self, index, frame, saturation, strides, threshold_of, tol):
+        """Fold in the last frame of a group and unwrap it: `NumpySums.complete_group`."""
+        lay = self._layout
+        g = int(lay.group_of[index])
+        last = g == lay.n_groups - 1
+        thr = self._group_threshold(index, frame, saturation, strides, threshold_of)
+        if self._up is None:
+            self._up, self._mod, self._reason = self._backend._outputs(self._shape)
+        h = frame.shape[0]
+        n_blocks = max(1, min(h, 16 * nb.get_num_threads()))
+        counts = np.zeros((n_blocks, 4), np.int64)
+        norm = lay.norm[g]
+        with PARALLEL_LOCK, nb.parallel_chunksize(1):
+            _complete_group(frame, lay.sin[index], lay.cos[index],
+                            _top(saturation, frame.dtype), self._s, self._c, g, last,
+                            np.float32(norm), np.float32(lay.periods[g]), np.float32(lay.lo),
+                            _thr2([thr], [norm])[0], np.float32(tol), np.float32(lay.wrap),
+                            n_blocks, self._up, self._reason, self._mod, counts)
+        if last:
+            self._counts = counts.sum(axis=0)
+        return thr
+
+    def take_outputs(self):
+        """(up, modulation, reason, counts) of the sequence; see `NumpySums.take_outputs`."""
+        out = (self._up, self._mod, self._reason, self._counts)
+        self._up = self._reason = self._mod = self._counts = None
+        return out
 
 
 def warm_up():
@@ -669,21 +736,16 @@ def warm_up():
     Read-only frames (e.g. numpy.frombuffer of bytes) are a numba type of their own and
     compile on first use instead.
     """
-    from slvs_phase.decode import _Layout
-    from slvs_phase.patterns import PatternGroup, PatternSet
-    ps = PatternSet((PatternGroup(8.0, 3), PatternGroup(4.0, 4)), 8, 4)   # odd and even N
-    layout = _Layout(ps)
+    layout = layout_of(PatternSet((PatternGroup(8.0, 3), PatternGroup(4.0, 4)), 8, 4))
+    backend = NumbaBackend()
     for dtype in (np.uint8, np.uint16):
-        frames = np.zeros((ps.count, 2, 3), dtype)
-        decode_batch(frames, layout, 0.25, 255, (1.0, 1.0))
-        subsample_modulation(frames, layout, (1, 1), 255)
-        s_acc = np.zeros((2, 3), np.float32)
-        c_acc = np.zeros((2, 3), np.float32)
-        up = np.zeros((2, 3), np.float32)
-        mod = np.zeros((2, 3), np.float32)
-        reason = np.zeros((2, 3), np.uint8)
-        accumulate(frames[0], 0.5, 0.5, 255, True, s_acc, c_acc)
-        accumulate(frames[0], 0.5, 0.5, 255, False, s_acc, c_acc)
-        for g, last in ((0, False), (1, True)):
-            complete_group(frames[0], 0.5, 0.5, 255, s_acc, c_acc, g, last, 1.0, 8.0, -0.5,
-                           1.0, 0.25, 8.0, up, reason, mod)
+        frames = np.zeros((layout.count, 2, 3), dtype)
+        backend.decode_batch(frames, layout, 0.25, 255, (1.0, 1.0))
+        backend.subsample_modulation(frames, layout, (1, 1), 255)
+        sums = backend.streaming_sums(layout, (2, 3))
+        for k in range(layout.count):
+            if k + 1 in layout.group_start:
+                sums.complete_group(k, frames[k], 255, (1, 1), lambda m: 1.0, 0.25)
+            else:
+                sums.add(k, frames[k], 255)
+        sums.take_outputs()
