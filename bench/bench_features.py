@@ -153,9 +153,8 @@ def main():
     ap.add_argument('--skip-accuracy', action='store_true')
     ap.add_argument('--skip-speed', action='store_true')
     args = ap.parse_args()
-    from slvs_phase.generatrix import kernels
-    if kernels('auto') is not None:
-        kernels('auto').warm_up(parallel=not args.skip_speed)
+    from slvs_phase.extraction_backend import backend
+    backend('auto').warm_up(parallel=not args.skip_speed)
     if not args.skip_speed:
         speed(args.repeat)
     if not args.skip_accuracy:

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from slvs_phase.cylinder import Axis
+from slvs_phase.extraction_backend import backend as get_backend
 
 
 @dataclass(frozen=True)
@@ -78,27 +79,6 @@ def surface_points(up, geom, runs, params):
     return P[np.all(np.isfinite(P), axis=1) & (P[:, 2] > 0)]
 
 
-def _residuals_jacobian(P, p, radius, with_radius):
-    x_o, z_o, u, w = p[:4]
-    R = p[4] if with_radius else radius
-    e = P - np.array([x_o, 0.0, z_o])
-    d = np.array([u, 1.0, w])
-    n = math.sqrt(u * u + 1.0 + w * w)
-    c = np.cross(e, d)
-    cn = np.sqrt(np.sum(c * c, axis=1))
-    dist = cn / n
-    r = dist - R
-    inv = 1.0 / np.maximum(cn * n, 1e-300)
-    J = np.empty((P.shape[0], 5 if with_radius else 4))
-    J[:, 0] = (c[:, 1] * w - c[:, 2]) * inv                       # d c / d x_o = (0, w, -1)
-    J[:, 1] = (c[:, 0] - c[:, 1] * u) * inv                       # d c / d z_o = (1, -u, 0)
-    J[:, 2] = (c[:, 1] * e[:, 2] - c[:, 2] * e[:, 1]) * inv - dist * u / n ** 2
-    J[:, 3] = (c[:, 0] * e[:, 1] - c[:, 1] * e[:, 0]) * inv - dist * w / n ** 2
-    if with_radius:
-        J[:, 4] = -1.0
-    return r, J
-
-
 @dataclass
 class CylinderFitResult:
     axis: Axis
@@ -116,30 +96,22 @@ def _huber_threshold(r, huber_sigma):
     return huber_sigma * max(1.4826 * np.median(np.abs(r - med)), 1e-7)
 
 
-def _normal_equations(P, p, radius, with_radius, huber_sigma, kern):
-    """Huber-weighted normal equations (H, g) at parameters p (numba kernels or numpy)."""
-    if kern is not None:
-        R = p[4] if with_radius else radius
-        r = kern.cylinder_residuals(P, p[0], p[1], p[2], p[3], R)
-        k = _huber_threshold(r, huber_sigma)
-        return kern.cylinder_normal_equations(P, p[0], p[1], p[2], p[3], R, k, with_radius)
-    r, J = _residuals_jacobian(P, p, radius, with_radius)
+def _normal_equations(P, p, radius, with_radius, huber_sigma, be):
+    """Huber-weighted normal equations (H, g) at parameters p (backend `be`)."""
+    R = p[4] if with_radius else radius
+    r = be.cylinder_residuals(P, p[0], p[1], p[2], p[3], R)
     k = _huber_threshold(r, huber_sigma)
-    a = np.abs(r)
-    wt = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-    JW = J * wt[:, None]
-    return JW.T @ J, JW.T @ r
+    return be.cylinder_normal_equations(P, p[0], p[1], p[2], p[3], R, k, with_radius)
 
 
 def fit_cylinder(P, init, radius, params=CylinderFitParams(), backend='auto'):
     """Robust Gauss-Newton fit of a cylinder to points P (n, 3) from the axis `init`.
 
     Returns a `CylinderFitResult` (`valid` False with a reason when it cannot fit).
-    `backend`: see `generatrix.kernels` (the numba kernels sum the normal equations in
-    one pass over the points; same result to rounding).
+    `backend`: a name or object of `extraction_backend.backend` (the numba kernels sum
+    the normal equations in one pass over the points; same result to rounding).
     """
-    from slvs_phase.generatrix import kernels
-    kern = kernels(backend)
+    be = get_backend(backend)
     P = np.ascontiguousarray(P, dtype=np.float64)
     if P.shape[0] < params.min_points:
         return CylinderFitResult(None, radius, False, f'too few surface points for the '
@@ -148,17 +120,13 @@ def fit_cylinder(P, init, radius, params=CylinderFitParams(), backend='auto'):
     p = np.append(init.as_array(), radius) if params.fit_radius else init.as_array()
     it = 0
     for it in range(1, params.max_iterations + 1):
-        H, g = _normal_equations(P, p, radius, params.fit_radius, params.huber_sigma, kern)
+        H, g = _normal_equations(P, p, radius, params.fit_radius, params.huber_sigma, be)
         H[np.diag_indices_from(H)] *= 1.0 + 1e-9
         step = np.linalg.solve(H, -g)
         p = p + step
         if np.max(np.abs(step[:2])) < 1e-10 and np.max(np.abs(step[2:4])) < 1e-10:
             break
-    if kern is not None:
-        r = kern.cylinder_residuals(P, p[0], p[1], p[2], p[3],
-                                    p[4] if params.fit_radius else radius)
-    else:
-        r, _ = _residuals_jacobian(P, p, radius, params.fit_radius)
+    r = be.cylinder_residuals(P, p[0], p[1], p[2], p[3], p[4] if params.fit_radius else radius)
     inl = np.abs(r) <= params.huber_sigma * max(1.4826 * np.median(np.abs(r)), 1e-7)
     axis = Axis.from_array(p)
     if not np.all(np.isfinite(p)) or axis.z_o <= 0:

@@ -14,13 +14,15 @@ with a reason, and s is NaN. Bad parameters or rig objects raise ValueError / Ty
 """
 
 from dataclasses import dataclass, field
+import functools
 import math
 import time
 
 import numpy as np
 
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
-from slvs_phase.generatrix import BACKENDS, generatrix_axis, GeneratrixParams, kernels, pipe_runs
+from slvs_phase.extraction_backend import backend as get_backend, BACKENDS
+from slvs_phase.generatrix import generatrix_axis, GeneratrixParams, pipe_runs
 from slvs_phase.seam import find_seam, SeamParams
 from slvs_phase.triangulation import RigGeometry, undistort_phase_map
 
@@ -129,22 +131,36 @@ def _invalid(reason, method, radius, **kw):
                             radius=radius, **kw)
 
 
-_GEOMETRY_CACHE = {}
+class _RigKey:
+    """A rig made hashable by every calibration value the geometry and extraction read."""
+
+    def __init__(self, rig):
+        self.rig = rig
+        cam, proj = rig.camera, rig.projector
+        self.key = tuple((i.width, i.height, i.fx, i.fy, i.cx, i.cy, tuple(np.ravel(i.dist)))
+                         for i in (cam, proj)) + (tuple(np.ravel(rig.p_T_c)),)
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _RigKey) and self.key == other.key
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_geometry(key):
+    return RigGeometry(key.rig)
 
 
 def rig_geometry(rig):
-    """A cached `RigGeometry` for `rig` (keyed by its calibration values)."""
-    key = (rig.camera.width, rig.camera.height, rig.camera.fx, rig.camera.fy,
-           rig.camera.cx, rig.camera.cy, rig.projector.fx, rig.projector.cx,
-           rig.projector.width, tuple(np.asarray(rig.p_T_c, float).ravel()),
-           tuple(rig.projector.dist))
-    g = _GEOMETRY_CACHE.get(key)
-    if g is None:
-        g = RigGeometry(rig)
-        if len(_GEOMETRY_CACHE) > 8:
-            _GEOMETRY_CACHE.clear()
-        _GEOMETRY_CACHE[key] = g
-    return g
+    """The `RigGeometry` of `rig`, cached by its calibration values (the last 8 rigs).
+
+    Raises
+    ------
+    ValueError
+        The rig cannot triangulate (see `triangulation.RigGeometry`).
+    """
+    return _cached_geometry(_RigKey(rig))
 
 
 def extract(up_map, rig, params=ExtractionParams()):
@@ -164,14 +180,12 @@ def extract(up_map, rig, params=ExtractionParams()):
     """
     if not isinstance(params, ExtractionParams):
         raise TypeError(f'params must be an ExtractionParams, got {type(params).__name__}')
-    kern = kernels(params.backend)  # ValueError when 'numba' is asked for but cannot import
-    if kern is None or not params.threads:
-        return _extract(up_map, rig, params)
-    with kern.threads(params.threads):
-        return _extract(up_map, rig, params)
+    be = get_backend(params.backend)  # ValueError when 'numba' is asked for but cannot import
+    with be.threads(params.threads):
+        return _extract(up_map, rig, params, be)
 
 
-def _extract(up_map, rig, params):
+def _extract(up_map, rig, params, backend):
     geom = rig_geometry(rig)
     method, radius = params.method, params.radius
     t0 = time.perf_counter()
@@ -186,7 +200,8 @@ def _extract(up_map, rig, params):
                         f'{geom.width} x {geom.height}', method, radius)
     if rig.camera.has_distortion:
         up = undistort_phase_map(up, rig.camera)
-    gp, backend = params.generatrix, params.backend
+    up = np.ascontiguousarray(up)   # no copy when it is (the kernels are built for C order)
+    gp = params.generatrix
     runs = pipe_runs(up, gp.row_step, gp.close_px, backend=backend)
     timings = {'runs': time.perf_counter() - t0}
     gen = generatrix_axis(up, geom, radius, gp, runs=runs, backend=backend)

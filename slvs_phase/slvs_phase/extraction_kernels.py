@@ -1,7 +1,8 @@
 """Numba kernels of the feature extraction: one fused pass per row, no image-size temporaries.
 
-Same definitions as the numpy reference paths in `generatrix` and `seam` (which the tests
-compare against, `backend='numpy'`): the pipe's lit run per row, the per-row polynomial
+Same definitions as the numpy reference, `extraction_backend.NumpyBackend` (which the
+tests compare against, `backend='numpy'`; `extraction_backend.NumbaBackend` is the
+adapter that calls these): the pipe's lit run per row, the per-row polynomial
 vertex of the inverse depth (with re-centring), the model-cylinder vertex bias on each
 row's own window and mask, and the seam band's per-pixel axial coordinates and off flags,
 binned along the axis.
@@ -15,7 +16,9 @@ threading layers must not see two parallel launches from two threads at once: th
 decoder may share the process). Every row is computed as by a serial loop, so results do
 not depend on the thread count. All kernels release the GIL (nogil), so executor threads
 keep running. Compiled with cache=True; `warm_up()` compiles (or loads from the cache)
-the kernels extraction uses, so the first phase map is not slowed by compilation.
+the kernels for the types extraction passes, so the first phase map is not slowed by
+compilation. This module imports nothing of its callers (numba, numpy and the process's
+parallel lock only).
 """
 
 import contextlib
@@ -248,7 +251,7 @@ def _fit_scratch(degree):
 
 @nb.njit(**_NBI)
 def _poly_vertex_row(qw, mask, k, degree, scratch):
-    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as _poly_vertex)."""
+    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as NumpyBackend)."""
     S, G, A, bvec, c, Y = scratch
     d = degree + 1
     qmean = _moments(qw, mask, k, degree, S, bvec, Y)
@@ -368,8 +371,8 @@ def row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid
                      fx, v_row, parallel, cxp, fxp, R, t):
     """Per-row polynomial vertex of q around `centre` (updated in place), up to n_fits fits.
 
-    As the numpy path of `generatrix.row_vertices`: returns (t px, q, ok, mask (n, 2k+1)).
-    Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
+    As `extraction_backend.NumpyBackend.row_vertices_fit`: returns (t px, q, ok,
+    mask (n, 2k+1)). Window samples are `step` px apart; `u_col_cx` is the camera's c_x (normalised
     u = (col - c_x) / f_x).
     """
     return _row_vertices_fit(up, rows, centre, n_fits, k, step, degree, min_window_valid,
@@ -428,7 +431,7 @@ def model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dvec
                     x_o, z_o, u, w):
     """Fitted-minus-true vertex (dt px, dq 1/m, good) of the model cylinder per row.
 
-    As the numpy `generatrix.model_vertex_bias`: the model's q = 1 / Z on each row's window
+    As `extraction_backend.NumpyBackend.model_bias`: the model's q = 1 / Z on each row's window
     and mask, fitted the same way. `A`, `dvec`: the axis point (x_o, 0, z_o) and unit
     direction.
     """
@@ -515,7 +518,7 @@ def _seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp
 
 def seam_band(up, rows, ucol0, B, step, u_col, v_row, A, dvec, radius, tol, cxp, fxp, R, t,
               pfx, pfy, pcx, pcy, pw, ph):
-    """Axial coordinate and on/off code of every pixel of the seam band (as seam.find_seam).
+    """Axial coordinate and on/off code of every pixel of the seam band (as NumpyBackend).
 
     `ucol0[i]` is the band's centre column in row rows[i], samples `step` px apart.
     Returns (a (n, 2B+1), code (n, 2B+1) int8: 0 the model point is not seen or not lit,
@@ -578,7 +581,7 @@ def _ls_line(Y, X, Z, inl):
 
 @nb.njit(**_NB)
 def fit_line(D, robust, k_sigma, max_iter, inliers):
-    """As `generatrix.fit_line` (numpy): returns (u, x_d, w, z_d, inliers, rms).
+    """As `extraction_backend.NumpyBackend.fit_line`: returns (u, x_d, w, z_d, inliers, rms).
 
     `inliers` (n,) bool: the rows the first fit uses.
     """
@@ -619,7 +622,7 @@ def fit_line(D, robust, k_sigma, max_iter, inliers):
 
 @nb.njit(**_NB)
 def cylinder_residuals(P, x_o, z_o, u, w, radius):
-    """Radial residuals dist(P_i, axis) - radius (m) of points P (n, 3), as cylinder_fit."""
+    """Radial residuals dist(P_i, axis) - radius (m) of points P (n, 3), as NumpyBackend."""
     n = P.shape[0]
     r = np.empty(n)
     nrm = math.sqrt(u * u + 1.0 + w * w)
@@ -636,8 +639,8 @@ def cylinder_residuals(P, x_o, z_o, u, w, radius):
 def cylinder_normal_equations(P, x_o, z_o, u, w, radius, k, with_radius):
     """Huber-weighted Gauss-Newton normal equations (H, g) of the cylinder fit.
 
-    As `cylinder_fit._residuals_jacobian` and the weighting of `cylinder_fit.fit_cylinder`
-    (threshold k, m): H = J^T W J, g = J^T W r, over the features (x_o, z_o, u, w) and,
+    As `extraction_backend.NumpyBackend.cylinder_normal_equations` (Huber threshold
+    k, m): H = J^T W J, g = J^T W r, over the features (x_o, z_o, u, w) and,
     with `with_radius`, the radius.
     """
     m = 5 if with_radius else 4
@@ -674,22 +677,49 @@ def cylinder_normal_equations(P, x_o, z_o, u, w, radius, k, with_radius):
     return H, g
 
 
-def warm_up(parallel=False):
-    """Compile (or load from the cache) the kernels with the argument types extraction uses.
+def _warm_up_inputs(dtype):
+    """Small inputs of the types extraction passes: a parabolic q bump on a 48 x 96 map."""
+    H, W, k = 48, 96, 8
+    cols = np.arange(W, dtype=np.float64)
+    up = np.empty((H, W), dtype)
+    up[:, :] = 40.0 + 0.2 * cols - 1e-3 * (cols - W / 2) ** 2
+    up[:, :10] = np.nan
+    rows = np.arange(4, H - 4, dtype=np.int64)
+    centre = np.full(rows.size, W // 2, np.int64)
+    v_row = (np.arange(H) - H / 2) / 500.0
+    u_col = (np.arange(W) - W / 2) / 500.0
+    R = np.eye(3)
+    t = np.array([0.1, 0.0, 0.0])
+    return up, rows, centre, k, v_row, u_col, R, t
 
-    The serial builds (what `extract` runs by default, threads=1), and with `parallel`
-    the parallel builds too.
+
+def warm_up(parallel=False):
+    """Compile (or load from numba's cache) every kernel for the types extraction passes.
+
+    Those are float32 and float64 maps, int64 index arrays, float64 scalars. The serial
+    builds (what `extract` runs by default, threads=1), and with `parallel`
+    the parallel builds too. Self-contained: it builds its own small inputs.
     """
-    from slvs_phase.calibration import default_rig
-    from slvs_phase.cylinder import render_phase_map
-    from slvs_phase.extraction import extract, ExtractionParams
-    rig = default_rig(4)
-    T = np.eye(4)
-    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]   # pipe along camera y
-    T[:3, 3] = [0.0, 0.0, 0.45]
-    up = render_phase_map(rig, T)
-    for threads in (1, 0) if parallel else (1,):
-        for dtype in (np.float32, np.float64):
-            for method in ('generatrix', 'cylinder_fit'):
-                extract(up.astype(dtype), rig,
-                        ExtractionParams(method=method, backend='numba', threads=threads))
+    A = np.array([0.0, 0.0, 0.45])
+    dvec = np.array([0.0, 1.0, 0.0])
+    P = np.array([[0.05, 0.01 * i, 0.45] for i in range(8)])
+    inl = np.ones(P.shape[0], np.bool_)
+    with threads(1):
+        fit_line(P, True, 3.5, 10, inl)
+        cylinder_residuals(P, 0.0, 0.45, 0.0, 0.0, 0.051)
+        cylinder_normal_equations(P, 0.0, 0.45, 0.0, 0.0, 0.051, 1e-4, False)
+        cylinder_normal_equations(P, 0.0, 0.45, 0.0, 0.0, 0.051, 1e-4, True)
+    for n in (1, 0) if parallel else (1,):
+        with threads(n):
+            for dtype in (np.float32, np.float64):
+                up, rows, centre, k, v_row, u_col, R, t = _warm_up_inputs(dtype)
+                pipe_runs_rows(up, 1, 1, 4, 3)
+                tv, qv, ok, masks = row_vertices_fit(up, rows, centre.copy(), 2, k, 1, 2, 0.7,
+                                                     48.0, 500.0, v_row, True, 400.0, 1000.0,
+                                                     R, t)
+                model_bias_rows(rows, centre, masks, k, 1, 2, 48.0, 500.0, v_row, A, dvec,
+                                0.051, 0.0, 0.45, 0.0, 0.0)
+                a, code, *_ = seam_band(up, rows, centre, k, 1, u_col, v_row, A, dvec, 0.051,
+                                        0.002, 400.0, 1000.0, R, t, 1000.0, 1000.0, 400.0,
+                                        300.0, 800.0, 600.0)
+            seam_bins(a, code, -1.0, 0.01, 400)

@@ -21,40 +21,16 @@ integer pixel indices; points are camera-frame metres.
 """
 
 from dataclasses import dataclass
+import functools
 import math
 
 import numpy as np
 
-from slvs_phase.cylinder import Axis, generatrix_offsets, ray_cylinder_depth
+from slvs_phase.cylinder import Axis, generatrix_offsets
+from slvs_phase.extraction_backend import backend as get_backend, gather_windows
 
-BACKENDS = ('auto', 'numba', 'numpy')
 CENTRINGS = ('line', 'iterate')
 _LINE_ROWS = 64   # rows sampled for the vertex line of the 'line' centring
-_kernels = None
-
-
-def kernels(backend):
-    """The numba kernel module for `backend` ('auto', 'numba', 'numpy'), or None (numpy).
-
-    'auto' takes numba when it can be imported; 'numba' raises ValueError when it cannot.
-    """
-    global _kernels
-    if backend not in BACKENDS:
-        raise ValueError(f'extraction backend must be one of {", ".join(BACKENDS)}, '
-                         f'got {backend!r}')
-    if backend == 'numpy':
-        return None
-    if _kernels is None:
-        try:
-            from slvs_phase import extraction_kernels
-        except ImportError:
-            _kernels = False
-        else:
-            _kernels = extraction_kernels
-    if not _kernels and backend == 'numba':
-        raise ValueError('extraction backend "numba" was asked for but numba cannot be '
-                         'imported')
-    return _kernels or None
 
 
 @dataclass(frozen=True)
@@ -160,53 +136,19 @@ def pipe_runs(up, row_step=1, close_px=48, min_run_px=None, backend='auto'):
 
     Columns are sampled every `col_step` = max(1, W // 640) pixels, so run ends are known to
     that step. Rows whose longest run is shorter than `min_run_px` (default W / 50) are
-    left out. `backend`: see `kernels` (the numba kernel and the numpy path agree exactly).
+    left out. `backend`: a name or object of `extraction_backend.backend`.
     """
     H, W = up.shape
     cs = max(1, W // 640)
     rows = np.arange(0, H, row_step)
-    kern = kernels(backend)
-    if kern is not None:
-        g = max(1, int(close_px) // cs)
-        min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
-        s0, e0, keep, n_valid = kern.pipe_runs_rows(up, int(row_step), cs, g, min_run)
-        Wc = (W + cs - 1) // cs
-        valid_fraction = n_valid / float(rows.size * Wc)
-        r, s0, e0 = rows[keep], s0[keep], e0[keep]
-        cut = (s0 == 0) | (e0 == Wc - 1)
-        return PipeRuns(r, s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut, valid_fraction)
-    M = np.isfinite(up[::row_step, ::cs])
-    Wc = M.shape[1]
-    valid_fraction = float(M.mean())
     g = max(1, int(close_px) // cs)
-    C = np.zeros((M.shape[0], Wc + 1), dtype=np.int32)
-    np.cumsum(M, axis=1, out=C[:, 1:])
-    if g > 0:
-        j = np.arange(Wc)
-        left_cnt = C[:, j] - C[:, np.maximum(j - g, 0)]
-        right_cnt = C[:, np.minimum(j + g + 1, Wc)] - C[:, j + 1]
-        M = M | ((left_cnt > 0) & (right_cnt > 0))
-    P = np.zeros((M.shape[0], Wc + 2), dtype=np.int8)
-    P[:, 1:-1] = M
-    d = np.diff(P, axis=1)
-    rs, s = np.nonzero(d == 1)
-    _, e = np.nonzero(d == -1)
-    if rs.size == 0:
-        empty = np.zeros(0, dtype=np.intp)
-        return PipeRuns(empty, empty, empty, np.zeros(0, bool), valid_fraction)
-    length = e - s
-    order = np.lexsort((-length, rs))
-    first = np.ones(order.size, dtype=bool)
-    first[1:] = rs[order][1:] != rs[order][:-1]
-    pick = order[first]
     min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
-    filled = C[rs[pick], e[pick]] - C[rs[pick], s[pick]]
-    # a pipe's run is mostly lit; bridged speckle is not
-    pick = pick[(length[pick] >= min_run) & (filled >= 0.5 * length[pick])]
-    r, s0, e0 = rs[pick], s[pick], e[pick] - 1
+    s0, e0, keep, n_valid = get_backend(backend).pipe_runs(up, row_step, cs, g, min_run)
+    Wc = (W + cs - 1) // cs
+    valid_fraction = n_valid / float(rows.size * Wc)
+    r, s0, e0 = rows[keep], s0[keep], e0[keep]
     cut = (s0 == 0) | (e0 == Wc - 1)
-    return PipeRuns(rows[r], s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut,
-                    valid_fraction)
+    return PipeRuns(r, s0 * cs, np.minimum(e0 * cs + cs - 1, W - 1), cut, valid_fraction)
 
 
 @dataclass
@@ -225,82 +167,6 @@ class RowVertices:
 def window_step(params, width):
     """The vertex-fit window's column stride for a map `width` px wide."""
     return params.col_step or max(1, int(width) // 1280)
-
-
-def _poly_vertex(qw, mask, k, degree):
-    """Vertex (t px, q) of a least-squares polynomial in each row of qw (n, 2k+1)."""
-    n = qw.shape[0]
-    tt = np.arange(-k, k + 1) / k
-    V = tt[:, None] ** np.arange(degree + 1)[None, :]
-    d = degree + 1
-    m = mask.astype(np.float64)
-    cnt = m.sum(axis=1)
-    qmean = np.where(mask, qw, 0.0).sum(axis=1) / np.maximum(cnt, 1)
-    y = np.where(mask, qw - qmean[:, None], 0.0)
-    G = (m @ (V[:, :, None] * V[:, None, :]).reshape(-1, d * d)).reshape(n, d, d)
-    b = y @ V
-    c = np.linalg.solve(G, b[..., None])[..., 0]
-    t = -c[:, 1] / (2.0 * c[:, 2])
-    if degree > 2:
-        for _ in range(4):
-            d1 = c[:, 1] + 2 * c[:, 2] * t + 3 * c[:, 3] * t ** 2
-            d2 = 2 * c[:, 2] + 6 * c[:, 3] * t
-            if degree == 4:
-                d1 = d1 + 4 * c[:, 4] * t ** 3
-                d2 = d2 + 12 * c[:, 4] * t ** 2
-            t = t - d1 / d2
-    else:
-        d2 = 2 * c[:, 2]
-    qv = qmean + (c * t[:, None] ** np.arange(d)[None, :]).sum(axis=1)
-    ok = np.isfinite(t) & (d2 < 0)
-    t = np.where(ok, t, 0.0)
-    return t * k, qv, ok
-
-
-def _gather(up, rows, cols):
-    """up[rows[:, None], cols] for windows that may leave the image (NaN outside)."""
-    H, W = up.shape
-    inside = (cols >= 0) & (cols < W)
-    vals = up[rows[:, None], np.clip(cols, 0, W - 1)].astype(np.float64)
-    vals[~inside] = np.nan
-    return vals
-
-
-def _fit_windows(up, geom, rows, centre, n_fits, k, st, params, kern):
-    """Polynomial vertices (t px, q, ok, mask, centre) of the windows around `centre`.
-
-    Up to `n_fits` fits per row, the window re-centred on the vertex between fits.
-    """
-    if kern is not None:
-        centre = centre.astype(np.int64)
-        t, qv, ok, mask = kern.row_vertices_fit(
-            up, rows.astype(np.int64), centre, n_fits, k, st, params.degree,
-            float(params.min_window_valid), geom.cx, geom.fx, geom.v_row, geom.parallel,
-            geom.cxp, geom.fxp, geom.R, geom.t)
-        return t, qv, ok, mask, centre
-    ok = np.ones(rows.size, dtype=bool)
-    for it in range(n_fits):
-        cols = centre[:, None] + st * np.arange(-k, k + 1)[None, :]
-        upw = _gather(up, rows, cols)
-        qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
-        mask = np.isfinite(qw)
-        mask[:, 1:-1] &= mask[:, :-2] & mask[:, 2:]  # drop pixels beside a hole
-        enough = mask.mean(axis=1) >= params.min_window_valid
-        t = np.zeros(rows.size)
-        qv = np.full(rows.size, np.nan)
-        if np.any(enough):
-            t[enough], qv[enough], ok_e = _poly_vertex(qw[enough], mask[enough], k,
-                                                       params.degree)
-            t *= st
-            ok = enough.copy()
-            ok[enough] = ok_e
-        else:
-            ok = enough
-        shift = np.where(ok, np.clip(np.round(t), -k * st, k * st), 0).astype(np.intp)
-        if it == n_fits - 1 or not np.any(shift):
-            break
-        centre = centre + shift  # re-centre the window on the vertex and fit again
-    return t, qv, ok, mask, centre
 
 
 def _vertex_line(rows, cols, k_sigma=3.5, iterations=4):
@@ -335,24 +201,24 @@ def row_vertices(up, geom, runs, params, backend='auto'):
     rows, left, right = runs.rows[keep], runs.left[keep], runs.right[keep]
     half = 0.5 * (right - left)
     h_med = float(np.median(half))
-    centre = np.round(0.5 * (left + right)).astype(np.intp)
-    kern = kernels(backend) if params.subpixel else None
+    centre = np.round(0.5 * (left + right)).astype(np.int64)
     st = window_step(params, up.shape[1])
     if params.subpixel:
+        be = get_backend(backend)
         k = max(3, int(round(params.window * h_med / st)))
         n_fits = 3
+        fit = functools.partial(be.row_vertices_fit, up, geom, k=k, step=st,
+                                degree=params.degree, min_window_valid=params.min_window_valid)
         if params.centring == 'line':
             sub = slice(None, None, max(1, rows.size // _LINE_ROWS))
-            t, _, ok, _, c = _fit_windows(up, geom, rows[sub], centre[sub], 3, k, st, params,
-                                          kern)
+            t, _, ok, _, c = fit(rows[sub], centre[sub], 3)
             ok &= np.abs(t) <= 0.5 * k * st
             coef = _vertex_line(rows[sub], np.where(ok, c + t, np.nan))
             if coef is not None:
                 centre = np.clip(np.round(coef[0] + coef[1] * rows), left, right)
-                centre = centre.astype(np.intp)
+                centre = centre.astype(np.int64)
                 n_fits = 1
-        t, qv, ok, mask, centre = _fit_windows(up, geom, rows, centre, n_fits, k, st, params,
-                                               kern)
+        t, qv, ok, mask, centre = fit(rows, centre, n_fits)
         ok &= np.abs(t) <= 0.5 * k * st
         margin = params.edge_margin * half
         inside = (centre - k * st >= left + margin) & (centre + k * st <= right - margin)
@@ -360,7 +226,7 @@ def row_vertices(up, geom, runs, params, backend='auto'):
         return RowVertices(rows[ok], centre[ok], t[ok], qv[ok], mask[ok], k, st), ''
     a = max(1, int(round(params.search * h_med)))
     cols = centre[:, None] + np.arange(-a, a + 1)[None, :]
-    upw = _gather(up, rows, cols)
+    upw = gather_windows(up, rows, cols)
     qw = geom.inverse_depth(upw, np.clip(cols, 0, geom.width - 1), rows[:, None])
     has = np.any(np.isfinite(qw), axis=1)
     j = np.argmax(np.where(np.isfinite(qw), qw, -np.inf), axis=1)
@@ -388,37 +254,8 @@ def model_vertex_bias(geom, rv, axis, radius, degree, backend='auto'):
     The model's q profile is sampled on the rows' own windows and masks and fitted as the
     data were; the true vertex is the model's generatrix point in the row plane.
     """
-    k, st = rv.k, rv.step
-    kern = kernels(backend)
-    if kern is not None:
-        return kern.model_bias_rows(rv.rows.astype(np.int64), rv.centre.astype(np.int64),
-                                    rv.mask, k, st, degree, geom.cx, geom.fx, geom.v_row,
-                                    axis.point, axis.direction, float(radius), axis.x_o,
-                                    axis.z_o, axis.u, axis.w)
-    cols = rv.centre[:, None] + st * np.arange(-k, k + 1)[None, :]
-    uc = (cols - geom.cx) / geom.fx
-    vc = geom.v_row[rv.rows]
-    Zm = ray_cylinder_depth(uc, vc[:, None], axis, radius)
-    qm = 1.0 / Zm
-    mask = rv.mask & np.isfinite(qm)
-    good = mask.mean(axis=1) >= 0.5
-    dt = np.zeros(rv.rows.size)
-    dq = np.zeros(rv.rows.size)
-    if not np.any(good):
-        return dt, dq, good
-    tf, qf, okf = _poly_vertex(qm[good], mask[good], k, degree)
-    tf = tf * st
-    # the model's true generatrix point in the plane y = v z (docs/feature_extraction.md)
-    s = math.sqrt(1.0 + axis.w ** 2)
-    v = vc[good]
-    y = (v * axis.z_o - v * radius / s - radius * axis.w / s) / (1.0 - v * axis.w)
-    Gx = axis.x_o + axis.u * y
-    Gz = axis.z_o + axis.w * y - radius / s
-    t_true = Gx / Gz * geom.fx + geom.cx - rv.centre[good]
-    dt[good] = tf - t_true
-    dq[good] = qf - 1.0 / Gz
-    good[good] = okf
-    return dt, dq, good
+    return get_backend(backend).model_bias(geom, rv.rows, rv.centre, rv.mask, rv.k, rv.step,
+                                           degree, axis, radius)
 
 
 @dataclass
@@ -442,31 +279,9 @@ def fit_line(D, robust=True, k_sigma=3.5, max_iter=10, backend='auto', inliers=N
     """
     if inliers is None or np.count_nonzero(inliers) < 3:
         inliers = np.ones(D.shape[0], dtype=bool)
-    kern = kernels(backend)
-    if kern is not None and D.shape[0] >= 2:
-        u, x_d, w, z_d, inl, rms = kern.fit_line(np.ascontiguousarray(D, np.float64),
-                                                 bool(robust), float(k_sigma), int(max_iter),
-                                                 np.asarray(inliers, np.bool_))
-        return LineFit(float(u), float(x_d), float(w), float(z_d), inl, float(rms))
-    Y = D[:, 1]
-    A = np.stack([Y, np.ones_like(Y)], axis=1)
-    inl = np.array(inliers, dtype=bool)
-    for _ in range(max_iter if robust else 1):
-        sol, *_ = np.linalg.lstsq(A[inl], D[inl][:, [0, 2]], rcond=None)
-        r = D[:, [0, 2]] - A @ sol
-        if not robust:
-            break
-        med = np.median(r[inl], axis=0)
-        mad = 1.4826 * np.median(np.abs(r[inl] - med), axis=0)
-        mad = np.maximum(mad, 1e-9)
-        new = np.all(np.abs(r - med) <= k_sigma * mad, axis=1)
-        if new.sum() < 3 or np.array_equal(new, inl):
-            break
-        inl = new
-    (u, w), (x_d, z_d) = sol[0], sol[1]
-    # distance from the line ~ residuals scaled by the direction's tilt
-    rms = float(np.sqrt(np.mean(np.sum(r[inl] ** 2, axis=1)))) if np.any(inl) else math.nan
-    return LineFit(float(u), float(x_d), float(w), float(z_d), inl, rms)
+    u, x_d, w, z_d, inl, rms = get_backend(backend).fit_line(D, robust, k_sigma, max_iter,
+                                                             inliers)
+    return LineFit(u, x_d, w, z_d, inl, rms)
 
 
 def axis_from_line(line, radius):
@@ -488,8 +303,9 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, back
     """The axis of a cylinder of `radius` (m) from the phase map `up` by the generatrix route.
 
     Returns a `GeneratrixResult`; `valid` False with a `reason` (never raises on the map's
-    content). `backend`: see `kernels`.
+    content). `backend`: a name or object of `extraction_backend.backend`.
     """
+    backend = get_backend(backend)
     if runs is None:
         runs = pipe_runs(up, params.row_step, params.close_px, backend=backend)
     if runs.rows.size < params.min_rows:

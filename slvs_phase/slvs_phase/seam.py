@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from slvs_phase.cylinder import ray_cylinder_depth
+from slvs_phase.extraction_backend import backend as get_backend
 
 
 @dataclass(frozen=True)
@@ -84,50 +84,12 @@ def _invalid(reason, profile=()):
     return SeamResult(np.full(3, np.nan), math.nan, False, reason, 0, math.nan, profile)
 
 
-def _litable(geom, P, A, d):
-    """Model surface points (..., 3) that face the projector inside its image."""
-    R, t = geom.R, geom.t
-    C_p = -R.T @ t
-    e = P - A
-    n = e - (e @ d)[..., None] * d
-    Pp = P @ R.T + t
-    proj = geom.rig.projector
-    with np.errstate(invalid='ignore', divide='ignore'):
-        Up = proj.fx * Pp[..., 0] / Pp[..., 2] + proj.cx
-        Vp = proj.fy * Pp[..., 1] / Pp[..., 2] + proj.cy
-        return (np.sum((C_p - P) * n, axis=-1) > 0) & (Pp[..., 2] > 0) \
-            & (Up >= 1.0) & (Up <= proj.width - 2.0) & (Vp >= 1.0) & (Vp <= proj.height - 2.0)
-
-
-def _band_numpy(up, geom, axis, radius, rows, centre_col, B, st, params):
-    """Axial coordinates a, off flags and band-row indices of the band's seen pixels."""
-    A = axis.point
-    d = axis.direction
-    cols = centre_col[:, None] + st * np.arange(-B, B + 1)[None, :]
-    uc = geom.u_col[cols]
-    vc = geom.v_row[rows][:, None]
-    Zm = ray_cylinder_depth(uc, vc, axis, radius)
-    seen = np.isfinite(Zm)
-    upw = up[rows[:, None], cols].astype(np.float64)
-    q = geom.inverse_depth_uv(upw, uc, vc)
-    with np.errstate(invalid='ignore', divide='ignore'):
-        on = np.isfinite(q) & (np.abs(1.0 / q - Zm) <= params.depth_tolerance)
-    Pm = np.stack(np.broadcast_arrays(uc * Zm, vc * Zm, Zm), axis=-1)
-    seen &= _litable(geom, Pm, A, d)
-    a = (Pm[seen] - A) @ d
-    off = ~on[seen]
-    r_of = np.broadcast_to(np.arange(rows.size)[:, None], seen.shape)[seen]
-    return a, off, r_of
-
-
 def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backend='auto'):
     """Locate the gap along the pipe; `half_width_px` is the pipe's apparent half-width.
 
-    `backend`: 'numba' (fused per-pixel kernel), 'numpy' (reference) or 'auto'
-    (`generatrix.kernels`).
+    `backend`: a name or object of `extraction_backend.backend`.
     """
-    from slvs_phase.generatrix import kernels
-    kern = kernels(backend)
+    be = get_backend(backend)
     H, W = up.shape
     A = axis.point
     d = axis.direction
@@ -145,26 +107,13 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
                           & (Ug + B * st <= W - 1))
     if rows.size < 3:
         return _invalid('no seam in view: the pipe is not in the image')
-    centre_col = np.round(Ug[rows]).astype(np.intp)
-    if kern is not None:
-        proj = geom.rig.projector
-        a, code, row_sum, n_row, row_lo, row_hi = kern.seam_band(
-            up, rows.astype(np.int64), centre_col.astype(np.int64), B, st, geom.u_col,
-            geom.v_row, A, d, float(radius), float(params.depth_tolerance), geom.cxp,
-            geom.fxp, geom.R, geom.t, proj.fx, proj.fy, proj.cx, proj.cy, float(proj.width),
-            float(proj.height))
-        has = n_row > 0
-        if not np.any(has):
-            return _invalid('no seam in view: the pipe is not in the image')
-        lo, hi = float(row_lo[has].min()), float(row_hi[has].max())
-    else:
-        a, off, r_of = _band_numpy(up, geom, axis, radius, rows, centre_col, B, st, params)
-        if a.size == 0:
-            return _invalid('no seam in view: the pipe is not in the image')
-        n_row = np.bincount(r_of, minlength=rows.size)
-        has = n_row > 0
-        row_sum = np.bincount(r_of, weights=a, minlength=rows.size)
-        lo, hi = a.min(), a.max()
+    centre_col = np.round(Ug[rows]).astype(np.int64)
+    a, code, row_sum, n_row, row_lo, row_hi = be.seam_band(
+        up, geom, axis, radius, rows, centre_col, B, st, params.depth_tolerance)
+    has = n_row > 0
+    if not np.any(has):
+        return _invalid('no seam in view: the pipe is not in the image')
+    lo, hi = float(row_lo[has].min()), float(row_hi[has].max())
     # axial extent of one pixel near the generatrix: the spread of a across one row's band
     # is B px wide in u; the step between rows is a cleaner measure along the pipe
     a_row = row_sum[has] / n_row[has]
@@ -175,14 +124,7 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
     nb = int(math.ceil((hi - lo) / bin_w)) + 1
     if nb > 200000:
         return _invalid('seam search: the axial range is implausibly long')
-    if kern is not None:
-        tot, offc, tota, offa = kern.seam_bins(a, code, lo, bin_w, nb)
-    else:
-        idx = ((a - lo) / bin_w).astype(np.intp)
-        tot = np.bincount(idx, minlength=nb).astype(np.float64)
-        offc = np.bincount(idx, weights=off.astype(np.float64), minlength=nb)
-        tota = np.bincount(idx, weights=a, minlength=nb)
-        offa = np.bincount(idx, weights=a * off, minlength=nb)
+    tot, offc, tota, offa = be.seam_bins(a, code, lo, bin_w, nb)
     known = tot >= max(3.0, 0.25 * np.median(tot[tot > 0]))
     frac = np.where(known, offc / np.maximum(tot, 1), np.nan)
     centres = lo + (np.arange(nb) + 0.5) * bin_w

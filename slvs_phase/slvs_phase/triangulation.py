@@ -35,6 +35,7 @@ class RigGeometry:
     """
 
     def __init__(self, rig):
+        T = np.asarray(rig.p_T_c, dtype=np.float64)
         if rig.projector.has_distortion:
             raise ValueError('projector lens distortion is not modelled by the feature '
                              'extractor; calibrate the projector as a pinhole (zero '
@@ -42,13 +43,14 @@ class RigGeometry:
         self.rig = rig
         cam, proj = rig.camera, rig.projector
         self.width, self.height = int(cam.width), int(cam.height)
-        self.fx, self.fy, self.cx, self.cy = cam.fx, cam.fy, cam.cx, cam.cy
+        # plain floats and contiguous arrays: the numba kernels are compiled for these types
+        self.fx, self.fy, self.cx, self.cy = (float(v) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
         self.u_col = (np.arange(self.width) - cam.cx) / cam.fx
         self.v_row = (np.arange(self.height) - cam.cy) / cam.fy
-        R = np.asarray(rig.p_T_c[:3, :3], dtype=np.float64)
-        t = np.asarray(rig.p_T_c[:3, 3], dtype=np.float64)
+        R = np.ascontiguousarray(T[:3, :3])
+        t = np.ascontiguousarray(T[:3, 3])
         self.R, self.t = R, t
-        self.fxp, self.cxp = proj.fx, proj.cx
+        self.fxp, self.cxp = float(proj.fx), float(proj.cx)
         # the denominator t_0 - u_p t_2 must keep its sign over the projector's columns
         up_edges = (np.array([-0.5, proj.width - 0.5]) - proj.cx) / proj.fx
         den = t[0] - up_edges * t[2]

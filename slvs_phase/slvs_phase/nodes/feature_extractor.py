@@ -41,18 +41,13 @@ from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 # (flake8 google order, slvs_phase counted as third party: one alphabetical block)
 from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
 from slvs_phase.extraction import extract, ExtractionParams, METHODS, rig_geometry
-from slvs_phase.generatrix import kernels as extraction_kernels_for
+from slvs_phase.extraction_backend import backend as extraction_backend
 from slvs_phase.image_conversions import image_to_array
 from slvs_phase.nodes import intra_process
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 NAN = float('nan')
-
-
-def extraction_kernels():
-    """The numba extraction kernels, or None when numba is not importable."""
-    return extraction_kernels_for('auto')
 
 
 def camera_info_fields(msg):
@@ -103,9 +98,7 @@ class FeatureExtractor(Node):
         self._pub_features = self.create_publisher(ServoFeatures, 'features', reliable10)
         self._pub_markers = self.create_publisher(MarkerArray, 'features/markers', reliable10)
         # compile (or load from numba's cache) the extraction kernels before the first map
-        kernels = extraction_kernels()
-        if kernels is not None:
-            kernels.warm_up(parallel=self._params.threads != 1)
+        extraction_backend('auto').warm_up(parallel=self._params.threads != 1)
         self._queue = collections.deque(maxlen=1)
         self._cond = threading.Condition()
         self._stop = False
