@@ -158,7 +158,8 @@ def rig_geometry(rig):
     Raises
     ------
     ValueError
-        The rig cannot triangulate (see `triangulation.RigGeometry`).
+        The rig's sizes or intrinsics are out of range (checked before any allocation;
+        `triangulation.check_intrinsics`) or it cannot triangulate.
     """
     return _cached_geometry(_RigKey(rig))
 

@@ -17,7 +17,50 @@ grid (`undistort_phase_map`); projector distortion is not modelled (the rig must
 zero projector distortion coefficients).
 """
 
+import math
+
 import numpy as np
+
+#: Largest camera or projector image side the extraction accepts, px. The geometry holds
+#: per-column and per-row arrays and the kernels per-row buffers, so a size is checked
+#: before anything of that size is allocated (a CameraInfo claiming 2^31 columns must not
+#: allocate 16 GiB); 16384 px is beyond every sensor and projector this rig is built for.
+MAX_IMAGE_SIDE = 16384
+#: Largest focal length accepted, px (a 16384 px sensor behind a 1 m lens is below it).
+MAX_FOCAL_PX = 1e7
+
+
+def check_intrinsics(intrinsics, what):
+    """Raise ValueError unless `intrinsics` has a usable size and finite, sane numbers.
+
+    Size: integers in [2, MAX_IMAGE_SIDE] px; fx, fy finite in (0, MAX_FOCAL_PX] px;
+    cx, cy finite within one image size of the image; distortion coefficients finite.
+    Checks only scalars, so it allocates nothing of the claimed size.
+    """
+    w, h = intrinsics.width, intrinsics.height
+    for name, v in (('width', w), ('height', h)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) \
+                or not 2 <= v <= MAX_IMAGE_SIDE:
+            raise ValueError(f'{what} image {name} must be an integer from 2 to '
+                             f'{MAX_IMAGE_SIDE} px, got {v!r}')
+    for name in ('fx', 'fy', 'cx', 'cy'):
+        v = getattr(intrinsics, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(v):
+            raise ValueError(f'{what} {name} must be a finite number, got {v!r}')
+    for name in ('fx', 'fy'):
+        v = getattr(intrinsics, name)
+        if not 0 < v <= MAX_FOCAL_PX:
+            raise ValueError(f'{what} focal length {name} must be in (0, {MAX_FOCAL_PX:g}] px, '
+                             f'got {v!r}')
+    for name, size in (('cx', w), ('cy', h)):
+        v = getattr(intrinsics, name)
+        if not -size <= v <= 2 * size:
+            raise ValueError(f'{what} principal point {name} = {v!r} px is more than one '
+                             f'image size ({size} px) outside the image')
+    dist = np.asarray(intrinsics.dist, dtype=np.float64)
+    if dist.size > 16 or not np.all(np.isfinite(dist)):
+        raise ValueError(f'{what} distortion coefficients must be at most 16 finite numbers')
 
 
 class RigGeometry:
@@ -30,12 +73,21 @@ class RigGeometry:
     Raises
     ------
     ValueError
-        The projector has lens distortion (not modelled), or the camera centre lies in
-        (or very near) a projector column plane of the image, where depth is undefined.
+        An image size outside [2, MAX_IMAGE_SIDE] px or intrinsics that are not finite
+        and sane (`check_intrinsics`; checked before anything is allocated), a p_T_c that
+        is not a finite rigid transform, projector lens distortion (not modelled), or the
+        camera centre in (or very near) a projector column plane of the image, where depth
+        is undefined.
     """
 
     def __init__(self, rig):
+        check_intrinsics(rig.camera, 'camera')
+        check_intrinsics(rig.projector, 'projector')
         T = np.asarray(rig.p_T_c, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
+                or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
+                or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError('p_T_c must be a finite 4 x 4 rigid transform')
         if rig.projector.has_distortion:
             raise ValueError('projector lens distortion is not modelled by the feature '
                              'extractor; calibrate the projector as a pinhole (zero '

@@ -33,7 +33,16 @@ def info_msg(fields):
     return m
 
 
-def run_graph(params, feed_info):
+def peak_rss_bytes(pid):
+    """The process's peak resident set size (VmHWM), bytes."""
+    with open(f'/proc/{pid}/status') as f:
+        for line in f:
+            if line.startswith('VmHWM:'):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError('no VmHWM in /proc/<pid>/status')
+
+
+def run_graph(params, feed_info, bad_info_first=False):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, Image
     from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
@@ -53,6 +62,16 @@ def run_graph(params, feed_info):
             cam, prj = rig_to_camera_info_fields(rig)
             pc = peer.node.create_publisher(CameraInfo, 'camera/camera_info', latched)
             pp = peer.node.create_publisher(CameraInfo, 'projector/camera_info', latched)
+            if bad_info_first:
+                # issue 17: sizes that once allocated 16 GiB per column array, then crashed
+                # (one at a time: the node's subscription keeps the last message only)
+                peer.wait_for_subscribers(pc, timeout=20.0)
+                pp.publish(info_msg(prj))
+                for i, width in enumerate((2147483648, 4294967295)):
+                    pc.publish(info_msg(dict(cam, width=width)))
+                    testing.wait_until(
+                        lambda: proc.output().count('ignoring camera_info') > i, 20.0,
+                        what=f'camera_info of width {width} refused')
             pc.publish(info_msg(cam))
             pp.publish(info_msg(prj))
         pub = peer.node.create_publisher(Image, 'phase/map', 2)
@@ -82,6 +101,9 @@ def run_graph(params, feed_info):
 
         f = send_until(image_msg(up, 7), 7)
         assert f.valid, f.reason
+        if bad_info_first:
+            assert 'width must be an integer from 2 to 16384 px, got 4294967295' in proc.output()
+            assert peak_rss_bytes(proc.pid) < 2 << 30
         axis, S = axis_from_pose(T)
         assert abs(f.x_o - axis.x_o) < 1e-6 and abs(f.z_o - axis.z_o) < 1e-6
         assert abs(f.u - axis.u) < 1e-6 and abs(f.w - axis.w) < 1e-6
@@ -117,3 +139,7 @@ def test_node_with_calibration_file(tmp_path):
 
 def test_node_with_camera_info():
     run_graph({'radius': 0.051}, feed_info=True)
+
+
+def test_node_refuses_huge_camera_info_and_carries_on():
+    run_graph({'radius': 0.051}, feed_info=True, bad_info_first=True)
