@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from slvs_phase.calibration import default_rig
-from slvs_phase.cylinder import pose_for_features, render_phase_map
+from slvs_phase.cylinder import render_phase_map
 from slvs_phase.extraction import extract, ExtractionParams
 from slvs_phase.extraction_backend import backend, NUMPY
+from slvs_phase.features import pose_from_features
 
 PKG = Path(__file__).resolve().parents[1] / 'slvs_phase'
 STAGES = ('generatrix', 'seam', 'cylinder_fit', 'extraction')
@@ -55,7 +56,7 @@ def test_backend_is_chosen_once_and_cached():
 
 def test_numpy_backend_gives_the_features():
     rig = default_rig(2)
-    T = pose_for_features((0.05, 0.0, 0.45, 0.8, 1.0))
+    T = pose_from_features((0.05, 0.0, 0.45, 0.8, 1.0))
     res = extract(render_phase_map(rig, T), rig, ExtractionParams(backend='numpy'))
     assert res.valid, res.reason
 
@@ -75,7 +76,7 @@ def test_warm_up_compiles_every_signature_extraction_uses():
     backend('numba').warm_up()
     before = {d: len(d.signatures) for d in dispatchers}
     rig = default_rig(2)
-    up = render_phase_map(rig, pose_for_features((0.03, 0.0, 0.5, 0.5, -0.2)))
+    up = render_phase_map(rig, pose_from_features((0.03, 0.0, 0.5, 0.5, -0.2)))
     for dtype in (np.float32, np.float64):
         for method in ('generatrix', 'cylinder_fit'):
             res = extract(up.astype(dtype), rig, ExtractionParams(method=method,
