@@ -36,7 +36,7 @@ from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 # (flake8 google order, slvs_phase counted as third party: one alphabetical block)
 from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
 from slvs_phase.extraction import extract, ExtractionParams, rig_geometry
-from slvs_phase.generatrix import kernels as extraction_kernels_for
+from slvs_phase.extraction_backend import backend as extraction_backend
 from slvs_phase.nodes import intra_process
 from slvs_phase.parameters import param
 from slvs_phase.ros.conversions import (
@@ -58,11 +58,6 @@ class FeatureExtractorNodeParams:
 
 #: the parameter classes of this node, in declaration order (README table, YAML tests)
 PARAMETER_CLASSES = (ExtractionParams, FeatureExtractorNodeParams)
-
-
-def extraction_kernels():
-    """The numba extraction kernels, or None when numba is not importable."""
-    return extraction_kernels_for('auto')
 
 
 def camera_info_fields(msg):
@@ -99,9 +94,7 @@ class FeatureExtractor(Node):
         self._pub_features = self.create_publisher(ServoFeatures, 'features', reliable10)
         self._pub_markers = self.create_publisher(MarkerArray, 'features/markers', reliable10)
         # compile (or load from numba's cache) the extraction kernels before the first map
-        kernels = extraction_kernels()
-        if kernels is not None:
-            kernels.warm_up(parallel=self._params.threads != 1)
+        extraction_backend('auto').warm_up(parallel=self._params.threads != 1)
         self._queue = collections.deque(maxlen=1)
         self._cond = threading.Condition()
         self._stop = False
