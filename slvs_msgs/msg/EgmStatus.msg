@@ -9,9 +9,12 @@ uint8 mci_state             # EgmMCIState: 0 undefined, 1 error, 2 stopped, 3 ru
 uint32 packets_received
 uint32 packets_sent
 uint32 packets_lost         # gaps in the controller's seqno
-uint32 packets_foreign      # from an address other than the configured controller
+uint32 packets_foreign      # dropped unanswered: not from the controller the session is pinned to
 uint32 packets_malformed    # failed to parse
 float64 latency             # last reply time minus packet arrival time, s
 float64 cycle_time          # mean interval between controller packets, s
 bool clipped                # the last command was clipped by a limit or the workspace box
 string message
+string controller           # address:port the EGM session is pinned to ('' while none)
+string last_foreign_sender  # address:port of the last foreign packet ('' if none yet)
+uint32 sessions             # sessions started (anchorings) since the bridge started

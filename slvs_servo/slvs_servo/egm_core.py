@@ -19,13 +19,25 @@ the reference's own rate of change, so pose and speed never disagree.
 
 Safety, in the order applied each cycle:
 
-1. staleness: no twist for longer than `command_timeout` -> zero speed at once (no
-   deceleration ramp) and the reference holds where it is;
+1. staleness: no twist for longer than `command_timeout` -> zero speed and the reference
+   holds where it is;
 2. speed: the twist is scaled uniformly (its direction kept) until the tool's linear
    speed <= `max_linear_speed` and the angular speed <= `max_angular_speed`;
-3. acceleration: the change of the twist since the last cycle is scaled uniformly so that
+3. stop ramp: over a cycle of length dt that ends at twist age a (s), the twist is scaled
+   uniformly so that the tool's linear speed <= `max_linear_acceleration` *
+   (`command_timeout` - a + dt) and its angular speed <= `max_angular_acceleration` *
+   (`command_timeout` - a + dt) (reason 'stopping'): the envelope of a speed that runs
+   down at the acceleration bounds to zero at the timeout, taken at the cycle's start. If
+   no new twist comes the speed so decreases by at most one cycle's worth of acceleration
+   per cycle, the last step to exactly zero (the staleness rule) included, and is zero
+   from the first cycle after `command_timeout` on: no later than the timeout + 1 cycle.
+   A fresh twist is capped at acceleration * (`command_timeout` + dt) by the same rule;
+   with the defaults (0.5 m/s^2 x 0.104 s = 52 mm/s, 100 deg/s^2 x 0.104 s = 10.4 deg/s)
+   that is above the speed limits, a shorter timeout or a lower acceleration bound lowers
+   the top speed accordingly. At 5 mm/s the ramp takes the last 10 ms before the timeout;
+4. acceleration: the change of the twist since the last cycle is scaled uniformly so that
    it stays within `max_linear_acceleration` * dt and `max_angular_acceleration` * dt;
-4. workspace: the reference position is clipped to a box of +-`workspace_half_extent`
+5. workspace: the reference position is clipped to a box of +-`workspace_half_extent`
    (base axes) around the anchor (the tool pose where servoing started) and its rotation
    from the anchor orientation to at most `max_rotation` (geodesic angle; this contains
    the +-10 deg cone of the tool axis).
@@ -159,7 +171,8 @@ class EgmLimits:
     Attributes
     ----------
     command_timeout : float
-        A twist older than this (s) counts as stale: zero speed, hold.
+        A twist older than this (s) counts as stale: zero speed, hold. The speed is run
+        down to zero by then at the acceleration bounds (the stop ramp).
     max_linear_speed, max_angular_speed : float
         Tool linear (m/s) and angular (rad/s) speed bounds.
     max_linear_acceleration, max_angular_acceleration : float
@@ -204,7 +217,8 @@ class EgmCommand:
     stale : bool
         The twist had timed out (or none ever arrived): zero speed, holding.
     reasons : tuple of str
-        Which limits acted this cycle: 'speed', 'acceleration', 'workspace', 'orientation'.
+        Which limits acted this cycle: 'speed', 'stopping' (the stop ramp of an ageing
+        twist), 'acceleration', 'workspace', 'orientation'.
     """
 
     base_T_tool: np.ndarray
@@ -332,6 +346,21 @@ class EgmBridgeCore:
         R = np.asarray(base_R_tool, dtype=np.float64)
         return R @ xi[:3], R @ xi[3:]
 
+    def _stop_ramp(self, v, w, remaining):
+        """Scale (v, w) so that the acceleration bounds bring them to zero in `remaining` s.
+
+        Returns (v, w, scaled).
+        """
+        lim = self.limits
+        remaining = max(0.0, float(remaining))
+        vn, wn = float(np.linalg.norm(v)), float(np.linalg.norm(w))
+        cap_v = lim.max_linear_acceleration * remaining
+        cap_w = lim.max_angular_acceleration * remaining
+        scale = min(1.0, cap_v / vn if vn > cap_v else 1.0, cap_w / wn if wn > cap_w else 1.0)
+        if scale < 1.0:
+            return v * scale, w * scale, True
+        return v, w, False
+
     def step(self, base_T_tool_fb, dt, now):
         """Advance the reference by one EGM cycle.
 
@@ -370,6 +399,9 @@ class EgmBridgeCore:
         if scale < 1.0:
             v, w = v * scale, w * scale
             reasons.append('speed')
+        v, w, stopping = self._stop_ramp(v, w, lim.command_timeout - age + max(dt, 0.0))
+        if stopping:
+            reasons.append('stopping')
         if dt <= 0.0:
             return EgmCommand(self._ref.copy(), self._v.copy(), self._w.copy(), False,
                               tuple(reasons))

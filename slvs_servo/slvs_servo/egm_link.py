@@ -6,12 +6,25 @@ Wire units: millimetres, degrees, quaternions [u0 = w, u1 = x, u2 = y, u3 = z]. 
 leaving this module is SI (m, rad, s, 4 x 4 poses).
 
 The controller sends first; the PC answers every packet at once to the sender's address
-(`EgmBridgeLink`, a thread of its own, independent of any ROS executor). Packets from any
-address but the configured controller are counted and ignored; packets that do not parse
-as an EgmRobot with a header and a fed-back cartesian pose are counted and dropped.
+(`EgmBridgeLink`, a thread of its own, independent of any ROS executor).
+
+One controller owns the session (`EgmLinkCore`, pure: no sockets). A packet is accepted
+only from `controller_address` (and `controller_port` if that is non-zero); the first
+valid EgmRobot from such a source pins the link to that exact (address, port). While the
+pin holds, packets from any other source are foreign: counted, never parsed into the
+session, never answered, never a reason to re-anchor. The pin is released when the pinned
+controller has been silent for `session_timeout` (its session is over: EGMStop, a
+controller restart, a cable pulled) or by `release_pin()`; the next valid packet from an
+accepted source then pins the link again and starts a new session there. A controller
+that restarts on its pinned address and port (seqno back to a small number) is a new
+session at once; one that comes back from another source port (possible only with
+`controller_port` 0) is accepted once the old pin has expired, i.e. after
+`session_timeout` of silence, which a real controller restart always exceeds. Packets that
+do not parse as an EgmRobot with a header and a fed-back cartesian pose are counted and
+dropped (and do not pin).
 """
 
-from collections import deque
+from collections import deque, namedtuple
 from dataclasses import dataclass
 import math
 import socket
@@ -165,7 +178,13 @@ def build_egm_sensor(seqno, tm_ms, command=None):
 
 @dataclass
 class LinkStats:
-    """Counters and timings of the link (a snapshot; see EgmStatus.msg)."""
+    """Counters and timings of the link (a snapshot; see EgmStatus.msg).
+
+    The counters are Python ints (unbounded); the node saturates them to uint32 on the
+    wire. `packets_lost` grows by at most `PacketTracker.restart_jump` - 1 per packet.
+    `controller` is the pinned (address, port) or None; `last_foreign` the last foreign
+    source, or None.
+    """
 
     packets_received: int = 0
     packets_sent: int = 0
@@ -180,24 +199,47 @@ class LinkStats:
     clipped: bool = False
     stale: bool = True
     reasons: tuple = ()
+    controller: object = None
+    last_foreign: object = None
 
 
 class PacketTracker:
     """Sequence numbers, loss, integration steps and session changes of the packet stream.
 
-    A new session starts (the core must re-anchor) on the first packet, after a silence
-    longer than `session_timeout`, when the MCI state turns to running, or when the seqno
-    jumps back by more than `restart_jump` (the controller restarted).
+    It sees the packets of the pinned controller only (`EgmLinkCore` filters the rest). A
+    new session starts (the core must re-anchor) on the first packet, after a silence
+    longer than `session_timeout`, when the MCI state turns to running, when the seqno
+    jumps back by more than `reorder_window` (no reordering delays a packet that long:
+    the controller restarted and counts from a small number again), or when it jumps
+    forward by more than `restart_jump` (a stream that is not the one seen so far). A
+    seqno up to `reorder_window` behind is a late (reordered or duplicate) packet; a
+    forward step of n <= `restart_jump` counts n - 1 lost packets, so `lost` grows by less
+    than `restart_jump` per packet and cannot jump (100 packets are 0.4 s at 4 ms, close
+    to the default session timeout).
+
+    Parameters
+    ----------
+    session_timeout : float
+        s.
+    restart_jump : int
+        Largest forward seqno step still counted as loss.
+    reorder_window : int
+        Largest backward seqno step still taken as a late packet (25: 100 ms at 4 ms).
     """
 
-    def __init__(self, session_timeout=0.5, restart_jump=100):
+    def __init__(self, session_timeout=0.5, restart_jump=100, reorder_window=25):
         self.session_timeout = float(session_timeout)
         self.restart_jump = int(restart_jump)
+        self.reorder_window = int(reorder_window)
+        self.lost = 0
+        self.reset()
+
+    def reset(self):
+        """Forget the stream (the next packet starts a session); `lost` is kept."""
         self.last_seqno = None
         self.last_tm = None
         self.last_arrival = None
         self.last_mci = None
-        self.lost = 0
 
     def update(self, sample, arrival):
         """Account for a packet; returns (new_session, newest, dt).
@@ -212,7 +254,10 @@ class PacketTracker:
                            and self.last_mci != MCI_RUNNING))
         if not new_session:
             back = (self.last_seqno - sample.seqno) & 0xFFFFFFFF
-            if 0 < back < 0x80000000 and back > self.restart_jump:
+            ahead = (sample.seqno - self.last_seqno) & 0xFFFFFFFF
+            if 0 < back < 0x80000000 and back > self.reorder_window:
+                new_session = True
+            elif 0 < ahead < 0x80000000 and ahead > self.restart_jump:
                 new_session = True
         if new_session:
             self.last_seqno, self.last_tm = sample.seqno, sample.tm
@@ -231,27 +276,42 @@ class PacketTracker:
         return False, True, dt
 
 
-class EgmBridgeLink:
-    """The UDP server thread of the bridge: one EgmSensor answer per EgmRobot packet.
+#: What `EgmLinkCore.receive` gives back for a packet that is to be answered.
+Reply = namedtuple('Reply', 'data address')
+
+#: `controller_address` values that accept any address (the first sender pins it).
+ANY_ADDRESS = ('', '0.0.0.0')
+
+
+def format_address(addr):
+    """'host:port' of a socket address, '' for None."""
+    return '' if addr is None else f'{addr[0]}:{addr[1]}'
+
+
+class EgmLinkCore:
+    """The bridge's side of the EGM exchange without a socket: pin, track, step, answer.
+
+    Feed it every datagram with `receive(data, addr, arrival)`; it returns the `Reply` to
+    send (EgmSensor bytes and the address to send them to) or None (foreign, malformed).
+    `EgmBridgeLink` adds the UDP socket and thread; tests drive this class with fake
+    addresses and clocks.
 
     Parameters
     ----------
     core : slvs_servo.egm_core.EgmBridgeCore
         Computes the reference; its twist is set from elsewhere (`core.set_twist`).
-    bind_address : str
-        Local address to bind ('127.0.0.1'; the PC's address on the robot network).
-    port : int
-        Local UDP port (the controller's UdpUc remote port; 0 picks a free one).
     controller_address : str
-        The only address accepted as the controller.
+        The only address accepted as the controller ('' or '0.0.0.0': any, the first
+        valid sender pins it; not for a cell network).
     controller_port : int
-        If non-zero, the only source port accepted.
+        If non-zero, the only source port accepted; 0: the first valid sender's port is
+        pinned for as long as its session lasts (see the module docstring).
     session_timeout : float
-        Silence (s) after which the link counts as disconnected and the next packet starts
-        a new session.
+        Silence (s) of the pinned controller after which the link counts as disconnected,
+        the pin is released and the next packet starts a new session.
     on_sample : callable, optional
-        Called in the UDP thread with (RobotSample, EgmCommand or None) after each answer;
-        keep it short (store, don't publish).
+        Called with (RobotSample, EgmCommand or None) after each answer of the pinned
+        controller; keep it short (store, don't publish).
     clock : callable
         Monotonic time source, s (the one `core.set_twist` is stamped with).
     reanchor_distance, reanchor_angle : float
@@ -260,10 +320,9 @@ class EgmBridgeLink:
         silence in between). The link re-anchors there rather than pull the robot back.
     """
 
-    def __init__(self, core, bind_address='127.0.0.1', port=6511,
-                 controller_address='127.0.0.1', controller_port=0, session_timeout=0.5,
-                 on_sample=None, clock=time.monotonic, reanchor_distance=0.01,
-                 reanchor_angle=math.radians(3.0)):
+    def __init__(self, core, controller_address='127.0.0.1', controller_port=0,
+                 session_timeout=0.5, on_sample=None, clock=time.monotonic,
+                 reanchor_distance=0.01, reanchor_angle=math.radians(3.0)):
         self.core = core
         self.controller_address = str(controller_address)
         self.controller_port = int(controller_port)
@@ -275,6 +334,188 @@ class EgmBridgeLink:
         self._stats = LinkStats()
         self._stats_lock = threading.Lock()
         self._arrivals = deque(maxlen=250)
+        self._pin = None
+        self._pin_arrival = -math.inf
+        self._release = threading.Event()
+        self._last_command = (None, None)
+        self._seqno = 0
+        self._t0 = clock()
+        self.last_sample = None
+        self.last_sender = None
+        self.last_error = ''
+        self.last_event = ''
+        self.events = deque(maxlen=50)
+        self.event_count = 0
+
+    def stats(self):
+        """A copy of the counters."""
+        with self._stats_lock:
+            return LinkStats(**vars(self._stats))
+
+    @property
+    def controller(self):
+        """The pinned controller's (address, port), or None."""
+        with self._stats_lock:
+            return self._stats.controller
+
+    def connected(self, now=None):
+        """True if the pinned controller sent a packet within the session timeout."""
+        now = self.clock() if now is None else now
+        with self._stats_lock:
+            return (self._stats.controller is not None
+                    and now - self._stats.last_arrival <= self.tracker.session_timeout)
+
+    def release_pin(self):
+        """Give up the pinned controller (any thread): the next accepted packet pins anew.
+
+        Takes effect at the next datagram, in the thread that calls `receive`.
+        """
+        self._release.set()
+
+    def _event(self, text, level='warning'):
+        self.last_event = text
+        self.events.append((level, text))
+        self.event_count += 1
+
+    def _count(self, name):
+        with self._stats_lock:
+            setattr(self._stats, name, getattr(self._stats, name) + 1)
+
+    def _accepted_source(self, addr):
+        if self.controller_address not in ANY_ADDRESS and addr[0] != self.controller_address:
+            return False
+        return not self.controller_port or addr[1] == self.controller_port
+
+    def _unpin(self, why):
+        self._event(f'EGM session released from {format_address(self._pin)}: {why}')
+        self._pin = None
+        self.tracker.reset()
+        self.core.release()
+        with self._stats_lock:
+            self._stats.controller = None
+
+    def _foreign(self, addr):
+        with self._stats_lock:
+            self._stats.packets_foreign += 1
+            self._stats.last_foreign = tuple(addr)
+
+    def receive(self, data, addr, arrival):
+        """Process one datagram that arrived at `arrival` (s, `clock`) from `addr`.
+
+        Returns
+        -------
+        Reply or None
+            The EgmSensor to send and where to (the pinned controller); None when the
+            packet is dropped (foreign or malformed), which is never answered.
+        """
+        addr = (str(addr[0]), int(addr[1]))
+        if self._release.is_set():
+            self._release.clear()
+            if self._pin is not None:
+                self._unpin('released on request')
+        if not self._accepted_source(addr):
+            self._foreign(addr)
+            return None
+        if self._pin is not None and addr != self._pin:
+            if arrival - self._pin_arrival <= self.tracker.session_timeout:
+                self._foreign(addr)
+                return None
+            self._unpin(f'silent for {arrival - self._pin_arrival:.3f} s')
+        try:
+            sample = parse_egm_robot(data)
+        except ValueError:
+            self._count('packets_malformed')
+            return None
+        if self._pin is None:
+            self._pin, self._pin_arrival = addr, arrival
+            self.tracker.reset()
+            with self._stats_lock:
+                self._stats.controller = addr
+            self._event(f'EGM session pinned to the controller at {format_address(addr)}',
+                        'info')
+        self._pin_arrival = max(self._pin_arrival, arrival)
+        return self._serve(sample, addr, arrival)
+
+    def _serve(self, sample, addr, arrival):
+        new_session, newest, dt = self.tracker.update(sample, arrival)
+        running = sample.mci_state in (MCI_RUNNING, MCI_UNDEFINED)
+        if running and newest and not new_session and self.core.anchored:
+            dist, angle = self.core.tracking_error(sample.base_T_tool)
+            if dist > self.reanchor_distance or angle > self.reanchor_angle:
+                new_session = True
+                self._event(f're-anchored: the fed-back pose is {dist * 1e3:.1f} mm / '
+                            f'{math.degrees(angle):.2f} deg from the reference')
+        if running and (new_session or not self.core.anchored):
+            self.core.anchor(sample.base_T_tool)
+            with self._stats_lock:
+                self._stats.sessions += 1
+        command = None
+        if running:
+            if newest:
+                command = self.core.step(sample.base_T_tool, dt, arrival)
+            else:
+                ref = self.core.reference
+                command = EgmCommand(ref if ref is not None else sample.base_T_tool)
+        else:
+            # EGM not running (streaming between sessions): nothing to correct yet.
+            self.core.release()
+        self._seqno += 1
+        tm = int((arrival - self._t0) * 1000.0)
+        buf = build_egm_sensor(self._seqno, tm, command)
+        with self._stats_lock:
+            s = self._stats
+            s.packets_received += 1
+            s.packets_lost = self.tracker.lost
+            if new_session:
+                self._arrivals.clear()
+            if newest:
+                # mean interval over the last second or so of packets (250 at 4 ms)
+                self._arrivals.append(arrival)
+                if len(self._arrivals) > 1:
+                    s.cycle_time = ((self._arrivals[-1] - self._arrivals[0])
+                                    / (len(self._arrivals) - 1))
+                s.last_arrival = arrival
+            if command is not None:
+                s.clipped, s.stale, s.reasons = command.clipped, command.stale, command.reasons
+        if newest:
+            self.last_sample, self.last_sender = sample, addr
+        self._last_command = (sample, command)
+        return Reply(buf, addr)
+
+    def answered(self, sent, arrival):
+        """Book the answer to the packet that arrived at `arrival`: sent (bool), latency."""
+        latency = self.clock() - arrival
+        with self._stats_lock:
+            s = self._stats
+            s.packets_sent += int(sent)
+            s.latency = latency
+            s.max_latency = max(s.max_latency, latency)
+        if self.on_sample is not None:
+            self.on_sample(*self._last_command)
+
+
+class EgmBridgeLink(EgmLinkCore):
+    """The UDP server thread of the bridge: one EgmSensor answer per pinned EgmRobot packet.
+
+    Parameters
+    ----------
+    core : slvs_servo.egm_core.EgmBridgeCore
+        Computes the reference; its twist is set from elsewhere (`core.set_twist`).
+    bind_address : str
+        Local address to bind ('127.0.0.1'; the PC's address on the robot network).
+    port : int
+        Local UDP port (the controller's UdpUc remote port; 0 picks a free one).
+    controller_address, controller_port, session_timeout, on_sample, clock,
+    reanchor_distance, reanchor_angle
+        As `EgmLinkCore` (`on_sample` runs in the UDP thread).
+    """
+
+    def __init__(self, core, bind_address='127.0.0.1', port=6511,
+                 controller_address='127.0.0.1', controller_port=0, session_timeout=0.5,
+                 on_sample=None, clock=time.monotonic, reanchor_distance=0.01,
+                 reanchor_angle=math.radians(3.0)):
+        super().__init__(core, controller_address, controller_port, session_timeout,
+                         on_sample, clock, reanchor_distance, reanchor_angle)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((bind_address, int(port)))
@@ -283,30 +524,13 @@ class EgmBridgeLink:
             raise ValueError(f'cannot bind UDP {bind_address}:{port} for EGM: {exc}') from exc
         self._sock.settimeout(0.05)
         self.address = self._sock.getsockname()
-        self._seqno = 0
-        self._t0 = clock()
         self._running = threading.Event()
         self._thread = None
-        self.last_sample = None
-        self.last_sender = None
-        self.last_error = ''
-        self.last_event = ''
 
     @property
     def port(self):
         """The bound local port."""
         return self.address[1]
-
-    def stats(self):
-        """A copy of the counters."""
-        with self._stats_lock:
-            return LinkStats(**vars(self._stats))
-
-    def connected(self, now=None):
-        """True if a controller packet arrived within the session timeout."""
-        now = self.clock() if now is None else now
-        with self._stats_lock:
-            return now - self._stats.last_arrival <= self.tracker.session_timeout
 
     def start(self):
         """Start the UDP thread."""
@@ -322,10 +546,6 @@ class EgmBridgeLink:
             self._thread.join(2.0)
             self._thread = None
         self._sock.close()
-
-    def _count(self, name):
-        with self._stats_lock:
-            setattr(self._stats, name, getattr(self._stats, name) + 1)
 
     def _loop(self):
         while self._running.is_set():
@@ -345,66 +565,13 @@ class EgmBridgeLink:
 
     def handle(self, data, addr, arrival):
         """Process one datagram: filter, parse, step the core, answer. Returns the answer."""
-        if addr[0] != self.controller_address or \
-                (self.controller_port and addr[1] != self.controller_port):
-            self._count('packets_foreign')
+        reply = self.receive(data, addr, arrival)
+        if reply is None:
             return None
         try:
-            sample = parse_egm_robot(data)
-        except ValueError:
-            self._count('packets_malformed')
-            return None
-        new_session, newest, dt = self.tracker.update(sample, arrival)
-        running = sample.mci_state in (MCI_RUNNING, MCI_UNDEFINED)
-        if running and newest and not new_session and self.core.anchored:
-            dist, angle = self.core.tracking_error(sample.base_T_tool)
-            if dist > self.reanchor_distance or angle > self.reanchor_angle:
-                new_session = True
-                self.last_event = (f're-anchored: the fed-back pose is {dist * 1e3:.1f} mm / '
-                                   f'{math.degrees(angle):.2f} deg from the reference')
-        if running and (new_session or not self.core.anchored):
-            self.core.anchor(sample.base_T_tool)
-            with self._stats_lock:
-                self._stats.sessions += 1
-        command = None
-        if running:
-            if newest:
-                command = self.core.step(sample.base_T_tool, dt, arrival)
-            else:
-                ref = self.core.reference
-                command = EgmCommand(ref if ref is not None else sample.base_T_tool)
-        else:
-            # EGM not running (streaming between sessions): nothing to correct yet.
-            self.core.release()
-        self._seqno += 1
-        tm = int((arrival - self._t0) * 1000.0)
-        buf = build_egm_sensor(self._seqno, tm, command)
-        try:
-            self._sock.sendto(buf, addr)
+            self._sock.sendto(reply.data, reply.address)
             sent = True
         except OSError:
             sent = False
-        latency = self.clock() - arrival
-        with self._stats_lock:
-            s = self._stats
-            s.packets_received += 1
-            s.packets_sent += int(sent)
-            s.packets_lost = self.tracker.lost
-            if new_session:
-                self._arrivals.clear()
-            if newest:
-                # mean interval over the last second or so of packets (250 at 4 ms)
-                self._arrivals.append(arrival)
-                if len(self._arrivals) > 1:
-                    s.cycle_time = ((self._arrivals[-1] - self._arrivals[0])
-                                    / (len(self._arrivals) - 1))
-                s.last_arrival = arrival
-            s.latency = latency
-            s.max_latency = max(s.max_latency, latency)
-            if command is not None:
-                s.clipped, s.stale, s.reasons = command.clipped, command.stale, command.reasons
-        if newest:
-            self.last_sample, self.last_sender = sample, addr
-        if self.on_sample is not None:
-            self.on_sample(sample, command)
-        return buf
+        self.answered(sent, arrival)
+        return reply.data

@@ -131,6 +131,56 @@ def test_timeout_zeroes_speed_and_holds_within_three_cycles():
     np.testing.assert_allclose(loop.ctl.base_T_tool, refs[0], atol=2e-5)
 
 
+@pytest.mark.parametrize('twist', [
+    [0.005, 0.0, 0.0, 0.0, 0.0, 0.0],                      # the issue's 5 mm/s
+    [0.03, -0.04, 0.0, 0.0, 0.0, 0.0],                     # the 50 mm/s speed limit
+    [0.0, 0.0, 0.0, 0.0, 0.0, math.radians(10.0)],         # the angular limit
+    [0.01, 0.0, 0.004, 0.05, -0.02, 0.1]])                 # both at once
+def test_a_stale_twist_runs_down_at_the_acceleration_bound_and_stops_by_the_timeout(twist):
+    """The stop ramp: bounded deceleration, zero no later than the timeout + 1 cycle."""
+    core = EgmBridgeCore(E_T_C)
+    lim = core.limits
+    core.anchor(W_T_E0)
+    t, out = 0.0, []
+    for k in range(150):                                    # 0.6 s: twist for the first 0.2
+        t = (k + 1) * CYCLE                                 # a fake clock: exact cycles
+        if t <= 0.2 + 1e-9:
+            core.set_twist(twist, t)
+        c = core.step(core.reference, CYCLE, t)
+        out.append((t, c))
+    t_last = 0.2
+    v_prev, w_prev = None, None
+    travel = 0.0
+    for t, c in out:
+        v, w = c.linear_velocity, c.angular_velocity
+        if v_prev is not None:                                   # bounded, both ways
+            assert np.linalg.norm(v - v_prev) <= lim.max_linear_acceleration * CYCLE * 1.001
+            assert np.linalg.norm(w - w_prev) <= lim.max_angular_acceleration * CYCLE * 1.001
+        v_prev, w_prev = v, w
+        age = t - t_last
+        if age > 0:
+            travel += np.linalg.norm(v) * CYCLE
+        if age > lim.command_timeout + CYCLE - 1e-9:
+            assert c.stale and not np.any(v) and not np.any(w)
+        assert set(c.reasons) <= {'speed', 'stopping', 'acceleration'}
+    # after the ramp-up, until the ramp must begin, the twist is carried in full
+    v0, w0 = core.map_twist(twist, W_T_E0[:3, :3])
+    speed = max(np.linalg.norm(v0) / lim.max_linear_acceleration,
+                np.linalg.norm(w0) / lim.max_angular_acceleration)     # the ramp's length, s
+    full = [c for t, c in out if 0.15 < t <= t_last + lim.command_timeout - speed - CYCLE]
+    assert full or speed > lim.command_timeout - 0.05
+    for c in full:                 # (the directions turn with the tool: compare speeds)
+        assert np.linalg.norm(c.linear_velocity) == pytest.approx(np.linalg.norm(v0), abs=1e-12)
+        assert np.linalg.norm(c.angular_velocity) == pytest.approx(np.linalg.norm(w0),
+                                                                   abs=1e-12)
+    ramp = [c for t, c in out if t > t_last and 'stopping' in c.reasons]
+    assert ramp and len(ramp) <= speed / CYCLE + 2
+    # the last twist travels v (timeout - ramp / 2) instead of v timeout: 0.475 mm at 5 mm/s
+    vn = np.linalg.norm(v0)
+    assert travel == pytest.approx(vn * (lim.command_timeout - speed / 2 + CYCLE / 2),
+                                   abs=vn * CYCLE)
+
+
 def test_no_twist_ever_holds_the_start_pose():
     loop = Loop(EgmBridgeCore(E_T_C))
     loop.run(0.2)

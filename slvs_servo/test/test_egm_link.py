@@ -98,7 +98,8 @@ class Rig:
             if last_tm is not None and command is not None and not command.stale:
                 dt = min((sample.tm - last_tm) / 1000.0, self.core.max_dt)
                 total += dt
-                ramp += dt if 'acceleration' in command.reasons else 0.0
+                # a linear ramp (up: acceleration; down: the stop ramp) gives half its time
+                ramp += dt if {'acceleration', 'stopping'} & set(command.reasons) else 0.0
             last_tm = sample.tm
         return total - 0.5 * ramp
 
@@ -177,6 +178,7 @@ def test_packet_tracker_counts_loss_reorder_and_sessions():
     assert tr.update(s(8, 32), 1.0)[0] is True                                   # silence
     assert tr.update(s(1, 4), 1.004)[0] is False      # small jump back: late, not restart
     assert tr.update(s(2000, 8000), 1.008)[1] is True
+    assert tr.lost == 2                               # a jump ahead is no loss: a new session
     assert tr.update(s(1, 4), 1.012)[0] is True       # large jump back: controller restart
 
 
@@ -296,9 +298,8 @@ def test_foreign_sender_and_junk_are_ignored(rig_factory):
         ready, _, _ = select.select([intruder], [], [], 0.2)
         assert not ready, 'the bridge answered a foreign sender'
         # junk from the controller's own address and port is counted as malformed
-        rig.link.controller_port = 0
         for i in range(10):
-            intruder.sendto(b'\xff\x00' * (i + 1), ('127.0.0.1', rig.link.port))
+            rig.server.send_raw(b'\xff\x00' * (i + 1))
         wait_until(lambda: rig.link.stats().packets_malformed >= 10, 3.0,
                    what='10 malformed packets counted')
     finally:
@@ -312,6 +313,48 @@ def test_foreign_sender_and_junk_are_ignored(rig_factory):
     rig.send_twist([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], 0.2)
     rig.settle()
     assert np.linalg.norm(rig.ctl.base_T_tool[:3, 3] - base_x) > 0.002
+
+
+def test_a_second_valid_controller_on_loopback_is_ignored(rig_factory):
+    """controller_port 0: the first controller pins the session; a second one is dropped.
+
+    The intruder is a full emulated controller on another port of 127.0.0.1 streaming
+    valid EgmRobot packets at 250 Hz from a pose 5 mm away. The pinned controller must
+    move by the commanded displacement (within 1 %), the intruder's packets must be
+    counted as foreign and none answered.
+    """
+    rig = rig_factory()
+    wait_until(lambda: rig.link.stats().packets_sent > 10, 5.0, what='EGM packets')
+    assert rig.link.controller == rig.server.address
+    intruder_core = EgmControllerCore(_pose([0, 0, 0], [0.005, 0, 0]) @ W_T_E0,
+                                      now=time.monotonic())
+    intruder = EgmControllerServer(intruder_core, remote_port=rig.link.port).start()
+    try:
+        wait_until(lambda: rig.link.stats().packets_foreign > 50, 5.0,
+                   what='the intruder streaming')
+        np.testing.assert_allclose(rig.core.reference, rig.ctl.base_T_tool, atol=1e-6)
+        w_T_c0 = rig.ctl.base_T_flange @ E_T_C
+        xi = np.array([0.01, -0.004, 0.006, 0.03, -0.02, 0.05])
+        since = len(rig.log)
+        rig.send_twist(xi, 0.5)
+        rig.settle()
+        w_T_c1 = rig.ctl.base_T_flange @ E_T_C
+        tau = rig.active_time(since)
+        moved = np.linalg.inv(w_T_c0) @ w_T_c1
+        commanded = w_T_c0 @ expm(_xi_hat(xi) * tau)
+        commanded = np.linalg.inv(w_T_c0) @ commanded
+        err = np.linalg.norm(moved[:3, 3] - commanded[:3, 3])
+        assert err <= 0.01 * np.linalg.norm(commanded[:3, 3]), (err, commanded[:3, 3])
+        foreign = rig.link.stats().packets_foreign
+    finally:
+        intruder.stop()
+    st = rig.link.stats()
+    assert intruder.received == 0, 'the bridge answered the intruder'
+    assert foreign >= 0.5 * intruder.sent and st.packets_foreign <= intruder.sent
+    assert st.last_foreign == intruder.address and st.controller == rig.server.address
+    assert st.sessions == 1 and rig.ctl.sessions == 1
+    assert st.packets_lost <= 0.05 * st.packets_received
+    assert st.packets_sent == st.packets_received
 
 
 def test_an_error_in_one_cycle_does_not_stop_the_link(rig_factory):

@@ -118,6 +118,9 @@ def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
         np.testing.assert_allclose(js.position, np.radians([0, 0, 0, 0, 30, 0]))
         st = status.wait_for(lambda m: m.packets_sent > 100, timeout=5.0)
         assert st.rapid_running and st.motors_on and st.packets_malformed == 0
+        # the session is pinned to the emulator's socket; nobody else sent
+        assert st.controller.startswith('127.0.0.1:') and st.sessions == 1
+        assert st.packets_foreign == 0 and st.last_foreign_sender == ''
         assert 0.0 <= st.latency < 0.05 and 0.0035 < st.cycle_time < 0.01
         assert math.isfinite(st.latency)
         for probe in (flange, pose, joints, status):

@@ -93,6 +93,10 @@ class EgmControllerServer:
             self._thread = None
         self._sock.close()
 
+    def send_raw(self, data):
+        """Send any datagram to the PC from the controller's own socket (tests: junk)."""
+        self._sock.sendto(bytes(data), self.remote)
+
     def _drain(self, now):
         while True:
             try:

@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from slvs_msgs.msg import EgmStatus
 
 from slvs_servo.egm_core import EgmBridgeCore, EgmLimits, pose_from_vector
-from slvs_servo.egm_link import EgmBridgeLink
+from slvs_servo.egm_link import EgmBridgeLink, format_address
 
 # The default rig's hand-eye (slvs_phase.calibration.default_rig): camera 5 cm along -x.
 DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
@@ -51,7 +51,9 @@ class EgmBridge(Node):
         self._declare('controller_address', '127.0.0.1',
                       'the only address accepted as the robot controller', **ro)
         self._declare('controller_port', 0,
-                      'if non-zero, the only source port accepted from the controller',
+                      'if non-zero, the only source port accepted from the controller; 0: '
+                      'the first valid sender is pinned until it is silent for '
+                      'session_timeout',
                       integer_range=[IntegerRange(from_value=0, to_value=65535, step=1)], **ro)
         self._declare('rig_calibration', '',
                       'rig calibration YAML; if set, its e_T_c replaces the e_T_c parameter',
@@ -134,7 +136,9 @@ class EgmBridge(Node):
         self._last_published_seqno = None
         self._warned_clip = 0.0
         self._logged_error = ''
-        self._logged_event = ''
+        self._logged_events = 0
+        self._logged_foreign = 0
+        self._warned_foreign = -math.inf
         self.create_timer(1.0 / self._p('state_rate'), self._publish_state)
         self.create_timer(1.0 / self._p('status_rate'), self._publish_status)
         self._link.start()
@@ -221,21 +225,36 @@ class EgmBridge(Node):
         msg.latency = float(stats.latency)
         msg.cycle_time = float(stats.cycle_time)
         msg.clipped = bool(stats.clipped)
+        msg.controller = format_address(stats.controller)
+        msg.last_foreign_sender = format_address(stats.last_foreign)
+        msg.sessions = min(stats.sessions, cap)
         if not msg.connected:
             msg.message = 'no EGM packets from the controller'
+        elif 'stopping' in stats.reasons:
+            msg.message = 'stopping (cmd_vel ageing: running the speed down to zero)'
         elif stats.clipped:
             msg.message = 'command clipped: ' + ', '.join(stats.reasons)
         elif stats.stale:
             msg.message = 'holding (no fresh cmd_vel)'
         else:
             msg.message = 'servoing'
-        if set(stats.reasons) - {'acceleration'} and \
-                time.monotonic() - self._warned_clip > 1.0:
-            self._warned_clip = time.monotonic()
+        now = time.monotonic()
+        if set(stats.reasons) - {'acceleration', 'stopping'} and now - self._warned_clip > 1.0:
+            self._warned_clip = now
             self.get_logger().warning(msg.message)
-        if self._link.last_event != self._logged_event:
-            self._logged_event = self._link.last_event
-            self.get_logger().warning(self._logged_event)
+        if stats.packets_foreign != self._logged_foreign and now - self._warned_foreign > 1.0:
+            self.get_logger().warning(
+                f'{stats.packets_foreign - self._logged_foreign} EGM packet(s) dropped '
+                f'unanswered from {msg.last_foreign_sender}: the session is pinned to '
+                f'{msg.controller or "no controller"} (controller_address '
+                f'{self._p("controller_address")}, controller_port '
+                f'{self._p("controller_port")})')
+            self._logged_foreign, self._warned_foreign = stats.packets_foreign, now
+        count = self._link.event_count
+        if count != self._logged_events:
+            for level, text in list(self._link.events)[-min(count - self._logged_events, 50):]:
+                (self.get_logger().info if level == 'info' else self.get_logger().warning)(text)
+            self._logged_events = count
         if self._link.last_error != self._logged_error:
             self._logged_error = self._link.last_error
             self.get_logger().error(f'EGM cycle failed (packet dropped): {self._logged_error}')
