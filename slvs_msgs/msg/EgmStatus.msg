@@ -12,7 +12,7 @@ uint32 packets_lost         # gaps in the controller's seqno
 uint32 packets_foreign      # dropped unanswered: not from the controller the session is pinned to
 uint32 packets_malformed    # failed to parse
 float64 latency             # last reply time minus packet arrival time, s
-float64 cycle_time          # mean interval between controller packets, s
+float64 cycle_time          # mean interval between controller packets, s (controller's tm)
 bool clipped                # the last command was clipped by a limit or the workspace box
 string message
 string controller           # address:port the EGM session is pinned to ('' while none)

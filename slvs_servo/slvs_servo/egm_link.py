@@ -292,9 +292,11 @@ class EgmLinkCore:
     """The bridge's side of the EGM exchange without a socket: pin, track, step, answer.
 
     Feed it every datagram with `receive(data, addr, arrival)`; it returns the `Reply` to
-    send (EgmSensor bytes and the address to send them to) or None (foreign, malformed).
-    `EgmBridgeLink` adds the UDP socket and thread; tests drive this class with fake
-    addresses and clocks.
+    send (EgmSensor bytes and the address to send them to) or None (foreign, malformed),
+    and `answered(sent, arrival)` books each Reply once it is sent. `EgmBridgeLink` adds
+    the UDP socket and thread; tests drive this class with fake addresses and clocks.
+    `events` holds the last 50 (level, text) of pinning, releases and re-anchorings
+    (`event_count` counts them all; `last_event` is the newest text).
 
     Parameters
     ----------
@@ -464,16 +466,19 @@ class EgmLinkCore:
         buf = build_egm_sensor(self._seqno, tm, command)
         with self._stats_lock:
             s = self._stats
-            s.packets_received += 1
             s.packets_lost = self.tracker.lost
             if new_session:
                 self._arrivals.clear()
             if newest:
-                # mean interval over the last second or so of packets (250 at 4 ms)
-                self._arrivals.append(arrival)
+                # mean interval over the last second or so of packets (250 at 4 ms), on the
+                # controller's clock (tm) when it sends one: the PC's arrival times bunch
+                # up whenever this thread was not scheduled for a while
+                self._arrivals.append((arrival, sample.tm))
                 if len(self._arrivals) > 1:
-                    s.cycle_time = ((self._arrivals[-1] - self._arrivals[0])
-                                    / (len(self._arrivals) - 1))
+                    (a0, tm0), (a1, tm1) = self._arrivals[0], self._arrivals[-1]
+                    span = (((tm1 - tm0) & 0xFFFFFFFF) / 1000.0
+                            if tm0 is not None and tm1 is not None else a1 - a0)
+                    s.cycle_time = span / (len(self._arrivals) - 1)
                 s.last_arrival = arrival
             if command is not None:
                 s.clipped, s.stale, s.reasons = command.clipped, command.stale, command.reasons
@@ -483,10 +488,14 @@ class EgmLinkCore:
         return Reply(buf, addr)
 
     def answered(self, sent, arrival):
-        """Book the answer to the packet that arrived at `arrival`: sent (bool), latency."""
+        """Book the answer to the last `Reply`: received and sent (bool) counts, latency.
+
+        Call it once per Reply, after sending; it also runs `on_sample`.
+        """
         latency = self.clock() - arrival
         with self._stats_lock:
             s = self._stats
+            s.packets_received += 1        # booked with the answer: a snapshot sees both
             s.packets_sent += int(sent)
             s.latency = latency
             s.max_latency = max(s.max_latency, latency)

@@ -92,7 +92,7 @@ class Rig:
         Controller time, per newest packet, each step capped at the core's max_dt.
         """
         total, ramp, last_tm = 0.0, 0.0, None
-        for _, sample, command in self.log[since:]:
+        for _, sample, command in self.log[max(since - 1, 0):]:   # (the step into `since`)
             if sample.tm is None or (last_tm is not None and sample.tm <= last_tm):
                 continue
             if last_tm is not None and command is not None and not command.stale:
@@ -102,6 +102,22 @@ class Rig:
                 ramp += dt if {'acceleration', 'stopping'} & set(command.reasons) else 0.0
             last_tm = sample.tm
         return total - 0.5 * ramp
+
+    def commanded_displacement(self, since=0):
+        """The sum of the bridge's commanded linear velocity x integration step, m (base).
+
+        Per newest packet, the step from the controller's tm capped at max_dt, as the
+        link integrates; a re-anchoring (a jump of the reference) adds nothing here.
+        """
+        total, last_tm = np.zeros(3), None
+        for _, sample, command in self.log[max(since - 1, 0):]:   # (the step into `since`)
+            if sample.tm is None or (last_tm is not None and sample.tm <= last_tm):
+                continue
+            if last_tm is not None and command is not None:
+                dt = min((sample.tm - last_tm) / 1000.0, self.core.max_dt)
+                total += command.linear_velocity * dt
+            last_tm = sample.tm
+        return total
 
     def close(self):
         self.server.stop()
@@ -334,17 +350,20 @@ def test_a_second_valid_controller_on_loopback_is_ignored(rig_factory):
                    what='the intruder streaming')
         np.testing.assert_allclose(rig.core.reference, rig.ctl.base_T_tool, atol=1e-6)
         w_T_c0 = rig.ctl.base_T_flange @ E_T_C
+        p0 = rig.ctl.base_T_tool[:3, 3].copy()
         xi = np.array([0.01, -0.004, 0.006, 0.03, -0.02, 0.05])
         since = len(rig.log)
         rig.send_twist(xi, 0.5)
         rig.settle()
-        w_T_c1 = rig.ctl.base_T_flange @ E_T_C
-        tau = rig.active_time(since)
-        moved = np.linalg.inv(w_T_c0) @ w_T_c1
-        commanded = w_T_c0 @ expm(_xi_hat(xi) * tau)
-        commanded = np.linalg.inv(w_T_c0) @ commanded
-        err = np.linalg.norm(moved[:3, 3] - commanded[:3, 3])
-        assert err <= 0.01 * np.linalg.norm(commanded[:3, 3]), (err, commanded[:3, 3])
+        # the robot went exactly where the bridge's speeds took it (no jump of the
+        # reference: a foreign packet that re-anchored would add one) ...
+        moved = rig.ctl.base_T_tool[:3, 3] - p0
+        commanded = rig.commanded_displacement(since)
+        err = np.linalg.norm(moved - commanded)
+        assert err <= 0.01 * np.linalg.norm(commanded), (err, commanded)
+        # ... and that is the twist's motion (the same bounds as the single-controller test)
+        _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(since),
+                             tol_mm=0.05, tol_time=0.01)
         foreign = rig.link.stats().packets_foreign
     finally:
         intruder.stop()

@@ -21,9 +21,17 @@ The emulated controller runs EGMRunPose sessions on one EGM tool:
   3 cycles, so the stopped state is always visible in the stream).
 
 Units: SI inside (m, rad, s, 4 x 4 poses, base = world); the wire's mm / deg / quaternion
-[u0 = w, ...] only in `robot_message` and `parse_egm_sensor`. Time `now` is any monotonic
-clock in seconds (simulated or real); `tm` in the EgmRobot header is ms since the core was
-created.
+[u0 = w, ...] only in `robot_message` and `parse_egm_sensor`.
+
+Time: one clock. Every method takes the time `now` (s) of that clock (simulated or
+real) as an argument; the core reads no clock of its own. Its state is the robot at the
+core time (`time`): `step(now)` advances it in cycles; an event (`start_session`,
+`stop_session`, `move_to`, `robot_message`) at `now` first advances the core to `now`
+and then happens at the core time, so an event can never happen before the motion
+already simulated (a `now` earlier than the core time means "at the core time"). `tm`
+in the EgmRobot header is the core time in ms since the core was created. A caller on
+another thread should not pass readings of its own clock: `EgmControllerServer` runs
+such events in its cycle thread, on its cycle times.
 """
 
 from collections import deque
@@ -276,7 +284,24 @@ class EgmControllerCore:
 
     @property
     def running(self):
+        """True while an EGM session runs."""
         return self.session == RUNNING
+
+    @property
+    def time(self):
+        """The core time, s: the robot state is the one at this time."""
+        with self._lock:
+            return self._t
+
+    def _sync(self, now):
+        """Advance to `now` (if later) and return the core time (the event's time)."""
+        now = float(now)
+        if not math.isfinite(now):
+            raise ValueError(f'now must be a finite time in s, got {now!r}')
+        while self._t < now - 1e-12:
+            self._advance(min(self._t + self.config.cycle, now),
+                          min(self.config.cycle, now - self._t))
+        return self._t
 
     def _event(self, text):
         self.events.append((self._t, text))
@@ -286,7 +311,7 @@ class EgmControllerCore:
     def start_session(self, now):
         """Start a session (RAPID reaches EGMRunPose): references now move the robot."""
         with self._lock:
-            self._t = max(self._t, float(now))
+            self._sync(now)
             self.session = RUNNING
             self.end_reason = ''
             self.sessions += 1
@@ -304,7 +329,7 @@ class EgmControllerCore:
         to its next MoveL) keeps the session stopped until the next `move_to`.
         """
         with self._lock:
-            self._end(float(now), reason, restart)
+            self._end(self._sync(now), reason, restart)
 
     def _end(self, t, reason, restart=None):
         if self.session != RUNNING:
@@ -340,7 +365,7 @@ class EgmControllerCore:
                 and linear_speed >= 0 and angular_speed >= 0):
             raise ValueError('MoveL speeds must be non-negative finite numbers (m/s, rad/s)')
         with self._lock:
-            t = max(self._t, float(now))
+            t = self._sync(now)
             self._end(t, 'move')
             self._restart_at = None
             if linear_speed == 0.0 or angular_speed == 0.0:
@@ -365,7 +390,11 @@ class EgmControllerCore:
 
     # -- EGM input -----------------------------------------------------------------------
     def receive(self, sample, now):
-        """An EgmSensor arrived at `now`: it acts after the lag (ignored outside sessions)."""
+        """An EgmSensor arrived at `now`: it acts at `now` + lag (ignored outside sessions).
+
+        The arrival does not advance the core: the reference is queued and applied by
+        the cycle that reaches its time.
+        """
         with self._lock:
             if self.session != RUNNING:
                 return
@@ -376,17 +405,14 @@ class EgmControllerCore:
     def step(self, now):
         """Advance the robot to `now` in steps of at most one cycle."""
         with self._lock:
-            now = float(now)
-            while self._t < now - 1e-12:
-                dt = min(self.config.cycle, now - self._t)
-                self._advance(self._t + dt, dt)
+            self._sync(now)
 
     def _advance(self, t, dt):
         cfg = self.config
         self._t = t
         if self.session == MOVING:
             t0, duration, p0, p1, slerp = self._move
-            s = min(1.0, (t - t0) / duration)
+            s = min(1.0, max(0.0, (t - t0) / duration))
             self._T[:3, 3] = p0 + s * (p1 - p0)
             self._T[:3, :3] = slerp([s]).as_matrix()[0]
             if s >= 1.0:
@@ -438,19 +464,23 @@ class EgmControllerCore:
 
     # -- EGM output ----------------------------------------------------------------------
     def robot_message(self, now):
-        """The EgmRobot packet for this cycle (serialised); one seqno per call."""
+        """The EgmRobot packet of the robot at `now` (serialised); one seqno per call.
+
+        The core advances to `now` first; the packet is stamped with the core time.
+        """
         with self._lock:
+            t = self._sync(now)
             self._seqno = (self._seqno + 1) & 0xFFFFFFFF
             msg = egm_pb2.EgmRobot()
             msg.header.seqno = self._seqno
-            msg.header.tm = int(round((float(now) - self._t0) * 1000.0)) & 0xFFFFFFFF
+            msg.header.tm = int(round((t - self._t0) * 1000.0)) & 0xFFFFFFFF
             msg.header.mtype = egm_pb2.EgmHeader.MSGTYPE_DATA
             fb = msg.feedBack
             fb.joints.joints.extend(self.config.joints_deg)
             _fill_pose(fb.cartesian, self._T)
-            sec = math.floor(now)
+            sec = math.floor(t)
             fb.time.sec = int(sec)
-            fb.time.usec = int((now - sec) * 1e6)
+            fb.time.usec = int((t - sec) * 1e6)
             planned = self._T if self._ref is None else self._ref[0]
             msg.planned.joints.joints.extend(self.config.joints_deg)
             _fill_pose(msg.planned.cartesian, planned)

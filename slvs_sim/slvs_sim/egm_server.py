@@ -1,16 +1,26 @@
 """The emulated controller's UdpUc device: EgmRobot out at the EGM rate, EgmSensor in.
 
-A thread of its own steps an `EgmControllerCore` on a fixed schedule (cycle deadlines on
-the monotonic clock; if the thread falls more than 5 cycles behind it skips ahead, as a
-controller would drop samples) and sends one EgmRobot per cycle to the PC's address
-(the UdpUc remote address and port). Answers arriving on the same socket go to the core.
+A thread of its own steps an `EgmControllerCore` on a fixed schedule and sends one
+EgmRobot per cycle to the PC's address (the UdpUc remote address and port). Answers
+arriving on the same socket go to the core.
+
+One clock: the server's `clock` is the only time source of the core. The cycle times are
+the grid core.time + k * cycle read on that clock (if the thread falls more than 5 cycles
+behind it skips whole cycles, as a controller drops samples, and stays on the grid, so
+`tm` steps by multiples of the cycle); arrivals are stamped with the same clock. RAPID's
+instructions from other threads (`move_to`, `stop_session`, `start_session`) are queued
+and run by the cycle thread at its next cycle time, never on a reading of the caller's
+clock; each returns a `concurrent.futures.Future` that the caller may wait on.
 
 For tests of the PC side it can impair the link: each packet in either direction is lost
 with probability `loss`, and each outgoing packet is delayed by a uniform random time in
 [0, `jitter`] s (which reorders them, as a congested network would).
 """
 
+from collections import deque
+from concurrent.futures import Future
 import heapq
+import math
 import random
 import select
 import socket
@@ -64,6 +74,7 @@ class EgmControllerServer:
         self.address = self._sock.getsockname()
         self._pending = []
         self._pending_seq = 0
+        self._calls = deque()
         self._running = threading.Event()
         self._thread = None
         self._lock = threading.Lock()
@@ -92,6 +103,38 @@ class EgmControllerServer:
             self._thread.join(2.0)
             self._thread = None
         self._sock.close()
+
+    # -- RAPID instructions, from any thread -----------------------------------------------
+    def move_to(self, base_T_flange, linear_speed=0.0, angular_speed=0.0):
+        """Queue `EgmControllerCore.move_to` for the next cycle; returns its Future."""
+        return self._post(lambda t: self.core.move_to(base_T_flange, t, linear_speed,
+                                                      angular_speed))
+
+    def stop_session(self, reason='stopped', restart=None):
+        """Queue `EgmControllerCore.stop_session` for the next cycle; returns its Future."""
+        return self._post(lambda t: self.core.stop_session(t, reason, restart))
+
+    def start_session(self):
+        """Queue `EgmControllerCore.start_session` for the next cycle; returns its Future."""
+        return self._post(self.core.start_session)
+
+    def _post(self, call):
+        """Run `call(cycle_time)` in the cycle thread (at once if it is not running)."""
+        fut = Future()
+        self._calls.append((fut, call))
+        if not self._running.is_set():
+            self._run_calls(max(self.clock(), self.core.time))
+        return fut
+
+    def _run_calls(self, tick):
+        while self._calls:
+            fut, call = self._calls.popleft()
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(call(tick))
+            except Exception as exc:  # a bad instruction fails its caller, not the cycle
+                fut.set_exception(exc)
 
     def send_raw(self, data):
         """Send any datagram to the PC from the controller's own socket (tests: junk)."""
@@ -140,7 +183,7 @@ class EgmControllerServer:
 
     def _loop(self):
         cycle = self.core.config.cycle
-        next_t = self.clock()
+        next_t = self.core.time + cycle
         while self._running.is_set():
             now = self.clock()
             wake = next_t if not self._pending else min(next_t, self._pending[0][0])
@@ -153,9 +196,17 @@ class EgmControllerServer:
             self._flush(now)
             if now >= next_t:
                 if now - next_t > 5 * cycle:
-                    next_t = now
+                    next_t += cycle * math.floor((now - next_t) / cycle)
                 tick = next_t
+                self._run_calls(tick)
                 self.core.step(tick)
                 if self.core.session == RUNNING or self.stream:
                     self._queue(self.core.robot_message(tick), now)
                 next_t = tick + cycle
+        self._fail_calls()
+
+    def _fail_calls(self):
+        while self._calls:
+            fut = self._calls.popleft()[0]
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(RuntimeError('the EGM emulator stopped'))

@@ -266,3 +266,64 @@ def test_loss_and_jitter_impair_the_link():
     span = max(seqs) - min(seqs) + 1
     assert 0.6 < len(set(seqs)) / span < 0.95                    # about 20 % lost
     assert np.any(np.diff(seqs) < 0)                             # and reordered
+
+
+def test_one_clock_an_event_later_than_the_core_advances_it_first():
+    """A MoveL stamped after the core's time never runs backwards (the old two-clock bug).
+
+    The cycle thread steps on its tick times; a caller's clock read a little later than
+    the last tick used to start the MoveL in the core's future, and the next tick then
+    interpolated at s < 0 (Slerp raised, the emulator's thread died).
+    """
+    ctl = EgmControllerCore(W_T_E0, now=0.0)
+    ctl.step(CYCLE)
+    target = _pose([0.0, 0.0, 0.1], [0.0, 0.02, 0.0]) @ W_T_E0
+    ctl.move_to(target, 2.4 * CYCLE, linear_speed=0.2, angular_speed=1.0)   # between ticks
+    assert ctl.time == pytest.approx(2.4 * CYCLE) and ctl.session == MOVING
+    tms, ys = [], []
+    for k in range(2, 120):                       # ticks, the first one behind the event
+        ctl.step(k * CYCLE)
+        m = egm_pb2.EgmRobot()
+        m.ParseFromString(ctl.robot_message(k * CYCLE))
+        tms.append(m.header.tm)
+        ys.append(ctl.base_T_flange[1, 3] - W_T_E0[1, 3])
+    assert np.all(np.diff(tms) >= 0)                             # time never runs back
+    d = target[1, 3] - W_T_E0[1, 3]
+    ys = np.array(ys) / d                       # the fraction of the MoveL done, 0 -> 1
+    assert np.all(np.diff(ys) >= -1e-12) and 0.0 <= ys[0] and ys[-1] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match='finite'):
+        ctl.step(math.nan)
+
+
+def test_server_runs_rapid_instructions_on_its_cycle_grid():
+    """move_to through the server: queued to the cycle thread, tm stays on the 4 ms grid."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(('127.0.0.1', 0))
+    rx.settimeout(2.0)
+    ctl = EgmControllerCore(W_T_E0, EgmControllerConfig(restart_delay=0.02),
+                            now=time.monotonic())
+    server = EgmControllerServer(ctl, remote_port=rx.getsockname()[1]).start()
+    target = _pose([0.0, 0.0, 0.0], [0.0, 0.02, 0.0]) @ W_T_E0
+    try:
+        rx.recvfrom(65536)
+        done = server.move_to(target, linear_speed=0.2, angular_speed=1.0)
+        done.result(timeout=2.0)                                   # ran in the cycle thread
+        got, moved = [], False         # (packets sent before the MoveL may still be queued)
+        while not (moved and got[-1].mciState.state == egm_pb2.EgmMCIState.MCI_RUNNING):
+            m = egm_pb2.EgmRobot()
+            m.ParseFromString(rx.recvfrom(65536)[0])
+            got.append(m)
+            moved = moved or m.mciState.state == egm_pb2.EgmMCIState.MCI_STOPPED
+            assert len(got) < 2000, 'no session after the MoveL'
+        with pytest.raises(ValueError, match='non-negative'):
+            server.move_to(target, linear_speed=-1.0).result(timeout=2.0)
+        server.stop_session('EGMStop', restart=False).result(timeout=2.0)
+        assert ctl.session == STOPPED and ctl.end_reason == 'EGMStop'
+    finally:
+        server.stop()
+        rx.close()
+    tm = np.array([m.header.tm for m in got])
+    assert np.all(np.diff(tm) > 0) and np.all(np.diff(tm) % 4 == 0)
+    y = np.array([m.feedBack.cartesian.pos.y for m in got]) - W_T_E0[1, 3] * 1000.0
+    assert np.all(np.diff(y) >= -1e-9) and y[-1] == pytest.approx(20.0)
+    assert server.move_to(W_T_E0).exception(timeout=1.0) is None   # stopped: runs at once

@@ -10,6 +10,7 @@ before an EGM session: the running session ends, the flange moves there (at once
 until the next MoveL. See the package README, section "EGM controller emulator".
 """
 
+from concurrent.futures import TimeoutError as FutureTimeout
 import math
 import time
 
@@ -31,6 +32,8 @@ IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 # The default rig's hand-eye (slvs_phase.calibration.default_rig), as sim_camera uses it.
 DEFAULT_E_T_C = [-0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+# bound on waiting for the cycle thread to run a RAPID instruction (a few cycles normally)
+COMMAND_WAIT = 1.0
 
 
 class SimEgmRobot(ParameterHelpers, Node):
@@ -111,12 +114,16 @@ class SimEgmRobot(ParameterHelpers, Node):
             joints_deg=tuple(self._p('joints_deg')),
             e_T_tool=pose_from_vector(self._p('e_T_tool'), 'e_T_tool'))
         start = self._initial_flange_pose()
-        self._core = EgmControllerCore(start, config, now=time.monotonic())
+        # one clock for the emulator: the server's cycle thread owns the core's time, and
+        # MoveL / EGMStop from the ROS callbacks run in that thread on its cycle times
+        clock = time.monotonic
+        self._core = EgmControllerCore(start, config, now=clock())
         seed = self._p('seed')
         self._server = EgmControllerServer(
             self._core, self._p('bridge_address'), self._p('bridge_port'),
             self._p('local_address'), self._p('local_port'), stream=self._p('stream'),
-            loss=self._p('loss'), jitter=self._p('jitter'), seed=None if seed < 0 else seed)
+            loss=self._p('loss'), jitter=self._p('jitter'), seed=None if seed < 0 else seed,
+            clock=clock)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -158,14 +165,21 @@ class SimEgmRobot(ParameterHelpers, Node):
         p, o = msg.pose.position, msg.pose.orientation
         try:
             target = pose_from_vector([p.x, p.y, p.z, o.x, o.y, o.z, o.w], 'sim/move_flange')
-            self._core.move_to(target, time.monotonic(), self._p('move_linear_speed'),
-                               self._p('move_angular_speed'))
+            done = self._server.move_to(target, self._p('move_linear_speed'),
+                                        self._p('move_angular_speed'))
+            done.result(timeout=COMMAND_WAIT)
         except ValueError as exc:
             self.get_logger().warning(f'sim/move_flange ignored: {exc}')
+        except (FutureTimeout, RuntimeError) as exc:
+            self.get_logger().warning(f'sim/move_flange not confirmed by the emulator: {exc}')
 
     def _on_egm_stop(self, msg):
         # RAPID's EGMStop: the session ends, the robot holds, the next MoveL starts another
-        self._core.stop_session(time.monotonic(), 'EGMStop', restart=False)
+        done = self._server.stop_session('EGMStop', restart=False)
+        try:
+            done.result(timeout=COMMAND_WAIT)
+        except (FutureTimeout, RuntimeError) as exc:
+            self.get_logger().warning(f'sim/egm_stop not confirmed by the emulator: {exc}')
 
     def _publish(self):
         count = self._core.event_count
