@@ -120,7 +120,7 @@ def map_transport_ms(width, height, n=8):
 def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
     from geometry_msgs.msg import Twist
     from slvs_bringup.bringup import NODES
-    from slvs_bringup.path_optimizer import ServoClient
+    from slvs_bringup.servo_client import ServoClient
     from slvs_bringup.rosutil import GraphPeer
     from slvs_bringup.supervisor import NodeSpec, Supervisor
     from slvs_msgs.msg import FringeFrame, FringePattern, ServoFeatures

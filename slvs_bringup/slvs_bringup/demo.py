@@ -22,7 +22,8 @@ import time
 
 import numpy as np
 from slvs_bringup import path_io, report, shm_clean
-from slvs_bringup.path_optimizer import CellError, write_corrected_path
+from slvs_bringup.cells import CellError
+from slvs_bringup.path_optimizer import write_corrected_path
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 

@@ -12,13 +12,15 @@ import os
 import time
 
 import numpy as np
-from slvs_bringup import bringup, evaluation, path_io
-from slvs_bringup.path_optimizer import (_LatestPose, CellError, PathOptimizer, pose_close,
-                                         RapidCell, ServoClient, SimCameraCell,
-                                         SimRapidController)
+from slvs_bringup import bringup, evaluation, path_io, rapid
+from slvs_bringup.cells import CellError, RapidCell, SimCameraCell
+from slvs_bringup.path_optimizer import callback_logger, PathOptimizer
 from slvs_bringup.rosutil import GraphPeer, matrix_to_pose_msg, pose_to_vector, wait_until
+from slvs_bringup.servo_client import pose_close, PoseTracker, ServoClient
 from slvs_bringup.supervisor import Supervisor
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_sim.pose_tracker import LatestMessage
+from slvs_sim.rapid_emulator import SimRapidController
 
 
 def demo_path(n_points, step_deg=5.0):
@@ -111,7 +113,7 @@ class SimRun:
         self.peer = None
         self.servo = None
         self._link = None
-        self._features = []
+        self._features = None
 
     def exact_pose(self, k):
         """The flange pose that puts the true torch exactly at point k of the true pipe."""
@@ -137,8 +139,7 @@ class SimRun:
                               and node.count_publishers('projector/pattern') > 0
                               and node.count_subscribers('phase/map') > 0, timeout):
                 raise CellError(f'the graph did not connect within {timeout} s')
-            self.peer.node.create_subscription(ServoFeatures, 'features',
-                                               self._features.append, 10)
+            self._features = LatestMessage(self.peer.node, ServoFeatures, 'features')
         except BaseException:
             self.close()
             raise
@@ -151,44 +152,49 @@ class SimRun:
         if not hasattr(self, '_place_pub'):
             topic = 'sim/move_flange' if self.variant == 'sim_egm' else 'sim/set_camera_pose'
             self._place_pub = node.create_publisher(PoseStamped, topic, 10)
-            self._place_pose = _LatestPose(node, 'sim/flange_pose' if self.variant == 'sim_egm'
+            self._place_pose = PoseTracker(node, 'sim/flange_pose' if self.variant == 'sim_egm'
                                            else 'sim/camera_pose')
         T = world_T_e if self.variant == 'sim_egm' else \
             world_T_e @ self.scenario.rig_true.e_T_c
         msg = PoseStamped()
         msg.header.frame_id = 'world'
         matrix_to_pose_msg(T, msg.pose)
+        # rclpy has no event for a matched subscription: a bounded graph poll
         wait_until(lambda: self._place_pub.get_subscription_count() > 0, timeout)
-        sent = time.monotonic()
-        here = wait_until(lambda: self._place_pose.fresh(sent - 1.0), 5.0)
+        sent = self._place_pose.clock()
+        here = self._place_pose.wait_for(after=sent - 1.0, timeout=5.0)
         if here is not None and pose_close(here, T, 1e-7, 1e-6):
             return      # already there (the emulator's timed MoveL cannot move by zero)
         self._place_pub.publish(msg)
-        if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T))(
-                self._place_pose.fresh(sent)), timeout):
+        if self._place_pose.wait_close(T, sent, timeout) is None:
             raise CellError(f'the simulator did not take the pose within {timeout} s')
         if self.variant == 'sim_egm':   # and the simulated camera followed the flange
             if not hasattr(self, '_camera_pose'):
-                self._camera_pose = _LatestPose(node, 'sim/camera_pose')
+                self._camera_pose = PoseTracker(node, 'sim/camera_pose')
             T_c = T @ self.scenario.rig_true.e_T_c
-            if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T_c))(
-                    self._camera_pose.fresh(sent)), timeout):
+            if self._camera_pose.wait_close(T_c, sent, timeout) is None:
                 raise CellError(f'the simulated camera did not follow within {timeout} s')
 
-    def capture_features(self, timeout=180.0):
-        """One capture; returns the ServoFeatures it produced (valid or not)."""
-        n0 = len(self._features)
-        for attempt in range(3):
+    def capture_features(self, timeout=180.0, attempts=3, retry_interval=1.0):
+        """One capture; returns the ServoFeatures it produced (valid or not).
+
+        A refused capture (discovery between the driver and the simulator may lag) is
+        asked again up to `attempts` times, `retry_interval` s apart.
+        """
+        asked = self._features.clock()
+        for attempt in range(attempts):
             try:
                 self.servo.capture(timeout)
                 break
-            except CellError:  # discovery between the driver and the simulator may lag
-                if attempt == 2:
+            except CellError:
+                if attempt == attempts - 1:
                     raise
-                time.sleep(1.0)
-        if not wait_until(lambda: len(self._features) > n0, timeout):
+                self.log(f'capture refused, asking again in {retry_interval} s')
+                time.sleep(retry_interval)
+        f = self._features.wait_for(after=asked, timeout=timeout)
+        if f is None:
             raise CellError(f'no features within {timeout} s of a capture')
-        return self._features[-1]
+        return f
 
     def teach(self, k=0, timeout=300.0):
         """Place the torch exactly at point k, capture, teach s* from those features.
@@ -214,16 +220,17 @@ class SimRun:
         node = self.peer.node
         if self.variant == 'sim_egm':
             targets = [T @ self.e_T_t for T in self.olp]
-            self._link = SimRapidController(node, targets, self.e_T_t,
+            self._link = SimRapidController(node, targets, self.e_T_t, rapid.robtarget_literal,
                                             e_T_c_sim=self.scenario.rig_true.e_T_c)
-            return RapidCell(self._link, self.e_T_t), _LatestPose(node, 'robot/pose', True)
+            return RapidCell(self._link, self.e_T_t), PoseTracker(node, 'robot/pose', True)
         return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
-                _LatestPose(node, 'sim/camera_pose', True))
+                PoseTracker(node, 'sim/camera_pose', True))
 
     def optimizer(self, store, out=print, **kwargs):
+        """A PathOptimizer on this graph; its progress lines go to `out(text)`."""
         cell, traj = self.make_cell()
         return PathOptimizer(self.path, self.e_T_t, cell, self.servo, store, trajectory=traj,
-                             out=out, **kwargs)
+                             log=callback_logger(out), **kwargs)
 
     def evaluate(self, results):
         """Rows and summary of the paper's measures: OLP vs the stored corrected poses."""

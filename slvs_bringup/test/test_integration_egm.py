@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 from slvs_bringup import path_io
-from slvs_bringup.path_optimizer import parse_robtarget
+from slvs_bringup.rapid_io import parse_robtarget
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_bringup.testing import executable_path, wait_until

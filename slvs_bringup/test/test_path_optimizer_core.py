@@ -7,9 +7,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from slvs_bringup import path_io, rapid
+from slvs_bringup.cells import CellError, RapidCell
 from slvs_bringup.evaluation import default_world_T_pipe
-from slvs_bringup.path_optimizer import (CellError, parse_robtarget, PathOptimizer, RapidCell,
-                                         write_corrected_path)
+from slvs_bringup.path_optimizer import callback_logger, PathOptimizer, write_corrected_path
+from slvs_bringup.rapid_io import parse_robtarget
 from slvs_bringup.result_store import PointResultStore
 from slvs_phase.geometry import make_pose
 from slvs_phase.torch_pose import torch_pose_on_pipe
@@ -67,7 +68,7 @@ def test_killed_run_resumes_at_first_unfinished_point_and_loses_none(tmp_path):
     store = PointResultStore(d, path.fingerprint(), len(path))
     cell = FakeCell()
     opt = PathOptimizer(path, e_T_t, cell, FakeServo(crash_at=3), store,
-                        out=lambda *a, **k: None)
+                        log=callback_logger(lambda text: None))
     with pytest.raises(KeyboardInterrupt):
         opt.run()
     assert store.done_indices() == [0, 1, 2]
@@ -76,7 +77,7 @@ def test_killed_run_resumes_at_first_unfinished_point_and_loses_none(tmp_path):
     lines = []
     store2 = PointResultStore(d, path.fingerprint(), len(path))
     PathOptimizer(path, e_T_t, cell2, FakeServo(), store2,
-                  out=lambda *a, **k: lines.append(a[0])).run()
+                  log=callback_logger(lines.append)).run()
     assert cell2.visited == [3, 4]
     assert any('resuming at point 4 of 5 (3 done)' in s for s in lines)
     assert {k: (d / f'point_{k:04d}.json').read_bytes() for k in range(3)} == before
@@ -119,6 +120,10 @@ class FakeRapid:
             self.vars[v] = value
             self.cond.notify_all()
 
+    def wait_for(self, v, value, timeout):
+        with self.cond:
+            return self.cond.wait_for(lambda: self.vars[v] == value, timeout)
+
     def program(self):
         with self.cond:
             while True:
@@ -147,7 +152,7 @@ def test_rapid_cell_handshake_returns_the_stored_flange_pose():
         T[:3, 3] += rng.normal(scale=0.2, size=3)
         tcp.append(T)
     fake = FakeRapid(tcp)
-    cell = RapidCell(fake, e_T_t, timeout=5.0, poll=0.001)
+    cell = RapidCell(fake, e_T_t, timeout=5.0)
     for k in range(3):
         cell.move_to(k, None)
         assert fake.get('bSlvsAtPoint') == 'TRUE'
@@ -169,6 +174,9 @@ def test_rapid_cell_times_out_with_a_reason():
 
         def set(self, v, value):  # noqa: A003
             pass
+
+        def wait_for(self, v, value, timeout):
+            return False
     with pytest.raises(CellError, match='bSlvsAtPoint'):
         RapidCell(Dead(), np.eye(4), timeout=0.2).move_to(0, None)
     with pytest.raises(ValueError, match='robtarget'):
