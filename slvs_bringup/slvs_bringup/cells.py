@@ -14,7 +14,7 @@ world, m) and `close()`; k is 0-based. Failures raise `CellError` with what was 
 
 import numpy as np
 from slvs_bringup.rapid_io import parse_robtarget, RAPID_MODULE
-from slvs_bringup.rosutil import matrix_to_pose_msg
+from slvs_phase.ros.conversions import matrix_to_pose as matrix_to_pose_msg
 from slvs_sim.pose_tracker import PoseTracker
 from slvs_sim.rapid_emulator import RapidProgramError
 

@@ -15,10 +15,12 @@ import numpy as np
 from slvs_bringup import bringup, evaluation, path_io, rapid
 from slvs_bringup.cells import CellError, RapidCell, SimCameraCell
 from slvs_bringup.path_optimizer import callback_logger, PathOptimizer
-from slvs_bringup.rosutil import GraphPeer, matrix_to_pose_msg, pose_to_vector, wait_until
+from slvs_bringup.rosutil import GraphPeer, wait_until
 from slvs_bringup.servo_client import pose_close, PoseTracker, ServoClient
 from slvs_bringup.supervisor import Supervisor
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.ros.conversions import (matrix_to_pose as matrix_to_pose_msg,
+                                        matrix_to_vector as pose_to_vector)
 from slvs_sim.pose_tracker import LatestMessage
 from slvs_sim.rapid_emulator import SimRapidController
 

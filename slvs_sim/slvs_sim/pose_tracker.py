@@ -13,7 +13,8 @@ import threading
 import time
 
 import numpy as np
-from slvs_phase.geometry import pose_from_vector, rotation_log
+from slvs_phase.geometry import rotation_log
+from slvs_phase.ros.conversions import pose_to_matrix
 
 
 def pose_close(A, B, position=1e-4, angle=1e-3):
@@ -101,8 +102,7 @@ class LatestMessage:
 
 def pose_stamped_to_matrix(msg):
     """geometry_msgs/PoseStamped -> 4 x 4 (m); ValueError when not finite."""
-    p, q = msg.pose.position, msg.pose.orientation
-    return pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w], 'pose')
+    return pose_to_matrix(msg.pose)
 
 
 class PoseTracker(LatestMessage):
