@@ -28,6 +28,7 @@ on a 4095 scale. Images are (H, W) arrays, row = camera V, column = camera U.
 from dataclasses import dataclass, field
 import math
 
+import cv2
 import numpy as np
 from scipy.special import ndtri
 from slvs_phase.calibration import Rig
@@ -68,6 +69,29 @@ class Radiometry:
         constant, an in-focus projector); False: the sinusoid is continuous (defocus).
     projector_bits : int
         Quantise pattern values to this many bits (0: no quantisation).
+    specular_weight : float
+        Weight of the steel's specular (GGX / Cook-Torrance) lobe beside the Lambertian
+        diffuse one (0: diffuse only). The specular signal is gain * albedo *
+        specular_weight * projector_dn * falloff * pi D G F / (4 cos_o) * pattern: on the
+        scale where the diffuse signal is projector_dn * cos_i (no spatial albedo on it).
+    specular_roughness : float
+        GGX alpha of the lobe (0.3 rough mill-finish steel, 0.05 polished).
+    fresnel_f0 : float
+        Schlick Fresnel reflectance at normal incidence (0.56: iron).
+    flicker_depth, mains_hz, flicker_phase : float
+        Relative ripple of the ambient light at twice the mains frequency (Hz) and its
+        phase at t = 0 (rad); 0 depth: steady ambient.
+    frame_rate : float
+        Frames per second of a sequence: frame k of a sequence is exposed at t = k /
+        frame_rate unless `Renderer.frame` is given the time.
+    exposure_time : float
+        Exposure, s (0: instantaneous); averages the flicker.
+    gamma_compensation : bool
+        The projector's input is pre-distorted by an inverse-gamma lookup table of
+        `compensation_bits` bits, so the emitted light is linear up to its quantisation
+        (False: the pattern goes through the projector's gamma uncompensated).
+    compensation_bits : int
+        Depth of the compensation table (8: the LightCrafter's 8-bit patterns).
     """
 
     projector_dn: float = 160.0
@@ -80,6 +104,16 @@ class Radiometry:
     bit_depth: int = 8
     pixelated_projector: bool = False
     projector_bits: int = 0
+    specular_weight: float = 0.0
+    specular_roughness: float = 0.3
+    fresnel_f0: float = 0.56
+    flicker_depth: float = 0.0
+    mains_hz: float = 50.0
+    flicker_phase: float = 0.0
+    frame_rate: float = 60.0
+    exposure_time: float = 0.0
+    gamma_compensation: bool = False
+    compensation_bits: int = 8
 
     def __post_init__(self):
         for name in ('projector_dn', 'ambient_dn', 'reference_distance', 'black_level_dn'):
@@ -92,6 +126,20 @@ class Radiometry:
                 raise ValueError(f'radiometry: {name} must be a positive number, got {v!r}')
         if self.bit_depth not in (8, 12):
             raise ValueError(f'radiometry: bit_depth must be 8 or 12, got {self.bit_depth!r}')
+        for name, lo, hi in (('specular_weight', 0.0, 10.0), ('specular_roughness', 1e-3, 1.0),
+                             ('fresnel_f0', 0.0, 1.0), ('flicker_depth', 0.0, 1.0),
+                             ('mains_hz', 1.0, 1000.0), ('frame_rate', 1e-3, 1e5),
+                             ('exposure_time', 0.0, 10.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f'radiometry: {name} must be in [{lo:g}, {hi:g}], got {v!r}')
+        if not math.isfinite(self.flicker_phase):
+            raise ValueError(f'radiometry: flicker_phase must be finite, '
+                             f'got {self.flicker_phase!r}')
+        if not (isinstance(self.compensation_bits, (int, np.integer))
+                and 1 <= self.compensation_bits <= 16):
+            raise ValueError(f'radiometry: compensation_bits must be 1 .. 16, '
+                             f'got {self.compensation_bits!r}')
         if not (isinstance(self.projector_bits, (int, np.integer))
                 and 0 <= self.projector_bits <= 16):
             raise ValueError(f'radiometry: projector_bits must be 0 .. 16, '
@@ -100,6 +148,20 @@ class Radiometry:
     @property
     def dtype(self):
         return np.dtype(np.uint8 if self.bit_depth == 8 else np.uint16)
+
+    def ambient_factor(self, time_s):
+        """Ambient light at time `time_s` (s) relative to its mean (1 without flicker).
+
+        Lamps on the mains flicker at twice its frequency: the ambient is
+        1 + flicker_depth * sinc(2 f T) cos(2 pi 2 f t + flicker_phase), the exposure
+        window T = exposure_time centred on t averaging the ripple (sinc(x) = sin(pi x) /
+        (pi x)).
+        """
+        if self.flicker_depth == 0.0:
+            return 1.0
+        f = 2.0 * self.mains_hz
+        return 1.0 + self.flicker_depth * float(np.sinc(f * self.exposure_time)) * math.cos(
+            2.0 * math.pi * f * time_s + self.flicker_phase)
 
     @property
     def full_scale(self):
@@ -134,6 +196,56 @@ class Noise:
         """Shot-noise variance per DN of signal at gain 1 (DN)."""
         e = self.electrons_per_dn
         return 0.0 if (e == 0 or not math.isfinite(e)) else 1.0 / e
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Camera lens and pixel sampling (the neutral defaults: a pinhole, pixel centres).
+
+    Attributes
+    ----------
+    aperture_m : float
+        Entrance-pupil diameter of the thin lens, m (0: pinhole, no defocus). A point at
+        depth z images to a disc of diameter b = aperture_m * fx / (focus_distance_m -
+        focal_length_m) * |z - focus_distance_m| / z pixels; the renderer blurs with a
+        Gaussian of the disc's standard deviation b / 4 (per axis) of the local depth.
+    focus_distance_m : float
+        Depth in focus, m (camera z).
+    focal_length_m : float
+        Lens focal length, m (16 mm for the rig's lens).
+    supersampling : int
+        n: pixels where the surface, its lighting or the groove changes within the pixel's
+        3 x 3 neighbourhood integrate n x n sub-pixel rays over the pixel area (the box
+        filter of the pixel; 1: pixel centre only).
+    """
+
+    aperture_m: float = 0.0
+    focus_distance_m: float = 0.45
+    focal_length_m: float = 0.016
+    supersampling: int = 1
+
+    def __post_init__(self):
+        if not (math.isfinite(self.aperture_m) and 0.0 <= self.aperture_m <= 0.1):
+            raise ValueError(f'optics: aperture_m must be in [0, 0.1] m, got {self.aperture_m!r}')
+        if not (math.isfinite(self.focal_length_m) and self.focal_length_m > 0):
+            raise ValueError(f'optics: focal_length_m must be > 0, got {self.focal_length_m!r}')
+        if not (math.isfinite(self.focus_distance_m)
+                and self.focus_distance_m > self.focal_length_m):
+            raise ValueError(f'optics: focus_distance_m must exceed the focal length, '
+                             f'got {self.focus_distance_m!r}')
+        if not (isinstance(self.supersampling, (int, np.integer))
+                and 1 <= self.supersampling <= 16):
+            raise ValueError(f'optics: supersampling must be an integer 1 .. 16, '
+                             f'got {self.supersampling!r}')
+
+    def blur_sigma_px(self, depth, fx):
+        """Gaussian blur sigma (px) of a point at camera depth `depth` (m) for focal fx."""
+        if self.aperture_m == 0.0:
+            return np.zeros_like(np.asarray(depth, dtype=np.float64))
+        z = np.asarray(depth, dtype=np.float64)
+        b = self.aperture_m * fx / (self.focus_distance_m - self.focal_length_m) \
+            * np.abs(z - self.focus_distance_m) / z
+        return 0.25 * b
 
 
 @dataclass
@@ -231,9 +343,12 @@ class Renderer:
     noise : Noise or None
         None renders noise-free images (still quantised).
     radiometry : Radiometry
+    optics : Optics
+        Lens defocus and pixel-area sampling (default: pinhole, pixel centres).
     """
 
-    def __init__(self, rig, scene, pattern_set, noise=Noise(), radiometry=Radiometry()):
+    def __init__(self, rig, scene, pattern_set, noise=Noise(), radiometry=Radiometry(),
+                 optics=Optics()):
         if not isinstance(rig, Rig):
             raise TypeError(f'rig must be a slvs_phase.calibration.Rig, got {type(rig)}')
         if not isinstance(scene, PipeScene):
@@ -246,20 +361,27 @@ class Renderer:
         if not isinstance(radiometry, Radiometry):
             raise TypeError(f'radiometry must be a slvs_sim.render.Radiometry, '
                             f'got {type(radiometry)}')
+        if not isinstance(optics, Optics):
+            raise TypeError(f'optics must be a slvs_sim.render.Optics, got {type(optics)}')
         if pattern_set.width != rig.projector.width:
             raise ValueError(f'the pattern set is {pattern_set.width} px wide but the rig '
                              f'projector has {rig.projector.width} columns')
         self.rig, self.scene, self.pattern_set = rig, scene, pattern_set
-        self.noise, self.radiometry = noise, radiometry
+        self.noise, self.radiometry, self.optics = noise, radiometry, optics
         self.c_T_p = np.linalg.inv(rig.p_T_c)
         cam = rig.camera
         U, V = np.meshgrid(np.arange(cam.width, dtype=np.float64),
                            np.arange(cam.height, dtype=np.float64))
-        xn, yn = (U.ravel() - cam.cx) / cam.fx, (V.ravel() - cam.cy) / cam.fy
+        self._rays = self._pixel_rays(U.ravel(), V.ravel())
+
+    def _pixel_rays(self, U, V):
+        """Camera rays (3, N) with unit z through image points (U, V) (px)."""
+        cam = self.rig.camera
+        xn, yn = (U - cam.cx) / cam.fx, (V - cam.cy) / cam.fy
         if cam.has_distortion:
             xn, yn = _undistort(xn, yn, cam.dist)
         # camera rays with unit z: the ray parameter is the depth
-        self._rays = np.stack([xn, yn, np.ones_like(xn)])
+        return np.stack([xn, yn, np.ones_like(xn)])
 
     @property
     def shape(self):
@@ -280,13 +402,98 @@ class Renderer:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
                 or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
             raise ValueError('c_T_pipe must be a finite 4 x 4 rigid transform')
-        sc, rad = self.scene, self.radiometry
-        R = sc.radius
+        R = self.scene.radius
         pipe_T_c = np.linalg.inv(T)
         o = pipe_T_c[:3, 3]
         if o[0] ** 2 + o[1] ** 2 <= R * R:
             raise ValueError('the camera centre is inside the pipe cylinder')
-        d = pipe_T_c[:3, :3] @ self._rays            # ray directions, pipe frame (3, N)
+        tr = self._trace(pipe_T_c, self._rays)
+        idx, lit, on_pipe, in_groove = tr['idx'], tr['lit'], tr['on_pipe'], tr['in_groove']
+        Up, Vp, t, z, shade, amb = tr['Up'], tr['Vp'], tr['t'], tr['z'], tr['shade'], tr['amb']
+
+        H, W = self.shape
+        n = H * W
+
+        def full(values, mask, fill):
+            out = np.full(n, fill, dtype=np.float64)
+            out[idx[mask]] = values[mask] if np.ndim(values) else values
+            return out.reshape(H, W)
+
+        def flag(mask):
+            out = np.zeros(n, dtype=bool)
+            out[idx[mask]] = True
+            return out.reshape(H, W)
+
+        lit_index = idx[lit]
+        g = Geometry(
+            c_T_pipe=T.copy(),
+            U_p=full(Up, lit, np.nan), V_p=full(Vp, lit, np.nan),
+            depth=full(t, on_pipe, np.nan), z_pipe=full(z, on_pipe, np.nan),
+            shading=full(shade, lit, 0.0), ambient=full(amb, on_pipe, 0.0),
+            pipe_mask=flag(on_pipe), lit_mask=flag(lit), groove_mask=flag(in_groove),
+            lit_index=lit_index, _U_lit=Up[lit].copy(),
+            _shade_lit=shade[lit].astype(np.float32))
+        if self.optics.supersampling > 1:
+            self._supersample(g, pipe_T_c)
+        return g
+
+    def _trace(self, pipe_T_c, rays):
+        """Surface hits, projector column and shading of camera rays (3, N).
+
+        Returns a dict of per-hit arrays: idx (ray indices of the rays that hit the pipe
+        cylinder or enter the groove), lit, on_pipe, in_groove (bool), Up, Vp, t (depth),
+        z (axial), shade (DN per unit pattern value), amb (ambient DN; a scalar when
+        uniform).
+        """
+        sc, rad = self.scene, self.radiometry
+        o = pipe_T_c[:3, 3]
+        d = pipe_T_c[:3, :3] @ rays                 # ray directions, pipe frame (3, N)
+        if sc.ideal_geometry:
+            idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe = self._hit_cylinders(o, d)
+        else:
+            idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe = self._hit_imperfect(o, d)
+
+        # projector: centre, visibility (facing), projection, shading
+        pipe_T_p = pipe_T_c @ self.c_T_p
+        cp = pipe_T_p[:3, 3]
+        lx, ly, lz = cp[0] - x, cp[1] - y, cp[2] - z
+        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
+        cos_i = (nx * lx + ny * ly + nz * lz) / dist
+        p_T_pipe = np.linalg.inv(pipe_T_p)
+        Pr, Pt = p_T_pipe[:3, :3], p_T_pipe[:3, 3]
+        X = Pr[0, 0] * x + Pr[0, 1] * y + Pr[0, 2] * z + Pt[0]
+        Y = Pr[1, 0] * x + Pr[1, 1] * y + Pr[1, 2] * z + Pt[1]
+        Z = Pr[2, 0] * x + Pr[2, 1] * y + Pr[2, 2] * z + Pt[2]
+        proj = self.rig.projector
+        with np.errstate(divide='ignore', invalid='ignore'):
+            xp, yp = X / Z, Y / Z
+        if proj.has_distortion:
+            xp, yp = _distort(xp, yp, proj.dist)
+        Up = proj.fx * xp + proj.cx
+        Vp = proj.fy * yp + proj.cy
+        in_fov = (Z > 0) & (Up >= -0.5) & (Up <= proj.width - 0.5) \
+            & (Vp >= -0.5) & (Vp <= proj.height - 0.5)
+        lit = on_pipe & (cos_i > 0.0) & in_fov
+
+        k = rad.gain * rad.albedo
+        falloff = (rad.reference_distance / dist) ** 2 if rad.reference_distance > 0 else 1.0
+        shade = k * rad.projector_dn * np.clip(cos_i, 0.0, None) * falloff
+        amb = k * rad.ambient_dn
+        if not sc.uniform_albedo:
+            alb = sc.albedo(np.arctan2(y, x), z)
+            shade = shade * alb
+            amb = amb * alb
+        if rad.specular_weight > 0.0:
+            shade = shade + k * rad.specular_weight * rad.projector_dn * falloff * _ggx_lobe(
+                (nx, ny, nz), (lx / dist, ly / dist, lz / dist),
+                (o[0] - x, o[1] - y, o[2] - z), rad.specular_roughness, rad.fresnel_f0)
+        return {'idx': idx, 'lit': lit, 'on_pipe': on_pipe, 'in_groove': in_groove,
+                'Up': Up, 'Vp': Vp, 't': t, 'z': z, 'shade': shade, 'amb': amb}
+
+    def _hit_cylinders(self, o, d):
+        """Front hits on the two coaxial cylinders (the ideal joint), roughness included."""
+        sc = self.scene
+        R = sc.radius
         dx, dy, dz = d
         a = dx * dx + dy * dy
         b = o[0] * dx + o[1] * dy
@@ -317,70 +524,158 @@ class Renderer:
         az = np.abs(z)
         in_groove = az < half
         on_pipe = (~in_groove) & (az <= half + sc.length)
+        return idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe
 
-        # projector: centre, visibility (facing), projection, shading
-        pipe_T_p = pipe_T_c @ self.c_T_p
-        cp = pipe_T_p[:3, 3]
-        lx, ly, lz = cp[0] - x, cp[1] - y, cp[2] - z
-        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
-        cos_i = (nx * lx + ny * ly + nz * lz) / dist
-        p_T_pipe = np.linalg.inv(pipe_T_p)
-        Pr, Pt = p_T_pipe[:3, :3], p_T_pipe[:3, 3]
-        X = Pr[0, 0] * x + Pr[0, 1] * y + Pr[0, 2] * z + Pt[0]
-        Y = Pr[1, 0] * x + Pr[1, 1] * y + Pr[1, 2] * z + Pt[1]
-        Z = Pr[2, 0] * x + Pr[2, 1] * y + Pr[2, 2] * z + Pt[2]
-        proj = self.rig.projector
-        with np.errstate(divide='ignore', invalid='ignore'):
-            xp, yp = X / Z, Y / Z
-        if proj.has_distortion:
-            xp, yp = _distort(xp, yp, proj.dist)
-        Up = proj.fx * xp + proj.cx
-        Vp = proj.fy * yp + proj.cy
-        in_fov = (Z > 0) & (Up >= -0.5) & (Up <= proj.width - 0.5) \
-            & (Vp >= -0.5) & (Vp <= proj.height - 0.5)
-        lit = on_pipe & (cos_i > 0.0) & in_fov
+    def _hit_imperfect(self, o, d):
+        """Front hits on two oval, misaligned pipes with a varying gap and tack welds.
 
-        k = rad.gain * rad.albedo
-        falloff = (rad.reference_distance / dist) ** 2 if rad.reference_distance > 0 else 1.0
-        shade = k * rad.projector_dn * np.clip(cos_i, 0.0, None) * falloff
+        Each pipe is an elliptic cylinder in its own frame (`PipeScene.pipe_T_part`),
+        intersected exactly; roughness and the tack beads are first-order radial
+        deviations (fixed-point steps). The nearest valid hit wins (a pipe hit counts only
+        on its own side of its end at -+ gap(theta) / 2); rays into the gap of either pipe
+        that hit nothing are the groove. Not modelled: the end faces of the pipes (seen in
+        the groove) and shadows cast by one pipe or a tack onto the other.
+        """
+        sc = self.scene
+        R = sc.radius
+        # only rays that meet a cylinder bounding both pipes and the tacks can hit anything
+        bound = R * (1.0 + 0.5 * sc.ovality) + 0.5 * sc.high_low \
+            + sc.length * math.sin(0.5 * sc.kink) + sc.tack_height + 6.0 * sc.roughness + 1e-4
+        dx, dy = d[0], d[1]
+        b = o[0] * dx + o[1] * dy
+        cand = np.flatnonzero((b * b - (dx * dx + dy * dy) * (o[0] ** 2 + o[1] ** 2 - bound ** 2)
+                               > 0.0) & (b < 0.0))
+        d = d[:, cand]
+        N = d.shape[1]
+        best = np.full(N, np.inf)
+        P = np.zeros((3, N))
+        Nrm = np.zeros((3, N))
+        groove = np.zeros(N, dtype=bool)
+        gapP = np.zeros((3, N))
+        gapT = np.zeros(N)
+        for side in (-1, 1):
+            Tj = sc.pipe_T_part(side)
+            Rj, pj = Tj[:3, :3], Tj[:3, 3]
+            oj, dj = Rj.T @ (o - pj), Rj.T @ d
+            phi = sc.ovality_angle if side < 0 else sc.ovality_angle_b
+            c, s = math.cos(phi), math.sin(phi)
+            ae, be = R * (1.0 + 0.5 * sc.ovality), R * (1.0 - 0.5 * sc.ovality)
+            ox, oy = (c * oj[0] + s * oj[1]) / ae, (-s * oj[0] + c * oj[1]) / be
+            if ox * ox + oy * oy <= 1.0:
+                raise ValueError('the camera centre is inside a pipe')
+            Dx, Dy = (c * dj[0] + s * dj[1]) / ae, (-s * dj[0] + c * dj[1]) / be
+            qa = np.maximum(Dx * Dx + Dy * Dy, 1e-300)
+            qb = ox * Dx + oy * Dy
+            disc = qb * qb - qa * (ox * ox + oy * oy - 1.0)
+            hit = (disc > 0.0) & (qb < 0.0)
+            t = np.where(hit, (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa, 0.0)
+            # normal of the ellipse (X / ae^2, Y / be^2) in the rotated frame -> part -> pipe
+            ex, ey = (ox + t * Dx) / ae, (oy + t * Dy) / be
+            n = Rj @ np.stack([c * ex - s * ey, s * ex + c * ey, np.zeros(N)])
+            n /= np.maximum(np.linalg.norm(n, axis=0), 1e-300)
+            X = o[:, None] + t * d
+            if sc.roughness > 0.0:
+                rate = np.minimum((d * n).sum(0), -1e-6)
+                t0 = t
+                for _ in range(2):
+                    h, h_s, h_z = sc.surface_deviation(np.arctan2(X[1], X[0]), X[2])
+                    t = np.where(hit, t0 + h / rate, 0.0)
+                    X = o[:, None] + t * d
+                n = np.stack([n[0] + h_s * n[1], n[1] - h_s * n[0], n[2] - h_z])
+                n /= np.linalg.norm(n, axis=0)
+            g = sc.gap_at(np.arctan2(X[1], X[0]))
+            zs = side * X[2]
+            valid = hit & (zs >= 0.5 * g) & (zs <= 0.5 * g + sc.length)
+            in_gap = hit & (np.abs(X[2]) < 0.5 * g)
+            gapP[:, in_gap], gapT[in_gap] = X[:, in_gap], t[in_gap]
+            groove |= in_gap
+            take = valid & (t < best)
+            best[take], P[:, take], Nrm[:, take] = t[take], X[:, take], n[:, take]
+        if sc.tacks:
+            dx, dy = d[0], d[1]
+            a = np.maximum(dx * dx + dy * dy, 1e-300)
+            b = o[0] * dx + o[1] * dy
+            disc = b * b - a * (o[0] ** 2 + o[1] ** 2 - R * R)
+            hit = (disc > 0.0) & (b < 0.0)
+            t0 = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0.0))) / a, 0.0)
+            X = o[:, None] + t0 * d
+            # rays near a tack (1 tack length and 3 mm of slack) go through the iteration
+            half_z = 0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap + 0.003
+            th = np.arctan2(X[1], X[0])
+            near = hit & (np.abs(X[2]) < half_z)
+            close = np.zeros_like(near)
+            for c in sc.tack_centres():
+                dth = np.abs(np.mod(th - c + np.pi, 2.0 * np.pi) - np.pi)
+                close |= dth < (sc.tack_length + 0.006) / R
+            sub = np.flatnonzero(near & close)
+            if sub.size:
+                ds, t0s = d[:, sub], t0[sub]
+                Xs = X[:, sub]
+                rate = np.minimum((ds[0] * Xs[0] + ds[1] * Xs[1]) / R, -1e-6)
+                t = t0s
+                for _ in range(3):
+                    h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
+                    t = t0s + h / rate
+                    Xs = o[:, None] + t * ds
+                h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
+                rho = np.hypot(Xs[0], Xs[1])
+                nx, ny = Xs[0] / rho, Xs[1] / rho
+                n = np.stack([nx + h_s * ny, ny - h_s * nx, -h_z])
+                n /= np.linalg.norm(n, axis=0)
+                take = on & (t < best[sub])
+                ts = sub[take]
+                best[ts], P[:, ts], Nrm[:, ts] = t[take], Xs[:, take], n[:, take]
+        on_all = np.isfinite(best)
+        groove &= ~on_all
+        keep = np.flatnonzero(on_all | groove)
+        on_i = on_all[keep]
+        X = np.where(on_i, P[:, keep], gapP[:, keep])
+        n = np.where(on_i, Nrm[:, keep], np.nan)
+        t = np.where(on_i, best[keep], gapT[keep])
+        return cand[keep], t, (X[0], X[1], X[2]), (n[0], n[1], n[2]), groove[keep], on_i
 
-        H, W = self.shape
-        n = H * W
-
-        def full(values, mask, fill):
-            out = np.full(n, fill, dtype=np.float64)
-            out[idx[mask]] = values[mask] if np.ndim(values) else values
-            return out.reshape(H, W)
-
-        def flag(mask):
-            out = np.zeros(n, dtype=bool)
-            out[idx[mask]] = True
-            return out.reshape(H, W)
-
-        lit_index = idx[lit]
-        return Geometry(
-            c_T_pipe=T.copy(),
-            U_p=full(Up, lit, np.nan), V_p=full(Vp, lit, np.nan),
-            depth=full(t, on_pipe, np.nan), z_pipe=full(z, on_pipe, np.nan),
-            shading=full(shade, lit, 0.0), ambient=full(k * rad.ambient_dn, on_pipe, 0.0),
-            pipe_mask=flag(on_pipe), lit_mask=flag(lit), groove_mask=flag(in_groove),
-            lit_index=lit_index, _U_lit=Up[lit].copy(),
-            _shade_lit=shade[lit].astype(np.float32))
+    def _supersample(self, g, pipe_T_c):
+        """Pixel-area integration at the pixels whose 3 x 3 neighbourhood changes state."""
+        state = g.pipe_mask.astype(np.uint8) + 2 * g.lit_mask + 4 * g.groove_mask
+        H, W = state.shape
+        pad = np.pad(state, 1, mode='edge')
+        edge = np.zeros((H, W), dtype=bool)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                if dv or du:
+                    edge |= pad[1 + dv:1 + dv + H, 1 + du:1 + du + W] != state
+        V, U = np.nonzero(edge)
+        if U.size == 0:
+            return
+        ns = self.optics.supersampling
+        off = (np.arange(ns) + 0.5) / ns - 0.5
+        ou, ov = np.meshgrid(off, off)
+        Us = (U[:, None] + ou.ravel()[None]).ravel()
+        Vs = (V[:, None] + ov.ravel()[None]).ravel()
+        tr = self._trace(pipe_T_c, self._pixel_rays(Us, Vs))
+        S = ns * ns
+        m = U.size * S
+        Up = np.full(m, np.nan)
+        shade = np.zeros(m)
+        amb = np.zeros(m)
+        lit_rays = tr['idx'][tr['lit']]
+        Up[lit_rays] = tr['Up'][tr['lit']]
+        shade[lit_rays] = tr['shade'][tr['lit']]
+        on = tr['idx'][tr['on_pipe']]
+        amb[on] = tr['amb'][tr['on_pipe']] if np.ndim(tr['amb']) else tr['amb']
+        flat = V * W + U
+        g.shading.reshape(-1)[flat] = shade.reshape(-1, S).mean(1)
+        g.ambient.reshape(-1)[flat] = amb.reshape(-1, S).mean(1)
+        lit = np.isfinite(Up)
+        g._cache['edges'] = (flat, np.flatnonzero(lit), Up[lit],
+                             shade[lit].astype(np.float32),
+                             amb.reshape(-1, S).mean(1).astype(np.float32), S)
 
     # -- patterns --------------------------------------------------------------------------
 
-    def _pattern_values(self, geom, period_px, phase_shift):
-        """Emitted light (0 .. 1) of one pattern at the lit pixels, float32 (n_lit,)."""
-        key = ('cs', float(period_px))
-        cs = geom._cache.get(key)
+    def _emit(self, cs, phase_shift):
+        """Emitted light (0 .. 1) from cos / sin of the pattern phase, float32."""
         rad = self.radiometry
-        if cs is None:
-            x = geom._U_lit
-            if rad.pixelated_projector:
-                x = np.clip(np.round(x), 0, self.rig.projector.width - 1)
-            th = (2.0 * np.pi / period_px) * x
-            cs = (np.cos(th).astype(np.float32), np.sin(th).astype(np.float32))
-            geom._cache[key] = cs
         A, B = self.pattern_set.amplitude_offset, self.pattern_set.amplitude
         c, s = cs
         # A + B cos(th - shift) = A + B (cos th cos shift + sin th sin shift)
@@ -391,27 +686,104 @@ class Renderer:
             q = np.float32((1 << rad.projector_bits) - 1)
             v = np.round(v * q) / q
         if rad.gamma != 1.0:
-            v = np.power(np.clip(v, 0.0, 1.0), np.float32(rad.gamma))
+            v = np.clip(v, 0.0, 1.0)
+            if rad.gamma_compensation:
+                # the inverse-gamma lookup table the projector input goes through
+                q = np.float32((1 << rad.compensation_bits) - 1)
+                v = np.round(np.power(v, np.float32(1.0 / rad.gamma)) * q) / q
+            v = np.power(v, np.float32(rad.gamma))
         return v
 
-    def signal(self, geom, pattern):
-        """The noise-free image under one pattern: DN on the 8-bit scale, float32, (H, W)."""
+    def _cos_sin(self, x, period_px):
+        rad = self.radiometry
+        if rad.pixelated_projector:
+            x = np.clip(np.round(x), 0, self.rig.projector.width - 1)
+        th = (2.0 * np.pi / period_px) * x
+        return np.cos(th).astype(np.float32), np.sin(th).astype(np.float32)
+
+    def _pattern_values(self, geom, period_px, phase_shift):
+        """Emitted light (0 .. 1) of one pattern at the lit pixels, float32 (n_lit,)."""
+        key = ('cs', float(period_px))
+        cs = geom._cache.get(key)
+        if cs is None:
+            cs = self._cos_sin(geom._U_lit, period_px)
+            geom._cache[key] = cs
+        return self._emit(cs, phase_shift)
+
+    def frame_time(self, pattern, start_time=0.0):
+        """Exposure time of a pattern's frame in its sequence: start + index / frame_rate."""
+        return start_time + pattern.index / self.radiometry.frame_rate
+
+    def signal(self, geom, pattern, time_s=None):
+        """The noise-free image under one pattern: DN on the 8-bit scale, float32, (H, W).
+
+        `time_s` (s) sets the ambient flicker phase (default `frame_time(pattern)`).
+        """
         if not isinstance(pattern, Pattern):
             raise TypeError(f'pattern must be a slvs_phase.patterns.Pattern, got {type(pattern)}')
         if geom.shape != self.shape:
             raise ValueError(f'geometry of shape {geom.shape} does not belong to this '
                              f'renderer ({self.shape})')
+        rad = self.radiometry
         base = geom._cache.get('ambient32')
         if base is None:
             base = geom.ambient.astype(np.float32)
             geom._cache['ambient32'] = base
-        sig = base.copy()
+        amb_k = 1.0
+        if rad.flicker_depth > 0.0:
+            amb_k = rad.ambient_factor(self.frame_time(pattern) if time_s is None else time_s)
+            sig = base * np.float32(amb_k)
+        else:
+            sig = base.copy()
         flat = sig.reshape(-1)
         flat[geom.lit_index] += geom._shade_lit * self._pattern_values(
             geom, pattern.period_px, pattern.phase_shift)
+        edges = geom._cache.get('edges')
+        if edges is not None:
+            fl, lit_sub, U_sub, shade_sub, amb_px, S = edges
+            key = ('edge_cs', float(pattern.period_px))
+            cs = geom._cache.get(key)
+            if cs is None:
+                cs = self._cos_sin(U_sub, pattern.period_px)
+                geom._cache[key] = cs
+            acc = np.zeros(fl.size * S, dtype=np.float32)
+            acc[lit_sub] = shade_sub * self._emit(cs, pattern.phase_shift)
+            flat[fl] = acc.reshape(-1, S).mean(1) + amb_px * np.float32(amb_k)
+        if self.optics.aperture_m > 0.0:
+            sig = self._defocus(geom, sig)
         return sig
 
-    def frame(self, geom, pattern, rng=None):
+    def _defocus(self, geom, sig):
+        """Depth-dependent Gaussian blur (thin lens): blur levels mixed per pixel."""
+        mix = geom._cache.get('defocus')
+        if mix is None:
+            sigma = self.optics.blur_sigma_px(geom.depth, self.rig.camera.fx)
+            on = np.isfinite(sigma)
+            # background and groove: the blur of the surrounding surface
+            sigma = np.where(on, sigma, float(np.median(sigma[on])) if on.any() else 0.0)
+            step = 0.5
+            top = int(math.ceil(float(sigma.max()) / step))
+            levels = [step * j for j in range(top + 1)]
+            pos = sigma / step
+            lo = np.floor(pos).astype(np.int64)
+            w = (pos - lo).astype(np.float32)
+            weights = []
+            for j in range(len(levels)):
+                wj = np.where(lo == j, 1.0 - w, 0.0) + np.where(lo + 1 == j, w, 0.0)
+                weights.append(wj.astype(np.float32))
+            mix = (levels, weights)
+            geom._cache['defocus'] = mix
+        levels, weights = mix
+        out = np.zeros_like(sig)
+        for s_px, wj in zip(levels, weights):
+            if not wj.any():
+                continue
+            b = sig if s_px == 0.0 else cv2.GaussianBlur(sig, (0, 0), s_px,
+                                                         borderType=cv2.BORDER_REPLICATE)
+            out += wj * b
+        return out
+
+    def frame(self, geom, pattern, rng=None, time_s=None):
         """One camera image under `pattern` (a slvs_phase.patterns.Pattern), (H, W).
 
         Parameters
@@ -422,12 +794,14 @@ class Renderer:
             Any pattern (period, phase shift); amplitudes come from the renderer's set.
         rng : numpy.random.Generator, optional
             Noise source (a fresh unseeded one when None and noise is on).
+        time_s : float, optional
+            Exposure time, s (the ambient flicker's phase; default `frame_time(pattern)`).
 
         Returns
         -------
         ndarray, uint8 (8-bit) or uint16 (12-bit), shape (H, W)
         """
-        sig = self.signal(geom, pattern)
+        sig = self.signal(geom, pattern, time_s)
         rad, noise = self.radiometry, self.noise
         scale = np.float32(rad.full_scale / 255.0)
         if noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0):
@@ -443,15 +817,48 @@ class Renderer:
         np.clip(sig, 0.0, rad.full_scale, out=sig)
         return np.floor(sig, out=sig).astype(rad.dtype)
 
-    def frames(self, geom, rng=None):
-        """The image stack of the whole pattern set, (count, H, W) uint8 / uint16."""
+    def frames(self, geom, rng=None, start_time=0.0):
+        """The image stack of the whole pattern set, (count, H, W) uint8 / uint16.
+
+        Frame k is exposed at start_time + k / frame_rate (s; the ambient flicker).
+        """
         H, W = self.shape
         out = np.empty((self.pattern_set.count, H, W), dtype=self.radiometry.dtype)
         for p in self.pattern_set.patterns():
-            out[p.index] = self.frame(geom, p, rng)
+            out[p.index] = self.frame(geom, p, rng, self.frame_time(p, start_time))
         return out
 
     def render(self, c_T_pipe, rng=None):
         """Geometry and frames of one pose: (Geometry, (count, H, W) images)."""
         g = self.geometry(c_T_pipe)
         return g, self.frames(g, rng)
+
+
+def _ggx_lobe(n, l, v, alpha, f0):
+    """Cook-Torrance GGX specular term pi D G F / (4 cos_o) (dimensionless), per point.
+
+    n, l: unit normal and unit direction to the light; v: direction to the camera (any
+    length); tuples of arrays. Zero where the light or the camera is behind the surface.
+    """
+    nx, ny, nz = n
+    lx, ly, lz = l
+    vn = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    vx, vy, vz = v[0] / vn, v[1] / vn, v[2] / vn
+    hx, hy, hz = lx + vx, ly + vy, lz + vz
+    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+    hx, hy, hz = hx / hn, hy / hn, hz / hn
+    cos_i = nx * lx + ny * ly + nz * lz
+    cos_o = nx * vx + ny * vy + nz * vz
+    cos_h = nx * hx + ny * hy + nz * hz
+    cos_d = lx * hx + ly * hy + lz * hz
+    a2 = alpha * alpha
+    den = cos_h * cos_h * (a2 - 1.0) + 1.0
+    D = a2 / (np.pi * den * den)
+
+    def g1(c):
+        c = np.clip(c, 1e-6, 1.0)
+        return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
+
+    F = f0 + (1.0 - f0) * (1.0 - np.clip(cos_d, 0.0, 1.0)) ** 5
+    out = np.pi * D * g1(cos_i) * g1(cos_o) * F / (4.0 * np.clip(cos_o, 1e-3, None))
+    return np.where((cos_i > 0.0) & (cos_o > 0.0), out, 0.0)

@@ -9,6 +9,37 @@ Optional roughness is a smooth random radial deviation h(s, z) of the outer surf
 (s = radius * theta the arc length, theta = atan2(y, x)), a sum of random plane waves with a
 Gaussian spectrum: RMS `roughness` (m) and correlation length `roughness_length` (m). It
 moves the surface points (and so the true projector column) and tilts the normals.
+
+Imperfect joints (issue 13; all off by default, then the scene is the ideal one above):
+
+- ovality: each pipe's radius is radius * (1 + ovality / 2 * cos 2 (theta_j - angle_j)) in
+  its own frame ((D_max - D_min) / D = ovality; pipe A: ovality_angle, B: ovality_angle_b);
+- high-low and kink: pipe A (z < 0) and pipe B (z > 0) have their own axes. B's axis passes
+  through +high_low / 2 * e(high_low_angle) at the seam plane and A's through -high_low / 2
+  * e(high_low_angle), e(a) = (cos a, sin a, 0); B's axis is turned by +kink / 2 and A's by
+  -kink / 2 about the pipe-frame axis e(kink_angle + pi / 2), so they meet the angle kink;
+- the gap varies around the circumference: gap(theta) = gap + gap_variation
+  * cos(theta - gap_angle); pipe A ends at z = -gap(theta) / 2 and B at +gap(theta) / 2
+  (pipe-frame z, theta = atan2(y, x) of the pipe frame);
+- tack welds: `tacks` beads evenly spaced from tack_angle, each tack_length of arc long,
+  spanning the gap and tack_overlap beyond each edge, height tack_height (a cos^2 x cos^2
+  bump on the reference cylinder): they bridge the gap.
+
+The reference geometry (what the ground truth and the evaluation call "the pipe"): the
+pipe frame itself. Its z axis is the bisector of the two pipe axes, through the midpoint of
+their seam-plane points (A's and B's axes are placed symmetrically about it), i.e. the
+axis a fit of the two pipes at the seam gives; the seam centre at the torch's
+circumferential position theta is the axis point at the mid-gap z = (z_B_end(theta) +
+z_A_end(theta)) / 2 = 0, the pipe-frame origin. So slvs_sim.ground_truth, which takes
+c_T_pipe, is unchanged for imperfect joints. A least-squares line through both axes over
++-L of the seam differs from it by L / 2 * sin(kink / 2) (the kink's V), see
+`best_fit_axis`: an extractor fitting the visible pipe sees that bias.
+
+Surface albedo (multiplies the diffuse reflection and the ambient light; 1 by default):
+albedo(theta, z) = exp(albedo_variation * f(s, z)) with f a unit-RMS random plane-wave field
+of correlation length albedo_length (mill scale, rust; seed albedo_seed), times ink_albedo
+inside each of `ink_marks` elliptical marks (ink_width wide, 3 x as long axially, within
+60 mm of the seam, seeded).
 """
 
 from dataclasses import dataclass, field
@@ -20,6 +51,13 @@ import yaml
 
 #: number of plane waves of the roughness field
 _ROUGHNESS_WAVES = 48
+
+#: the scene keys of the imperfect-joint and albedo effects (all neutral at their defaults)
+EFFECT_KEYS = ('ovality', 'ovality_angle', 'ovality_angle_b', 'high_low', 'high_low_angle',
+               'kink', 'kink_angle', 'gap_variation', 'gap_angle', 'tacks', 'tack_angle',
+               'tack_length', 'tack_height', 'tack_overlap', 'albedo_variation',
+               'albedo_length', 'albedo_seed', 'ink_marks', 'ink_albedo', 'ink_width')
+_INT_KEYS = ('roughness_seed', 'tacks', 'albedo_seed', 'ink_marks')
 
 
 @dataclass
@@ -42,6 +80,28 @@ class PipeScene:
         Seed of the roughness field (the field is part of the scene, not of the noise).
     w_T_pipe : ndarray, shape (4, 4)
         Pose of the pipe frame in the world.
+    ovality, ovality_angle, ovality_angle_b : float
+        (D_max - D_min) / D of each pipe (0 .. 0.05) and the angle of pipe A's and pipe B's
+        major axis in its own frame, rad.
+    high_low, high_low_angle : float
+        Offset between the two pipe axes at the seam plane, m, and its direction, rad.
+    kink, kink_angle : float
+        Angle between the two pipe axes, rad, and the direction pipe B's axis tilts to, rad.
+    gap_variation, gap_angle : float
+        Amplitude of the gap's variation around the circumference, m (< gap), and the angle
+        of the widest gap, rad.
+    tacks : int
+        Number of tack welds bridging the gap (0: none).
+    tack_angle, tack_length, tack_height, tack_overlap : float
+        Angle of the first tack, rad; arc length, height and overlap beyond each gap edge
+        of every tack, m.
+    albedo_variation, albedo_length : float
+        RMS of the log albedo of the mill-scale / rust field and its correlation length, m.
+    albedo_seed : int
+        Seed of the albedo field and the ink marks.
+    ink_marks : int
+        Number of marking-ink spots; ink_albedo their albedo factor, ink_width their
+        width, m.
     """
 
     radius: float = 0.051
@@ -51,6 +111,26 @@ class PipeScene:
     roughness_length: float = 0.002
     roughness_seed: int = 0
     w_T_pipe: np.ndarray = field(default_factory=lambda: np.eye(4))
+    ovality: float = 0.0
+    ovality_angle: float = 0.0
+    ovality_angle_b: float = 0.0
+    high_low: float = 0.0
+    high_low_angle: float = 0.0
+    kink: float = 0.0
+    kink_angle: float = 0.0
+    gap_variation: float = 0.0
+    gap_angle: float = 0.0
+    tacks: int = 0
+    tack_angle: float = 0.0
+    tack_length: float = 0.006
+    tack_height: float = 0.001
+    tack_overlap: float = 0.001
+    albedo_variation: float = 0.0
+    albedo_length: float = 0.01
+    albedo_seed: int = 0
+    ink_marks: int = 0
+    ink_albedo: float = 0.3
+    ink_width: float = 0.004
 
     def __post_init__(self):
         for name in ('radius', 'length', 'roughness_length'):
@@ -66,6 +146,31 @@ class PipeScene:
         if self.roughness > 0.1 * self.radius:
             raise ValueError(f'pipe scene: roughness {self.roughness} m is not small against '
                              f'the radius {self.radius} m (the model is first order)')
+        for name in ('ovality_angle', 'ovality_angle_b', 'high_low_angle', 'kink_angle',
+                     'gap_angle', 'tack_angle'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)):
+                raise ValueError(f'pipe scene: {name} must be a finite angle (rad), got {v!r}')
+        for name, hi in (('ovality', 0.05), ('high_low', 0.01), ('kink', math.radians(5.0)),
+                         ('gap_variation', 0.05), ('tack_length', 1.0), ('tack_height', 0.01),
+                         ('tack_overlap', 0.01), ('albedo_variation', 3.0),
+                         ('ink_albedo', 1.0), ('ink_width', 0.1)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v)
+                    and 0.0 <= v <= hi):
+                raise ValueError(f'pipe scene: {name} must be a number in [0, {hi:g}], '
+                                 f'got {v!r}')
+        if not self.albedo_length > 0:
+            raise ValueError(f'pipe scene: albedo_length must be > 0 m, '
+                             f'got {self.albedo_length!r}')
+        if self.gap_variation > 0 and self.gap_variation >= self.gap:
+            raise ValueError(f'pipe scene: gap_variation {self.gap_variation} m must be '
+                             f'smaller than the gap {self.gap} m')
+        for name in ('tacks', 'ink_marks', 'albedo_seed', 'roughness_seed'):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f'pipe scene: {name} must be a non-negative integer, '
+                                 f'got {v!r}')
         T = np.asarray(self.w_T_pipe, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
                 or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
@@ -73,6 +178,8 @@ class PipeScene:
             raise ValueError('pipe scene: w_T_pipe must be a 4 x 4 rigid transform')
         self.w_T_pipe = T
         self._waves = None
+        self._albedo_table = None
+        self._albedo_grid = None
 
     # -- roughness -------------------------------------------------------------------------
 
@@ -124,11 +231,15 @@ class PipeScene:
     # -- file format -----------------------------------------------------------------------
 
     def to_dict(self):
-        return {'radius': float(self.radius), 'gap': float(self.gap),
-                'length': float(self.length), 'roughness': float(self.roughness),
-                'roughness_length': float(self.roughness_length),
-                'roughness_seed': int(self.roughness_seed),
-                'w_T_pipe': pose_to_dict(self.w_T_pipe)}
+        out = {'radius': float(self.radius), 'gap': float(self.gap),
+               'length': float(self.length), 'roughness': float(self.roughness),
+               'roughness_length': float(self.roughness_length),
+               'roughness_seed': int(self.roughness_seed),
+               'w_T_pipe': pose_to_dict(self.w_T_pipe)}
+        for name in EFFECT_KEYS:
+            v = getattr(self, name)
+            out[name] = int(v) if name in _INT_KEYS else float(v)
+        return out
 
     @classmethod
     def from_dict(cls, d):
@@ -136,20 +247,198 @@ class PipeScene:
         if not isinstance(d, dict):
             raise ValueError(f'pipe scene: expected a mapping, got {d!r}')
         unknown = set(d) - {'radius', 'gap', 'length', 'roughness', 'roughness_length',
-                            'roughness_seed', 'w_T_pipe'}
+                            'roughness_seed', 'w_T_pipe'} - set(EFFECT_KEYS)
         if unknown:
             raise ValueError(f'pipe scene: unknown keys {sorted(unknown)}')
         kw = {k: float(v) for k, v in d.items()
-              if k not in ('w_T_pipe', 'roughness_seed')}
-        if 'roughness_seed' in d:
-            kw['roughness_seed'] = int(d['roughness_seed'])
+              if k not in ('w_T_pipe',) + _INT_KEYS}
+        for k in _INT_KEYS:
+            if k in d:
+                kw[k] = int(d[k])
         if 'w_T_pipe' in d:
             kw['w_T_pipe'] = pose_from_dict(d['w_T_pipe'], 'w_T_pipe')
         return cls(**kw)
 
+    # -- imperfect joints ------------------------------------------------------------------
+
+    @property
+    def ideal_geometry(self):
+        """True when the surface is the two coaxial cylinders (roughness aside)."""
+        return (self.ovality == 0.0 and self.high_low == 0.0 and self.kink == 0.0
+                and self.gap_variation == 0.0 and self.tacks == 0)
+
+    def pipe_T_part(self, side):
+        """Pose of pipe A's (side -1) or pipe B's (side +1) own frame in the pipe frame.
+
+        The part frame has its z axis along that pipe's axis and its origin on that axis
+        in the pipe frame's seam plane neighbourhood (at -+ high_low / 2 e(high_low_angle)).
+        """
+        if side not in (-1, 1):
+            raise ValueError(f'side must be -1 (pipe A, z < 0) or +1 (pipe B), got {side!r}')
+        a = self.kink_angle + 0.5 * math.pi
+        axis = np.array([math.cos(a), math.sin(a), 0.0])
+        ang = side * 0.5 * self.kink
+        K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                      [-axis[1], axis[0], 0.0]])
+        R = np.eye(3) + math.sin(ang) * K + (1.0 - math.cos(ang)) * (K @ K)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = side * 0.5 * self.high_low * np.array(
+            [math.cos(self.high_low_angle), math.sin(self.high_low_angle), 0.0])
+        return T
+
+    def gap_at(self, theta):
+        """Gap width at angle theta (rad, pipe frame), m."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if self.gap_variation == 0.0:
+            return np.full(theta.shape, self.gap)
+        return self.gap + self.gap_variation * np.cos(theta - self.gap_angle)
+
+    def seam_centre(self, theta):
+        """The seam centre for a torch at angle theta: the axis point at the mid-gap.
+
+        Returns the pipe-frame point (3,), m: (0, 0, (z_B_end + z_A_end) / 2) = the origin,
+        since both pipe ends sit symmetrically at -+ gap(theta) / 2 (see the module
+        docstring for why this is "the" seam centre of an imperfect joint).
+        """
+        if not np.isfinite(theta):
+            raise ValueError(f'theta must be a finite angle (rad), got {theta!r}')
+        return np.zeros(3)
+
+    def ovality_deviation(self, side, theta_part):
+        """Radial deviation of pipe A (-1) / B (+1) from the mean radius at its own angle.
+
+        Returns (h, dh_dtheta) in m and m/rad.
+        """
+        ang = self.ovality_angle if side < 0 else self.ovality_angle_b
+        amp = 0.5 * self.ovality * self.radius
+        arg = 2.0 * (np.asarray(theta_part, dtype=np.float64) - ang)
+        return amp * np.cos(arg), -2.0 * amp * np.sin(arg)
+
+    def tack_centres(self):
+        """Angles of the tack welds, rad (evenly spaced from tack_angle)."""
+        return self.tack_angle + 2.0 * np.pi * np.arange(self.tacks) / max(self.tacks, 1)
+
+    def tack_bump(self, theta, z):
+        """Height of the tack beads above the reference cylinder and its gradient.
+
+        Returns (h, dh_ds, dh_dz, on_tack): m, -, -, bool; on_tack is True where a bead
+        covers the point (h > 0).
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        h = np.zeros(np.broadcast(theta, z).shape)
+        hs, hz = np.zeros_like(h), np.zeros_like(h)
+        half_z = 0.5 * (self.gap + self.gap_variation) + self.tack_overlap
+        half_s = 0.5 * self.tack_length
+        for c in self.tack_centres():
+            s = self.radius * (np.mod(theta - c + np.pi, 2.0 * np.pi) - np.pi)
+            inside = (np.abs(s) < half_s) & (np.abs(z) < half_z)
+            if not inside.any():
+                continue
+            a = 0.5 * np.pi * s / half_s
+            b = 0.5 * np.pi * z / half_z
+            ca, cb = np.cos(a), np.cos(b)
+            val = self.tack_height * ca * ca * cb * cb
+            h = np.where(inside, val, h)
+            hs = np.where(inside, -self.tack_height * cb * cb * 2.0 * ca * np.sin(a)
+                          * (0.5 * np.pi / half_s), hs)
+            hz = np.where(inside, -self.tack_height * ca * ca * 2.0 * cb * np.sin(b)
+                          * (0.5 * np.pi / half_z), hz)
+        return h, hs, hz, h > 0.0
+
+    def axes(self):
+        """The two pipe axes in the pipe frame: ((point_A, dir_A), (point_B, dir_B))."""
+        out = []
+        for side in (-1, 1):
+            T = self.pipe_T_part(side)
+            out.append((T[:3, 3].copy(), T[:3, 2].copy()))
+        return tuple(out)
+
+    def best_fit_axis(self, half_span):
+        """Least-squares line through both axes sampled over +-half_span of the seam.
+
+        Returns (point, direction) in the pipe frame: the point is the line's point
+        nearest the origin. Differs from the pipe frame's z axis by the kink's V
+        (about half_span / 2 * sin(kink / 2)); the reference is the pipe frame (module
+        docstring).
+        """
+        if not half_span > 0:
+            raise ValueError(f'half_span must be > 0 m, got {half_span!r}')
+        t = np.linspace(0.0, half_span, 201)
+        (pa, da), (pb, db) = self.axes()
+        pts = np.vstack([pa - np.outer(t, da), pb + np.outer(t, db)])
+        c = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - c)
+        d = vt[0] * np.sign(vt[0][2])
+        return c - (c @ d) * d, d
+
+    # -- albedo ----------------------------------------------------------------------------
+
+    @property
+    def uniform_albedo(self):
+        """True when the albedo is 1 everywhere."""
+        return self.albedo_variation == 0.0 and self.ink_marks == 0
+
+    def _albedo_waves(self):
+        if self._albedo_table is None:
+            rng = np.random.default_rng(self.albedo_seed + 7919)
+            k = rng.standard_normal((_ROUGHNESS_WAVES, 2)) / self.albedo_length
+            k[:, 0] = np.round(k[:, 0] * self.radius) / self.radius
+            phase = rng.uniform(0.0, 2.0 * np.pi, _ROUGHNESS_WAVES)
+            marks = np.column_stack([rng.uniform(-np.pi, np.pi, self.ink_marks),
+                                     rng.uniform(-0.06, 0.06, self.ink_marks)])
+            self._albedo_table = (k, phase, marks)
+        return self._albedo_table
+
+    def _albedo_field(self, theta, z):
+        """exp(albedo_variation * f): f tabulated on a 0.5 mm grid within 0.15 m of the seam
+        (constant along z beyond), bilinear in between."""
+        tab = self._albedo_grid
+        step = 0.0005
+        if tab is None:
+            k, phase, _ = self._albedo_waves()
+            n_s = int(math.ceil(2.0 * math.pi * self.radius / step))
+            z_max = min(0.5 * self.gap + self.length, 0.15)    # constant beyond 0.15 m
+            n_z = int(math.ceil(2.0 * z_max / step)) + 2
+            s = np.arange(n_s + 1) * (2.0 * math.pi * self.radius / n_s)
+            zz = -z_max + np.arange(n_z) * step
+            f = np.zeros((n_s + 1, n_z))
+            for (ks, kz), ph in zip(k, phase):
+                f += np.cos(ks * s[:, None] + ph) * np.cos(kz * zz[None]) \
+                    - np.sin(ks * s[:, None] + ph) * np.sin(kz * zz[None])
+            f *= math.sqrt(2.0 / _ROUGHNESS_WAVES)
+            tab = (np.exp(self.albedo_variation * f), n_s, z_max)
+            self._albedo_grid = tab
+        grid, n_s, z_max = tab
+        u = np.mod(theta, 2.0 * np.pi) * (n_s / (2.0 * np.pi))
+        v = np.clip((z + z_max) / step, 0.0, grid.shape[1] - 1.000001)
+        i = np.minimum(u.astype(np.int64), n_s - 1)
+        j = v.astype(np.int64)
+        fu, fv = u - i, v - j
+        return (grid[i, j] * (1 - fu) * (1 - fv) + grid[i + 1, j] * fu * (1 - fv)
+                + grid[i, j + 1] * (1 - fu) * fv + grid[i + 1, j + 1] * fu * fv)
+
+    def albedo(self, theta, z):
+        """Albedo factor at surface points (theta rad, z m, pipe frame), float64."""
+        theta = np.asarray(theta, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        out = np.ones(np.broadcast(theta, z).shape)
+        if self.uniform_albedo:
+            return out
+        k, phase, marks = self._albedo_waves()
+        if self.albedo_variation > 0.0:
+            out *= self._albedo_field(theta, z)
+        for th0, z0 in marks:
+            ds = self.radius * (np.mod(theta - th0 + np.pi, 2.0 * np.pi) - np.pi)
+            r2 = (ds / (0.5 * self.ink_width)) ** 2 + ((z - z0) / (1.5 * self.ink_width)) ** 2
+            out = np.where(r2 < 1.0, out * self.ink_albedo, out)
+        return out
+
 
 def load_scene(path):
-    """Load a pipe scene YAML file (keys of `PipeScene.to_dict`); ValueError when wrong."""
+    """Load a pipe scene YAML file (keys of `PipeScene.to_dict`, or a world file's `scene`
+    section); ValueError when wrong."""
     try:
         with open(path) as f:
             d = yaml.safe_load(f)
@@ -157,6 +446,8 @@ def load_scene(path):
         raise ValueError(f'cannot read pipe scene {path}: {exc}') from exc
     except yaml.YAMLError as exc:
         raise ValueError(f'pipe scene {path} is not valid YAML: {exc}') from exc
+    if isinstance(d, dict) and isinstance(d.get('scene'), dict):
+        d = d['scene']          # a world file (slvs_sim.world): its scene section
     try:
         return PipeScene.from_dict(d or {})
     except (TypeError, ValueError) as exc:
