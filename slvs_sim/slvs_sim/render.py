@@ -210,7 +210,10 @@ class Optics:
         focal_length_m) * |z - focus_distance_m| / z pixels; the renderer blurs with a
         Gaussian of the disc's standard deviation b / 4 (per axis) of the local depth.
     focus_distance_m : float
-        Depth in focus, m (camera z).
+        Depth in focus, m (camera z). The blur is applied to the noise-free image as a
+        per-pixel mix of Gaussian blurs at 0.5 px steps of sigma, weighted so that the
+        local variance is sigma^2 (a gather approximation: off the pipe, the largest blur
+        of the surface within 3 sigma).
     focal_length_m : float
         Lens focal length, m (16 mm for the rig's lens).
     supersampling : int
@@ -759,14 +762,20 @@ class Renderer:
         if mix is None:
             sigma = self.optics.blur_sigma_px(geom.depth, self.rig.camera.fx)
             on = np.isfinite(sigma)
-            # background and groove: the blur of the surrounding surface
-            sigma = np.where(on, sigma, float(np.median(sigma[on])) if on.any() else 0.0)
+            # background and groove: the largest blur of the surface within 3 sigma (the
+            # light of an edge spreads by the edge's own circle of confusion)
+            s0 = np.where(on, sigma, 0.0).astype(np.float32)
+            k = 2 * int(math.ceil(3.0 * float(s0.max()))) + 1
+            sigma = np.where(on, sigma, cv2.dilate(s0, np.ones((k, k), np.uint8)))
             step = 0.5
             top = int(math.ceil(float(sigma.max()) / step))
             levels = [step * j for j in range(top + 1)]
-            pos = sigma / step
-            lo = np.floor(pos).astype(np.int64)
-            w = (pos - lo).astype(np.float32)
+            # mix the two bracketing levels so that the variance is sigma^2 (the second
+            # moment of the blur exact; a mix of Gaussians, not one, between levels)
+            lo = np.minimum(np.floor(sigma / step).astype(np.int64), max(top - 1, 0))
+            s_lo, s_hi = step * lo, step * (lo + 1)
+            w = np.clip((sigma ** 2 - s_lo ** 2) / (s_hi ** 2 - s_lo ** 2), 0.0, 1.0)
+            w = w.astype(np.float32)
             weights = []
             for j in range(len(levels)):
                 wj = np.where(lo == j, 1.0 - w, 0.0) + np.where(lo + 1 == j, w, 0.0)

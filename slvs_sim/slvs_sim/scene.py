@@ -359,9 +359,10 @@ class PipeScene:
         """Least-squares line through both axes sampled over +-half_span of the seam.
 
         Returns (point, direction) in the pipe frame: the point is the line's point
-        nearest the origin. Differs from the pipe frame's z axis by the kink's V
-        (about half_span / 2 * sin(kink / 2)); the reference is the pipe frame (module
-        docstring).
+        nearest the origin. Differs from the pipe frame's z axis (the reference, module
+        docstring): the kink's V moves it sideways by half_span / 2 * sin(kink / 2), the
+        high-low tilts it by 3 high_low / (4 half_span) rad (0.7 deg for 0.5 mm over
+        +-30 mm): what a fit of the visible pipe near the seam sees.
         """
         if not half_span > 0:
             raise ValueError(f'half_span must be > 0 m, got {half_span!r}')
