@@ -1,6 +1,7 @@
 """The closed-loop demo: offline programming vs the corrected path, in simulation.
 
-`./slvs demo [--points 8 | --long] [--variant sim_egm | sim_twist] [--composed] [--out DIR]`
+`./slvs demo [--points 8 | --long] [--variant sim_egm | sim_twist] [--world realistic | ideal]
+[--composed] [--out DIR]`
 
 1. Draws the true world from the nominal one with offline-programming errors (pipe pose,
    pipe radius, hand-eye, tool and intrinsics; slvs_bringup.evaluation.inject_errors).
@@ -38,7 +39,7 @@ def run_demo(ns, out=print):
     points_dir = os.path.join(run_dir, 'points')
     taught_file = os.path.join(run_dir, 'taught.txt')
     sim = SimRun(ns.variant, run_dir, n_points, ns.seed, composed=ns.composed,
-                 echo=ns.verbose, log=out)
+                 echo=ns.verbose, log=out, world=ns.world)
     restart = ns.restart
     try:
         store = PointResultStore(points_dir, sim.path.fingerprint(), n_points, restart)
@@ -51,6 +52,7 @@ def run_demo(ns, out=print):
     resume = os.path.exists(taught_file) and bool(store.done_indices())
     sim.start_at = 'olp' if resume else 'teach'
     path_io.save_path(os.path.join(run_dir, 'path.yaml'), sim.path)
+    out(f'world {ns.world}: effects ' + (', '.join(sim.world.effects()) or 'none'))
     out(f'SLVS demo: variant {ns.variant}, {n_points} path points, seed {ns.seed}, '
         f'{"composed" if ns.composed else "one process per node"}; report in {report_dir}')
     if not store.complete():
@@ -86,7 +88,8 @@ def run_demo(ns, out=print):
             if results else 0.0,
             'mean_point_time_s': float(np.mean([r['duration'] for r in results]))
             if results else 0.0,
-            'scenario': sim.scenario.to_dict()}
+            'scenario': sim.scenario.to_dict(),
+            'world': ns.world, 'world_effects': sim.world.effects()}
     files = report.write_report(report_dir, names, rows, summary,
                                 trace_point['trace'] if trace_point else None,
                                 trace_point['name'] if trace_point else '', meta)
@@ -106,6 +109,9 @@ def build_parser():
     p.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     p.add_argument('--composed', action='store_true', help='all nodes in one process')
     p.add_argument('--seed', type=int, default=2, help='seed of the injected errors')
+    p.add_argument('--world', choices=('ideal', 'realistic'), default='realistic',
+                   help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
+                   'has the effects of a real cell, ideal the perfect pipes and light')
     p.add_argument('--out', default=None, help='report folder (default reports/demo)')
     p.add_argument('--restart', action='store_true', help='discard an earlier run')
     p.add_argument('--verbose', action='store_true', help="show the nodes' output")

@@ -85,11 +85,14 @@ class SimRun:
     start_at : {'teach', 'olp'}
         Where the robot starts: the exact pose of point 0 (to teach) or its OLP target
         (an attribute; read by `start`).
+    world : str, optional
+        slvs_sim world preset or file for sim_camera (its robot errors also move the
+        evaluated torch: reached = RobotModel.reached(commanded)); None: the ideal world.
     """
 
     def __init__(self, variant, run_dir, n_points=8, seed=2, magnitudes=None,
                  camera_binning=2, composed=False, overrides=None, echo=False, log=print,
-                 start_at='teach'):
+                 start_at='teach', world=None):
         if variant not in ('sim_egm', 'sim_twist'):
             raise ValueError(f'SimRun runs sim_egm or sim_twist, not {variant!r}')
         self.variant, self.run_dir, self.seed = variant, os.path.abspath(run_dir), seed
@@ -104,6 +107,17 @@ class SimRun:
                     for p in self.path]
         self.log = log
         self.start_at = start_at
+        # world: a slvs_sim.world preset name (None: the nodes' defaults, the ideal world)
+        from slvs_sim.robot_model import RobotModel
+        from slvs_sim.world import load_world
+        self.world = load_world(world) if world else None
+        # the robot errors act where a robot moves the camera: sim_egm
+        self.robot = RobotModel(self.world.robot) if self.world and variant == 'sim_egm' \
+            else RobotModel()
+        if self.world:
+            overrides = merge_overrides({'sim_camera': {'world': world},
+                                         'sim_egm_robot': {'lag': self.world.robot.egm_lag}},
+                                        overrides)
         self._overrides = overrides
         self._sup_args = {'composed': composed, 'echo': echo, 'on_death': 'keep', 'log': log}
         self.specs = None
@@ -115,8 +129,8 @@ class SimRun:
 
     def exact_pose(self, k):
         """The flange pose that puts the true torch exactly at point k of the true pipe."""
-        return evaluation.flange_target(self.scenario.world_T_pipe_true, self.path[k].pipe_T_t,
-                                        self.scenario.rig_true.e_T_t)
+        return self.robot.command_for(evaluation.flange_target(
+            self.scenario.world_T_pipe_true, self.path[k].pipe_T_t, self.scenario.rig_true.e_T_t))
 
     def start(self, timeout=120.0):
         from slvs_msgs.msg import ServoFeatures
@@ -230,7 +244,10 @@ class SimRun:
         by_index = {r['index']: r for r in results}
         corrected = [np.asarray(by_index[k]['world_T_e']) if k in by_index else None
                      for k in range(len(self.path))]
-        rows = evaluation.evaluate_points(self.scenario, self.olp, corrected)
+        # the torch is where the robot really put the flange (the world's robot errors)
+        rows = evaluation.evaluate_points(
+            self.scenario, [self.robot.reached(T) for T in self.olp],
+            [None if T is None else self.robot.reached(T) for T in corrected])
         return rows, evaluation.summarize(rows)
 
     def close(self):

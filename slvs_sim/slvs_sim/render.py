@@ -843,14 +843,14 @@ class Renderer:
         return g, self.frames(g, rng)
 
 
-def _ggx_lobe(n, l, v, alpha, f0):
+def _ggx_lobe(n, to_light, v, alpha, f0):
     """Cook-Torrance GGX specular term pi D G F / (4 cos_o) (dimensionless), per point.
 
-    n, l: unit normal and unit direction to the light; v: direction to the camera (any
+    n, to_light: unit normal and unit direction to the light; v: direction to the camera (any
     length); tuples of arrays. Zero where the light or the camera is behind the surface.
     """
     nx, ny, nz = n
-    lx, ly, lz = l
+    lx, ly, lz = to_light
     vn = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     vx, vy, vz = v[0] / vn, v[1] / vn, v[2] / vn
     hx, hy, hz = lx + vx, ly + vy, lz + vz

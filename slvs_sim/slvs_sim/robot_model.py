@@ -115,8 +115,8 @@ class RobotModel:
             raise TypeError(f'errors must be a RobotErrors, got {type(errors)}')
         self.errors = errors
         rng = np.random.default_rng(errors.seed)
-        self._k = rng.standard_normal((_WAVES, 3)) * (2.0 * np.pi / errors.absolute_error_length
-                                                       / math.sqrt(3.0))
+        k_scale = 2.0 * np.pi / errors.absolute_error_length / math.sqrt(3.0)
+        self._k = rng.standard_normal((_WAVES, 3)) * k_scale
         self._phase = rng.uniform(0.0, 2.0 * np.pi, (_WAVES, 6))
         # each of the 6 components gets unit mean square: a_i cos(k.p + phase), sum a^2 / 2 = 1
         self._amp = rng.standard_normal((_WAVES, 6))

@@ -393,8 +393,11 @@ class PipeScene:
         return self._albedo_table
 
     def _albedo_field(self, theta, z):
-        """exp(albedo_variation * f): f tabulated on a 0.5 mm grid within 0.15 m of the seam
-        (constant along z beyond), bilinear in between."""
+        """exp(albedo_variation * f), f tabulated on a 0.5 mm grid, bilinear in between.
+
+        The table covers 0.15 m on each side of the seam; beyond, the field is constant
+        along z.
+        """
         tab = self._albedo_grid
         step = 0.0005
         if tab is None:
@@ -438,8 +441,11 @@ class PipeScene:
 
 
 def load_scene(path):
-    """Load a pipe scene YAML file (keys of `PipeScene.to_dict`, or a world file's `scene`
-    section); ValueError when wrong."""
+    """Load a pipe scene YAML file; ValueError when wrong.
+
+    The keys are those of `PipeScene.to_dict`, at the top level or in a world file's
+    `scene` section.
+    """
     try:
         with open(path) as f:
             d = yaml.safe_load(f)

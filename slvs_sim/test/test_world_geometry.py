@@ -1,5 +1,8 @@
-"""Imperfect joints (ovality, high-low, kink, varying gap, tacks) and the surface albedo,
-against an independent per-pixel reference; the reference axis the ground truth uses."""
+"""Imperfect joints and the surface albedo against independent references.
+
+Ovality, high-low, kink, varying gap and tacks against a per-pixel root finder; the
+reference axis the ground truth uses.
+"""
 
 import math
 
@@ -15,8 +18,9 @@ from slvs_sim.world import load_world
 
 S_DESIRED = [0.05, 0.0, 0.45, 0.8, 1.0]
 S_UW0 = [0.0, 0.0, 0.45, 0.0, 0.0]
-IMPERFECT = dict(ovality=0.01, ovality_angle=0.4, ovality_angle_b=1.7, high_low=0.0005,
-                 high_low_angle=2.0, kink=math.radians(0.5), kink_angle=0.6)
+IMPERFECT = {'ovality': 0.01, 'ovality_angle': 0.4, 'ovality_angle_b': 1.7,
+             'high_low': 0.0005, 'high_low_angle': 2.0, 'kink': math.radians(0.5),
+             'kink_angle': 0.6}
 
 
 @pytest.fixture(scope='module')
@@ -27,8 +31,10 @@ def rig():
 
 
 def reference_hit(rig, scene, c_T_pipe, U, V):
-    """First surface point of pixel (U, V) on the oval, misaligned pipes (pipe frame) by
-    root-finding the implicit ellipse of each pipe along the ray, or None."""
+    """First surface point of pixel (U, V) on the oval, misaligned pipes, or None.
+
+    Root-finds the implicit ellipse of each pipe along the ray; returns (t, pipe point).
+    """
     cam = rig.camera
     ray = np.array([(U - cam.cx) / cam.fx, (V - cam.cy) / cam.fy, 1.0])
     pipe_T_c = np.linalg.inv(c_T_pipe)

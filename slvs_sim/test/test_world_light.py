@@ -51,8 +51,11 @@ def test_inverse_square_falloff_follows_the_distance(rig):
 
 
 def _mirror_column(rig, scene, D):
-    """Column of the mirror point on the centre row for the pipe axis along camera y at
-    camera distance D (independent 2D geometry in the plane y = 0)."""
+    """Column of the mirror point near the centre row.
+
+    For the pipe axis along camera y at camera distance D: independent 2D geometry in the
+    plane y = 0.
+    """
     cam_c = np.array([0.0, 0.0])
     proj_c = np.linalg.inv(rig.p_T_c)[[0, 2], 3]
     centre = np.array([0.0, D])

@@ -102,8 +102,8 @@ def test_todays_radiometry_knobs_unchanged(rig):
     """The knobs that existed before (fall-off, gamma, gain, 12 bit) render as before."""
     ps = default_pattern_set()
     T = gt.camera_pose_for_features(S_INITIAL)
-    kw = dict(reference_distance=0.5, gamma=1.8, gain=1.3, bit_depth=12, projector_bits=8,
-              pixelated_projector=True, black_level_dn=3.0)
+    kw = {'reference_distance': 0.5, 'gamma': 1.8, 'gain': 1.3, 'bit_depth': 12,
+          'projector_bits': 8, 'pixelated_projector': True, 'black_level_dn': 3.0}
     new = Renderer(rig, PipeScene(roughness=1e-5), ps, noise=Noise(3.0, 20.0),
                    radiometry=Radiometry(**kw))
     old = ref.Renderer(rig, PipeScene(roughness=1e-5), ps, noise=ref.Noise(3.0, 20.0),

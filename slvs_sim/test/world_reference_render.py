@@ -3,7 +3,9 @@
 The world tests render with it and with the new renderer and require bitwise-equal
 images for the ideal world and every knob at its neutral value. Do not edit.
 
-Original docstring: Fringe image renderer: what the rig's camera sees of the pipe scene under each pattern.
+Original docstring:
+
+Fringe image renderer: what the rig's camera sees of the pipe scene under each pattern.
 
 Independent of the decoder and the extractor: it shares only the pattern definition
 (slvs_phase.patterns) and the rig format (slvs_phase.calibration).

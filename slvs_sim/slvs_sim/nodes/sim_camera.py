@@ -41,8 +41,10 @@ from slvs_sim import ground_truth
 from slvs_sim.motion import TwistIntegrator
 from slvs_sim.nodes.node_common import (float_range, ParameterHelpers, pose_from_msg,
                                         pose_from_vector, pose_to_msg)
-from slvs_sim.render import Noise, Radiometry, Renderer
+from slvs_sim.render import Noise, Optics, Radiometry, Renderer
+from slvs_sim.robot_model import RobotModel
 from slvs_sim.scene import load_scene, PipeScene
+from slvs_sim.world import load_world
 
 PAPER_INITIAL_FEATURES = [0.03, 0.0, 0.5, 0.5, -0.2]
 IDENTITY_POSE = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
@@ -63,6 +65,9 @@ class SimCamera(ParameterHelpers, Node):
                       integer_range=[IntegerRange(from_value=1, to_value=2, step=1)])
         self._declare('scene_file', '', 'pipe scene YAML (empty: the scene parameters below)',
                       **ro)
+        self._declare('world', '', "world preset ('ideal', 'realistic') or world YAML: its "
+                      'effects, radiometry, noise, optics and robot errors replace the '
+                      'radiometry and noise parameters (empty: those parameters)', **ro)
         self._declare('radius', sd.radius, 'pipe outer radius, m', **ro,
                       floating_point_range=float_range(0.005, 1.0))
         self._declare('gap', sd.gap, 'I-groove gap, m', **ro,
@@ -128,6 +133,13 @@ class SimCamera(ParameterHelpers, Node):
             bit_depth=self._p('bit_depth'))
         noise = Noise(self._p('read_noise_dn'), self._p('electrons_per_dn')) \
             if self._p('noise') else None
+        optics, self._robot = Optics(), RobotModel()
+        if self._p('world'):
+            world = load_world(self._p('world'))
+            self._scene = world.apply_to_scene(self._scene)
+            self._radiometry, optics = world.radiometry, world.optics
+            noise = world.noise if self._p('noise') else None
+            self._robot = RobotModel(world.robot)
         self._motion_source = self._p('motion_source')
         if self._motion_source not in MOTION_SOURCES:
             raise ValueError(f'motion_source must be one of {", ".join(MOTION_SOURCES)}, '
@@ -138,7 +150,7 @@ class SimCamera(ParameterHelpers, Node):
                                        self._rig.projector.height,
                                        self._p('amplitude_offset'), self._p('amplitude'))
         self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
-                                  radiometry=self._radiometry)
+                                  radiometry=self._radiometry, optics=optics)
         seed = self._p('seed')
         self._rng = np.random.default_rng(None if seed < 0 else seed)
 
@@ -241,8 +253,10 @@ class SimCamera(ParameterHelpers, Node):
         except ValueError as exc:
             self.get_logger().warning(f'sim/flange_pose ignored: {exc}')
             return
+        now = time.monotonic()
+        w_T_e = self._robot.reached(w_T_e, now)      # where the real flange is (world model)
         with self._lock:
-            self._integrator.set_pose(w_T_e @ self._rig.e_T_c, time.monotonic())
+            self._integrator.set_pose(w_T_e @ self._rig.e_T_c, now)
 
     def _on_set_pose(self, msg):
         try:
@@ -355,7 +369,8 @@ class SimCamera(ParameterHelpers, Node):
                     return
                 stamp, pattern, w_T_c = self._queue.popleft()
             try:
-                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng)
+                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng,
+                                           stamp.sec + 1e-9 * stamp.nanosec)
             except ValueError as exc:
                 self.get_logger().warning(f'cannot render this pose: {exc}')
                 continue
