@@ -10,6 +10,9 @@ frequency set), prints the best of several runs (ms):
 - naive frames: a per-frame float64 numpy loop over the whole image (cos per frame,
   float64 normals), the same model;
 - noise floor: drawing 20 float32 standard-normal images alone (the cost of the noise);
+- realistic world: geometry and 20 frames in slvs_sim/config/world_realistic.yaml (every
+  effect on: specular, albedo, fall-off, defocus, 4 x 4 edge supersampling, flicker,
+  gamma LUT, imperfect joint), as ratios to the ideal world of the same run;
 and the ratios naive / ours. Run: python bench/bench_render.py [--quick]
 """
 
@@ -22,6 +25,7 @@ from slvs_phase.patterns import default_pattern_set
 from slvs_sim import ground_truth
 from slvs_sim.render import Noise, Radiometry, Renderer
 from slvs_sim.scene import PipeScene
+from slvs_sim.world import load_world
 
 from machine import print_machine  # bench/machine.py (beside this script)
 
@@ -83,6 +87,7 @@ def main():
     print_machine()
     ap = argparse.ArgumentParser(description='slvs_sim renderer benchmark')
     ap.add_argument('--quick', action='store_true', help='one run each, 1280 x 1024 only')
+    ap.add_argument('--ideal-only', action='store_true', help='leave out the realistic world')
     a = ap.parse_args()
     repeat = 1 if a.quick else 3
     ps = default_pattern_set()
@@ -113,6 +118,16 @@ def main():
               f'frames / floor {t_frames / t_floor:5.2f}')
         print(f'  per frame         {t_frames / ps.count:8.2f}   geometry + 20 frames '
               f'{t_geom + t_frames:8.1f}')
+        if not a.ideal_only:
+            w = load_world('realistic')
+            rr = Renderer(rig, w.apply_to_scene(scene), ps, noise=w.noise,
+                          radiometry=w.radiometry, optics=w.optics)
+            t_rgeom = best(lambda: rr.geometry(c_T_pipe), repeat)
+            gr = rr.geometry(c_T_pipe)
+            t_rframes = best(lambda: rr.frames(gr, rng), repeat)
+            print(f'  realistic world: geometry {t_rgeom:8.1f} ({t_rgeom / t_geom:4.1f} x ideal)'
+                  f'   frames {t_rframes:8.1f} ({t_rframes / t_frames:4.1f} x ideal)   '
+                  f'per frame {t_rframes / ps.count:6.2f} (ideal {t_frames / ps.count:.2f})')
 
 
 if __name__ == '__main__':

@@ -29,6 +29,10 @@ scene:
   ink_albedo: 0.4
   ink_width: 0.004
 radiometry:
+  # exposure set so that no pose of the paper saturates (diffuse and highlight) at x 1: the
+  # brightest, u = w = 0, saturates from x 1.15 [projector_dn 160]
+  projector_dn: 120.0
+  ambient_dn: 15.0
   # steel: GGX lobe, alpha 0.3 (mill finish), Fresnel F0 0.56 (iron) [specular_weight 0]
   specular_weight: 0.35
   specular_roughness: 0.3
