@@ -17,7 +17,7 @@ ideal world (`ideal`: today's renderer, bit for bit). The presets: `ideal` and
 `realistic` (the effects of a real cell, each documented in its file).
 """
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 import os
 
 from slvs_sim.render import Noise, Optics, Radiometry
@@ -54,8 +54,7 @@ def _kw(cls, d, section):
         raise ValueError(f'world: unknown {section} keys {sorted(unknown)}')
     out = {}
     for k, v in d.items():
-        default = getattr(cls, k, None) if not isinstance(cls, type) else \
-            cls.__dataclass_fields__[k].default
+        default = cls.__dataclass_fields__[k].default
         if isinstance(default, bool):
             if not isinstance(v, bool):
                 raise ValueError(f'world: {section}.{k} must be true or false, got {v!r}')
@@ -110,7 +109,6 @@ class World:
                    robot=RobotErrors.from_dict(d.get('robot') or {}))
 
     def to_dict(self):
-        from dataclasses import asdict
         return {'name': self.name, 'scene': dict(self.scene),
                 'radiometry': asdict(self.radiometry),
                 'noise': None if self.noise is None else asdict(self.noise),
@@ -133,6 +131,11 @@ class World:
         on = []
         ideal = World()
         sc = PipeScene.from_dict({k: v for k, v in self.scene.items() if k != 'gap'})
+        # the radiometry with the named effects neutral: what is left are the light levels
+        effect_free = {k: getattr(ideal.radiometry, k) for k in (
+            'specular_weight', 'reference_distance', 'flicker_depth', 'gamma',
+            'gamma_compensation', 'mains_hz', 'flicker_phase', 'frame_rate', 'exposure_time',
+            'specular_roughness', 'fresnel_f0', 'compensation_bits')}
         checks = {
             'specular': self.radiometry.specular_weight > 0,
             'albedo': not sc.uniform_albedo,
@@ -149,9 +152,7 @@ class World:
             'roughness': sc.roughness > 0,
             'robot': not self.robot.exact,
             'noise': self.noise != ideal.noise,
-            'levels': replace(self.radiometry, **{k: getattr(ideal.radiometry, k) for k in (
-                'specular_weight', 'reference_distance', 'flicker_depth', 'gamma',
-                'gamma_compensation')}) != ideal.radiometry,
+            'light_levels': replace(self.radiometry, **effect_free) != ideal.radiometry,
         }
         for k, v in checks.items():
             if v:
