@@ -551,69 +551,82 @@ class Renderer:
         d = d[:, cand]
         N = d.shape[1]
         best = np.full(N, np.inf)
+        owner = np.zeros(N, dtype=np.int8)              # 0 none, -1 / +1 pipe A / B, 2 tack
         P = np.zeros((3, N))
-        Nrm = np.zeros((3, N))
         groove = np.zeros(N, dtype=bool)
         gapP = np.zeros((3, N))
         gapT = np.zeros(N)
+        parts = {}
         for side in (-1, 1):
             Tj = sc.pipe_T_part(side)
             Rj, pj = Tj[:3, :3], Tj[:3, 3]
-            oj, dj = Rj.T @ (o - pj), Rj.T @ d
             phi = sc.ovality_angle if side < 0 else sc.ovality_angle_b
             c, s = math.cos(phi), math.sin(phi)
             ae, be = R * (1.0 + 0.5 * sc.ovality), R * (1.0 - 0.5 * sc.ovality)
-            ox, oy = (c * oj[0] + s * oj[1]) / ae, (-s * oj[0] + c * oj[1]) / be
-            if ox * ox + oy * oy <= 1.0:
+            # rays in the ellipse-normalised frame of the part: X / ae, Y / be
+            M = np.diag([1.0 / ae, 1.0 / be, 1.0]) @ np.array(
+                [[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ Rj.T
+            oe = M @ (o - pj)
+            if oe[0] ** 2 + oe[1] ** 2 <= 1.0:
                 raise ValueError('the camera centre is inside a pipe')
-            Dx, Dy = (c * dj[0] + s * dj[1]) / ae, (-s * dj[0] + c * dj[1]) / be
-            qa = np.maximum(Dx * Dx + Dy * Dy, 1e-300)
-            qb = ox * Dx + oy * Dy
-            disc = qb * qb - qa * (ox * ox + oy * oy - 1.0)
-            hit = (disc > 0.0) & (qb < 0.0)
-            t = np.where(hit, (-qb - np.sqrt(np.maximum(disc, 0.0))) / qa, 0.0)
-            # normal of the ellipse (X / ae^2, Y / be^2) in the rotated frame -> part -> pipe
-            ex, ey = (ox + t * Dx) / ae, (oy + t * Dy) / be
-            n = Rj @ np.stack([c * ex - s * ey, s * ex + c * ey, np.zeros(N)])
-            n /= np.maximum(np.linalg.norm(n, axis=0), 1e-300)
-            X = o[:, None] + t * d
+            Dx = M[0, 0] * d[0] + M[0, 1] * d[1] + M[0, 2] * d[2]
+            Dy = M[1, 0] * d[0] + M[1, 1] * d[1] + M[1, 2] * d[2]
+            qa = Dx * Dx + Dy * Dy
+            qb = oe[0] * Dx + oe[1] * Dy
+            disc = qb * qb - qa * (oe[0] ** 2 + oe[1] ** 2 - 1.0)
+            hi = np.flatnonzero((disc > 0.0) & (qb < 0.0))
+            t = (-qb[hi] - np.sqrt(disc[hi])) / qa[hi]
+            dh = d[:, hi]
+            X = o[:, None] + t * dh
+            n = None
             if sc.roughness > 0.0:
-                rate = np.minimum((d * n).sum(0), -1e-6)
+                n = self._ellipse_normal(M, oe, Dx[hi], Dy[hi], t, Rj, phi, ae, be)
+                rate = np.minimum((dh * n).sum(0), -1e-6)
                 t0 = t
                 for _ in range(2):
                     h, h_s, h_z = sc.surface_deviation(np.arctan2(X[1], X[0]), X[2])
-                    t = np.where(hit, t0 + h / rate, 0.0)
-                    X = o[:, None] + t * d
+                    t = t0 + h / rate
+                    X = o[:, None] + t * dh
                 n = np.stack([n[0] + h_s * n[1], n[1] - h_s * n[0], n[2] - h_z])
                 n /= np.linalg.norm(n, axis=0)
-            g = sc.gap_at(np.arctan2(X[1], X[0]))
+            half = np.full(t.size, 0.5 * sc.gap)
+            if sc.gap_variation > 0:
+                # gap(theta) only near the seam; cos(theta - a) from x, y without atan2
+                near = np.flatnonzero(np.abs(X[2]) < 0.5 * (sc.gap + sc.gap_variation))
+                xn, yn = X[0, near], X[1, near]
+                ca, sa = math.cos(sc.gap_angle), math.sin(sc.gap_angle)
+                half[near] = 0.5 * (sc.gap + sc.gap_variation * (xn * ca + yn * sa)
+                                    / np.hypot(xn, yn))
             zs = side * X[2]
-            valid = hit & (zs >= 0.5 * g) & (zs <= 0.5 * g + sc.length)
-            in_gap = hit & (np.abs(X[2]) < 0.5 * g)
-            gapP[:, in_gap], gapT[in_gap] = X[:, in_gap], t[in_gap]
-            groove |= in_gap
-            take = valid & (t < best)
-            best[take], P[:, take], Nrm[:, take] = t[take], X[:, take], n[:, take]
+            valid = (zs >= half) & (zs <= half + sc.length)
+            in_gap = np.abs(X[2]) < half
+            k = hi[in_gap]
+            gapP[:, k], gapT[k] = X[:, in_gap], t[in_gap]
+            groove[k] = True
+            take = valid & (t < best[hi])
+            k = hi[take]
+            best[k], P[:, k], owner[k] = t[take], X[:, take], side
+            parts[side] = (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take)
         if sc.tacks:
             dx, dy = d[0], d[1]
-            a = np.maximum(dx * dx + dy * dy, 1e-300)
+            a = dx * dx + dy * dy
             b = o[0] * dx + o[1] * dy
             disc = b * b - a * (o[0] ** 2 + o[1] ** 2 - R * R)
-            hit = (disc > 0.0) & (b < 0.0)
-            t0 = np.where(hit, (-b - np.sqrt(np.maximum(disc, 0.0))) / a, 0.0)
-            X = o[:, None] + t0 * d
-            # rays near a tack (1 tack length and 3 mm of slack) go through the iteration
+            hi = np.flatnonzero((disc > 0.0) & (b < 0.0))
+            t0 = (-b[hi] - np.sqrt(disc[hi])) / a[hi]
+            X = o[:, None] + t0 * d[:, hi]
+            # rays near a tack (its length and 6 mm of slack) go through the iteration
             half_z = 0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap + 0.003
-            th = np.arctan2(X[1], X[0])
-            near = hit & (np.abs(X[2]) < half_z)
-            close = np.zeros_like(near)
+            near = np.flatnonzero(np.abs(X[2]) < half_z)
+            th = np.arctan2(X[1, near], X[0, near])
+            close = np.zeros(near.size, dtype=bool)
             for c in sc.tack_centres():
-                dth = np.abs(np.mod(th - c + np.pi, 2.0 * np.pi) - np.pi)
-                close |= dth < (sc.tack_length + 0.006) / R
-            sub = np.flatnonzero(near & close)
+                close |= np.abs(np.mod(th - c + np.pi, 2.0 * np.pi) - np.pi) \
+                    < (sc.tack_length + 0.006) / R
+            sel = near[close]
+            sub = hi[sel]
             if sub.size:
-                ds, t0s = d[:, sub], t0[sub]
-                Xs = X[:, sub]
+                ds, t0s, Xs = d[:, sub], t0[sel], X[:, sel]
                 rate = np.minimum((ds[0] * Xs[0] + ds[1] * Xs[1]) / R, -1e-6)
                 t = t0s
                 for _ in range(3):
@@ -627,8 +640,22 @@ class Renderer:
                 n /= np.linalg.norm(n, axis=0)
                 take = on & (t < best[sub])
                 ts = sub[take]
-                best[ts], P[:, ts], Nrm[:, ts] = t[take], Xs[:, take], n[:, take]
-        on_all = np.isfinite(best)
+                best[ts], P[:, ts], owner[ts] = t[take], Xs[:, take], 2
+                tack_n = (ts, n[:, take])
+        # normals of the winners only
+        Nrm = np.zeros((3, N))
+        for side, (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take) in parts.items():
+            won = owner[hi] == side
+            k = hi[won]
+            if n is not None:
+                Nrm[:, k] = n[:, won]
+            else:
+                Nrm[:, k] = self._ellipse_normal(M, oe, Dx[k], Dy[k], best[k], Rj, phi, ae, be)
+        if sc.tacks and sub.size:
+            ts, n = tack_n
+            won = owner[ts] == 2
+            Nrm[:, ts[won]] = n[:, won]
+        on_all = owner != 0
         groove &= ~on_all
         keep = np.flatnonzero(on_all | groove)
         on_i = on_all[keep]
@@ -636,6 +663,14 @@ class Renderer:
         n = np.where(on_i, Nrm[:, keep], np.nan)
         t = np.where(on_i, best[keep], gapT[keep])
         return cand[keep], t, (X[0], X[1], X[2]), (n[0], n[1], n[2]), groove[keep], on_i
+
+    @staticmethod
+    def _ellipse_normal(M, oe, Dx, Dy, t, Rj, phi, ae, be):
+        """Outward unit normals (3, n), pipe frame, of hits on a part's elliptic cylinder."""
+        ex, ey = (oe[0] + t * Dx) / ae, (oe[1] + t * Dy) / be     # (X / ae^2, Y / be^2)
+        c, s = math.cos(phi), math.sin(phi)
+        n = Rj @ np.stack([c * ex - s * ey, s * ex + c * ey, np.zeros_like(ex)])
+        return n / np.linalg.norm(n, axis=0)
 
     def _supersample(self, g, pipe_T_c):
         """Pixel-area integration at the pixels whose 3 x 3 neighbourhood changes state."""
