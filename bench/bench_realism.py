@@ -78,6 +78,7 @@ def run_case(world, rig, n, seed, scale=1.0):
     from slvs_phase.decode import decode
     from slvs_phase.extraction import extract
     from slvs_phase.patterns import default_pattern_set
+    from slvs_phase.features import pose_from_features
     from slvs_sim import ground_truth as gt
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
@@ -90,7 +91,7 @@ def run_case(world, rig, n, seed, scale=1.0):
     timing = []
     for name, s in POSES.items():
         rng = np.random.default_rng(seed)
-        T = gt.camera_pose_for_features(s, ROLL)
+        T = pose_from_features(s, ROLL)
         t0 = time.perf_counter()
         geom = ren.geometry(T)
         true = gt.features(T)

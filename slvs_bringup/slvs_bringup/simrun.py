@@ -186,7 +186,7 @@ class SimRun:
         if self.variant == 'sim_egm':   # and the simulated camera followed the flange
             if not hasattr(self, '_camera_pose'):
                 self._camera_pose = _LatestPose(node, 'sim/camera_pose')
-            T_c = T @ self.scenario.rig_true.e_T_c
+            T_c = self.robot.reached(T) @ self.scenario.rig_true.e_T_c
             if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T_c))(
                     self._camera_pose.fresh(sent)), timeout):
                 raise CellError(f'the simulated camera did not follow within {timeout} s')
@@ -230,8 +230,10 @@ class SimRun:
         node = self.peer.node
         if self.variant == 'sim_egm':
             targets = [T @ self.e_T_t for T in self.olp]
-            self._link = SimRapidController(node, targets, self.e_T_t,
-                                            e_T_c_sim=self.scenario.rig_true.e_T_c)
+            # the camera-follows check compares with flange e_T_c: without robot errors only
+            self._link = SimRapidController(
+                node, targets, self.e_T_t,
+                e_T_c_sim=self.scenario.rig_true.e_T_c if self.robot.errors.exact else None)
             return RapidCell(self._link, self.e_T_t), _LatestPose(node, 'robot/pose', True)
         return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
                 _LatestPose(node, 'sim/camera_pose', True))

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 from slvs_phase.calibration import default_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.patterns import default_pattern_set
-from slvs_sim import ground_truth as gt
 from slvs_sim.render import Radiometry, Renderer
 from slvs_sim.scene import PipeScene
 from slvs_sim.world import load_world
@@ -69,7 +69,7 @@ def reference_hit(rig, scene, c_T_pipe, U, V):
 def test_oval_misaligned_pipes_match_per_pixel_root_finding(rig, s, roll):
     scene = PipeScene(**IMPERFECT)
     r = Renderer(rig, scene, default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(s, roll)
+    T = pose_from_features(s, roll)
     g = r.geometry(T)
     rng = np.random.default_rng(21)
     V, U = np.nonzero(g.pipe_mask)
@@ -96,7 +96,7 @@ def test_high_low_steps_the_surface_at_the_seam(rig):
     """Across the seam, the radial step of the surface is the configured high-low."""
     scene = PipeScene(high_low=0.0005, high_low_angle=0.0)
     r = Renderer(rig, scene, default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(S_UW0)          # the camera looks at theta = 0
+    T = pose_from_features(S_UW0)          # the camera looks at theta = 0
     g = r.geometry(T)
     cam = rig.camera
     V, U = np.nonzero(g.pipe_mask)
@@ -119,7 +119,7 @@ def test_gap_width_varies_around_the_circumference():
     r = Renderer(rig, scene, default_pattern_set(), noise=None)
     widths = {}
     for theta in (0.0, math.pi):                          # widest and narrowest
-        T = gt.camera_pose_for_features(S_UW0, roll=-theta)
+        T = pose_from_features(S_UW0, roll=-theta)
         g = r.geometry(T)
         cam = rig.camera
         col = int(cam.cx)
@@ -138,7 +138,7 @@ def test_gap_width_varies_around_the_circumference():
 def test_tacks_bridge_the_gap(rig):
     scene = PipeScene(tacks=1, tack_angle=0.0, tack_length=0.006, tack_height=0.001)
     r = Renderer(rig, scene, default_pattern_set(), noise=None)
-    T = gt.camera_pose_for_features(S_UW0)                 # looking at theta = 0
+    T = pose_from_features(S_UW0)                 # looking at theta = 0
     g = r.geometry(T)
     g0 = Renderer(rig, PipeScene(), default_pattern_set(), noise=None).geometry(T)
     cam = rig.camera
@@ -164,7 +164,7 @@ def test_tacks_bridge_the_gap(rig):
 def test_albedo_field_scales_diffuse_light_and_ambient(rig):
     scene = PipeScene(albedo_variation=0.3, albedo_length=0.01, albedo_seed=4, ink_marks=3,
                       ink_albedo=0.3, ink_width=0.01)
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     g = Renderer(rig, scene, default_pattern_set(), noise=None).geometry(T)
     g0 = Renderer(rig, PipeScene(), default_pattern_set(), noise=None).geometry(T)
     cam = rig.camera

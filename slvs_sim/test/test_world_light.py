@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 from slvs_phase.calibration import default_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.patterns import default_pattern_set, Pattern
-from slvs_sim import ground_truth as gt
 from slvs_sim.render import Optics, Radiometry, Renderer
 from slvs_sim.scene import PipeScene
 
@@ -34,7 +34,7 @@ def surface_points(rig, g):
 
 
 def test_inverse_square_falloff_follows_the_distance(rig):
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     ps = default_pattern_set()
     flat = Renderer(rig, PipeScene(), ps, noise=None).geometry(T)
     fall = Renderer(rig, PipeScene(), ps, noise=None,
@@ -76,7 +76,7 @@ def _mirror_column(rig, scene, D):
 
 @pytest.mark.parametrize('alpha', [0.05, 0.1])
 def test_specular_highlight_at_the_mirror_direction(rig, alpha):
-    T = gt.camera_pose_for_features(S_UW0)
+    T = pose_from_features(S_UW0)
     ps = default_pattern_set()
     diffuse = Renderer(rig, PipeScene(), ps, noise=None).geometry(T)
     shiny = Renderer(rig, PipeScene(), ps, noise=None, radiometry=Radiometry(
@@ -96,7 +96,7 @@ def test_specular_highlight_at_the_mirror_direction(rig, alpha):
 
 
 def test_specular_highlight_saturates_at_high_exposure(rig):
-    T = gt.camera_pose_for_features(S_UW0)
+    T = pose_from_features(S_UW0)
     ps = default_pattern_set()
     p = ps.patterns()[5]
     for gain, expect in ((0.6, False), (1.0, True)):
@@ -124,7 +124,7 @@ def _edge_sigma(profile):
 
 
 def test_defocus_blur_grows_with_distance_from_focus(rig):
-    T = gt.camera_pose_for_features(S_UW0)
+    T = pose_from_features(S_UW0)
     ps = default_pattern_set()
     p = Pattern(0, 0, 912.0, 3, 0)
     row = int(rig.camera.cy) + 40       # away from the groove (the centre rows)
@@ -146,7 +146,7 @@ def test_defocus_blur_grows_with_distance_from_focus(rig):
 
 
 def test_ambient_flicker_at_twice_the_mains_over_a_sequence(rig):
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     ps = default_pattern_set()
     rad = Radiometry(flicker_depth=0.2, mains_hz=50.0, frame_rate=60.0, exposure_time=0.004)
     r = Renderer(rig, PipeScene(), ps, noise=None, radiometry=rad)
@@ -172,7 +172,7 @@ def test_ambient_flicker_at_twice_the_mains_over_a_sequence(rig):
 
 @pytest.mark.parametrize('compensated', [False, True])
 def test_projector_gamma_response_curve(rig, compensated):
-    T = gt.camera_pose_for_features(S_DESIRED)
+    T = pose_from_features(S_DESIRED)
     ps = default_pattern_set()
     r = Renderer(rig, PipeScene(), ps, noise=None, radiometry=Radiometry(
         gamma=2.2, gamma_compensation=compensated, ambient_dn=0.0))
@@ -196,7 +196,7 @@ def test_projector_gamma_response_curve(rig, compensated):
 
 def test_pixel_area_integration_at_the_silhouette(rig):
     """Supersampled rows carry the pipe's true width; centre sampling rounds it."""
-    T = gt.camera_pose_for_features(S_UW0)
+    T = pose_from_features(S_UW0)
     ps = default_pattern_set()
     p = Pattern(0, 0, 912.0, 3, 0)
     cam = rig.camera
@@ -217,7 +217,7 @@ def test_pixel_area_integration_at_the_silhouette(rig):
 
 
 def test_supersampling_mixes_the_phase_at_the_groove_edges(rig):
-    T = gt.camera_pose_for_features(S_UW0)
+    T = pose_from_features(S_UW0)
     ps = default_pattern_set()
     r = Renderer(rig, PipeScene(), ps, noise=None, optics=Optics(supersampling=4))
     r1 = Renderer(rig, PipeScene(), ps, noise=None)

@@ -10,8 +10,8 @@ import dataclasses
 import numpy as np
 import pytest
 from slvs_phase.calibration import default_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.patterns import default_pattern_set
-from slvs_sim import ground_truth as gt
 from slvs_sim.render import Noise, Optics, Radiometry, Renderer
 from slvs_sim.scene import EFFECT_KEYS, PipeScene
 from slvs_sim.world import load_world, World
@@ -52,7 +52,7 @@ def test_ideal_preset_is_todays_renderer(rig, s, roll):
     w = load_world('ideal')
     assert w.effects() == [] and w.robot.exact
     ps = default_pattern_set()
-    T = gt.camera_pose_for_features(s, roll)
+    T = pose_from_features(s, roll)
     new = Renderer(rig, w.apply_to_scene(PipeScene()), ps, noise=w.noise,
                    radiometry=w.radiometry, optics=w.optics)
     old = ref.Renderer(rig, PipeScene(), ps, noise=ref.Noise(), radiometry=ref.Radiometry())
@@ -88,7 +88,7 @@ def test_every_scene_effect_key_has_a_neutral_case():
                          + [('optics', k) for k in NEUTRAL_OPTICS])
 def test_each_knob_at_its_neutral_value_is_todays_renderer(rig, section, key):
     ps = default_pattern_set()
-    T = gt.camera_pose_for_features(S_DESIRED, 0.4)
+    T = pose_from_features(S_DESIRED, 0.4)
     table = {'radiometry': NEUTRAL_RADIOMETRY, 'scene': NEUTRAL_SCENE,
              'optics': NEUTRAL_OPTICS}[section]
     w = World.from_dict({section: {key: table[key]}})
@@ -101,7 +101,7 @@ def test_each_knob_at_its_neutral_value_is_todays_renderer(rig, section, key):
 def test_todays_radiometry_knobs_unchanged(rig):
     """The knobs that existed before (fall-off, gamma, gain, 12 bit) render as before."""
     ps = default_pattern_set()
-    T = gt.camera_pose_for_features(S_INITIAL)
+    T = pose_from_features(S_INITIAL)
     kw = {'reference_distance': 0.5, 'gamma': 1.8, 'gain': 1.3, 'bit_depth': 12,
           'projector_bits': 8, 'pixelated_projector': True, 'black_level_dn': 3.0}
     new = Renderer(rig, PipeScene(roughness=1e-5), ps, noise=Noise(3.0, 20.0),

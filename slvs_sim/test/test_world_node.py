@@ -9,6 +9,7 @@ from sensor_msgs.msg import Image
 from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe
 from slvs_msgs.msg import PatternRequest
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.features import pose_from_features
 from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set
 from slvs_sim import ground_truth as gt
@@ -30,7 +31,7 @@ def test_sim_camera_renders_the_world_from_the_reached_flange(tmp_path):
     save_rig(rig, path)
     world = load_world('realistic')
     robot = RobotModel(world.robot)
-    w_T_e = gt.world_camera_pose(np.eye(4), gt.camera_pose_for_features(S0)) \
+    w_T_e = gt.world_camera_pose(np.eye(4), pose_from_features(S0)) \
         @ np.linalg.inv(rig.e_T_c)
     params = {'rig_file': str(path), 'noise': False, 'world': 'realistic',
               'motion_source': 'flange_pose'}

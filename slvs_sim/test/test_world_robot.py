@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from slvs_phase.calibration import make_pose
+from slvs_phase.geometry import make_pose
 from slvs_sim.robot_model import RobotErrors, RobotModel, RP_PER_SIGMA
 
 
