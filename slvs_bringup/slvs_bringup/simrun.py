@@ -115,10 +115,11 @@ class SimRun:
         self.robot = RobotModel(self.world.robot) if self.world and variant == 'sim_egm' \
             else RobotModel()
         if self.world:
-            # a world's first frame ray-traces a heavier scene: a longer frame timeout
+            # a world renders a heavier scene: longer frame and capture timeouts
             overrides = merge_overrides({'sim_camera': {'world': world},
                                          'sim_egm_robot': {'lag': self.world.robot.egm_lag},
-                                         'trigger_driver': {'timing.frame_timeout': 60.0}},
+                                         'trigger_driver': {'timing.frame_timeout': 60.0},
+                                         'servo_controller': {'capture_timeout': 120.0}},
                                         overrides)
         self._overrides = overrides
         self._sup_args = {'composed': composed, 'echo': echo, 'on_death': 'keep', 'log': log}
