@@ -42,8 +42,10 @@ from slvs_phase.ros.params import NodeParameters
 
 from slvs_sim import ground_truth
 from slvs_sim.motion import TwistIntegrator
-from slvs_sim.render import Noise, Radiometry, Renderer
+from slvs_sim.render import Noise, Optics, Radiometry, Renderer
+from slvs_sim.robot_model import RobotModel
 from slvs_sim.scene import load_scene, PipeScene
+from slvs_sim.world import load_world
 
 PAPER_INITIAL_FEATURES = (0.03, 0.0, 0.5, 0.5, -0.2)
 IDENTITY_POSE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
@@ -67,6 +69,9 @@ class SimCameraNodeParams:
                          read_only=True)
     scene_file: str = param('', 'pipe scene YAML (empty: the scene parameters)',
                             read_only=True)
+    world: str = param('', "world preset ('ideal', 'realistic') or world YAML: its effects, "
+                       'radiometry, noise, optics and robot errors replace the radiometry and '
+                       'noise parameters (empty: those parameters)', read_only=True)
     pipe_pose: tuple = param(IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, qw]; '
                              'origin at the seam centre, z along the axis', 'm', length=7,
                              read_only=True)
@@ -134,6 +139,13 @@ class SimCamera(Node):
         self._scene = self._load_scene()
         self._radiometry = self.parameters.build(Radiometry)
         noise = self.parameters.build(Noise) if self._p('noise') else None
+        optics, self._robot = Optics(), RobotModel()
+        if self._p('world'):
+            world = load_world(self._p('world'))
+            self._scene = world.apply_to_scene(self._scene)
+            self._radiometry, optics = world.radiometry, world.optics
+            noise = world.noise if self._p('noise') else None
+            self._robot = RobotModel(world.robot)
         self._motion_source = self._p('motion_source')
         # the amplitudes matter; the set's groups are only a placeholder for the renderer
         pw = self._rig.projector.width
@@ -141,7 +153,7 @@ class SimCamera(Node):
                                        self._rig.projector.height,
                                        self._p('amplitude_offset'), self._p('amplitude'))
         self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
-                                  radiometry=self._radiometry)
+                                  radiometry=self._radiometry, optics=optics)
         seed = self._p('seed')
         self._rng = np.random.default_rng(None if seed < 0 else seed)
 
@@ -236,8 +248,10 @@ class SimCamera(Node):
         except ValueError as exc:
             self.get_logger().warning(f'sim/flange_pose ignored: {exc}')
             return
+        now = time.monotonic()
+        w_T_e = self._robot.reached(w_T_e, now)      # where the real flange is (world model)
         with self._lock:
-            self._integrator.set_pose(w_T_e @ self._rig.e_T_c, time.monotonic())
+            self._integrator.set_pose(w_T_e @ self._rig.e_T_c, now)
 
     def _on_set_pose(self, msg):
         try:
@@ -345,7 +359,8 @@ class SimCamera(Node):
                     return
                 stamp, pattern, w_T_c = self._queue.popleft()
             try:
-                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng)
+                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng,
+                                           stamp.sec + 1e-9 * stamp.nanosec)
             except ValueError as exc:
                 self.get_logger().warning(f'cannot render this pose: {exc}')
                 continue
