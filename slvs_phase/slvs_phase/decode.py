@@ -170,7 +170,8 @@ class _Layout:
         self.periods = np.array([g.period_px for g in pattern_set.groups], np.float64)
         self.norm = np.array([2.0 / n for n in steps], np.float64)
         # unit-period phases land in [lo, lo + T_0): the wrap sits in the missing columns
-        self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.width)
+        # (extent: the width, or the height for a row set)
+        self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.extent)
         self.count = pattern_set.count
         self.n_groups = len(steps)
         # a set whose unit period is a whole multiple of every other period is periodic in

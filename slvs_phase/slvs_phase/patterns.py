@@ -1,18 +1,28 @@
 """Phase-shifting fringe patterns: the one definition shared by driver, simulator and decoder.
 
-Pattern n of a group with N steps and period T (projector pixels) is, at projector column
-x (pixels, pixel centres at integers, column 0 on the left):
+Pattern n of a group with N steps and period T (projector pixels) is, at the projector
+coordinate x it codes (pixels, pixel centres at integers):
 
     I_n(x) = A + B cos(2 pi x / T - 2 pi n / N)
 
 so that the wrapped phase atan2(sum I_n sin(2 pi n / N), sum I_n cos(2 pi n / N)) equals
-2 pi x / T modulo 2 pi. The fringes vary along columns only (vertical stripes), so each
-pattern lights a plane of the projector's column coordinate.
+2 pi x / T modulo 2 pi. The set's `direction` says which coordinate x is:
+
+- 'columns' (the default): x is the projector column U_p (column 0 on the left); the
+  fringes are vertical stripes and each pattern lights a plane of the column coordinate.
+- 'rows': x is the projector row V_p (row 0 at the top); horizontal stripes.
 
 A `PatternSet` is an ordered tuple of groups, coarsest first: group 0 has the unit period
-(T equal to the projector width, one fringe across the image, no ambiguity); later groups
-have shorter periods and are unwrapped by the previous one (temporal, hierarchical
-unwrapping). The frames of a set are ordered group by group, step by step.
+(T at least the projector's extent along x, one fringe across the image, no ambiguity);
+later groups have shorter periods and are unwrapped by the previous one (temporal,
+hierarchical unwrapping). The frames of a set are ordered group by group, step by step.
+To the decoder a row set is just a set whose periods are in projector rows and whose
+extent is the projector height: `slvs_phase.decode.decode` returns V_p for it.
+
+`FlatPattern` is a uniform frame (the white and black frames of a calibration capture);
+`CalibrationSequence` is the capture of the calibration workflow: white, black, a column
+set and a row set, so that every camera pixel gets (U_p, V_p) and the board is seen
+under full light.
 """
 
 from dataclasses import dataclass
@@ -24,6 +34,9 @@ import numpy as np
 PROJECTOR_WIDTH = 912
 PROJECTOR_HEIGHT = 1140
 
+#: the projector coordinate a set codes: 'columns' (U_p, vertical fringes) or 'rows' (V_p)
+DIRECTIONS = ('columns', 'rows')
+
 
 @dataclass(frozen=True)
 class PatternGroup:
@@ -32,7 +45,8 @@ class PatternGroup:
     Attributes
     ----------
     period_px : float
-        Fringe period T along projector columns, projector pixels (> 0).
+        Fringe period T along the coded projector coordinate (columns or rows, see
+        `PatternSet.direction`), projector pixels (> 0).
     steps : int
         Number of phase steps N (>= 3).
     """
@@ -57,6 +71,7 @@ class Pattern:
     period_px: float
     steps: int
     step: int
+    direction: str = 'columns'
 
     @property
     def phase_shift(self) -> float:
@@ -71,12 +86,15 @@ class PatternSet:
     Attributes
     ----------
     groups : tuple of PatternGroup
-        Frequency groups in unwrapping order; group 0 must span the whole projector
-        (period >= width) so that its phase is unambiguous.
+        Frequency groups in unwrapping order; group 0 must span the whole projector along
+        the coded coordinate (period >= `extent`) so that its phase is unambiguous.
     width, height : int
         Projector resolution, pixels.
     amplitude_offset, amplitude : float
         A and B of the pattern, as a fraction of full scale (A + B <= 1, A - B >= 0).
+    direction : str
+        'columns' (periods in projector columns, the decoder gives U_p) or 'rows'
+        (periods in projector rows, the decoder gives V_p).
     """
 
     groups: tuple
@@ -84,6 +102,7 @@ class PatternSet:
     height: int = PROJECTOR_HEIGHT
     amplitude_offset: float = 0.5
     amplitude: float = 0.5
+    direction: str = 'columns'
 
     def __post_init__(self):
         object.__setattr__(self, 'groups', tuple(self.groups))
@@ -91,9 +110,13 @@ class PatternSet:
             raise ValueError('a pattern set needs at least one group')
         if self.width < 1 or self.height < 1:
             raise ValueError(f'projector size must be positive, got {self.width} x {self.height}')
-        if self.groups[0].period_px < self.width:
-            raise ValueError(f'group 0 must have the unit period (>= projector width '
-                             f'{self.width} px) to be unambiguous, got {self.groups[0].period_px}')
+        if self.direction not in DIRECTIONS:
+            raise ValueError(f'pattern direction must be one of {", ".join(DIRECTIONS)}, '
+                             f'got {self.direction!r}')
+        if self.groups[0].period_px < self.extent:
+            raise ValueError(f'group 0 must have the unit period (>= the projector extent, '
+                             f'{self.extent} {self.direction}) to be unambiguous, '
+                             f'got {self.groups[0].period_px}')
         for a, b in zip(self.groups, self.groups[1:]):
             if b.period_px > a.period_px:
                 raise ValueError('groups must be ordered from the longest period to the shortest')
@@ -107,16 +130,22 @@ class PatternSet:
         """Total number of frames in the set."""
         return sum(g.steps for g in self.groups)
 
+    @property
+    def extent(self) -> int:
+        """Projector pixels along the coded coordinate: width for columns, height for rows."""
+        return int(self.width if self.direction == 'columns' else self.height)
+
     def patterns(self):
         """All frames of the set, in projection order (list of `Pattern`)."""
         out = []
         for gi, g in enumerate(self.groups):
             for n in range(g.steps):
-                out.append(Pattern(len(out), gi, float(g.period_px), int(g.steps), n))
+                out.append(Pattern(len(out), gi, float(g.period_px), int(g.steps), n,
+                                   self.direction))
         return out
 
     def intensity(self, pattern: Pattern, x):
-        """Pattern intensity at projector column(s) x, fraction of full scale (float64)."""
+        """Pattern intensity at coded coordinate(s) x (column or row, px), 0 .. 1 (float64)."""
         x = np.asarray(x, dtype=np.float64)
         return self.amplitude_offset + self.amplitude * np.cos(
             2.0 * np.pi * x / pattern.period_px - pattern.phase_shift)
@@ -127,17 +156,22 @@ class PatternSet:
         uint8 / uint16 images are scaled to the dtype's full range and rounded; float
         images are in [0, 1].
         """
-        row = self.intensity(pattern, np.arange(self.width))
-        dtype = np.dtype(dtype)
-        if dtype.kind == 'u':
-            row = np.round(row * np.iinfo(dtype).max).astype(dtype)
-        else:
-            row = row.astype(dtype)
-        return np.broadcast_to(row, (self.height, self.width)).copy()
+        line = _scaled(self.intensity(pattern, np.arange(self.extent)), dtype)
+        if self.direction == 'rows':
+            line = line[:, None]
+        return np.broadcast_to(line, (self.height, self.width)).copy()
+
+
+def _scaled(values, dtype):
+    """Values in [0, 1] as `dtype`: unsigned integers scaled to full range and rounded."""
+    dtype = np.dtype(dtype)
+    if dtype.kind == 'u':
+        return np.round(values * np.iinfo(dtype).max).astype(dtype)
+    return values.astype(dtype)
 
 
 def dual_frequency(steps=10, fringes=16, width=PROJECTOR_WIDTH, height=PROJECTOR_HEIGHT,
-                   high_steps=None):
+                   high_steps=None, direction='columns'):
     """The paper's dual-frequency set: a unit-period group and one high-frequency group.
 
     Parameters
@@ -145,23 +179,38 @@ def dual_frequency(steps=10, fringes=16, width=PROJECTOR_WIDTH, height=PROJECTOR
     steps : int
         Phase steps of the unit-period group (default 10).
     fringes : float
-        Fringes across the projector width in the high-frequency group; its period is
-        width / fringes pixels (default 16, i.e. 57 px at 912 columns).
+        Fringes across the projector in the high-frequency group; its period is
+        extent / fringes pixels (default 16, i.e. 57 px at 912 columns).
+    width, height : int
+        Projector resolution, pixels.
     high_steps : int, optional
         Phase steps of the high-frequency group (default: `steps`).
+    direction : str
+        'columns' (vertical fringes, extent = width) or 'rows' (horizontal, extent =
+        height).
     """
     high_steps = steps if high_steps is None else high_steps
-    return PatternSet((PatternGroup(float(width), steps),
-                       PatternGroup(width / fringes, high_steps)), width, height)
+    extent = _extent(width, height, direction)
+    return PatternSet((PatternGroup(float(extent), steps),
+                       PatternGroup(extent / fringes, high_steps)), width, height,
+                      direction=direction)
 
 
 def triple_frequency(steps=(6, 6, 8), fringes=(4, 24), width=PROJECTOR_WIDTH,
-                     height=PROJECTOR_HEIGHT):
+                     height=PROJECTOR_HEIGHT, direction='columns'):
     """A three-frequency set for more robust unwrapping: unit, medium and high periods."""
     s0, s1, s2 = steps
     f1, f2 = fringes
-    return PatternSet((PatternGroup(float(width), s0), PatternGroup(width / f1, s1),
-                       PatternGroup(width / f2, s2)), width, height)
+    extent = _extent(width, height, direction)
+    return PatternSet((PatternGroup(float(extent), s0), PatternGroup(extent / f1, s1),
+                       PatternGroup(extent / f2, s2)), width, height, direction=direction)
+
+
+def _extent(width, height, direction):
+    if direction not in DIRECTIONS:
+        raise ValueError(f'pattern direction must be one of {", ".join(DIRECTIONS)}, '
+                         f'got {direction!r}')
+    return width if direction == 'columns' else height
 
 
 def default_pattern_set():
@@ -169,7 +218,7 @@ def default_pattern_set():
     return dual_frequency()
 
 
-def from_metadata(group_periods_px, group_steps, width, height):
+def from_metadata(group_periods_px, group_steps, width, height, direction='columns'):
     """The pattern set described by a frame's metadata (FringeFrame fields).
 
     Parameters
@@ -180,6 +229,8 @@ def from_metadata(group_periods_px, group_steps, width, height):
         Phase steps N of every group, group order.
     width, height : int
         Projector resolution, pixels (FringePattern.width_px, height_px).
+    direction : str
+        'columns' (FringeFrame has no direction field: its sets code columns) or 'rows'.
 
     Raises
     ------
@@ -192,7 +243,160 @@ def from_metadata(group_periods_px, group_steps, width, height):
         raise ValueError(f'pattern metadata lists {len(periods)} group periods but '
                          f'{len(steps)} step counts')
     return PatternSet(tuple(PatternGroup(p, n) for p, n in zip(periods, steps)),
-                      int(width), int(height))
+                      int(width), int(height), direction=direction)
+
+
+@dataclass(frozen=True)
+class FlatPattern:
+    """A uniform projector frame: `level` of full scale everywhere (white 1, black 0).
+
+    Attributes
+    ----------
+    name : str
+        'white' or 'black' in a `CalibrationSequence`.
+    level : float
+        Projected value, fraction of full scale, in [0, 1].
+    """
+
+    name: str
+    level: float
+
+    def __post_init__(self):
+        if not (math.isfinite(self.level) and 0.0 <= self.level <= 1.0):
+            raise ValueError(f'flat pattern {self.name!r}: level must be in [0, 1] of full '
+                             f'scale, got {self.level!r}')
+
+    def image(self, width, height, dtype=np.uint8):
+        """The projector image, shape (height, width), scaled like `PatternSet.image`."""
+        return np.full((int(height), int(width)), _scaled(np.float64(self.level), dtype))
+
+
+@dataclass(frozen=True)
+class CalibrationSequence:
+    """The capture of one calibration view: white, black, a column set, a row set.
+
+    Frame order: 0 white, 1 black, then the column set's frames, then the row set's.
+    The white frame is where the board's corners are found; white - black is the
+    projector's modulation of each pixel (which pixels the projector lights); the two
+    sets give U_p and V_p per camera pixel.
+
+    Attributes
+    ----------
+    columns, rows : PatternSet
+        Sets with direction 'columns' and 'rows', same projector size.
+    white, black : FlatPattern
+    """
+
+    columns: PatternSet
+    rows: PatternSet
+    white: FlatPattern = FlatPattern('white', 1.0)
+    black: FlatPattern = FlatPattern('black', 0.0)
+
+    def __post_init__(self):
+        if not (isinstance(self.columns, PatternSet) and isinstance(self.rows, PatternSet)):
+            raise TypeError('a calibration sequence needs two PatternSet objects')
+        if self.columns.direction != 'columns' or self.rows.direction != 'rows':
+            raise ValueError(f'a calibration sequence needs a column set then a row set, got '
+                             f'{self.columns.direction} and {self.rows.direction}')
+        if (self.columns.width, self.columns.height) != (self.rows.width, self.rows.height):
+            raise ValueError(f'the column set is for a {self.columns.width} x '
+                             f'{self.columns.height} projector, the row set for '
+                             f'{self.rows.width} x {self.rows.height}')
+
+    @property
+    def width(self) -> int:
+        """Projector width, pixels."""
+        return self.columns.width
+
+    @property
+    def height(self) -> int:
+        """Projector height, pixels."""
+        return self.columns.height
+
+    @property
+    def count(self) -> int:
+        """Frames of one view."""
+        return 2 + self.columns.count + self.rows.count
+
+    def items(self):
+        """Every frame's pattern in order: FlatPattern, FlatPattern, Pattern ... (list)."""
+        return [self.white, self.black] + self.columns.patterns() + self.rows.patterns()
+
+    def split(self, frames):
+        """The frames of one view by role.
+
+        Parameters
+        ----------
+        frames : ndarray, (count, H, W)
+
+        Returns
+        -------
+        dict
+            'white', 'black': (H, W) views; 'columns', 'rows': (n, H, W) views.
+
+        Raises
+        ------
+        ValueError
+            Not `count` frames.
+        """
+        frames = np.asarray(frames)
+        if frames.ndim != 3 or frames.shape[0] != self.count:
+            raise ValueError(f'a calibration view has {self.count} frames (white, black, '
+                             f'{self.columns.count} column and {self.rows.count} row '
+                             f'patterns), got an array of shape {frames.shape}')
+        k = 2 + self.columns.count
+        return {'white': frames[0], 'black': frames[1], 'columns': frames[2:k],
+                'rows': frames[k:]}
+
+    def to_dict(self):
+        """A YAML-able description (the manifest of a saved capture)."""
+        def ps(s):
+            return {'periods_px': [float(g.period_px) for g in s.groups],
+                    'steps': [int(g.steps) for g in s.groups],
+                    'amplitude_offset': float(s.amplitude_offset),
+                    'amplitude': float(s.amplitude)}
+        return {'width': int(self.width), 'height': int(self.height),
+                'white_level': float(self.white.level), 'black_level': float(self.black.level),
+                'columns': ps(self.columns), 'rows': ps(self.rows)}
+
+    @classmethod
+    def from_dict(cls, d):
+        """Inverse of `to_dict`; ValueError naming what is wrong."""
+        try:
+            w, h = int(d['width']), int(d['height'])
+
+            def ps(e, direction):
+                return PatternSet(tuple(PatternGroup(float(p), int(n)) for p, n in
+                                        zip(e['periods_px'], e['steps'], strict=True)),
+                                  w, h, float(e.get('amplitude_offset', 0.5)),
+                                  float(e.get('amplitude', 0.5)), direction)
+            return cls(ps(d['columns'], 'columns'), ps(d['rows'], 'rows'),
+                       FlatPattern('white', float(d.get('white_level', 1.0))),
+                       FlatPattern('black', float(d.get('black_level', 0.0))))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f'calibration sequence: expected width, height, columns and rows '
+                             f'{{periods_px, steps}}: {exc!r}') from exc
+
+
+def calibration_sequence(steps=10, fringes=16, rows_fringes=None, width=PROJECTOR_WIDTH,
+                         height=PROJECTOR_HEIGHT):
+    """The default calibration capture: white, black, dual-frequency columns and rows.
+
+    Parameters
+    ----------
+    steps : int
+        Phase steps of every group (default 10).
+    fringes : float
+        Fringes across the projector width in the column set's high-frequency group.
+    rows_fringes : float, optional
+        Fringes across the projector height in the row set (default `fringes`).
+    width, height : int
+        Projector resolution, pixels.
+    """
+    rows_fringes = fringes if rows_fringes is None else rows_fringes
+    return CalibrationSequence(dual_frequency(steps, fringes, width, height),
+                               dual_frequency(steps, rows_fringes, width, height,
+                                              direction='rows'))
 
 
 def render_frames(pattern_set, up, offset_dn, amplitude_dn, noise_dn=0.0, rng=None,

@@ -95,3 +95,81 @@ def test_render_frames_matches_intensity_definition():
     assert f8.dtype == np.uint8 and f8.max() == 255          # clipped, not wrapped
     with pytest.raises(ValueError, match='rng'):
         P.render_frames(ps, up, 100.0, 80.0, noise_dn=1.0)
+
+
+# -- both directions, flat frames, the calibration sequence -------------------------------
+
+def test_row_sets_code_the_projector_row():
+    ps = P.dual_frequency(steps=4, fringes=8, width=64, height=40, direction='rows')
+    assert ps.direction == 'rows' and ps.extent == 40
+    assert [g.period_px for g in ps.groups] == [40.0, 5.0]
+    p = ps.patterns()[5]
+    assert p.direction == 'rows'
+    img = ps.image(p)
+    assert img.shape == (40, 64)
+    assert np.all(img == img[:, :1])                       # horizontal stripes
+    np.testing.assert_array_equal(img[:, 0], np.round(ps.intensity(p, np.arange(40)) * 255))
+    cols = P.dual_frequency(steps=4, fringes=8, width=64, height=40)
+    assert cols.direction == 'columns' and cols.extent == 64
+    assert cols.patterns()[0].direction == 'columns'
+
+
+def test_row_set_unit_period_must_cover_the_height():
+    with pytest.raises(ValueError, match='rows'):
+        P.PatternSet((P.PatternGroup(912.0, 3),), 912, 1140, direction='rows')
+    with pytest.raises(ValueError, match='direction'):
+        P.PatternSet((P.PatternGroup(912.0, 3),), direction='diagonal')
+    with pytest.raises(ValueError, match='direction'):
+        P.dual_frequency(direction='up')
+
+
+@pytest.mark.parametrize('direction', ['columns', 'rows'])
+def test_decoder_reads_both_directions(direction):
+    """decode() unchanged: a row set gives V_p over all 1140 rows, a column set U_p."""
+    from slvs_phase.decode import decode, DecoderParams
+    ps = P.dual_frequency(steps=6, fringes=16, direction=direction)
+    x = np.linspace(-0.4, ps.extent - 0.6, 4001).reshape(1, -1)
+    frames = P.render_frames(ps, x, 30000.0, 20000.0, dtype=np.uint16)
+    for backend in ('numpy', 'auto'):
+        res = decode(frames, ps, DecoderParams(backend=backend, min_modulation_rel=0.0))
+        assert res.n_valid == x.size
+        assert np.max(np.abs(res.up - x)) < 1e-3
+
+
+def test_flat_patterns():
+    white, black = P.FlatPattern('white', 1.0), P.FlatPattern('black', 0.0)
+    assert np.all(white.image(8, 4) == 255) and white.image(8, 4).shape == (4, 8)
+    assert np.all(black.image(8, 4, np.uint16) == 0)
+    assert np.all(P.FlatPattern('grey', 0.5).image(3, 2, np.float32) == 0.5)
+    for bad in (-0.1, 1.5, float('nan')):
+        with pytest.raises(ValueError):
+            P.FlatPattern('x', bad)
+
+
+def test_calibration_sequence_order_split_and_round_trip():
+    seq = P.calibration_sequence(steps=4, fringes=8, rows_fringes=10)
+    assert seq.count == 2 + 8 + 8
+    items = seq.items()
+    assert items[0] == seq.white and items[1] == seq.black
+    assert [p.direction for p in items[2:]] == ['columns'] * 8 + ['rows'] * 8
+    assert seq.rows.groups[1].period_px == pytest.approx(1140 / 10)
+    frames = np.arange(seq.count * 6, dtype=np.uint8).reshape(seq.count, 2, 3)
+    parts = seq.split(frames)
+    np.testing.assert_array_equal(parts['white'], frames[0])
+    np.testing.assert_array_equal(parts['black'], frames[1])
+    np.testing.assert_array_equal(parts['columns'], frames[2:10])
+    np.testing.assert_array_equal(parts['rows'], frames[10:])
+    with pytest.raises(ValueError, match='frames'):
+        seq.split(frames[:-1])
+    assert P.CalibrationSequence.from_dict(seq.to_dict()) == seq
+    with pytest.raises(ValueError):
+        P.CalibrationSequence.from_dict({'width': 912})
+    with pytest.raises(ValueError):
+        P.CalibrationSequence(seq.rows, seq.columns)
+
+
+def test_from_metadata_direction():
+    ps = P.dual_frequency(direction='rows')
+    back = P.from_metadata([g.period_px for g in ps.groups], [g.steps for g in ps.groups],
+                           ps.width, ps.height, direction='rows')
+    assert back == ps
