@@ -24,6 +24,7 @@ setup(
     entry_points={
         'console_scripts': [
             'bringup = slvs_bringup.bringup:main',
+            'calibrate = slvs_bringup.calibrate:main',
             'path_optimizer = slvs_bringup.path_optimizer:main',
         ],
     },

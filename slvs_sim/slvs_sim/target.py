@@ -372,3 +372,49 @@ class TargetRenderer:
                 x, y = _distort(x, y, intr.dist)
             out.append(np.stack([intr.fx * x + intr.cx, intr.fy * y + intr.cy], axis=1))
         return out[0], out[1]
+
+
+# -- simulated calibration sessions ------------------------------------------------------
+
+def random_board_poses(board, n, seed=0, distance=(0.38, 0.5), tilt_deg=35.0,
+                       spread=(0.08, 0.05)):
+    """`n` board poses c_T_target spread over the view, tilted about both axes.
+
+    Board centre at depth uniform in `distance` (m), lateral offsets uniform within
+    +-spread (m, scaled with depth / 0.45), tilts uniform within +-tilt_deg about the
+    camera x and y axes, roll within +-20 deg.
+    """
+    rng = np.random.default_rng(seed)
+    from scipy.spatial.transform import Rotation
+    cb = np.array([board.size_m[0] / 2, board.size_m[1] / 2, 0.0])
+    out = []
+    for _ in range(int(n)):
+        ang = np.r_[rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-20, 20)]
+        R = Rotation.from_euler('xyz', ang, degrees=True).as_matrix()
+        z = rng.uniform(*distance)
+        P = np.array([rng.uniform(-spread[0], spread[0]) * z / 0.45,
+                      rng.uniform(-spread[1], spread[1]) * z / 0.45, z])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, P - R @ cb
+        out.append(T)
+    return out
+
+
+def simulate_rig_views(renderer, sequence, poses, seed=0):
+    """Yield the frames ((count, H, W)) of every board pose under the calibration sequence."""
+    rng = np.random.default_rng(seed)
+    for T in poses:
+        yield renderer.sequence_frames(renderer.geometry(T), sequence, rng)
+
+
+def simulate_hand_eye_views(renderer, e_T_c, b_T_target, poses, seed=0):
+    """Yield (white frame (H, W), b_T_e) for every board pose c_T_target.
+
+    The robot flange pose that puts the camera there: b_T_e = b_T_target inv(c_T_target)
+    inv(e_T_c) (the board fixed in the base frame).
+    """
+    rng = np.random.default_rng(seed)
+    white = FlatPattern('white', 1.0)
+    for T in poses:
+        b_T_e = b_T_target @ np.linalg.inv(T) @ np.linalg.inv(e_T_c)
+        yield renderer.frame(renderer.geometry(T), white, rng), b_T_e

@@ -196,7 +196,8 @@ def detect(board, image, min_corners=6):
 
     ChArUco: cv2.aruco.CharucoDetector; checkerboard: cv2.findChessboardCornersSB, its
     orientation fixed by the colour of square (0, 0). Both are then refined by
-    cv2.cornerSubPix with a window of a quarter of the square's size in the image.
+    cv2.cornerSubPix (window inside the markers' white border) and by point symmetry
+    (`refine_symmetric`, 3x more accurate: 0.019 px RMS simulated).
 
     Parameters
     ----------
@@ -238,11 +239,13 @@ def detect(board, image, min_corners=6):
     refined = cv2.cornerSubPix(gray, pts.astype(np.float32).reshape(-1, 1, 2), (half, half),
                                (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT,
                                           100, 1e-4))
-    return Detection(ids, refined.reshape(-1, 2).astype(np.float64), sq)
+    pts = refine_symmetric(gray, refined.reshape(-1, 2).astype(np.float64),
+                           symmetric_half_window(board, sq))
+    return Detection(ids, pts, sq)
 
 
 def subpix_half_window(board, square_px):
-    """cornerSubPix half window (px): inside the white border around ChArUco markers.
+    """Half window (px) of cornerSubPix: inside the white border around ChArUco markers.
 
     A window reaching a marker's edge pulls the saddle point; within the border the
     estimate is best at the largest window (simulated, 0.7 px blur: 0.03 px RMS at 0.8
@@ -254,6 +257,17 @@ def subpix_half_window(board, square_px):
     else:
         half = 0.3 * square_px
     return int(max(2, min(15, round(half))))
+
+
+def symmetric_half_window(board, square_px):
+    """Half window (px) of `refine_symmetric`: past the white border, into the markers.
+
+    Simulated (640 x 512, 0.7 px blur, 2 DN noise): 0.018-0.020 px RMS at 1.2-1.4 border
+    widths, where cornerSubPix gives 0.058 px.
+    """
+    if board.kind == 'charuco':
+        return 1.3 * 0.5 * (board.square_m - board.marker_m) / board.square_m * square_px
+    return 0.4 * square_px
 
 
 def _orient_checkerboard(board, gray, pts):
@@ -281,3 +295,66 @@ def _orient_checkerboard(board, gray, pts):
     if b < a:
         g = g[::-1, ::-1]
     return np.ascontiguousarray(g.reshape(-1, 2))
+
+
+def refine_symmetric(image, points, half, iterations=8, step=0.5):
+    """Refine corners by point symmetry: I(c + d) = I(c - d) around a checker corner.
+
+    Gauss-Newton (first-step Jacobian kept) on the corner c (px) minimising
+    sum_d w(d) (I(c + d) - I(c - d))^2 over offsets d on a grid of `step` px within +-half px (Gaussian weights of sigma
+    half / 2), the image interpolated by cubic splines. Around a ChArUco corner the two
+    white squares and their markers' black borders are point-symmetric too, so `half` may
+    reach just past the markers' first bit. Corners whose update diverges keep the input.
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+    points : ndarray (N, 2) float64
+    half : float
+        Window half size, px.
+
+    Returns
+    -------
+    ndarray (N, 2) float64
+    """
+    from scipy import ndimage
+    img = ndimage.spline_filter(np.asarray(image, dtype=np.float64), order=3)
+    g = np.arange(-half, half + 1e-9, step)
+    dx, dy = np.meshgrid(g, g)
+    keep = (dx > 0) | ((dx == 0) & (dy > 0))          # each pair (d, -d) once
+    dx, dy = dx[keep], dy[keep]
+    w = np.sqrt(np.exp(-(dx * dx + dy * dy) / (2 * (0.5 * half) ** 2)))
+    H, W = img.shape
+    c0 = np.array(points, dtype=np.float64).reshape(-1, 2)
+    c = c0.copy()
+    e = 0.25
+
+    def sample(x, y):
+        return ndimage.map_coordinates(img, [y.ravel(), x.ravel()], order=3, prefilter=False,
+                                       mode='nearest').reshape(x.shape)
+
+    # all corners at once: (N, M) sample grids
+    jx = jy = None
+    for _ in range(iterations):
+        xa, ya = c[:, :1] + dx, c[:, 1:] + dy
+        xb, yb = c[:, :1] - dx, c[:, 1:] - dy
+        r = (sample(xa, ya) - sample(xb, yb)) * w
+        if jx is None:
+            # the Jacobian of the first step is kept (the start is within ~0.1 px)
+            jx = ((sample(xa + e, ya) - sample(xa - e, ya))
+                  - (sample(xb + e, yb) - sample(xb - e, yb))) / (2 * e) * w
+            jy = ((sample(xa, ya + e) - sample(xa, ya - e))
+                  - (sample(xb, yb + e) - sample(xb, yb - e))) / (2 * e) * w
+            a11, a12, a22 = (jx * jx).sum(1), (jx * jy).sum(1), (jy * jy).sum(1)
+        b1, b2 = (jx * r).sum(1), (jy * r).sum(1)
+        det = a11 * a22 - a12 * a12
+        ok = det > 1e-12 * np.maximum(a11 * a22, 1e-300)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            d1 = np.where(ok, -(a22 * b1 - a12 * b2) / det, 0.0)
+            d2 = np.where(ok, -(a11 * b2 - a12 * b1) / det, 0.0)
+        c += np.stack([d1, d2], axis=1)
+        if np.all(np.hypot(d1, d2) < 1e-4):
+            break
+    good = np.all(np.isfinite(c), axis=1) & (np.hypot(*(c - c0).T) < 0.5 * half) \
+        & (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+    return np.where(good[:, None], c, c0)

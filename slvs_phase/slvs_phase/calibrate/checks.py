@@ -95,7 +95,7 @@ def check_view_spread(rotations, min_views, min_tilt_deg=10.0, what='views'):
         raise DegenerateSetError(
             f'all {what} are (nearly) parallel: the board tilts at most {tilt.max():.1f} deg '
             f'from the mean; the focal length is not observable. Add views tilted '
-            f'20-40 deg about the board\'s horizontal and vertical axes')
+            f'20-40 deg about the horizontal and the vertical axis of the board')
     # tangential components of the normals: both directions must vary
     a = np.cross(mean, [1.0, 0.0, 0.0] if abs(mean[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)

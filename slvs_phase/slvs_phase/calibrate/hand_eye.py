@@ -206,4 +206,3 @@ def calibrate_hand_eye(views, board, camera, method='tsai', w_T_target=None, min
                     f'(units, flange vs TCP)')
     return HandEyeResult(e_T_c, e_T_c0, b_T_t, w_T_b, w_T_t @ w_T_b_shah, method, views, rms,
                          per_view, msgs)
-

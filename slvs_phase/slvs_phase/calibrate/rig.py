@@ -306,7 +306,7 @@ def calibrate_rig(views, board, nominal=None, options=RigOptions(), camera_size=
     if len(pviews) < options.min_views:
         raise DegenerateSetError(
             f'only {len(pviews)} views light enough of the board with the projector (need '
-            f'{options.min_views}): place the board where the projector\'s light covers it, '
+            f'{options.min_views}): place the board where the light of the projector covers it, '
             f'at the working distance')
     pobj, pimg, pcim = [], [], []
     for v in pviews:
@@ -377,8 +377,8 @@ def calibrate_rig(views, board, nominal=None, options=RigOptions(), camera_size=
                         *proj_size)
     for what, cov in (('camera image', cam_cov), ('projector image', proj_cov)):
         if cov[1]:
-            messages.append(f'coverage: no corners in the {what}\'s '
-                            f'{", ".join(cov[1])} region(s); add views with the board '
+            messages.append(f'coverage: no corners in the {", ".join(cov[1])} '
+                            f'region(s) of the {what}; add views with the board '
                             f'there for a better distortion estimate')
     camera = Intrinsics(cam_size[0], cam_size[1], Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2],
                         dc, nominal.camera.name if nominal else 'camera')
@@ -432,8 +432,8 @@ def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p):
                                       - v.projector_px[kp]).ravel()
         return out
 
-    sol = least_squares(fun, x0, jac_sparsity=S, method='trf', x_scale='jac', xtol=1e-12,
-                        ftol=1e-12, gtol=1e-12, max_nfev=200)
+    sol = least_squares(fun, x0, jac_sparsity=S, method='trf', x_scale='jac', xtol=1e-10,
+                        ftol=1e-10, gtol=1e-10, max_nfev=60)
     x = sol.x
     r = sol.fun
     res = {}
@@ -445,4 +445,3 @@ def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p):
     c_T_t = {v.name: pose_from_vec(x[base + 6 * i:base + 6 * i + 6])
              for i, v in enumerate(used)}
     return x[:nI], x[nI:2 * nI], pose_from_vec(x[2 * nI:2 * nI + 6]), c_T_t, res
-

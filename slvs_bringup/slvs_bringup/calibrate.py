@@ -1,0 +1,94 @@
+"""The calibrate command: `ros2 run slvs_bringup calibrate rig|hand_eye|simulate ...`.
+
+    calibrate rig --capture DIR [--nominal RIG.yaml] --out RIG.yaml [--report DIR]
+    calibrate hand_eye --capture DIR --rig RIG.yaml --out RIG.yaml [--report DIR]
+                       [--method tsai|park|daniilidis]
+    calibrate simulate rig|hand_eye --out DIR [--views N] [--truth RIG.yaml] [--seed S]
+
+`rig` and `hand_eye` calibrate offline from a saved capture folder
+(slvs_phase.calibrate.capture); `simulate` writes such a folder from the simulator (the
+board rendered with the rig's optics and noise), so the whole workflow runs without a
+cell. A line is printed per view, then the coverage message and the report paths.
+Live capture through the running graph is not implemented yet: the trigger_driver
+projects fringe sets in one direction only and FringeFrame carries no direction.
+Exit code 0 on success, 2 on bad input or a degenerate set (the message says what to add).
+"""
+
+import argparse
+import sys
+
+from slvs_phase.calibrate.checks import DegenerateSetError
+from slvs_phase.calibrate.workflow import run_hand_eye, run_rig
+from slvs_phase.calibration import default_rig, load_rig
+
+
+def _simulate(args):
+    from scipy.spatial.transform import Rotation
+    from slvs_phase.calibrate.board import Board
+    from slvs_phase.calibrate.capture import CaptureWriter
+    from slvs_phase.calibration import make_pose
+    from slvs_phase.patterns import calibration_sequence
+    from slvs_sim import target
+
+    truth = load_rig(args.truth) if args.truth else default_rig(binning=args.binning)
+    board, seq = Board(), calibration_sequence()
+    r = target.TargetRenderer(truth, board)
+    w = CaptureWriter(args.out, args.what, board, seq)
+    n = args.views or (20 if args.what == 'rig' else 12)
+    poses = target.random_board_poses(board, n, seed=args.seed)
+    if args.what == 'rig':
+        it = ((f, None) for f in target.simulate_rig_views(r, seq, poses, args.seed + 1))
+    else:
+        b_T_target = make_pose(Rotation.from_euler('xyz', [180, 0, 10], degrees=True)
+                               .as_matrix(), (0.8, 0.1, 0.2))
+        it = target.simulate_hand_eye_views(r, truth.e_T_c, b_T_target, poses, args.seed + 1)
+    for k, (frames, b_T_e) in enumerate(it):
+        name = w.add_view(frames, b_T_e)
+        print(f'[{k + 1}/{n}] {name} rendered', flush=True)
+    w.close()
+    print(f'capture written to {args.out}')
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog='calibrate', description=__doc__.split('\n')[0])
+    sub = ap.add_subparsers(dest='cmd', required=True)
+    a = sub.add_parser('rig', help='camera + projector + p_T_c from a rig capture')
+    a.add_argument('--capture', required=True)
+    a.add_argument('--nominal', help='nominal rig YAML (default: default_rig)')
+    a.add_argument('--binning', type=int, default=2, help='default rig binning')
+    a.add_argument('--out', required=True)
+    a.add_argument('--report')
+    b = sub.add_parser('hand_eye', help='e_T_c from a hand-eye capture')
+    b.add_argument('--capture', required=True)
+    b.add_argument('--rig', required=True)
+    b.add_argument('--out', required=True)
+    b.add_argument('--report')
+    b.add_argument('--method', default='tsai', choices=('tsai', 'park', 'daniilidis'))
+    s = sub.add_parser('simulate', help='write a simulated capture folder')
+    s.add_argument('what', choices=('rig', 'hand_eye'))
+    s.add_argument('--out', required=True)
+    s.add_argument('--views', type=int, default=0)
+    s.add_argument('--truth', help='true rig YAML (default: default_rig)')
+    s.add_argument('--binning', type=int, default=2)
+    s.add_argument('--seed', type=int, default=0)
+    args, _ = ap.parse_known_args(argv)   # ros2 run may append --ros-args
+
+    def say(line):
+        print(line, flush=True)
+    try:
+        if args.cmd == 'rig':
+            nominal = load_rig(args.nominal) if args.nominal else default_rig(args.binning)
+            run_rig(args.capture, nominal, args.out, args.report, progress=say)
+        elif args.cmd == 'hand_eye':
+            run_hand_eye(args.capture, load_rig(args.rig), args.out, args.report,
+                         args.method, progress=say)
+        else:
+            _simulate(args)
+    except (DegenerateSetError, ValueError, TypeError) as exc:
+        print(f'calibrate: {exc}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
