@@ -26,8 +26,13 @@ N_VIEWS = 20
 N_POSES = 12
 
 
-def true_rig():
-    r = default_rig(binning=4)
+B_T_TARGET = make_pose(Rotation.from_euler('xyz', [180, 0, 10], degrees=True).as_matrix(),
+                       (0.8, 0.1, 0.2))
+
+
+def true_rig(binning=4):
+    """The simulated truth: distortion on both, a tilted p_T_c, a rotated hand-eye."""
+    r = default_rig(binning=binning)
     r.camera.dist = np.array([-0.08, 0.05, 0.0005, -0.0003, 0.0])
     r.projector.dist = np.array([0.02, -0.01, 0.0002, 0.0001, 0.0])
     r.p_T_c = make_pose(Rotation.from_euler('xyz', [0.5, -3.0, 0.3], degrees=True).as_matrix(),
@@ -79,8 +84,7 @@ def test_rig_recovers_the_truth(session):
 
 def test_hand_eye_with_the_calibrated_camera(session, tmp_path):
     truth, board, _, r, _, _, res = session
-    b_T_target = make_pose(Rotation.from_euler('xyz', [180, 0, 10], degrees=True).as_matrix(),
-                           (0.8, 0.1, 0.2))
+    b_T_target = B_T_TARGET
     poses = sim_target.random_board_poses(board, N_POSES, seed=5, tilt_deg=30.0)
     w = CaptureWriter(tmp_path / 'he', 'hand_eye', board, calibration_sequence())
     for white, b_T_e in sim_target.simulate_hand_eye_views(r, truth.e_T_c, b_T_target, poses,
