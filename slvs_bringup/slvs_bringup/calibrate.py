@@ -26,7 +26,7 @@ def _simulate(args):
     from scipy.spatial.transform import Rotation
     from slvs_phase.calibrate.board import Board
     from slvs_phase.calibrate.capture import CaptureWriter
-    from slvs_phase.calibration import make_pose
+    from slvs_phase.geometry import make_pose
     from slvs_phase.patterns import calibration_sequence
     from slvs_sim import target
 

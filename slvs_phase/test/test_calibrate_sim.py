@@ -17,10 +17,14 @@ from slvs_phase.calibrate.capture import Capture, CaptureWriter
 from slvs_phase.calibrate.checks import DegenerateSetError
 from slvs_phase.calibrate.rig import analyse_view, calibrate_rig
 from slvs_phase.calibrate.workflow import run_hand_eye, run_rig
-from slvs_phase.calibration import default_rig, load_rig, make_pose
+from slvs_phase.calibration import default_rig, load_rig
+from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import calibration_sequence
 
 sim_target = pytest.importorskip('slvs_sim.target')
+
+# rendering 20 views x 42 frames takes ~2 min on an idle core (much longer under load)
+pytestmark = pytest.mark.timeout(3000)
 
 N_VIEWS = 20
 N_POSES = 12

@@ -1,12 +1,15 @@
 """Per-view checks, board detection and the phase fit on single simulated views (cheap)."""
 
+import copy
+
 import numpy as np
 import pytest
 from slvs_phase.calibrate.board import Board, detect
 from slvs_phase.calibrate.capture import Capture, CaptureWriter
 from slvs_phase.calibrate.phase import corner_projector_coords
 from slvs_phase.calibrate.rig import analyse_view
-from slvs_phase.calibration import default_rig, make_pose
+from slvs_phase.calibration import default_rig
+from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import calibration_sequence, FlatPattern
 
 target = pytest.importorskip('slvs_sim.target')
@@ -15,9 +18,9 @@ render = pytest.importorskip('slvs_sim.render')
 SEQ = calibration_sequence(steps=4, fringes=16)
 
 
-def frontal(board, z=0.45, dx=0.0):
+def frontal(board, z=0.45, dy=0.0):
     c = np.array([board.size_m[0] / 2, board.size_m[1] / 2, 0.0])
-    return make_pose(None, np.array([dx, 0.0, z]) - c)
+    return make_pose(None, np.array([0.0, dy, z]) - c)
 
 
 @pytest.fixture(scope='module')
@@ -75,9 +78,12 @@ def test_bad_views_are_skipped_with_the_reason(rig):
     away = make_pose(None, (0.5, 0.0, 0.45))
     v = analyse_view('n', ok.sequence_frames(ok.geometry(away), SEQ, rng), board, SEQ)
     assert v.reason == 'board not found'
-    # the projector's light ends above and below the camera's view at 0.3 m
-    near = frontal(board, z=0.3, dx=0.0)
-    v = analyse_view('p', ok.sequence_frames(ok.geometry(near), SEQ, rng), board, SEQ)
+    # a projector of a narrower field (fy 3000 px: rows lit within +-0.085 m at 0.45 m)
+    narrow = copy.deepcopy(rig)
+    narrow.projector.fy = 3000.0
+    nr = target.TargetRenderer(narrow, board)
+    low = frontal(board, dy=0.05)
+    v = analyse_view('p', nr.sequence_frames(nr.geometry(low), SEQ, rng), board, SEQ)
     assert v.used and v.projector_reason.startswith('partly outside the projector field')
 
 

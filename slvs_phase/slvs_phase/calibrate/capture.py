@@ -20,8 +20,9 @@ import os
 
 import cv2
 import numpy as np
+from slvs_phase.atomic import write_text as atomic_write_text
 from slvs_phase.calibrate.board import Board
-from slvs_phase.calibration import atomic_write_text, pose_from_dict, pose_to_dict
+from slvs_phase.calibration import pose_from_dict, pose_to_dict
 from slvs_phase.patterns import CalibrationSequence, FlatPattern
 import yaml
 

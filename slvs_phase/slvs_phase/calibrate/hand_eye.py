@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from slvs_phase.calibrate.board import detect
 from slvs_phase.calibrate.checks import blur_sigma_px, DegenerateSetError
 from slvs_phase.calibrate.rig import pose_from_vec, project
-from slvs_phase.calibration import make_pose
+from slvs_phase.geometry import make_pose
 
 METHODS = {'tsai': cv2.CALIB_HAND_EYE_TSAI, 'park': cv2.CALIB_HAND_EYE_PARK,
            'daniilidis': cv2.CALIB_HAND_EYE_DANIILIDIS}

@@ -31,8 +31,9 @@ from slvs_phase.calibrate.board import Board, detect, subpix_half_window
 from slvs_phase.calibrate.checks import (blur_sigma_px, check_view_spread, coverage,
                                          DegenerateSetError, saturated_fraction)
 from slvs_phase.calibrate.phase import corner_projector_coords
-from slvs_phase.calibration import Intrinsics, make_pose, Rig
+from slvs_phase.calibration import Intrinsics, Rig
 from slvs_phase.decode import decode, DecoderParams
+from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import CalibrationSequence
 
 

@@ -13,20 +13,12 @@ import io
 import os
 
 import numpy as np
+from slvs_phase.atomic import write_bytes, write_text as atomic_write_text
 from slvs_phase.calibrate import hand_eye as he
 from slvs_phase.calibrate.capture import Capture
 from slvs_phase.calibrate.rig import analyse_view, calibrate_rig, RigOptions
-from slvs_phase.calibration import atomic_write_text, pose_to_dict, Rig, save_rig
+from slvs_phase.calibration import pose_to_dict, Rig, save_rig
 import yaml
-
-
-def _atomic_write_bytes(path, data):
-    tmp = f'{path}.tmp{os.getpid()}'
-    with open(tmp, 'wb') as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _plot(path, title, names, series):
@@ -52,7 +44,7 @@ def _plot(path, title, names, series):
     buf = io.BytesIO()
     fig.savefig(buf, format='png', dpi=100, metadata={'Software': None})
     plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
     return ''
 
 
