@@ -303,8 +303,9 @@ def refine_symmetric(image, points, half, iterations=8, step=0.5):
     Gauss-Newton (first-step Jacobian kept) on the corner c (px) minimising
     sum_d w(d) (I(c + d) - I(c - d))^2 over offsets d on a grid of `step` px within
     +-half px (Gaussian weights of sigma half / 2), the image interpolated by cubic
-    splines. Around a ChArUco corner the two white squares and their markers' black borders are point-symmetric too, so `half` may
-    reach just past the markers' first bit. Corners whose update diverges keep the input.
+    splines. Around a ChArUco corner the two white squares and their markers' black
+    borders are point-symmetric too, so `half` may reach just past the markers' first
+    bit. Corners whose update diverges keep the input.
 
     Parameters
     ----------
