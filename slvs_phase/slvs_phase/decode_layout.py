@@ -86,7 +86,8 @@ class PatternLayout:
         self.group_of = np.repeat(np.arange(len(steps)), steps)
         self.periods = np.array([g.period_px for g in pattern_set.groups], np.float64)
         self.norm = np.array([2.0 / n for n in steps], np.float64)
-        self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.width)
+        # (extent: the width, or the height for a row set)
+        self.lo = -0.5 - 0.5 * (self.periods[0] - pattern_set.extent)
         self.count = pattern_set.count
         self.n_groups = len(steps)
         # which removes the ambiguity of the unit phase's wrap for columns at the edges
