@@ -381,6 +381,7 @@ class Renderer:
         self.rig, self.scene, self.pattern_set = rig, scene, pattern_set
         self.noise, self.radiometry, self.optics = noise, radiometry, optics
         self.c_T_p = np.linalg.inv(rig.p_T_c)
+        self._gamma_table = None
         cam = rig.camera
         U, V = np.meshgrid(np.arange(cam.width, dtype=np.float64),
                            np.arange(cam.height, dtype=np.float64))
@@ -735,9 +736,18 @@ class Renderer:
         if rad.gamma != 1.0:
             v = np.clip(v, 0.0, 1.0)
             if rad.gamma_compensation:
-                # the inverse-gamma lookup table the projector input goes through
-                q = np.float32((1 << rad.compensation_bits) - 1)
-                v = np.round(np.power(v, np.float32(1.0 / rad.gamma)) * q) / q
+                # the inverse-gamma lookup table the projector input goes through; its
+                # output has 2^bits levels, so the gamma of the level is a table too (the
+                # same float32 power of the same float32 level: the same values)
+                n = (1 << rad.compensation_bits) - 1
+                q = np.float32(n)
+                k = np.round(np.power(v, np.float32(1.0 / rad.gamma)) * q).astype(np.intp)
+                table = self._gamma_table
+                if table is None:
+                    table = np.power(np.arange(n + 1, dtype=np.float32) / q,
+                                     np.float32(rad.gamma))
+                    self._gamma_table = table
+                return table[k]
             v = np.power(v, np.float32(rad.gamma))
         return v
 
@@ -800,33 +810,84 @@ class Renderer:
             sig = self._defocus(geom, sig)
         return sig
 
+    def _defocus_mix(self, geom):
+        """Blur levels and per-pixel weights of the defocus, once per geometry (cached).
+
+        Returns (levels, weights) as the reference mix (`_reference_defocus`) uses them, and
+        the plan of the fast route: the weight of level 0 (float32 (H, W) or None) and, per
+        blurred level, (sigma px, crop slices of the input, slices of the output inside the
+        crop, the level's weights over the output box, float32).
+        """
+        plan = geom._cache.get('defocus')
+        if plan is not None:
+            return plan
+        sigma = self.optics.blur_sigma_px(geom.depth, self.rig.camera.fx)
+        on = np.isfinite(sigma)
+        # background and groove: the largest blur of the surface within 3 sigma (the
+        # light of an edge spreads by the edge's own circle of confusion)
+        s0 = np.where(on, sigma, 0.0).astype(np.float32)
+        k = 2 * int(math.ceil(3.0 * float(s0.max()))) + 1
+        sigma = np.where(on, sigma, cv2.dilate(s0, np.ones((k, k), np.uint8)))
+        step = 0.5
+        top = int(math.ceil(float(sigma.max()) / step))
+        levels = [step * j for j in range(top + 1)]
+        # mix the two bracketing levels so that the variance is sigma^2 (the second
+        # moment of the blur exact; a mix of Gaussians, not one, between levels)
+        lo = np.minimum(np.floor(sigma / step).astype(np.int64), max(top - 1, 0))
+        s_lo, s_hi = step * lo, step * (lo + 1)
+        w = np.clip((sigma ** 2 - s_lo ** 2) / (s_hi ** 2 - s_lo ** 2), 0.0, 1.0)
+        w = w.astype(np.float32)
+        weights = []
+        for j in range(len(levels)):
+            wj = np.where(lo == j, 1.0 - w, 0.0) + np.where(lo + 1 == j, w, 0.0)
+            weights.append(wj.astype(np.float32))
+        # the fast route: a level is blurred only over the box of its non-zero weights
+        # grown by its kernel radius (cv2's float kernel: round(8 sigma + 1) | 1 taps), so
+        # that every output pixel sees the same input as a whole-image blur (the box
+        # keeps the image's own borders, where BORDER_REPLICATE acts)
+        H, W = sigma.shape
+        w0, blurred = None, []
+        for s_px, wj in zip(levels, weights):
+            rows, cols = np.flatnonzero(wj.any(1)), np.flatnonzero(wj.any(0))
+            if rows.size == 0:
+                continue
+            if s_px == 0.0:
+                w0 = wj
+                continue
+            r = (int(round(8.0 * s_px + 1.0)) | 1) // 2 + 1
+            r0, r1 = int(rows[0]), int(rows[-1]) + 1
+            c0, c1 = int(cols[0]), int(cols[-1]) + 1
+            i0, i1 = max(r0 - r, 0), min(r1 + r, H)
+            j0, j1 = max(c0 - r, 0), min(c1 + r, W)
+            blurred.append((s_px, (slice(i0, i1), slice(j0, j1)),
+                            (slice(r0 - i0, r1 - i0), slice(c0 - j0, c1 - j0)),
+                            (slice(r0, r1), slice(c0, c1)),
+                            np.ascontiguousarray(wj[r0:r1, c0:c1])))
+        plan = (levels, weights, w0, blurred)
+        geom._cache['defocus'] = plan
+        return plan
+
     def _defocus(self, geom, sig):
-        """Depth-dependent Gaussian blur (thin lens): blur levels mixed per pixel."""
-        mix = geom._cache.get('defocus')
-        if mix is None:
-            sigma = self.optics.blur_sigma_px(geom.depth, self.rig.camera.fx)
-            on = np.isfinite(sigma)
-            # background and groove: the largest blur of the surface within 3 sigma (the
-            # light of an edge spreads by the edge's own circle of confusion)
-            s0 = np.where(on, sigma, 0.0).astype(np.float32)
-            k = 2 * int(math.ceil(3.0 * float(s0.max()))) + 1
-            sigma = np.where(on, sigma, cv2.dilate(s0, np.ones((k, k), np.uint8)))
-            step = 0.5
-            top = int(math.ceil(float(sigma.max()) / step))
-            levels = [step * j for j in range(top + 1)]
-            # mix the two bracketing levels so that the variance is sigma^2 (the second
-            # moment of the blur exact; a mix of Gaussians, not one, between levels)
-            lo = np.minimum(np.floor(sigma / step).astype(np.int64), max(top - 1, 0))
-            s_lo, s_hi = step * lo, step * (lo + 1)
-            w = np.clip((sigma ** 2 - s_lo ** 2) / (s_hi ** 2 - s_lo ** 2), 0.0, 1.0)
-            w = w.astype(np.float32)
-            weights = []
-            for j in range(len(levels)):
-                wj = np.where(lo == j, 1.0 - w, 0.0) + np.where(lo + 1 == j, w, 0.0)
-                weights.append(wj.astype(np.float32))
-            mix = (levels, weights)
-            geom._cache['defocus'] = mix
-        levels, weights = mix
+        """Depth-dependent Gaussian blur (thin lens): blur levels mixed per pixel.
+
+        The same sum as `_reference_defocus` in the same order (level 0, then the blurred
+        levels by increasing sigma), each level blurred only over the box where it has
+        weight (plus its kernel radius).
+        """
+        _, _, w0, blurred = self._defocus_mix(geom)
+        out = np.zeros_like(sig) if w0 is None else w0 * sig
+        for s_px, crop, inner, box, wj in blurred:
+            b = cv2.GaussianBlur(sig[crop], (0, 0), s_px, borderType=cv2.BORDER_REPLICATE)
+            o = out[box]
+            o += wj * b[inner]
+        return out
+
+    def _reference_defocus(self, geom, sig):
+        """The whole-image form of `_defocus` (every level blurred over the whole image).
+
+        Kept as the reference of slvs_sim/test/test_world_render_fast.py.
+        """
+        levels, weights, _, _ = self._defocus_mix(geom)
         out = np.zeros_like(sig)
         for s_px, wj in zip(levels, weights):
             if not wj.any():

@@ -1,0 +1,922 @@
+"""Frozen copy of slvs_sim.render before the fast realistic route (issue 15).
+
+The reference of test_world_render_fast.py: the realistic world rendered by this slow
+implementation and by slvs_sim.render must agree within floating-point reordering.
+
+Fringe image renderer: what the rig's camera sees of the pipe scene under each pattern.
+
+Independent of the decoder and the extractor: it shares only the pattern definition
+(slvs_phase.patterns) and the rig format (slvs_phase.calibration).
+
+Per camera pixel (pixel centre, rays undistorted once per rig with the camera's plumb_bob
+coefficients):
+
+1. geometry, once per pose (`Renderer.geometry`): the nearest front-facing hit of the
+   pixel ray on the pipes' outer cylinder (none in the groove, beyond the pipe ends or
+   behind the camera), moved by the scene's roughness; the projector sees the point when
+   the surface faces the projector centre (the cylinder is convex, so facing is visibility)
+   and it projects inside the projector image; the true projector column U_p (and row V_p)
+   of the point, through the projector's own plumb_bob distortion; the shading
+   E = projector_dn * cos(incidence) (Lambertian), optionally
+   * (reference_distance / distance)^2.
+2. frames (`Renderer.frames`, `Renderer.frame`): signal
+   S = gain * albedo * (ambient_dn + E * pattern(U_p) ** gamma) on the pipe, 0 behind it;
+   Gaussian read noise and shot noise (variance gain * S / electrons_per_dn, DN^2) added;
+   black level added; rounded and clipped to the bit depth (saturation). The Gaussian
+   draws come from a 16-bit inverse-CDF table fed with the generator's raw bits (4x faster
+   than numpy's ziggurat; exact to 1e-4 sigma, tails cut at 4.3 sigma).
+
+All DN figures are on the 8-bit scale (full scale 255); a 12-bit image is the same exposure
+on a 4095 scale. Images are (H, W) arrays, row = camera V, column = camera U.
+"""
+
+from dataclasses import dataclass, field
+import math
+
+import cv2
+import numpy as np
+from scipy.special import ndtri
+from slvs_phase.calibration import Rig
+from slvs_phase.parameters import param
+from slvs_phase.patterns import Pattern, PatternSet
+
+from slvs_sim.scene import PipeScene
+
+
+@dataclass(frozen=True)
+class Radiometry:
+    """Light, surface and camera response (DN on the 8-bit scale, at camera gain 1).
+
+    Attributes
+    ----------
+    projector_dn : float
+        Camera signal from a full-white projector pixel on the surface at normal incidence
+        and at `reference_distance` from the projector (the modulation at normal incidence
+        is projector_dn * pattern amplitude B, 80 DN with the defaults).
+    ambient_dn : float
+        Signal from ambient light on the pipe (uniform, Lambertian).
+    reference_distance : float
+        Projector-surface distance (m) where `projector_dn` holds; irradiance then falls
+        with the inverse square of the distance. 0 (default) disables the fall-off: at the
+        paper's desired pose (w = 1) the visible pipe spans 0.3 .. 0.6 m of depth, and the
+        inverse-square law would saturate its near end at the modulation asked for.
+    gamma : float
+        Projector gamma: emitted light is pattern_value ** gamma (1: linear).
+    gain : float
+        Camera analog gain, multiplies the signal and its shot noise.
+    albedo : float
+        Surface reflectance factor.
+    black_level_dn : float
+        Offset added to every pixel after noise (the dark level).
+    bit_depth : int
+        8 (uint8 images) or 12 (uint16 images, values 0 .. 4095).
+    pixelated_projector : bool
+        True: each projector pixel shows its pattern value at its centre (piecewise
+        constant, an in-focus projector); False: the sinusoid is continuous (defocus).
+    projector_bits : int
+        Quantise pattern values to this many bits (0: no quantisation).
+    specular_weight : float
+        Weight of the steel's specular (GGX / Cook-Torrance) lobe beside the Lambertian
+        diffuse one (0: diffuse only). The specular signal is gain * albedo *
+        specular_weight * projector_dn * falloff * pi D G F / (4 cos_o) * pattern: on the
+        scale where the diffuse signal is projector_dn * cos_i (no spatial albedo on it).
+    specular_roughness : float
+        GGX alpha of the lobe (0.3 rough mill-finish steel, 0.05 polished).
+    fresnel_f0 : float
+        Schlick Fresnel reflectance at normal incidence (0.56: iron).
+    flicker_depth, mains_hz, flicker_phase : float
+        Relative ripple of the ambient light at twice the mains frequency (Hz) and its
+        phase at t = 0 (rad); 0 depth: steady ambient.
+    frame_rate : float
+        Frames per second of a sequence: frame k of a sequence is exposed at t = k /
+        frame_rate unless `Renderer.frame` is given the time.
+    exposure_time : float
+        Exposure, s (0: instantaneous); averages the flicker.
+    gamma_compensation : bool
+        The projector's input is pre-distorted by an inverse-gamma lookup table of
+        `compensation_bits` bits, so the emitted light is linear up to its quantisation
+        (False: the pattern goes through the projector's gamma uncompensated).
+    compensation_bits : int
+        Depth of the compensation table (8: the LightCrafter's 8-bit patterns).
+    """
+
+    projector_dn: float = param(160.0, 'signal of a white projector pixel at normal '
+                                'incidence (8-bit scale)', 'DN', lo=0.0, hi=1e4,
+                                read_only=True)
+    ambient_dn: float = param(15.0, 'ambient signal on the pipe', 'DN', lo=0.0, hi=1e4,
+                              read_only=True)
+    reference_distance: float = param(0.0, 'inverse-square fall-off reference distance (0: '
+                                      'off)', 'm', lo=0.0, hi=10.0, read_only=True)
+    gamma: float = param(1.0, 'projector gamma', lo=0.1, hi=5.0, read_only=True)
+    gain: float = param(1.0, 'camera gain', lo=0.01, hi=100.0, read_only=True)
+    albedo: float = 1.0
+    black_level_dn: float = param(0.0, 'dark offset', 'DN', lo=0.0, hi=255.0,
+                                  read_only=True)
+    bit_depth: int = param(8, '8 (mono8) or 12 (mono16, 0 .. 4095)', choices=(8, 12),
+                           read_only=True)
+    pixelated_projector: bool = False
+    projector_bits: int = 0
+    specular_weight: float = 0.0
+    specular_roughness: float = 0.3
+    fresnel_f0: float = 0.56
+    flicker_depth: float = 0.0
+    mains_hz: float = 50.0
+    flicker_phase: float = 0.0
+    frame_rate: float = 60.0
+    exposure_time: float = 0.0
+    gamma_compensation: bool = False
+    compensation_bits: int = 8
+
+    def __post_init__(self):
+        for name in ('projector_dn', 'ambient_dn', 'reference_distance', 'black_level_dn'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f'radiometry: {name} must be a non-negative number, got {v!r}')
+        for name in ('gamma', 'gain', 'albedo'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f'radiometry: {name} must be a positive number, got {v!r}')
+        if self.bit_depth not in (8, 12):
+            raise ValueError(f'radiometry: bit_depth must be 8 or 12, got {self.bit_depth!r}')
+        for name, lo, hi in (('specular_weight', 0.0, 10.0), ('specular_roughness', 1e-3, 1.0),
+                             ('fresnel_f0', 0.0, 1.0), ('flicker_depth', 0.0, 1.0),
+                             ('mains_hz', 1.0, 1000.0), ('frame_rate', 1e-3, 1e5),
+                             ('exposure_time', 0.0, 10.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f'radiometry: {name} must be in [{lo:g}, {hi:g}], got {v!r}')
+        if not math.isfinite(self.flicker_phase):
+            raise ValueError(f'radiometry: flicker_phase must be finite, '
+                             f'got {self.flicker_phase!r}')
+        if not (isinstance(self.compensation_bits, (int, np.integer))
+                and 1 <= self.compensation_bits <= 16):
+            raise ValueError(f'radiometry: compensation_bits must be 1 .. 16, '
+                             f'got {self.compensation_bits!r}')
+        if not (isinstance(self.projector_bits, (int, np.integer))
+                and 0 <= self.projector_bits <= 16):
+            raise ValueError(f'radiometry: projector_bits must be 0 .. 16, '
+                             f'got {self.projector_bits!r}')
+
+    @property
+    def dtype(self):
+        return np.dtype(np.uint8 if self.bit_depth == 8 else np.uint16)
+
+    def ambient_factor(self, time_s):
+        """Ambient light at time `time_s` (s) relative to its mean (1 without flicker).
+
+        Lamps on the mains flicker at twice its frequency: the ambient is
+        1 + flicker_depth * sinc(2 f T) cos(2 pi 2 f t + flicker_phase), the exposure
+        window T = exposure_time centred on t averaging the ripple (sinc(x) = sin(pi x) /
+        (pi x)).
+        """
+        if self.flicker_depth == 0.0:
+            return 1.0
+        f = 2.0 * self.mains_hz
+        return 1.0 + self.flicker_depth * float(np.sinc(f * self.exposure_time)) * math.cos(
+            2.0 * math.pi * f * time_s + self.flicker_phase)
+
+    @property
+    def full_scale(self):
+        return (1 << self.bit_depth) - 1
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Camera noise (DN on the 8-bit scale).
+
+    Attributes
+    ----------
+    read_noise_dn : float
+        Standard deviation of the Gaussian read noise.
+    electrons_per_dn : float
+        Conversion at gain 1, e-/DN: shot-noise variance is gain * S / electrons_per_dn
+        (DN^2) for a signal S (DN). 0 or inf disables shot noise.
+    """
+
+    read_noise_dn: float = param(2.0, 'read noise std', 'DN', lo=0.0, hi=100.0,
+                                 read_only=True)
+    electrons_per_dn: float = param(40.0, 'e-/DN at gain 1 (0: no shot noise)', lo=0.0,
+                                    hi=1e6, read_only=True)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.read_noise_dn) and self.read_noise_dn >= 0):
+            raise ValueError(f'noise: read_noise_dn must be >= 0, got {self.read_noise_dn!r}')
+        if not (self.electrons_per_dn >= 0):
+            raise ValueError(f'noise: electrons_per_dn must be >= 0, '
+                             f'got {self.electrons_per_dn!r}')
+
+    @property
+    def shot_factor(self):
+        """Shot-noise variance per DN of signal at gain 1 (DN)."""
+        e = self.electrons_per_dn
+        return 0.0 if (e == 0 or not math.isfinite(e)) else 1.0 / e
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Camera lens and pixel sampling (the neutral defaults: a pinhole, pixel centres).
+
+    Attributes
+    ----------
+    aperture_m : float
+        Entrance-pupil diameter of the thin lens, m (0: pinhole, no defocus). A point at
+        depth z images to a disc of diameter b = aperture_m * fx / (focus_distance_m -
+        focal_length_m) * |z - focus_distance_m| / z pixels; the renderer blurs with a
+        Gaussian of the disc's standard deviation b / 4 (per axis) of the local depth.
+    focus_distance_m : float
+        Depth in focus, m (camera z). The blur is applied to the noise-free image as a
+        per-pixel mix of Gaussian blurs at 0.5 px steps of sigma, weighted so that the
+        local variance is sigma^2 (a gather approximation: off the pipe, the largest blur
+        of the surface within 3 sigma).
+    focal_length_m : float
+        Lens focal length, m (16 mm for the rig's lens).
+    supersampling : int
+        n: pixels where the surface, its lighting or the groove changes within the pixel's
+        3 x 3 neighbourhood integrate n x n sub-pixel rays over the pixel area (the box
+        filter of the pixel; 1: pixel centre only).
+    """
+
+    aperture_m: float = 0.0
+    focus_distance_m: float = 0.45
+    focal_length_m: float = 0.016
+    supersampling: int = 1
+
+    def __post_init__(self):
+        if not (math.isfinite(self.aperture_m) and 0.0 <= self.aperture_m <= 0.1):
+            raise ValueError(f'optics: aperture_m must be in [0, 0.1] m, got {self.aperture_m!r}')
+        if not (math.isfinite(self.focal_length_m) and self.focal_length_m > 0):
+            raise ValueError(f'optics: focal_length_m must be > 0, got {self.focal_length_m!r}')
+        if not (math.isfinite(self.focus_distance_m)
+                and self.focus_distance_m > self.focal_length_m):
+            raise ValueError(f'optics: focus_distance_m must exceed the focal length, '
+                             f'got {self.focus_distance_m!r}')
+        if not (isinstance(self.supersampling, (int, np.integer))
+                and 1 <= self.supersampling <= 16):
+            raise ValueError(f'optics: supersampling must be an integer 1 .. 16, '
+                             f'got {self.supersampling!r}')
+
+    def blur_sigma_px(self, depth, fx):
+        """Gaussian blur sigma (px) of a point at camera depth `depth` (m) for focal fx."""
+        if self.aperture_m == 0.0:
+            return np.zeros_like(np.asarray(depth, dtype=np.float64))
+        z = np.asarray(depth, dtype=np.float64)
+        b = self.aperture_m * fx / (self.focus_distance_m - self.focal_length_m) \
+            * np.abs(z - self.focus_distance_m) / z
+        return 0.25 * b
+
+
+@dataclass
+class Geometry:
+    """What one camera pose sees, independent of the pattern (maps are (H, W) float64).
+
+    Attributes
+    ----------
+    c_T_pipe : ndarray (4, 4)
+        The pose rendered.
+    U_p, V_p : ndarray
+        True projector column and row lighting each pixel, projector pixels; NaN where no
+        lit pipe (groove, background, shadow, outside the projector image).
+    depth : ndarray
+        Camera z of the surface point, m; NaN off the pipe.
+    z_pipe : ndarray
+        Axial pipe-frame coordinate of the surface point, m; NaN off the pipe.
+    shading : ndarray
+        Signal per unit pattern value (DN, including gain and albedo), 0 where not lit.
+    ambient : ndarray
+        Ambient signal (DN, including gain and albedo), 0 off the pipe.
+    pipe_mask, lit_mask, groove_mask : ndarray of bool
+        The ray hits the pipe surface; ... and the projector lights it; the ray enters the
+        groove (the outer cylinder within the gap).
+    """
+
+    c_T_pipe: np.ndarray
+    U_p: np.ndarray
+    V_p: np.ndarray
+    depth: np.ndarray
+    z_pipe: np.ndarray
+    shading: np.ndarray
+    ambient: np.ndarray
+    pipe_mask: np.ndarray
+    lit_mask: np.ndarray
+    groove_mask: np.ndarray
+    lit_index: np.ndarray = field(repr=False)
+    _U_lit: np.ndarray = field(repr=False)
+    _shade_lit: np.ndarray = field(repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def shape(self):
+        return self.U_p.shape
+
+
+_NORMAL_TABLE = None
+
+
+def standard_normal(rng, shape):
+    """Standard-normal float32 samples from 16 random bits each (inverse-CDF table).
+
+    The table holds the normal quantiles at (k + 0.5) / 65536, k = 0 .. 65535, so the draws
+    have the exact distribution up to a 1e-4 sigma rounding and |z| <= 4.33.
+    """
+    global _NORMAL_TABLE
+    if _NORMAL_TABLE is None:
+        _NORMAL_TABLE = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
+    n = int(np.prod(shape))
+    raw = rng.bit_generator.random_raw((n + 3) // 4)
+    return _NORMAL_TABLE[raw.view(np.uint16)[:n]].reshape(shape)
+
+
+def _distort(x, y, dist):
+    """plumb_bob (k1, k2, p1, p2, k3) forward distortion of normalised coordinates."""
+    k = np.zeros(5)
+    k[:min(5, dist.size)] = dist[:5]
+    k1, k2, p1, p2, k3 = k
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+def _undistort(xd, yd, dist, iterations=20):
+    """Invert `_distort` by fixed-point iteration (enough for the usual small lenses)."""
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        fx, fy = _distort(x, y, dist)
+        x -= fx - xd
+        y -= fy - yd
+    return x, y
+
+
+class Renderer:
+    """Renders fringe images of a `PipeScene` through a `Rig` for a `PatternSet`.
+
+    Parameters
+    ----------
+    rig : slvs_phase.calibration.Rig
+    scene : PipeScene
+    pattern_set : slvs_phase.patterns.PatternSet
+        The frames `frames` renders, in order; also supplies the pattern amplitudes.
+    noise : Noise or None
+        None renders noise-free images (still quantised).
+    radiometry : Radiometry
+    optics : Optics
+        Lens defocus and pixel-area sampling (default: pinhole, pixel centres).
+    """
+
+    def __init__(self, rig, scene, pattern_set, noise=Noise(), radiometry=Radiometry(),
+                 optics=Optics()):
+        if not isinstance(rig, Rig):
+            raise TypeError(f'rig must be a slvs_phase.calibration.Rig, got {type(rig)}')
+        if not isinstance(scene, PipeScene):
+            raise TypeError(f'scene must be a slvs_sim.scene.PipeScene, got {type(scene)}')
+        if not isinstance(pattern_set, PatternSet):
+            raise TypeError(f'pattern_set must be a slvs_phase.patterns.PatternSet, '
+                            f'got {type(pattern_set)}')
+        if noise is not None and not isinstance(noise, Noise):
+            raise TypeError(f'noise must be a slvs_sim.render.Noise or None, got {type(noise)}')
+        if not isinstance(radiometry, Radiometry):
+            raise TypeError(f'radiometry must be a slvs_sim.render.Radiometry, '
+                            f'got {type(radiometry)}')
+        if not isinstance(optics, Optics):
+            raise TypeError(f'optics must be a slvs_sim.render.Optics, got {type(optics)}')
+        if pattern_set.width != rig.projector.width:
+            raise ValueError(f'the pattern set is {pattern_set.width} px wide but the rig '
+                             f'projector has {rig.projector.width} columns')
+        self.rig, self.scene, self.pattern_set = rig, scene, pattern_set
+        self.noise, self.radiometry, self.optics = noise, radiometry, optics
+        self.c_T_p = np.linalg.inv(rig.p_T_c)
+        cam = rig.camera
+        U, V = np.meshgrid(np.arange(cam.width, dtype=np.float64),
+                           np.arange(cam.height, dtype=np.float64))
+        self._rays = self._pixel_rays(U.ravel(), V.ravel())
+
+    def _pixel_rays(self, U, V):
+        """Camera rays (3, N) with unit z through image points (U, V) (px)."""
+        cam = self.rig.camera
+        xn, yn = (U - cam.cx) / cam.fx, (V - cam.cy) / cam.fy
+        if cam.has_distortion:
+            xn, yn = _undistort(xn, yn, cam.dist)
+        # camera rays with unit z: the ray parameter is the depth
+        return np.stack([xn, yn, np.ones_like(xn)])
+
+    @property
+    def shape(self):
+        """Image size as a tuple (H, W)."""
+        return self.rig.camera.height, self.rig.camera.width
+
+    # -- geometry --------------------------------------------------------------------------
+
+    def geometry(self, c_T_pipe):
+        """Ray-trace the scene for one camera pose (pipe frame in the camera frame).
+
+        Raises
+        ------
+        ValueError
+            Not a rigid transform, or the camera centre inside the pipe.
+        """
+        T = np.asarray(c_T_pipe, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) \
+                or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise ValueError('c_T_pipe must be a finite 4 x 4 rigid transform')
+        R = self.scene.radius
+        pipe_T_c = np.linalg.inv(T)
+        o = pipe_T_c[:3, 3]
+        if o[0] ** 2 + o[1] ** 2 <= R * R:
+            raise ValueError('the camera centre is inside the pipe cylinder')
+        tr = self._trace(pipe_T_c, self._rays)
+        idx, lit, on_pipe, in_groove = tr['idx'], tr['lit'], tr['on_pipe'], tr['in_groove']
+        Up, Vp, t, z, shade, amb = tr['Up'], tr['Vp'], tr['t'], tr['z'], tr['shade'], tr['amb']
+
+        H, W = self.shape
+        n = H * W
+
+        def full(values, mask, fill):
+            out = np.full(n, fill, dtype=np.float64)
+            out[idx[mask]] = values[mask] if np.ndim(values) else values
+            return out.reshape(H, W)
+
+        def flag(mask):
+            out = np.zeros(n, dtype=bool)
+            out[idx[mask]] = True
+            return out.reshape(H, W)
+
+        lit_index = idx[lit]
+        g = Geometry(
+            c_T_pipe=T.copy(),
+            U_p=full(Up, lit, np.nan), V_p=full(Vp, lit, np.nan),
+            depth=full(t, on_pipe, np.nan), z_pipe=full(z, on_pipe, np.nan),
+            shading=full(shade, lit, 0.0), ambient=full(amb, on_pipe, 0.0),
+            pipe_mask=flag(on_pipe), lit_mask=flag(lit), groove_mask=flag(in_groove),
+            lit_index=lit_index, _U_lit=Up[lit].copy(),
+            _shade_lit=shade[lit].astype(np.float32))
+        if self.optics.supersampling > 1:
+            self._supersample(g, pipe_T_c)
+        return g
+
+    def _trace(self, pipe_T_c, rays):
+        """Surface hits, projector column and shading of camera rays (3, N).
+
+        Returns a dict of per-hit arrays: idx (ray indices of the rays that hit the pipe
+        cylinder or enter the groove), lit, on_pipe, in_groove (bool), Up, Vp, t (depth),
+        z (axial), shade (DN per unit pattern value), amb (ambient DN; a scalar when
+        uniform).
+        """
+        sc, rad = self.scene, self.radiometry
+        o = pipe_T_c[:3, 3]
+        d = pipe_T_c[:3, :3] @ rays                 # ray directions, pipe frame (3, N)
+        if sc.ideal_geometry:
+            idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe = self._hit_cylinders(o, d)
+        else:
+            idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe = self._hit_imperfect(o, d)
+
+        # projector: centre, visibility (facing), projection, shading
+        pipe_T_p = pipe_T_c @ self.c_T_p
+        cp = pipe_T_p[:3, 3]
+        lx, ly, lz = cp[0] - x, cp[1] - y, cp[2] - z
+        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
+        cos_i = (nx * lx + ny * ly + nz * lz) / dist
+        p_T_pipe = np.linalg.inv(pipe_T_p)
+        Pr, Pt = p_T_pipe[:3, :3], p_T_pipe[:3, 3]
+        X = Pr[0, 0] * x + Pr[0, 1] * y + Pr[0, 2] * z + Pt[0]
+        Y = Pr[1, 0] * x + Pr[1, 1] * y + Pr[1, 2] * z + Pt[1]
+        Z = Pr[2, 0] * x + Pr[2, 1] * y + Pr[2, 2] * z + Pt[2]
+        proj = self.rig.projector
+        with np.errstate(divide='ignore', invalid='ignore'):
+            xp, yp = X / Z, Y / Z
+        if proj.has_distortion:
+            xp, yp = _distort(xp, yp, proj.dist)
+        Up = proj.fx * xp + proj.cx
+        Vp = proj.fy * yp + proj.cy
+        in_fov = (Z > 0) & (Up >= -0.5) & (Up <= proj.width - 0.5) \
+            & (Vp >= -0.5) & (Vp <= proj.height - 0.5)
+        lit = on_pipe & (cos_i > 0.0) & in_fov
+
+        k = rad.gain * rad.albedo
+        falloff = (rad.reference_distance / dist) ** 2 if rad.reference_distance > 0 else 1.0
+        shade = k * rad.projector_dn * np.clip(cos_i, 0.0, None) * falloff
+        amb = k * rad.ambient_dn
+        if not sc.uniform_albedo:
+            alb = sc.albedo(np.arctan2(y, x), z)
+            shade = shade * alb
+            amb = amb * alb
+        if rad.specular_weight > 0.0:
+            shade = shade + k * rad.specular_weight * rad.projector_dn * falloff * _ggx_lobe(
+                (nx, ny, nz), (lx / dist, ly / dist, lz / dist),
+                (o[0] - x, o[1] - y, o[2] - z), rad.specular_roughness, rad.fresnel_f0)
+        return {'idx': idx, 'lit': lit, 'on_pipe': on_pipe, 'in_groove': in_groove,
+                'Up': Up, 'Vp': Vp, 't': t, 'z': z, 'shade': shade, 'amb': amb}
+
+    def _hit_cylinders(self, o, d):
+        """Front hits on the two coaxial cylinders (the ideal joint), roughness included."""
+        sc = self.scene
+        R = sc.radius
+        dx, dy, dz = d
+        a = dx * dx + dy * dy
+        b = o[0] * dx + o[1] * dy
+        c = o[0] ** 2 + o[1] ** 2 - R * R
+        disc = b * b - a * c
+        hit = (disc > 0.0) & (b < 0.0)                # b < 0 with c > 0: both roots ahead
+        idx = np.flatnonzero(hit)
+        a, b, disc = a[idx], b[idx], disc[idx]
+        dx, dy, dz = dx[idx], dy[idx], dz[idx]
+        t = (-b - np.sqrt(disc)) / a                  # nearest root: front-facing hit
+        x, y, z = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
+        nx, ny, nz = x / R, y / R, np.zeros_like(x)
+        if sc.roughness > 0.0:
+            # the radius grows at rate (d_perp . n) < 0 along the ray: bumps come nearer;
+            # two fixed-point steps solve radius(t) = R + h(theta(t), z(t)) to second order
+            rate = np.minimum(dx * nx + dy * ny, -1e-6)
+            t0 = t
+            for _ in range(2):
+                theta = np.arctan2(y, x)
+                h, h_s, h_z = sc.surface_deviation(theta, z)
+                t = t0 + h / rate
+                x, y, z = o[0] + t * dx, o[1] + t * dy, o[2] + t * dz
+            # n = radial - grad h (tangent s = (-sin, cos, 0), axial e_z), normalised
+            nx, ny, nz = nx + h_s * ny, ny - h_s * nx, -h_z
+            nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+            nx, ny, nz = nx / nn, ny / nn, nz / nn
+        half = 0.5 * sc.gap
+        az = np.abs(z)
+        in_groove = az < half
+        on_pipe = (~in_groove) & (az <= half + sc.length)
+        return idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe
+
+    def _hit_imperfect(self, o, d):
+        """Front hits on two oval, misaligned pipes with a varying gap and tack welds.
+
+        Each pipe is an elliptic cylinder in its own frame (`PipeScene.pipe_T_part`),
+        intersected exactly; roughness and the tack beads are first-order radial
+        deviations (fixed-point steps). The nearest valid hit wins (a pipe hit counts only
+        on its own side of its end at -+ gap(theta) / 2); rays into the gap of either pipe
+        that hit nothing are the groove. Not modelled: the end faces of the pipes (seen in
+        the groove) and shadows cast by one pipe or a tack onto the other.
+        """
+        sc = self.scene
+        R = sc.radius
+        # only rays that meet a cylinder bounding both pipes and the tacks can hit anything
+        bound = R * (1.0 + 0.5 * sc.ovality) + 0.5 * sc.high_low \
+            + sc.length * math.sin(0.5 * sc.kink) + sc.tack_height + 6.0 * sc.roughness + 1e-4
+        dx, dy = d[0], d[1]
+        b = o[0] * dx + o[1] * dy
+        cand = np.flatnonzero((b * b - (dx * dx + dy * dy) * (o[0] ** 2 + o[1] ** 2 - bound ** 2)
+                               > 0.0) & (b < 0.0))
+        d = d[:, cand]
+        N = d.shape[1]
+        best = np.full(N, np.inf)
+        owner = np.zeros(N, dtype=np.int8)              # 0 none, -1 / +1 pipe A / B, 2 tack
+        P = np.zeros((3, N))
+        groove = np.zeros(N, dtype=bool)
+        gapP = np.zeros((3, N))
+        gapT = np.zeros(N)
+        parts = {}
+        for side in (-1, 1):
+            Tj = sc.pipe_T_part(side)
+            Rj, pj = Tj[:3, :3], Tj[:3, 3]
+            phi = sc.ovality_angle if side < 0 else sc.ovality_angle_b
+            c, s = math.cos(phi), math.sin(phi)
+            ae, be = R * (1.0 + 0.5 * sc.ovality), R * (1.0 - 0.5 * sc.ovality)
+            # rays in the ellipse-normalised frame of the part: X / ae, Y / be
+            M = np.diag([1.0 / ae, 1.0 / be, 1.0]) @ np.array(
+                [[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ Rj.T
+            oe = M @ (o - pj)
+            if oe[0] ** 2 + oe[1] ** 2 <= 1.0:
+                raise ValueError('the camera centre is inside a pipe')
+            Dx = M[0, 0] * d[0] + M[0, 1] * d[1] + M[0, 2] * d[2]
+            Dy = M[1, 0] * d[0] + M[1, 1] * d[1] + M[1, 2] * d[2]
+            qa = Dx * Dx + Dy * Dy
+            qb = oe[0] * Dx + oe[1] * Dy
+            disc = qb * qb - qa * (oe[0] ** 2 + oe[1] ** 2 - 1.0)
+            hi = np.flatnonzero((disc > 0.0) & (qb < 0.0))
+            t = (-qb[hi] - np.sqrt(disc[hi])) / qa[hi]
+            dh = d[:, hi]
+            X = o[:, None] + t * dh
+            n = None
+            if sc.roughness > 0.0:
+                n = self._ellipse_normal(M, oe, Dx[hi], Dy[hi], t, Rj, phi, ae, be)
+                rate = np.minimum((dh * n).sum(0), -1e-6)
+                t0 = t
+                for _ in range(2):
+                    h, h_s, h_z = sc.surface_deviation(np.arctan2(X[1], X[0]), X[2])
+                    t = t0 + h / rate
+                    X = o[:, None] + t * dh
+                n = np.stack([n[0] + h_s * n[1], n[1] - h_s * n[0], n[2] - h_z])
+                n /= np.linalg.norm(n, axis=0)
+            half = np.full(t.size, 0.5 * sc.gap)
+            if sc.gap_variation > 0:
+                # gap(theta) only near the seam; cos(theta - a) from x, y without atan2
+                near = np.flatnonzero(np.abs(X[2]) < 0.5 * (sc.gap + sc.gap_variation))
+                xn, yn = X[0, near], X[1, near]
+                ca, sa = math.cos(sc.gap_angle), math.sin(sc.gap_angle)
+                half[near] = 0.5 * (sc.gap + sc.gap_variation * (xn * ca + yn * sa)
+                                    / np.hypot(xn, yn))
+            zs = side * X[2]
+            valid = (zs >= half) & (zs <= half + sc.length)
+            in_gap = np.abs(X[2]) < half
+            k = hi[in_gap]
+            gapP[:, k], gapT[k] = X[:, in_gap], t[in_gap]
+            groove[k] = True
+            take = valid & (t < best[hi])
+            k = hi[take]
+            best[k], P[:, k], owner[k] = t[take], X[:, take], side
+            parts[side] = (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take)
+        if sc.tacks:
+            dx, dy = d[0], d[1]
+            a = dx * dx + dy * dy
+            b = o[0] * dx + o[1] * dy
+            disc = b * b - a * (o[0] ** 2 + o[1] ** 2 - R * R)
+            hi = np.flatnonzero((disc > 0.0) & (b < 0.0))
+            t0 = (-b[hi] - np.sqrt(disc[hi])) / a[hi]
+            X = o[:, None] + t0 * d[:, hi]
+            # rays near a tack (its length and 6 mm of slack) go through the iteration
+            half_z = 0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap + 0.003
+            near = np.flatnonzero(np.abs(X[2]) < half_z)
+            th = np.arctan2(X[1, near], X[0, near])
+            close = np.zeros(near.size, dtype=bool)
+            for c in sc.tack_centres():
+                close |= np.abs(np.mod(th - c + np.pi, 2.0 * np.pi) - np.pi) \
+                    < (sc.tack_length + 0.006) / R
+            sel = near[close]
+            sub = hi[sel]
+            if sub.size:
+                ds, t0s, Xs = d[:, sub], t0[sel], X[:, sel]
+                rate = np.minimum((ds[0] * Xs[0] + ds[1] * Xs[1]) / R, -1e-6)
+                t = t0s
+                for _ in range(3):
+                    h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
+                    t = t0s + h / rate
+                    Xs = o[:, None] + t * ds
+                h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
+                rho = np.hypot(Xs[0], Xs[1])
+                nx, ny = Xs[0] / rho, Xs[1] / rho
+                n = np.stack([nx + h_s * ny, ny - h_s * nx, -h_z])
+                n /= np.linalg.norm(n, axis=0)
+                take = on & (t < best[sub])
+                ts = sub[take]
+                best[ts], P[:, ts], owner[ts] = t[take], Xs[:, take], 2
+                tack_n = (ts, n[:, take])
+        # normals of the winners only
+        Nrm = np.zeros((3, N))
+        for side, (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take) in parts.items():
+            won = owner[hi] == side
+            k = hi[won]
+            if n is not None:
+                Nrm[:, k] = n[:, won]
+            else:
+                Nrm[:, k] = self._ellipse_normal(M, oe, Dx[k], Dy[k], best[k], Rj, phi, ae, be)
+        if sc.tacks and sub.size:
+            ts, n = tack_n
+            won = owner[ts] == 2
+            Nrm[:, ts[won]] = n[:, won]
+        on_all = owner != 0
+        groove &= ~on_all
+        keep = np.flatnonzero(on_all | groove)
+        on_i = on_all[keep]
+        X = np.where(on_i, P[:, keep], gapP[:, keep])
+        n = np.where(on_i, Nrm[:, keep], np.nan)
+        t = np.where(on_i, best[keep], gapT[keep])
+        return cand[keep], t, (X[0], X[1], X[2]), (n[0], n[1], n[2]), groove[keep], on_i
+
+    @staticmethod
+    def _ellipse_normal(M, oe, Dx, Dy, t, Rj, phi, ae, be):
+        """Outward unit normals (3, n), pipe frame, of hits on a part's elliptic cylinder."""
+        ex, ey = (oe[0] + t * Dx) / ae, (oe[1] + t * Dy) / be     # (X / ae^2, Y / be^2)
+        c, s = math.cos(phi), math.sin(phi)
+        n = Rj @ np.stack([c * ex - s * ey, s * ex + c * ey, np.zeros_like(ex)])
+        return n / np.linalg.norm(n, axis=0)
+
+    def _supersample(self, g, pipe_T_c):
+        """Pixel-area integration at the pixels whose 3 x 3 neighbourhood changes state."""
+        state = g.pipe_mask.astype(np.uint8) + 2 * g.lit_mask + 4 * g.groove_mask
+        H, W = state.shape
+        pad = np.pad(state, 1, mode='edge')
+        edge = np.zeros((H, W), dtype=bool)
+        for dv in (-1, 0, 1):
+            for du in (-1, 0, 1):
+                if dv or du:
+                    edge |= pad[1 + dv:1 + dv + H, 1 + du:1 + du + W] != state
+        V, U = np.nonzero(edge)
+        if U.size == 0:
+            return
+        ns = self.optics.supersampling
+        off = (np.arange(ns) + 0.5) / ns - 0.5
+        ou, ov = np.meshgrid(off, off)
+        Us = (U[:, None] + ou.ravel()[None]).ravel()
+        Vs = (V[:, None] + ov.ravel()[None]).ravel()
+        tr = self._trace(pipe_T_c, self._pixel_rays(Us, Vs))
+        S = ns * ns
+        m = U.size * S
+        Up = np.full(m, np.nan)
+        shade = np.zeros(m)
+        amb = np.zeros(m)
+        lit_rays = tr['idx'][tr['lit']]
+        Up[lit_rays] = tr['Up'][tr['lit']]
+        shade[lit_rays] = tr['shade'][tr['lit']]
+        on = tr['idx'][tr['on_pipe']]
+        amb[on] = tr['amb'][tr['on_pipe']] if np.ndim(tr['amb']) else tr['amb']
+        flat = V * W + U
+        g.shading.reshape(-1)[flat] = shade.reshape(-1, S).mean(1)
+        g.ambient.reshape(-1)[flat] = amb.reshape(-1, S).mean(1)
+        lit = np.isfinite(Up)
+        g._cache['edges'] = (flat, np.flatnonzero(lit), Up[lit],
+                             shade[lit].astype(np.float32),
+                             amb.reshape(-1, S).mean(1).astype(np.float32), S)
+
+    # -- patterns --------------------------------------------------------------------------
+
+    def _emit(self, cs, phase_shift):
+        """Emitted light (0 .. 1) from cos / sin of the pattern phase, float32."""
+        rad = self.radiometry
+        A, B = self.pattern_set.amplitude_offset, self.pattern_set.amplitude
+        c, s = cs
+        # A + B cos(th - shift) = A + B (cos th cos shift + sin th sin shift)
+        v = c * np.float32(B * math.cos(phase_shift))
+        v += s * np.float32(B * math.sin(phase_shift))
+        v += np.float32(A)
+        if rad.projector_bits:
+            q = np.float32((1 << rad.projector_bits) - 1)
+            v = np.round(v * q) / q
+        if rad.gamma != 1.0:
+            v = np.clip(v, 0.0, 1.0)
+            if rad.gamma_compensation:
+                # the inverse-gamma lookup table the projector input goes through
+                q = np.float32((1 << rad.compensation_bits) - 1)
+                v = np.round(np.power(v, np.float32(1.0 / rad.gamma)) * q) / q
+            v = np.power(v, np.float32(rad.gamma))
+        return v
+
+    def _cos_sin(self, x, period_px):
+        rad = self.radiometry
+        if rad.pixelated_projector:
+            x = np.clip(np.round(x), 0, self.rig.projector.width - 1)
+        th = (2.0 * np.pi / period_px) * x
+        return np.cos(th).astype(np.float32), np.sin(th).astype(np.float32)
+
+    def _pattern_values(self, geom, period_px, phase_shift):
+        """Emitted light (0 .. 1) of one pattern at the lit pixels, float32 (n_lit,)."""
+        key = ('cs', float(period_px))
+        cs = geom._cache.get(key)
+        if cs is None:
+            cs = self._cos_sin(geom._U_lit, period_px)
+            geom._cache[key] = cs
+        return self._emit(cs, phase_shift)
+
+    def frame_time(self, pattern, start_time=0.0):
+        """Exposure time of a pattern's frame in its sequence: start + index / frame_rate."""
+        return start_time + pattern.index / self.radiometry.frame_rate
+
+    def signal(self, geom, pattern, time_s=None):
+        """The noise-free image under one pattern: DN on the 8-bit scale, float32, (H, W).
+
+        `time_s` (s) sets the ambient flicker phase (default `frame_time(pattern)`).
+        """
+        if not isinstance(pattern, Pattern):
+            raise TypeError(f'pattern must be a slvs_phase.patterns.Pattern, got {type(pattern)}')
+        if geom.shape != self.shape:
+            raise ValueError(f'geometry of shape {geom.shape} does not belong to this '
+                             f'renderer ({self.shape})')
+        rad = self.radiometry
+        base = geom._cache.get('ambient32')
+        if base is None:
+            base = geom.ambient.astype(np.float32)
+            geom._cache['ambient32'] = base
+        amb_k = 1.0
+        if rad.flicker_depth > 0.0:
+            amb_k = rad.ambient_factor(self.frame_time(pattern) if time_s is None else time_s)
+            sig = base * np.float32(amb_k)
+        else:
+            sig = base.copy()
+        flat = sig.reshape(-1)
+        flat[geom.lit_index] += geom._shade_lit * self._pattern_values(
+            geom, pattern.period_px, pattern.phase_shift)
+        edges = geom._cache.get('edges')
+        if edges is not None:
+            fl, lit_sub, U_sub, shade_sub, amb_px, S = edges
+            key = ('edge_cs', float(pattern.period_px))
+            cs = geom._cache.get(key)
+            if cs is None:
+                cs = self._cos_sin(U_sub, pattern.period_px)
+                geom._cache[key] = cs
+            acc = np.zeros(fl.size * S, dtype=np.float32)
+            acc[lit_sub] = shade_sub * self._emit(cs, pattern.phase_shift)
+            flat[fl] = acc.reshape(-1, S).mean(1) + amb_px * np.float32(amb_k)
+        if self.optics.aperture_m > 0.0:
+            sig = self._defocus(geom, sig)
+        return sig
+
+    def _defocus(self, geom, sig):
+        """Depth-dependent Gaussian blur (thin lens): blur levels mixed per pixel."""
+        mix = geom._cache.get('defocus')
+        if mix is None:
+            sigma = self.optics.blur_sigma_px(geom.depth, self.rig.camera.fx)
+            on = np.isfinite(sigma)
+            # background and groove: the largest blur of the surface within 3 sigma (the
+            # light of an edge spreads by the edge's own circle of confusion)
+            s0 = np.where(on, sigma, 0.0).astype(np.float32)
+            k = 2 * int(math.ceil(3.0 * float(s0.max()))) + 1
+            sigma = np.where(on, sigma, cv2.dilate(s0, np.ones((k, k), np.uint8)))
+            step = 0.5
+            top = int(math.ceil(float(sigma.max()) / step))
+            levels = [step * j for j in range(top + 1)]
+            # mix the two bracketing levels so that the variance is sigma^2 (the second
+            # moment of the blur exact; a mix of Gaussians, not one, between levels)
+            lo = np.minimum(np.floor(sigma / step).astype(np.int64), max(top - 1, 0))
+            s_lo, s_hi = step * lo, step * (lo + 1)
+            w = np.clip((sigma ** 2 - s_lo ** 2) / (s_hi ** 2 - s_lo ** 2), 0.0, 1.0)
+            w = w.astype(np.float32)
+            weights = []
+            for j in range(len(levels)):
+                wj = np.where(lo == j, 1.0 - w, 0.0) + np.where(lo + 1 == j, w, 0.0)
+                weights.append(wj.astype(np.float32))
+            mix = (levels, weights)
+            geom._cache['defocus'] = mix
+        levels, weights = mix
+        out = np.zeros_like(sig)
+        for s_px, wj in zip(levels, weights):
+            if not wj.any():
+                continue
+            b = sig if s_px == 0.0 else cv2.GaussianBlur(sig, (0, 0), s_px,
+                                                         borderType=cv2.BORDER_REPLICATE)
+            out += wj * b
+        return out
+
+    def frame(self, geom, pattern, rng=None, time_s=None):
+        """One camera image under `pattern` (a slvs_phase.patterns.Pattern), (H, W).
+
+        Parameters
+        ----------
+        geom : Geometry
+            From `geometry` of this renderer.
+        pattern : slvs_phase.patterns.Pattern
+            Any pattern (period, phase shift); amplitudes come from the renderer's set.
+        rng : numpy.random.Generator, optional
+            Noise source (a fresh unseeded one when None and noise is on).
+        time_s : float, optional
+            Exposure time, s (the ambient flicker's phase; default `frame_time(pattern)`).
+
+        Returns
+        -------
+        ndarray, uint8 (8-bit) or uint16 (12-bit), shape (H, W)
+        """
+        sig = self.signal(geom, pattern, time_s)
+        rad, noise = self.radiometry, self.noise
+        scale = np.float32(rad.full_scale / 255.0)
+        if noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0):
+            if rng is None:
+                rng = np.random.default_rng()
+            var = sig * np.float32(rad.gain * noise.shot_factor)
+            var += np.float32(noise.read_noise_dn ** 2)
+            np.sqrt(var, out=var)
+            var *= standard_normal(rng, sig.shape)
+            sig += var
+        sig += np.float32(rad.black_level_dn + 0.5 / scale)
+        sig *= scale
+        np.clip(sig, 0.0, rad.full_scale, out=sig)
+        return np.floor(sig, out=sig).astype(rad.dtype)
+
+    def frames(self, geom, rng=None, start_time=0.0):
+        """The image stack of the whole pattern set, (count, H, W) uint8 / uint16.
+
+        Frame k is exposed at start_time + k / frame_rate (s; the ambient flicker).
+        """
+        H, W = self.shape
+        out = np.empty((self.pattern_set.count, H, W), dtype=self.radiometry.dtype)
+        for p in self.pattern_set.patterns():
+            out[p.index] = self.frame(geom, p, rng, self.frame_time(p, start_time))
+        return out
+
+    def render(self, c_T_pipe, rng=None):
+        """Geometry and frames of one pose: (Geometry, (count, H, W) images)."""
+        g = self.geometry(c_T_pipe)
+        return g, self.frames(g, rng)
+
+
+def _ggx_lobe(n, to_light, v, alpha, f0):
+    """Cook-Torrance GGX specular term pi D G F / (4 cos_o) (dimensionless), per point.
+
+    n, to_light: unit normal and unit direction to the light; v: direction to the camera (any
+    length); tuples of arrays. Zero where the light or the camera is behind the surface.
+    """
+    nx, ny, nz = n
+    lx, ly, lz = to_light
+    vn = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    vx, vy, vz = v[0] / vn, v[1] / vn, v[2] / vn
+    hx, hy, hz = lx + vx, ly + vy, lz + vz
+    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+    hx, hy, hz = hx / hn, hy / hn, hz / hn
+    cos_i = nx * lx + ny * ly + nz * lz
+    cos_o = nx * vx + ny * vy + nz * vz
+    cos_h = nx * hx + ny * hy + nz * hz
+    cos_d = lx * hx + ly * hy + lz * hz
+    a2 = alpha * alpha
+    den = cos_h * cos_h * (a2 - 1.0) + 1.0
+    D = a2 / (np.pi * den * den)
+
+    def g1(c):
+        c = np.clip(c, 1e-6, 1.0)
+        return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
+
+    F = f0 + (1.0 - f0) * (1.0 - np.clip(cos_d, 0.0, 1.0)) ** 5
+    out = np.pi * D * g1(cos_i) * g1(cos_o) * F / (4.0 * np.clip(cos_o, 1e-3, None))
+    return np.where((cos_i > 0.0) & (cos_o > 0.0), out, 0.0)
