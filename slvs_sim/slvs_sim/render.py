@@ -493,13 +493,23 @@ class Renderer:
         shade = k * rad.projector_dn * np.clip(cos_i, 0.0, None) * falloff
         amb = k * rad.ambient_dn
         if not sc.uniform_albedo:
-            alb = sc.albedo(np.arctan2(y, x), z)
+            # albedo only on the surface (the maps use shade where lit, amb on the pipe)
+            on = np.flatnonzero(on_pipe)
+            alb = np.ones_like(z)
+            alb[on] = sc.albedo(np.arctan2(y[on], x[on]), z[on])
             shade = shade * alb
             amb = amb * alb
         if rad.specular_weight > 0.0:
-            shade = shade + k * rad.specular_weight * rad.projector_dn * falloff * _ggx_lobe(
-                (nx, ny, nz), (lx / dist, ly / dist, lz / dist),
-                (o[0] - x, o[1] - y, o[2] - z), rad.specular_roughness, rad.fresnel_f0)
+            # the lobe only where the shading is used (lit)
+            li = np.flatnonzero(lit)
+            fl = falloff[li] if np.ndim(falloff) else falloff
+            dl = dist[li]
+            spec = np.zeros_like(shade)
+            spec[li] = k * rad.specular_weight * rad.projector_dn * fl * _ggx_lobe(
+                (nx[li], ny[li], nz[li]), (lx[li] / dl, ly[li] / dl, lz[li] / dl),
+                (o[0] - x[li], o[1] - y[li], o[2] - z[li]), rad.specular_roughness,
+                rad.fresnel_f0)
+            shade = shade + spec
         return {'idx': idx, 'lit': lit, 'on_pipe': on_pipe, 'in_groove': in_groove,
                 'Up': Up, 'Vp': Vp, 't': t, 'z': z, 'shade': shade, 'amb': amb}
 

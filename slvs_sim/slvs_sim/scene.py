@@ -411,10 +411,10 @@ class PipeScene:
             n_z = int(math.ceil(2.0 * z_max / step)) + 2
             s = np.arange(n_s + 1) * (2.0 * math.pi * self.radius / n_s)
             zz = -z_max + np.arange(n_z) * step
-            f = np.zeros((n_s + 1, n_z))
-            for (ks, kz), ph in zip(k, phase):
-                f += np.cos(ks * s[:, None] + ph) * np.cos(kz * zz[None]) \
-                    - np.sin(ks * s[:, None] + ph) * np.sin(kz * zz[None])
+            # sum_w cos(ks s + ph + kz z) = C_s C_z^T - S_s S_z^T: two matrix products
+            a_s = s[:, None] * k[None, :, 0] + phase[None]          # (n_s + 1, waves)
+            a_z = zz[:, None] * k[None, :, 1]                       # (n_z, waves)
+            f = np.cos(a_s) @ np.cos(a_z).T - np.sin(a_s) @ np.sin(a_z).T
             f *= math.sqrt(2.0 / _ROUGHNESS_WAVES)
             tab = (np.exp(self.albedo_variation * f), n_s, z_max)
             self._albedo_grid = tab
@@ -437,10 +437,18 @@ class PipeScene:
         k, phase, marks = self._albedo_waves()
         if self.albedo_variation > 0.0:
             out *= self._albedo_field(theta, z)
+        theta, z = np.broadcast_arrays(theta, z)
         for th0, z0 in marks:
-            ds = self.radius * (np.mod(theta - th0 + np.pi, 2.0 * np.pi) - np.pi)
-            r2 = (ds / (0.5 * self.ink_width)) ** 2 + ((z - z0) / (1.5 * self.ink_width)) ** 2
-            out = np.where(r2 < 1.0, out * self.ink_albedo, out)
+            # a mark is an ellipse 1.5 ink_width long along z: test only the points in
+            # its z band (the same formula on fewer points)
+            near = np.flatnonzero(np.abs(z - z0) < 1.5 * self.ink_width)
+            if near.size == 0:
+                continue
+            th, zn = theta.reshape(-1)[near], z.reshape(-1)[near]
+            ds = self.radius * (np.mod(th - th0 + np.pi, 2.0 * np.pi) - np.pi)
+            r2 = (ds / (0.5 * self.ink_width)) ** 2 + ((zn - z0) / (1.5 * self.ink_width)) ** 2
+            flat = out.reshape(-1)
+            flat[near] = np.where(r2 < 1.0, flat[near] * self.ink_albedo, flat[near])
         return out
 
 
