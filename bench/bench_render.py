@@ -125,9 +125,11 @@ def main():
             t_rgeom = best(lambda: rr.geometry(c_T_pipe), repeat)
             gr = rr.geometry(c_T_pipe)
             t_rframes = best(lambda: rr.frames(gr, rng), repeat)
-            print(f'  realistic world: geometry {t_rgeom:8.1f} ({t_rgeom / t_geom:4.1f} x ideal)'
-                  f'   frames {t_rframes:8.1f} ({t_rframes / t_frames:4.1f} x ideal)   '
-                  f'per frame {t_rframes / ps.count:6.2f} (ideal {t_frames / ps.count:.2f})')
+            print(f'  ideal vs realistic world (goal: realistic <= 2 x ideal):')
+            print(f'    geometry pass   ideal {t_geom:8.1f}   realistic {t_rgeom:8.1f}   '
+                  f'{t_rgeom / t_geom:4.1f} x ideal')
+            print(f'    per frame       ideal {t_frames / ps.count:8.2f}   realistic '
+                  f'{t_rframes / ps.count:8.2f}   {t_rframes / t_frames:4.1f} x ideal')
 
 
 if __name__ == '__main__':
