@@ -25,7 +25,9 @@ def twist_run(tmp_path):
     run = SimRun('sim_twist', tmp_path / 'twist', n_points=1, seed=3, camera_binning=4,
                  log=lambda *a, **k: None,
                  overrides={'servo_controller': {'capture_timeout': CAPTURE_TIMEOUT,
-                                                 'max_lost_features': 1}})
+                                                 'max_lost_features': 1,
+                                                 # no idle heartbeat: the bag test counts
+                                                 'status_period': 0.0}})
     run.start()
     try:
         run.teach()
@@ -60,7 +62,10 @@ def test_one_path_point_converges(twist_run, tmp_path):
         rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
         # the goal's last status, then stop recording
         status.wait_for(lambda m: m.state == ServoStatus.CONVERGED, 10.0)
-        wait_until(lambda: rec_node.counts['/slvs/servo/status'] >= len(status.messages),
+        status.wait_for(lambda m: m.state == ServoStatus.IDLE and 'converged' in m.message,
+                        10.0)
+        # + 1: the recorder (transient local) also got the latched status it joined on
+        wait_until(lambda: rec_node.counts['/slvs/servo/status'] >= len(status.messages) + 1,
                    30.0, what='the recorder to catch up with the status probe')
     finally:
         rec_node.close()
@@ -74,11 +79,19 @@ def test_one_path_point_converges(twist_run, tmp_path):
             assert c.msgtype == ty and c.msgdef.data.strip() and c.digest.startswith('RIHS01_')
             assert c.msgcount > 0, t
         got = [bytes(d) for c, _, d in r.messages([conns['/slvs/servo/status']])]
-    # every status message the probe saw, in order, is in the bag (compared as plain data:
-    # the status carries NaN errors before the first iteration)
+    # every status message of the goal the probe saw, in order, is in the bag (compared as
+    # plain data). The goal's window: from 'goal accepted' to the IDLE after it; before it
+    # the two subscriptions differ on purpose: the status is latched (the recorder, transient
+    # local, got the last one on joining; the probe is volatile).
     from slvs_bringup.graph import message_to_plain
-    assert [message_to_plain(deserialize_message(d, ServoStatus)) for d in got] == \
-        [message_to_plain(m) for m in status.messages]
+
+    def goal_window(msgs):
+        plain = [message_to_plain(m) for m in msgs]
+        start = next(i for i, m in enumerate(plain) if m['message'] == 'goal accepted')
+        end = next(i for i in range(start, len(plain)) if plain[i]['state'] == ServoStatus.IDLE)
+        return plain[start:end + 1]
+    assert goal_window([deserialize_message(d, ServoStatus) for d in got]) == \
+        goal_window(status.messages)
     assert ServoStatus.CONVERGED in [deserialize_message(d, ServoStatus).state for d in got]
     assert rec['converged'], rec['message']
     assert store.done_indices() == [0]

@@ -25,6 +25,8 @@ from slvs_servo.interaction import (DegenerateFeaturesError, interaction_matrix,
                                     MAX_CONDITION, MIN_AXIS_COS_Y, MIN_SEAM_DEPTH,
                                     pseudo_inverse)
 
+#: The paper's constant gain lambda, 1/s.
+DEFAULT_GAIN = 0.5
 #: Welding-friendly speed limits: 20 mm/s and 5 deg/s.
 DEFAULT_MAX_LINEAR_SPEED = 0.020
 DEFAULT_MAX_ANGULAR_SPEED = math.radians(5.0)
@@ -180,7 +182,7 @@ class ControlLaw:
     """
 
     interaction: InteractionChoice = InteractionChoice.CURRENT
-    gain: Callable[[float], float] = field(default_factory=lambda: ConstantGain(0.5))
+    gain: Callable[[float], float] = field(default_factory=lambda: ConstantGain(DEFAULT_GAIN))
     max_linear_speed: float = DEFAULT_MAX_LINEAR_SPEED
     max_angular_speed: float = DEFAULT_MAX_ANGULAR_SPEED
     max_linear_acceleration: float = math.inf
@@ -361,7 +363,9 @@ class ServoSession:
         self.criteria = criteria if criteria is not None else StopCriteria()
         self.s_star = F.as_features(s_star, 'desired features')
         self.iteration = 0
-        self.history = []          # normalised error of every valid feature set
+        # O(1) state: the previous and the smallest normalised error (no per-iteration list)
+        self._previous = None
+        self._best = math.inf
         self._lost = 0
         self._growing = 0
         self._last_twist = np.zeros(6)
@@ -408,9 +412,11 @@ class ServoSession:
         self._lost = 0
         crit = self.criteria
         err = crit.normalised_error(s_arr, self.s_star)
-        best = min(self.history) if self.history else math.inf
-        self._growing = self._growing + 1 if self.history and err > self.history[-1] else 0
-        self.history.append(err)
+        best = self._best
+        self._growing = self._growing + 1 if self._previous is not None \
+            and err > self._previous else 0
+        self._previous = err
+        self._best = min(best, err)
         e = s_arr - self.s_star
         pe, ae = F.position_error(s_arr, self.s_star), F.angle_error(s_arr, self.s_star)
         if crit.converged(s_arr, self.s_star):

@@ -33,16 +33,17 @@ class AdaptiveGain:
     Attributes
     ----------
     at_zero : float
-        l0, the gain at zero error, 1/s.
+        l0, the gain at zero error, 1/s (default 1.0, the servo controller's).
     at_infinity : float
-        linf, the gain for very large errors, 1/s (0 < linf <= l0).
+        linf, the gain for very large errors, 1/s (0 < linf <= l0; default 0.3).
     slope_at_zero : float
-        l0', minus the slope of lambda at zero error, 1/s per unit of |e| (>= 0).
+        l0', minus the slope of lambda at zero error, 1/s per unit of |e| (>= 0;
+        default 5.0).
     """
 
-    at_zero: float
-    at_infinity: float
-    slope_at_zero: float
+    at_zero: float = 1.0
+    at_infinity: float = 0.3
+    slope_at_zero: float = 5.0
 
     def __post_init__(self):
         vals = (self.at_zero, self.at_infinity, self.slope_at_zero)

@@ -69,6 +69,7 @@ class FakeRig:
         self.twists = []
         self.times = []
         self.captures = 0
+        self.mutate = None           # callable(msg) changing each published feature set
         node = peer.node
         self.pub = node.create_publisher(ServoFeatures, 'features', 10)
         self.sub = node.create_subscription(Twist, 'cmd_vel', self._on_twist, 100)
@@ -118,6 +119,8 @@ class FakeRig:
             seconds=self.stamp_age)
         msg = _features_msg(self.features(at_rest), stamp.to_msg(), self.valid,
                             '' if self.valid else 'axis fit failed')
+        if self.mutate is not None:
+            self.mutate(msg)
         if self.latency > 0.0:   # a slow pipeline: stamped at the capture, published later
             threading.Timer(self.latency, self.pub.publish, (msg,)).start()
         else:
@@ -148,8 +151,40 @@ def _goal(desired=S_STAR, **kw):
     return goal
 
 
-def _send(peer, goal, feedback=None, timeout=20.0):
-    client = ActionClient(peer.node, ServoTo, 'servo/servo_to')
+class _LockedActionClient(ActionClient):
+    """rclpy's ActionClient without its send/response race.
+
+    rclpy (Jazzy) registers a request's future only after sending the request: when the
+    executor thread takes the response in between (a loaded machine, a fast server), the
+    response is dropped ('Ignoring unexpected goal response') and the future never
+    completes. One lock around sending and taking closes the window.
+    """
+
+    def __init__(self, *args, **kwargs):
+        self._race_lock = threading.RLock()
+        super().__init__(*args, **kwargs)
+
+    def send_goal_async(self, *args, **kwargs):
+        with self._race_lock:
+            return super().send_goal_async(*args, **kwargs)
+
+    def _cancel_goal_async(self, *args, **kwargs):
+        with self._race_lock:
+            return super()._cancel_goal_async(*args, **kwargs)
+
+    def _get_result_async(self, *args, **kwargs):
+        with self._race_lock:
+            return super()._get_result_async(*args, **kwargs)
+
+    async def execute(self, taken_data):
+        with self._race_lock:
+            return await super().execute(taken_data)
+
+
+def _send(peer, goal, feedback=None, timeout=20.0, client=None):
+    """Send `goal` (through `client`, or a new client); returns (client, accepted handle)."""
+    if client is None:
+        client = _LockedActionClient(peer.node, ServoTo, 'servo/servo_to')
     assert client.wait_for_server(timeout_sec=timeout), 'servo/servo_to not available'
     handle = peer.wait_future(client.send_goal_async(goal, feedback_callback=feedback),
                               timeout, 'goal acceptance')
@@ -316,3 +351,199 @@ def test_ctrl_c_during_a_goal_exits_cleanly(peer):
         wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0, what='a non-zero twist')
         # the execute callback blocks a pool thread: shutdown must release it
         assert node.stop() == 0
+
+
+# -- issue 17: bad stamps, bad goals, latched status, memory ---------------------------------
+
+def _far_future(msg):
+    msg.header.stamp.sec += 3600
+
+
+def _nanosec_overflow(msg):
+    msg.header.stamp.nanosec = 4294967295
+
+
+def _negative_sec(msg):
+    msg.header.stamp.sec = -1
+
+
+@pytest.mark.process
+def test_bad_stamps_never_move_never_crash_and_later_goals_work(peer):
+    """One far-future / nanosec-overflow / sec = -1 stamp per goal: no motion, no exit."""
+    rig, client = FakeRig(peer, S_0), None
+    # capture_timeout: the valid goal at the end must not time out under load
+    params = dict(FAST, max_lost_features=2, capture_timeout=3.0)
+    with TopicProbe(ServoStatus, 'servo/status', peer=peer) as status, \
+            NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
+        for mutate in (_far_future, _nanosec_overflow, _negative_sec):
+            rig.mutate = mutate
+            n = len(rig.twists)
+            client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+            result = peer.wait_future(handle.get_result_async(), 30.0, 'the result').result
+            assert not result.converged and 'no features within capture_timeout' in \
+                result.message, (mutate.__name__, result.message)
+            assert all(not np.any(t) for t in rig.twists[n:]), mutate.__name__
+            assert node.alive(), node.output()[-3000:]
+        # the rejections were counted and logged once per burst, with the reason
+        out = node.output()
+        assert 'in the future' in out and 'nanosec = 4294967295' in out and 'negative' in out
+        status.wait_for(lambda m: m.rejected_features >= 6, 10.0)
+        # the controller still serves goals
+        rig.mutate = None
+        client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+        result = peer.wait_future(handle.get_result_async(), 60.0, 'the good result').result
+        assert result.converged, result.message
+        assert node.stop() == 0
+
+
+@pytest.mark.process
+def test_continuous_mode_holds_still_on_one_future_stamp_then_serves_the_next_goal(peer):
+    rig, client = FakeRig(peer, S_0), None
+    params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000,
+                  feature_max_age=0.3, max_lost_features=2)
+    with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
+        client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+        rig.mutate = _far_future
+        rig.publish()
+        try:
+            result = peer.wait_future(handle.get_result_async(), 30.0, 'the result').result
+        except Exception:
+            print('NODE OUTPUT', node.output())
+            raise
+        # held still; the normal stale stop counted the lost sets and aborted
+        assert not result.converged and 'no new features' in result.message
+        assert not any(np.any(t) for t in rig.twists)
+        for mutate in (_nanosec_overflow, _negative_sec):
+            client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+            rig.mutate = mutate
+            rig.publish()
+            try:
+                result = peer.wait_future(handle.get_result_async(), 30.0, 'the result').result
+            except Exception:
+                print('NODE OUTPUT', node.output())
+                raise
+            assert 'no new features' in result.message and node.alive()
+        assert not any(np.any(t) for t in rig.twists)
+        # a valid stream moves again
+        rig.mutate = None
+        client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+        for _ in range(3):
+            rig.publish()
+        wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0, what='a non-zero twist')
+        peer.wait_future(handle.cancel_goal_async(), 10.0, 'the cancel response')
+        assert node.stop() == 0
+
+
+@pytest.mark.process
+def test_bad_goals_and_teach_say_why_status_is_latched_with_a_heartbeat(peer):
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                         reliability=ReliabilityPolicy.RELIABLE)
+    params = dict(FAST, status_period=3600.0)
+    client = None
+    with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
+        teach = peer.node.create_client(TeachFeatures, 'servo/teach')
+        assert teach.wait_for_service(timeout_sec=20.0)
+        # a late joiner gets the last status at once (no heartbeat within the hour)
+        with TopicProbe(ServoStatus, 'servo/status', qos=latched, peer=peer) as late:
+            first = late.wait_for(timeout=10.0, what='the latched status')
+            assert first.state == ServoStatus.IDLE and first.message == 'ready'
+            assert first.position_error == ServoStatus.UNKNOWN_ERROR
+        # goals with NaN / absurd values are aborted with a reason the client reads
+        for kw, text in (({'position_tolerance': math.nan}, 'position_tolerance'),
+                         ({'angle_tolerance': -1.0}, 'angle_tolerance'),
+                         ({'max_iterations': 4294967295}, 'max_iterations'),
+                         ({'desired': [1e30, 0.0, 0.45, 0.8, 1.0]}, 'working volume')):
+            desired = kw.pop('desired', S_STAR)
+            client, handle = _send(peer, _goal(desired, **kw), timeout=60.0, client=client)
+            res = peer.wait_future(handle.get_result_async(), 20.0, 'the refusal')
+            assert res.status == 6  # GoalStatus.STATUS_ABORTED
+            assert res.result.message.startswith('goal refused') and text in \
+                res.result.message, res.result.message
+        # teach refuses absurd features; what it stores carries stamps
+        resp = peer.call(teach, TeachFeatures.Request(from_current=False, features=_features_msg(
+            [1e30, 0.0, 0.45, 0.8, 1.0], rclpy.time.Time().to_msg())), 20.0)
+        assert not resp.success and 'working volume' in resp.message
+        resp = peer.call(teach, TeachFeatures.Request(from_current=False, features=_features_msg(
+            S_STAR, rclpy.time.Time().to_msg())), 20.0)
+        assert resp.success
+        for stamp in (resp.features.header.stamp, resp.features.axis_stamp,
+                      resp.features.seam_stamp):
+            assert stamp.sec > 0
+        rig = FakeRig(peer, S_0)
+        msg = _features_msg(S_0, peer.node.get_clock().now().to_msg())
+        msg.axis_stamp.sec, msg.axis_stamp.nanosec = 1234, 5
+        msg.seam_stamp.sec, msg.seam_stamp.nanosec = 1234, 6
+        rig.pub.publish(msg)
+        resp = wait_until(lambda: (lambda r: r if r.success else None)(peer.call(
+            teach, TeachFeatures.Request(from_current=True))), 10.0, what='teach from current')
+        assert (resp.features.axis_stamp.sec, resp.features.axis_stamp.nanosec) == (1234, 5)
+        assert (resp.features.seam_stamp.sec, resp.features.seam_stamp.nanosec) == (1234, 6)
+        assert resp.features.header.stamp == msg.header.stamp
+        # the first status after a goal carries a defined error, not NaN
+        with TopicProbe(ServoStatus, 'servo/status', peer=peer) as status:
+            client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+            accepted = status.wait_for(lambda m: m.message == 'goal accepted', 10.0)
+            assert accepted.position_error == ServoStatus.UNKNOWN_ERROR
+            assert accepted.angle_error == ServoStatus.UNKNOWN_ERROR
+            peer.wait_future(handle.cancel_goal_async(), 10.0, 'the cancel response')
+            peer.wait_future(handle.get_result_async(), 10.0, 'the canceled result')
+        # a heartbeat while idle, once status_period is short
+        setp = peer.node.create_client(SetParameters, 'servo_controller/set_parameters')
+        req = SetParameters.Request(parameters=[ParameterMsg(
+            name='status_period', value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                       double_value=0.2))])
+        assert peer.call(setp, req, 20.0).results[0].successful
+        with TopicProbe(ServoStatus, 'servo/status', peer=peer) as beats:
+            got = beats.wait_count(3, 10.0)
+            assert all(m.state == ServoStatus.IDLE for m in got)
+            assert len({(m.header.stamp.sec, m.header.stamp.nanosec) for m in got}) == 3
+        assert node.stop() == 0
+
+
+def test_state_values_and_defaults_match_the_messages_and_parameters():
+    from slvs_servo.nodes.servo_controller import PARAMETERS, ServoController
+    from slvs_servo.sequencer import ServoParams, ServoState
+    for s in ServoState:
+        assert getattr(ServoStatus, s.name) == s.value
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--disable-rosout-logs'])
+    try:
+        node = ServoController(context=ctx)
+        try:
+            defaults = ServoParams()
+            for name in PARAMETERS:
+                assert node.get_parameter(name).value == getattr(defaults, name), name
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.mark.process
+def test_finished_goals_are_not_kept_for_ever(monkeypatch):
+    """The soak grew ~37 KB per goal: rclpy kept every result for 900 s. Now RESULT_TIMEOUT."""
+    import slvs_servo.nodes.servo_controller as sc
+    monkeypatch.setattr(sc, 'RESULT_TIMEOUT', 1.0)
+    p = RosPeer('servo_memory_peer', threads=3)
+    node = sc.ServoController(context=p.context)
+    p.executor.add_node(node)
+    try:
+        client = _LockedActionClient(p.node, ServoTo, 'servo/servo_to')
+        assert client.wait_for_server(timeout_sec=20.0)
+        for _ in range(40):      # refused at once: the cheapest full goal round trip
+            handle = p.wait_future(client.send_goal_async(_goal(position_tolerance=math.nan)),
+                                   20.0, 'acceptance')
+            res = p.wait_future(handle.get_result_async(), 20.0, 'the result')
+            assert 'position_tolerance' in res.result.message
+        assert node._goal is None and not node._seq.busy
+        wait_until(lambda: len(node._action._goal_handles) <= 3, 20.0,
+                   what='the action server to drop expired goals')
+        assert len(node._action._result_futures) <= 3
+        assert not node._capture._pending_requests
+    finally:
+        p.executor.remove_node(node)
+        node.destroy_node()
+        p.close()

@@ -3,27 +3,32 @@
 Interfaces (namespace /slvs, docs/CONVENTIONS.md):
 - subscribes `features` (slvs_msgs/ServoFeatures);
 - publishes `cmd_vel` (geometry_msgs/Twist, camera velocity in the camera optical frame)
-  and `servo/status` (slvs_msgs/ServoStatus) on every change and iteration;
-- action server `servo/servo_to` (slvs_msgs/action/ServoTo), one goal at a time;
+  and `servo/status` (slvs_msgs/ServoStatus, reliable, transient local, depth 1: a late
+  joiner gets the last status) on every change and iteration, and every `status_period`
+  while idle;
+- action server `servo/servo_to` (slvs_msgs/action/ServoTo), one goal at a time; a goal
+  with bad tolerances, iteration limit or desired features is accepted and aborted at once
+  with the reason in the result's `message`;
 - service `servo/teach` (slvs_msgs/srv/TeachFeatures): store s*;
 - client `capture` (slvs_msgs/srv/Capture, the trigger driver) in step mode.
 
-Step mode (the paper's): capture, wait for features stamped after the stop, move for
-`step_time` at the law's twist, publish zero, wait `settle_time`, capture again. Continuous
-mode: one iteration per new valid feature set. While moving, the twist is republished at
-`republish_rate` (downstream stops after 0.1 s without a Twist) and a zero Twist goes out at
-every stop, cancel, abort and shutdown. A non-zero twist only ever comes from a valid
-feature set whose stamp is newer than the last stop (step mode) and younger than
-`feature_max_age`.
+The sequencing (step and continuous mode, timeouts, what may move the robot) is the pure
+`slvs_servo.sequencer.Sequencer`; this node converts messages to its events, calls it under
+one lock, and carries out the actions it returns (publish, call the capture service, settle
+the action). Time is the node clock's, in int nanoseconds. A tick timer at `republish_rate`
+and a one-shot wake timer at `Sequencer.next_deadline()` (the exact end of a step-mode move
+or settle) drive it. No exception escapes a callback: one that would is logged, the robot
+gets a zero twist and an active goal aborts with the reason.
 
-The law itself (slvs_servo.control) is pure; this node converts, times and publishes. It
-does no heavy work (a 5 x 6 pseudo-inverse per iteration), so its callbacks run on the
-executor. The action's execute callback waits for the goal's end: under a
-MultiThreadedExecutor (what `main` uses; compose it in one with >= 2 threads) it blocks one
-pool thread on an Event; under a single-threaded executor it falls back to awaiting an rclpy
-Future, which works but keeps that executor polling. One lock guards the goal state.
+The action's execute callback waits for the goal's end: under a MultiThreadedExecutor (what
+`main` uses; compose it in one with >= 2 threads) it blocks one pool thread on an Event;
+under a single-threaded executor it falls back to awaiting an rclpy Future, which works but
+keeps that executor polling. Finished goals are kept by the action server for
+`RESULT_TIMEOUT` s (rclpy's default is 900 s, which grew the process by every goal of the
+last 15 minutes).
 """
 
+import functools
 import math
 import threading
 
@@ -34,21 +39,23 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rclpy.time import Time
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
-from slvs_servo.control import (ControlLaw, InteractionChoice, ServoSession, SessionState,
-                                StopCriteria)
-from slvs_servo.features import as_features
-from slvs_servo.gains import AdaptiveGain, ConstantGain
-from slvs_servo.interaction import check_features, DegenerateFeaturesError
+from slvs_servo.control import InteractionChoice
+from slvs_servo.sequencer import (Command, FeatureSet, Feedback, Finish, Log, MODES,
+                                  ns_to_stamp, RequestCapture, Sequencer, ServoParams,
+                                  Status, Stop)
 
-MODES = ('step', 'continuous')
+#: How long the action server keeps a finished goal's result, s.
+RESULT_TIMEOUT = 30.0
+#: servo/status: reliable, transient local, the last message only (ROS 1 "latched").
+STATUS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def features_to_array(msg):
@@ -56,20 +63,37 @@ def features_to_array(msg):
     return np.array([msg.x_o, msg.y_s, msg.z_o, msg.u, msg.w], dtype=np.float64)
 
 
+def feature_set_from_msg(msg):
+    """A sequencer FeatureSet of a ServoFeatures message (invalid stamps kept as problems)."""
+    return FeatureSet.from_parts(features_to_array(msg),
+                                 (msg.header.stamp.sec, msg.header.stamp.nanosec),
+                                 msg.valid, msg.reason,
+                                 (msg.axis_stamp.sec, msg.axis_stamp.nanosec),
+                                 (msg.seam_stamp.sec, msg.seam_stamp.nanosec), source=msg)
+
+
 def twist_to_msg(twist):
+    """Convert a (6,) twist [v (m/s), omega (rad/s)] to a geometry_msgs/Twist."""
     msg = Twist()
     msg.linear.x, msg.linear.y, msg.linear.z = (float(v) for v in twist[:3])
     msg.angular.x, msg.angular.y, msg.angular.z = (float(v) for v in twist[3:])
     return msg
 
 
-def _locked(method):
-    """Run a callback under the node's lock (the action runs on another thread)."""
+def _stamp_msg(msg, ns):
+    msg.sec, msg.nanosec = ns_to_stamp(ns)
+    return msg
+
+
+def _guarded(method):
+    """Run a callback under the node's lock; an exception stops the robot, never the node."""
+    @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
         with self._lock:
-            return method(self, *args, **kwargs)
-    wrapper.__name__ = method.__name__
-    wrapper.__doc__ = method.__doc__
+            try:
+                return method(self, *args, **kwargs)
+            except Exception as exc:  # noqa: B902 - a callback must never kill the node
+                self._internal_error(method.__name__, exc)
     return wrapper
 
 
@@ -81,76 +105,59 @@ def _range_i(lo, hi):
     return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
 
 
-# name: (default, description, float range, int range, read_only)
+#: The defaults of every parameter (one home: slvs_servo.sequencer.ServoParams).
+_D = ServoParams()
+# name: (description, float range, int range, read_only)
 PARAMETERS = {
-    'mode': ('step', "'step' (move step_time, stop, capture, as in the paper) or "
+    'mode': ("'step' (move step_time, stop, capture, as in the paper) or "
              "'continuous' (one iteration per new valid feature set)", None, None, False),
-    'interaction': ('mean', 'where L is evaluated: current (L(s)), desired (L(s*)), mean '
+    'interaction': ('where L is evaluated: current (L(s)), desired (L(s*)), mean '
                     '((L(s) + L(s*)) / 2) or mean_features (L((s + s*) / 2))',
                     None, None, False),
-    'gain': (0.5, 'constant gain lambda, 1/s (used when adaptive_gain is false)',
+    'gain': ('constant gain lambda, 1/s (used when adaptive_gain is false)',
              (1e-3, 100.0), None, False),
-    'adaptive_gain': (False, "ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf))"
+    'adaptive_gain': ("ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf))"
                       ' + linf instead of the constant gain', None, None, False),
-    'gain_at_zero': (1.0, 'adaptive gain l0 at zero error, 1/s', (1e-3, 100.0), None, False),
-    'gain_at_infinity': (0.3, 'adaptive gain linf for large errors, 1/s (<= gain_at_zero)',
+    'gain_at_zero': ('adaptive gain l0 at zero error, 1/s', (1e-3, 100.0), None, False),
+    'gain_at_infinity': ('adaptive gain linf for large errors, 1/s (<= gain_at_zero)',
                          (1e-3, 100.0), None, False),
-    'gain_slope_at_zero': (5.0, "adaptive gain l0', minus its slope at zero error",
+    'gain_slope_at_zero': ("adaptive gain l0', minus its slope at zero error",
                            (0.0, 1e4), None, False),
-    'max_linear_speed': (0.020, '|v| limit, m/s (the whole twist is scaled)',
+    'max_linear_speed': ('|v| limit, m/s (the whole twist is scaled)',
                          (1e-5, 1.0), None, False),
-    'max_angular_speed': (math.radians(5.0), '|omega| limit, rad/s (the whole twist is '
+    'max_angular_speed': ('|omega| limit, rad/s (the whole twist is '
                           'scaled)', (1e-5, math.pi), None, False),
-    'max_linear_acceleration': (0.1, 'limit on the change of v between commands, m/s^2 '
+    'max_linear_acceleration': ('limit on the change of v between commands, m/s^2 '
                                 '(0: none)', (0.0, 100.0), None, False),
-    'max_angular_acceleration': (0.5, 'limit on the change of omega between commands, '
+    'max_angular_acceleration': ('limit on the change of omega between commands, '
                                  'rad/s^2 (0: none)', (0.0, 100.0), None, False),
-    'position_tolerance': (1e-5, 'converged when max(|e_x|, |e_y|, |e_z|) is below, m '
+    'position_tolerance': ('converged when max(|e_x|, |e_y|, |e_z|) is below, m '
                            '(goal may override)', (1e-9, 0.1), None, False),
-    'angle_tolerance': (math.radians(0.01), 'converged when the axis direction error is '
+    'angle_tolerance': ('converged when the axis direction error is '
                         'below, rad (goal may override)', (1e-9, 0.5), None, False),
-    'max_iterations': (200, 'abort after this many moves (goal may override)', None,
+    'max_iterations': ('abort after this many moves (goal may override)', None,
                        (1, 1000000), False),
-    'divergence_iterations': (5, 'abort when the error grew on this many consecutive '
+    'divergence_iterations': ('abort when the error grew on this many consecutive '
                               'iterations ...', None, (1, 1000), False),
-    'divergence_ratio': (1.5, '... and exceeds this factor times its minimum', (1.0, 1e6),
+    'divergence_ratio': ('... and exceeds this factor times its minimum', (1.0, 1e6),
                          None, False),
-    'max_lost_features': (3, 'abort after this many consecutive invalid, stale or missing '
+    'max_lost_features': ('abort after this many consecutive invalid, stale or missing '
                           'feature sets', None, (1, 1000), False),
-    'feature_max_age': (2.0, 'features older than this (now - header.stamp) never move the '
+    'feature_max_age': ('features older than this (now - header.stamp) never move the '
                         'robot, s', (0.01, 60.0), None, False),
-    'step_time': (0.2, 'step mode: duration of each move, s', (0.001, 60.0), None, False),
-    'settle_time': (0.05, 'step mode: wait after each stop before capturing, s',
+    'step_time': ('step mode: duration of each move, s', (0.001, 60.0), None, False),
+    'settle_time': ('step mode: wait after each stop before capturing, s',
                     (0.0, 60.0), None, False),
-    'capture_timeout': (10.0, 'step mode: longest wait from a capture request to its '
+    'capture_timeout': ('step mode: longest wait from a capture request to its '
                         'features, s (then counted as lost)', (0.1, 600.0), None, False),
-    'republish_rate': (50.0, 'rate at which the current twist is republished while moving, '
+    'republish_rate': ('rate at which the current twist is republished while moving, '
                        'Hz (downstream stops 0.1 s after the last Twist)', (10.0, 1000.0),
                        None, True),
-    'camera_frame': ('camera_optical_frame', 'frame_id of the status header', None, None,
+    'status_period': ('while idle, the last status is republished at this period, s (0: only '
+                      'on change)', (0.0, 3600.0), None, False),
+    'camera_frame': ('frame_id of the status header', None, None,
                      True),
 }
-
-
-class _Goal:
-    """Book-keeping of the active goal."""
-
-    def __init__(self, handle, session, s_star_msg):
-        self.handle = handle
-        self.session = session
-        self.s_star_msg = s_star_msg
-        self.done = Future()
-        self.event = threading.Event()
-        self.outcome = None          # ('succeeded' | 'aborted' | 'canceled', message)
-        self.stop_time = None        # rclpy Time of the last stop (step mode)
-        self.awaiting = False        # step mode: waiting for features newer than stop_time
-        self.capture_deadline = None
-        self.last_stamp = None       # stamp of the last feature set used (continuous)
-        self.last_update = None      # when the session last received a feature set
-        self.last_command_time = None
-        self.final_features = None
-        self.moving_until = None
-        self.capture_pending = False
 
 
 class ServoController(Node):
@@ -158,13 +165,13 @@ class ServoController(Node):
 
     def __init__(self, **kwargs):
         super().__init__('servo_controller', namespace='slvs', **kwargs)
-        for name, (default, text, frange, irange, read_only) in PARAMETERS.items():
+        for name, (text, frange, irange, read_only) in PARAMETERS.items():
             d = ParameterDescriptor(description=text, read_only=read_only)
             if frange is not None:
                 d.floating_point_range = _range_f(*frange)
             if irange is not None:
                 d.integer_range = _range_i(*irange)
-            self.declare_parameter(name, default, d)
+            self.declare_parameter(name, getattr(_D, name), d)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         refused = self._check_parameters({n: self.get_parameter(n).value for n in PARAMETERS})
         if not refused and self._p('gain_at_infinity') > self._p('gain_at_zero'):
@@ -173,29 +180,28 @@ class ServoController(Node):
         if refused:
             raise ValueError(f'servo_controller: invalid parameters: {refused}')
 
+        self._lock = threading.RLock()
+        self._shutting_down = False
+        self._seq = Sequencer(self._params())
+        self._goal = None            # the _ActiveGoal of the action being served
+        self._wake_at = None         # ns the wake timer is armed for
         self._cmd_pub = self.create_publisher(Twist, 'cmd_vel', 10)
-        self._status_pub = self.create_publisher(ServoStatus, 'servo/status', 10)
+        self._status_pub = self.create_publisher(ServoStatus, 'servo/status', STATUS_QOS)
         self._features_sub = self.create_subscription(ServoFeatures, 'features',
                                                       self._on_features, 10)
         self._capture = self.create_client(Capture, 'capture')
         self._teach_srv = self.create_service(TeachFeatures, 'servo/teach', self._on_teach)
-        self._lock = threading.RLock()
-        self._shutting_down = False
         self._action = ActionServer(self, ServoTo, 'servo/servo_to',
                                     execute_callback=self._execute,
                                     goal_callback=self._on_goal,
                                     cancel_callback=self._on_cancel,
-                                    callback_group=ReentrantCallbackGroup())
-        self._latest = None          # latest ServoFeatures message
-        self._taught = None          # ServoFeatures message of s*
-        self._goal = None
-        self._twist = np.zeros(6)    # the twist being commanded now
-        self._state = ServoStatus.IDLE
-        self._step_timer = None      # step mode: ends a move after step_time
-        self._settle_timer = None    # step mode: capture after settle_time
-        rate = self.get_parameter('republish_rate').value
-        self._tick = self.create_timer(1.0 / rate, self._on_tick)
-        self._publish_status('ready')
+                                    callback_group=ReentrantCallbackGroup(),
+                                    result_timeout=RESULT_TIMEOUT)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        self._tick = self.create_timer(1.0 / self._seq.params.republish_rate, self._on_tick)
+        self._wake = self.create_timer(1.0, self._on_wake, autostart=False)
+        with self._lock:
+            self._do([self._seq.status('ready', now=self._now())])
 
     # -- parameters --------------------------------------------------------------------------
 
@@ -224,442 +230,311 @@ class ServoController(Node):
             reason = f'gain_at_infinity ({lo}) must not exceed gain_at_zero ({hi})'
         return SetParametersResult(successful=not reason, reason=reason)
 
-    def _make_law(self):
-        if self._p('adaptive_gain'):
-            gain = AdaptiveGain(self._p('gain_at_zero'), self._p('gain_at_infinity'),
-                                self._p('gain_slope_at_zero'))
-        else:
-            gain = ConstantGain(self._p('gain'))
-        a_lin = self._p('max_linear_acceleration') or math.inf
-        a_ang = self._p('max_angular_acceleration') or math.inf
-        return ControlLaw(InteractionChoice.parse(self._p('interaction')), gain,
-                          self._p('max_linear_speed'), self._p('max_angular_speed'),
-                          a_lin, a_ang)
+    # -- conversions -------------------------------------------------------------------------
 
-    def _make_criteria(self, goal):
-        return StopCriteria(goal.position_tolerance or self._p('position_tolerance'),
-                            goal.angle_tolerance or self._p('angle_tolerance'),
-                            int(goal.max_iterations or self._p('max_iterations')),
-                            int(self._p('divergence_iterations')),
-                            float(self._p('divergence_ratio')),
-                            int(self._p('max_lost_features')))
+    def _params(self):
+        """Return the ServoParams of the current parameter values (ValueError: no fit)."""
+        return ServoParams(**{name: self._p(name) for name in PARAMETERS})
 
-    # -- publishing --------------------------------------------------------------------------
-
-    def _command(self, twist):
-        self._twist = np.array(twist, dtype=np.float64)
-        self._cmd_pub.publish(twist_to_msg(self._twist))
-
-    def _stop(self):
-        """Zero twist at once, and no more republishing of the old one."""
-        self._cancel_timers()
-        self._command(np.zeros(6))
-        if self._goal is not None:
-            self._goal.moving_until = None
-
-    def _publish_status(self, message='', state=None):
-        if state is not None:
-            self._state = state
-        msg = ServoStatus()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.header.frame_id = self._p('camera_frame')
-        msg.state = self._state
-        msg.message = message
-        msg.position_error = math.nan
-        msg.angle_error = math.nan
-        if self._goal is not None:
-            last = self._goal.session.last
-            msg.iteration = self._goal.session.iteration
-            if last is not None and last.error is not None:
-                msg.error = [float(v) for v in last.error]
-                msg.position_error = float(last.position_error)
-                msg.angle_error = float(last.angle_error)
-        self._status_pub.publish(msg)
-
-    # -- features, teach -------------------------------------------------------------------
-
-    def _age(self, msg):
-        """Age of a feature set, s (inf when it carries no stamp)."""
-        stamp = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
-        if stamp.nanoseconds == 0:
-            return math.inf
-        return (self.get_clock().now() - stamp).nanoseconds * 1e-9
-
-    def _usable(self, msg):
-        """'' when `msg` may drive the robot, else the reason it may not."""
-        if not msg.valid:
-            return f'features flagged invalid: {msg.reason or "no reason given"}'
-        try:
-            as_features(features_to_array(msg), 'features')
-        except ValueError as exc:
-            return str(exc)
-        age = self._age(msg)
-        if age > self._p('feature_max_age'):
-            return (f'stale features (age {age:.3f} s > feature_max_age '
-                    f'{self._p("feature_max_age")} s)')
-        return ''
-
-    @_locked
-    def _on_features(self, msg):
-        self._latest = msg
-        g = self._goal
-        if g is None or g.outcome is not None:
-            return
-        stamp = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
-        if self._p('mode') == 'step':
-            if not g.awaiting or g.stop_time is None or stamp <= g.stop_time:
-                return
-            g.awaiting = False
-        else:
-            if g.last_stamp is not None and stamp <= g.last_stamp:
-                return
-            g.last_stamp = stamp
-        self._iterate(msg)
-
-    @_locked
-    def _on_teach(self, request, response):
-        if request.from_current:
-            msg = self._latest
-            reason = 'no features received yet' if msg is None else self._usable(msg)
-        else:
-            msg = request.features
-            reason = ''
-        if not reason:
+    def _on_parameters_set(self, params):
+        with self._lock:
             try:
-                check_features(features_to_array(msg), what='taught features')
-            except ValueError as exc:
-                reason = str(exc)
-        if reason:
-            response.success = False
-            response.message = f'not taught: {reason}'
-            self.get_logger().warning(response.message)
+                self._seq.params = self._params()
+            except ValueError as exc:  # pragma: no cover - refused by _on_set_parameters
+                self.get_logger().warning(f'parameters not applied: {exc}')
+
+    def _now(self):
+        return self.get_clock().now().nanoseconds
+
+    def _status_msg(self, st):
+        msg = ServoStatus()
+        _stamp_msg(msg.header.stamp, self._now())
+        msg.header.frame_id = self._seq.params.camera_frame
+        msg.state = int(st.state)
+        msg.message = st.message
+        msg.iteration = st.iteration
+        msg.error = [float(v) for v in st.error]
+        msg.position_error = st.position_error
+        msg.angle_error = st.angle_error
+        msg.rejected_features = st.rejected
+        return msg
+
+    # -- carrying out the sequencer's actions ----------------------------------------------
+
+    def _do(self, actions):
+        """Carry out `actions` in order (called under the lock)."""
+        g = self._goal
+        for a in actions:
+            if isinstance(a, Command):
+                self._cmd_pub.publish(twist_to_msg(a.twist))
+            elif isinstance(a, Stop):
+                self._cmd_pub.publish(Twist())
+            elif isinstance(a, Status):
+                self._status_pub.publish(self._status_msg(a))
+            elif isinstance(a, RequestCapture):
+                self._request_capture(a.capture_id)
+            elif isinstance(a, Feedback):
+                if g is not None and g.handle.is_active:
+                    fb = ServoTo.Feedback()
+                    fb.iteration = a.iteration
+                    fb.error = [float(v) for v in a.error]
+                    fb.twist = twist_to_msg(a.twist)
+                    g.handle.publish_feedback(fb)
+            elif isinstance(a, Log):
+                # two call sites: rclpy refuses one call site logging at changing severities
+                if a.level == 'info':
+                    self.get_logger().info(a.text)
+                else:
+                    self.get_logger().warning(a.text)
+            elif isinstance(a, Finish):
+                if g is not None:
+                    g.finish = a
+                    self._drop_capture(g)
+                    if a.outcome != 'canceled':
+                        g.release()
+        self._arm_wake()
+
+    def _arm_wake(self):
+        """Arm the one-shot wake timer for the sequencer's next exact deadline."""
+        at = self._seq.next_deadline()
+        if at == self._wake_at:
+            return
+        self._wake_at = at
+        if at is None:
+            self._wake.cancel()
+            return
+        self._wake.timer_period_ns = max(at - self._now(), 1_000_000)
+        self._wake.reset()
+
+    def _request_capture(self, capture_id):
+        g = self._goal
+        if g is None:
+            return
+        self._drop_capture(g)
+        g.pending_capture = capture_id
+        if self._capture.service_is_ready():
+            self._call_capture(g)
+        else:
+            # counted as lost at the deadline; the tick sends it when the service appears
+            self.get_logger().warning('capture service not available; waiting for it',
+                                      throttle_duration_sec=5.0)
+
+    def _call_capture(self, g):
+        capture_id, g.pending_capture = g.pending_capture, None
+        future = self._capture.call_async(Capture.Request())
+        g.capture_future = future
+        future.add_done_callback(
+            lambda f, goal=g, cid=capture_id: self._on_capture_done(f, goal, cid))
+
+    def _drop_capture(self, g):
+        """Forget an unanswered capture request (the client would keep it forever)."""
+        g.pending_capture = None
+        future, g.capture_future = g.capture_future, None
+        if future is not None and not future.done():
+            self._capture.remove_pending_request(future)
+
+    def _internal_error(self, where, exc):
+        """A callback raised: log it, zero twist, abort an active goal with the reason."""
+        self.get_logger().error(f'{where}: {type(exc).__name__}: {exc} (robot stopped)')
+        try:
+            self._cmd_pub.publish(Twist())
+            if self._seq.goal_active:
+                self._do(self._seq.abort(self._now(), f'internal error in {where}: {exc}'))
+        except Exception as exc2:  # noqa: B902 - the node must go on
+            self.get_logger().error(f'after {where}: {type(exc2).__name__}: {exc2}')
+
+    # -- callbacks ---------------------------------------------------------------------------
+
+    @_guarded
+    def _on_features(self, msg):
+        self._do(self._seq.on_features(self._now(), feature_set_from_msg(msg)))
+
+    @_guarded
+    def _on_capture_done(self, future, goal, capture_id):
+        if goal is not self._goal or future.cancelled():
+            return
+        if goal.capture_future is future:
+            goal.capture_future = None
+        try:
+            response = future.result()
+        except Exception as exc:  # noqa: B902 - a failed call must not kill the node
+            success, message = False, f'capture call failed: {exc}'
+        else:
+            success, message = bool(response.success), response.message
+        self._do(self._seq.on_capture_done(self._now(), capture_id, success, message))
+
+    @_guarded
+    def _on_tick(self):
+        g = self._goal
+        if g is not None:
+            if g.finish is not None:
+                # A cancel is released here, not in the cancel callback: the goal handle
+                # enters CANCELING only after that callback returned.
+                if g.handle.is_cancel_requested or not g.handle.is_active:
+                    g.release()
+            elif g.pending_capture is not None and self._capture.service_is_ready():
+                self._call_capture(g)
+        self._do(self._seq.tick(self._now()))
+
+    @_guarded
+    def _on_wake(self):
+        self._wake_at = None
+        self._wake.cancel()
+        self._do(self._seq.tick(self._now()))
+
+    def _on_teach(self, request, response):
+        with self._lock:
+            try:
+                return self._teach(request, response)
+            except Exception as exc:  # noqa: B902 - a callback must never kill the node
+                self._internal_error('teach', exc)
+                response.success = False
+                response.message = f'not taught: internal error: {exc}'
+                return response
+
+    def _teach(self, request, response):
+        now = self._now()
+        self._seq.params = self._params()
+        given = None if request.from_current else feature_set_from_msg(request.features)
+        res = self._seq.teach(now, given)
+        response.success = res.success
+        response.message = res.message
+        if not res.success:
+            self.get_logger().warning(res.message)
             return response
         taught = ServoFeatures()
-        taught.header = msg.header
-        taught.x_o, taught.y_s, taught.z_o, taught.u, taught.w = \
-            (float(v) for v in features_to_array(msg))
+        _stamp_msg(taught.header.stamp, res.stamp)
+        source = res.source
+        taught.header.frame_id = source.header.frame_id if source is not None \
+            and source.header.frame_id else self._seq.params.camera_frame
+        taught.x_o, taught.y_s, taught.z_o, taught.u, taught.w = (float(v) for v in res.s)
         taught.valid = True
-        self._taught = taught
-        response.success = True
+        _stamp_msg(taught.axis_stamp, res.axis_stamp)
+        _stamp_msg(taught.seam_stamp, res.seam_stamp)
         response.features = taught
-        response.message = 'taught s* = [' + ', '.join(
-            f'{v:.6g}' for v in features_to_array(taught)) + ']'
-        self.get_logger().info(response.message)
+        self.get_logger().info(res.message)
         return response
 
     # -- the goal ----------------------------------------------------------------------------
 
-    @_locked
+    @_guarded
     def _on_goal(self, goal_request):
-        if self._goal is not None:
+        if self._goal is not None or self._seq.busy:
             self.get_logger().warning('servo_to refused: another goal is active')
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 
-    @_locked
+    @_guarded
     def _on_cancel(self, goal_handle):
         g = self._goal
-        if g is not None and g.handle is goal_handle and g.outcome is None:
-            self._stop()
-            g.session.abort('canceled by the client')
-            self._finish('canceled', 'canceled by the client', ServoStatus.CANCELED)
+        if g is not None and g.handle is goal_handle and g.finish is None:
+            self._do(self._seq.cancel(self._now()))
         return CancelResponse.ACCEPT
 
     async def _execute(self, goal_handle):
+        g = _ActiveGoal(goal_handle)
+        try:
+            with self._lock:
+                self._start_goal(g)
+            if not g.event.is_set():
+                if isinstance(self.executor, MultiThreadedExecutor):
+                    g.event.wait()
+                else:
+                    self.get_logger().warning(
+                        'servo_controller runs under a single-threaded executor: the goal '
+                        'wait polls; use a MultiThreadedExecutor', once=True)
+                    await g.done
+        except Exception as exc:  # noqa: B902 - the goal must end and the node go on
+            with self._lock:
+                self._internal_error('execute', exc)
         with self._lock:
-            g = self._start_goal(goal_handle)
-        if isinstance(g, ServoTo.Result):
-            return g
-        if isinstance(self.executor, MultiThreadedExecutor):
-            g.event.wait()
-        else:
-            self.get_logger().warning('servo_controller runs under a single-threaded executor: '
-                                      'the goal wait polls; use a MultiThreadedExecutor',
-                                      once=True)
-            await g.done
-        with self._lock:
-            if self._shutting_down:
-                return ServoTo.Result(message='node shutting down')
             return self._end_goal(g)
 
-    def _start_goal(self, goal_handle):
-        """Set the goal up; returns its _Goal, or the Result when it was refused."""
-        request = goal_handle.request
-        result = ServoTo.Result()
-        if request.use_taught:
-            s_star_msg = self._taught
-            problem = 'no taught features (call servo/teach first)' if s_star_msg is None \
-                else ''
-        else:
-            s_star_msg = request.desired
-            problem = ''
-        session = None
-        if self._goal is not None:
-            problem = 'another goal is active'
-        if not problem:
-            try:
-                s_star = check_features(features_to_array(s_star_msg),
-                                        what='desired features')
-                session = ServoSession(s_star, self._make_law(), self._make_criteria(request))
-            except (TypeError, ValueError) as exc:
-                problem = str(exc)
-        if problem:
-            result.message = f'goal refused: {problem}'
-            self.get_logger().warning(result.message)
-            goal_handle.abort()
-            return result
-
-        self._goal = g = _Goal(goal_handle, session, s_star_msg)
-        g.last_update = self.get_clock().now()
-        self.get_logger().info(f'servo_to: mode {self._p("mode")}, s* = '
-                               f'{np.round(session.s_star, 6).tolist()}')
-        self._make_step_timers()
-        self._publish_status('goal accepted', ServoStatus.WAITING_FEATURES)
-        if self._p('mode') == 'step':
-            self._request_capture()
-        return g
+    def _start_goal(self, g):
+        if self._goal is not None or self._seq.busy:
+            g.finish = Finish('aborted', 'goal refused: another goal is active')
+            g.release()
+            return
+        request = g.handle.request
+        self._goal = g
+        try:
+            params = self._params()
+        except ValueError as exc:
+            self._do([Log('warning', f'goal refused: {exc}'),
+                      Finish('aborted', f'goal refused: {exc}')])
+            return
+        self._do(self._seq.start(self._now(), features_to_array(request.desired),
+                                 request.use_taught, request.position_tolerance,
+                                 request.angle_tolerance, request.max_iterations, params))
 
     def _end_goal(self, g):
         """Settle the goal handle and build the Result once the goal is over."""
-        goal_handle, session = g.handle, g.session
-        outcome, message = g.outcome
         result = ServoTo.Result()
-        last = session.last
-        result.converged = outcome == 'succeeded'
-        result.iterations = session.iteration
-        if last is not None and last.error is not None:
-            result.final_error = [float(v) for v in last.error]
-        if g.final_features is not None:
-            result.final_features = g.final_features
-        result.message = message
-        if outcome == 'succeeded':
-            goal_handle.succeed()
-        elif outcome == 'canceled' and goal_handle.is_cancel_requested:
-            goal_handle.canceled()
-        else:
-            goal_handle.abort()
-        self._goal = None
-        self._publish_status(message, ServoStatus.IDLE)
-        return result
-
-    def _finish(self, outcome, message, state):
-        g = self._goal
-        if g is None or g.outcome is not None:
-            return
-        self._stop()
-        g.outcome = (outcome, message)
-        # Two call sites: rclpy refuses one call site logging at changing severities.
-        text = f'servo_to {outcome} after {g.session.iteration} iterations: {message}'
-        if outcome == 'succeeded':
-            self.get_logger().info(text)
-        else:
-            self.get_logger().warning(text)
-        self._publish_status(message, state)
-        if outcome != 'canceled':
-            self._release(g)
-
-    @staticmethod
-    def _release(g):
-        """Wake the execute callback of goal `g`."""
-        if not g.event.is_set():
-            g.done.set_result(g.outcome)
-            g.event.set()
-
-    def _iterate(self, msg):
-        """One control iteration on the feature set `msg` (already known to be new)."""
-        g = self._goal
-        now = self.get_clock().now()
-        reason = self._usable(msg)
-        dt = None
-        if g.last_command_time is not None:
-            dt = (now - g.last_command_time).nanoseconds * 1e-9
-        g.last_update = now
-        if reason:
-            self.get_logger().warning(f'not moving: {reason}')
-            step = g.session.update(None, valid=False, reason=reason)
-        else:
-            g.final_features = msg
-            try:
-                step = g.session.update(features_to_array(msg), dt=dt if dt else None)
-            except DegenerateFeaturesError as exc:  # pragma: no cover - session catches it
-                step = g.session.abort(str(exc))
-        if step.state is SessionState.CONVERGED:
-            self._finish('succeeded', f'converged in {step.iteration} iterations '
-                         f'(position error {step.position_error * 1e3:.4f} mm, angle error '
-                         f'{math.degrees(step.angle_error):.4f} deg)', ServoStatus.CONVERGED)
-            return
-        if step.state is SessionState.ABORTED:
-            self._finish('aborted', step.reason, ServoStatus.ABORTED)
-            return
-        if step.state is SessionState.WAITING:
-            self._stop()
-            self._publish_status(step.reason, ServoStatus.WAITING_FEATURES)
-            if self._p('mode') == 'step':
-                self._request_capture()
-            return
-        # MOVING: a valid, fresh feature set gave a twist
-        g.last_command_time = now
-        self._command(step.twist)
-        feedback = ServoTo.Feedback()
-        feedback.iteration = step.iteration
-        feedback.error = [float(v) for v in step.error]
-        feedback.twist = twist_to_msg(step.twist)
-        g.handle.publish_feedback(feedback)
-        self._publish_status(f'iteration {step.iteration}', ServoStatus.MOVING)
-        if self._p('mode') == 'step':
-            self._step_timer.reset()
-
-    # -- step mode sequence -------------------------------------------------------------------
-
-    def _make_step_timers(self):
-        """(Re)create the step and settle timers, disarmed, with the current periods.
-
-        Persistent timers armed with reset() and disarmed with cancel(): destroying a timer
-        from inside its own callback under the multi-threaded executor can stall the others.
-        """
-        for timer in (self._step_timer, self._settle_timer):
-            if timer is not None:
-                self.destroy_timer(timer)
-        self._step_timer = self.create_timer(self._p('step_time'), self._end_step)
-        self._step_timer.cancel()
-        self._settle_timer = self.create_timer(max(self._p('settle_time'), 1e-3),
-                                               self._end_settle)
-        self._settle_timer.cancel()
-
-    def _cancel_timers(self):
-        for timer in (self._step_timer, self._settle_timer):
-            if timer is not None:
-                timer.cancel()
-
-    @_locked
-    def _end_settle(self):
-        self._settle_timer.cancel()
-        self._request_capture()
-
-    @_locked
-    def _end_step(self):
-        g = self._goal
-        self._step_timer.cancel()
-        self._stop()
-        if g is None or g.outcome is not None:
-            return
-        self._publish_status('stopped; settling', ServoStatus.SETTLING)
-        settle = self._p('settle_time')
-        if settle > 0.0:
-            self._settle_timer.reset()
-        else:
-            self._request_capture()
-
-    @_locked
-    def _request_capture(self):
-        g = self._goal
-        if g is None or g.outcome is not None:
-            return
-        now = self.get_clock().now()
-        g.stop_time = now
-        g.awaiting = True
-        g.capture_deadline = now + Duration(seconds=self._p('capture_timeout'))
-        self._publish_status('capturing', ServoStatus.WAITING_FEATURES)
-        if not self._capture.service_is_ready():
-            # Counted as lost at the deadline; the tick retries when the service appears.
-            self.get_logger().warning('capture service not available; waiting for it',
-                                      throttle_duration_sec=5.0)
-            g.capture_pending = True
-            return
-        g.capture_pending = False
-        future = self._capture.call_async(Capture.Request())
-        future.add_done_callback(lambda f, goal=g: self._on_capture_done(f, goal))
-
-    @_locked
-    def _on_capture_done(self, future, goal):
-        if goal is not self._goal or goal.outcome is not None or not goal.awaiting:
-            return
         try:
-            response = future.result()
-        except Exception as exc:  # noqa: B902 - a failed call must not kill the node
-            response = None
-            message = f'capture call failed: {exc}'
-        else:
-            message = response.message
-        if response is None or not response.success:
-            self._lost(f'capture failed: {message or "no reason given"}')
-
-    def _lost(self, reason):
-        """A step-mode iteration that produced no features: count it, then capture again."""
-        g = self._goal
-        g.awaiting = False
-        self.get_logger().warning(f'no features: {reason}')
-        step = g.session.update(None, valid=False, reason=reason)
-        if step.state is SessionState.ABORTED:
-            self._finish('aborted', step.reason, ServoStatus.ABORTED)
-        else:
-            self._publish_status(reason, ServoStatus.WAITING_FEATURES)
-            self._request_capture()
-
-    # -- periodic ----------------------------------------------------------------------------
-
-    @_locked
-    def _on_tick(self):
-        g = self._goal
-        if g is None:
-            return
-        if g.outcome is not None:
-            # A cancel is released here, not in the cancel callback: the goal handle
-            # enters CANCELING only after that callback returned.
-            if g.handle.is_cancel_requested or not g.handle.is_active:
-                self._release(g)
-            return
-        now = self.get_clock().now()
-        if self._state == ServoStatus.MOVING and np.any(self._twist):
-            if self._p('mode') == 'continuous' and (
-                    self._latest is None or self._usable(self._latest)):
-                # the features behind this twist went stale (or turned invalid)
-                self._stop()
-                reason = 'features stale or lost while moving'
-                step = g.session.update(None, valid=False, reason=reason)
-                g.last_update = now
-                if step.state is SessionState.ABORTED:
-                    self._finish('aborted', step.reason, ServoStatus.ABORTED)
+            if self._shutting_down:
+                result.message = 'node shutting down'
+                return result
+            finish = g.finish if g.finish is not None else Finish('aborted', 'goal lost')
+            result.converged = finish.converged
+            result.iterations = finish.iterations
+            if finish.final_error is not None:
+                result.final_error = [float(v) for v in finish.final_error]
+            if finish.final_source is not None:
+                result.final_features = finish.final_source
+            result.message = finish.message
+            handle = g.handle
+            if handle.is_active:
+                if finish.outcome == 'succeeded':
+                    handle.succeed()
+                elif finish.outcome == 'canceled' and handle.is_cancel_requested:
+                    handle.canceled()
                 else:
-                    self._publish_status(reason, ServoStatus.WAITING_FEATURES)
-                return
-            self._cmd_pub.publish(twist_to_msg(self._twist))
-            return
-        if self._p('mode') == 'step':
-            if g.awaiting and getattr(g, 'capture_pending', False) \
-                    and self._capture.service_is_ready():
-                g.capture_pending = False
-                future = self._capture.call_async(Capture.Request())
-                future.add_done_callback(lambda f, goal=g: self._on_capture_done(f, goal))
-            if g.awaiting and g.capture_deadline is not None and now > g.capture_deadline:
-                self._lost(f'no features within capture_timeout '
-                           f'{self._p("capture_timeout")} s of the capture request')
-        else:
-            age = (now - g.last_update).nanoseconds * 1e-9
-            if age > self._p('feature_max_age'):
-                g.last_update = now
-                step = g.session.update(None, valid=False,
-                                        reason=f'no new features for {age:.2f} s')
-                if step.state is SessionState.ABORTED:
-                    self._finish('aborted', step.reason, ServoStatus.ABORTED)
-                else:
-                    self._publish_status(step.reason, ServoStatus.WAITING_FEATURES)
+                    handle.abort()
+        finally:
+            # whatever happened above, the next goal must be accepted
+            if self._goal is g:
+                self._drop_capture(g)
+                self._goal = None
+                if self._seq.busy:
+                    try:
+                        self._do(self._seq.close(self._now()))
+                    except Exception as exc:  # noqa: B902 - shutdown may have begun
+                        self.get_logger().error(f'closing the goal: {exc}')
+        return result
 
     def destroy_node(self):
         with self._lock:
             self._shutting_down = True
             g = self._goal
-            if g is not None:
-                if g.outcome is None:
-                    g.session.abort('node shutting down')
-                    g.outcome = ('aborted', 'node shutting down')
-                self._release(g)   # the execute callback must not block the exit
             try:
-                self._stop()       # best effort: the context may already be shut down
+                # best effort: the context may already be shut down
+                self._do(self._seq.shutdown(self._now()))
             except Exception:  # noqa: B902 - shutdown must go on
                 pass
+            if g is not None:
+                g.release()   # the execute callback must not block the exit
         self._action.destroy()
         super().destroy_node()
+
+
+class _ActiveGoal:
+    """The action side of the goal being served (the sequencing state is the Sequencer's)."""
+
+    __slots__ = ('handle', 'event', 'done', 'finish', 'capture_future', 'pending_capture')
+
+    def __init__(self, handle):
+        self.handle = handle
+        self.event = threading.Event()
+        self.done = Future()
+        self.finish = None           # the sequencer's Finish action
+        self.capture_future = None   # the capture call in flight
+        self.pending_capture = None  # capture id waiting for the service
+
+    def release(self):
+        """Wake the execute callback."""
+        if not self.event.is_set():
+            self.done.set_result(self.finish)
+            self.event.set()
 
 
 def main(args=None):
