@@ -31,11 +31,13 @@ import time
 
 import numpy as np
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def render_sequences(binning):
     from slvs_phase.calibration import default_rig
+    from slvs_phase.features import pose_from_features
     from slvs_phase.patterns import default_pattern_set
-    from slvs_sim.ground_truth import camera_pose_for_features
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
     rig = default_rig(binning)
@@ -46,7 +48,7 @@ def render_sequences(binning):
     s_b = s_a + [0.002, 0.001, -0.002, 0.01, -0.01]
     seqs = []
     for s in (s_a, s_b):
-        _, frames = renderer.render(camera_pose_for_features(s), rng)
+        _, frames = renderer.render(pose_from_features(s), rng)
         seqs.append(frames)
     return rig, ps, seqs, s_a
 
@@ -68,8 +70,6 @@ _ECHO = r'''
 import sys, time, rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-
-from machine import print_machine  # bench/machine.py (beside this script)
 rclpy.init()
 n = rclpy.create_node('bench_echo', namespace='slvs')
 pub = n.create_publisher(Image, 'bench/back', 10)

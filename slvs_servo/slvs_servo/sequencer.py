@@ -54,11 +54,10 @@ from typing import Any, Optional
 
 import numpy as np
 
-from slvs_servo.control import (ControlLaw, DEFAULT_ANGLE_TOLERANCE, DEFAULT_GAIN,
-                                DEFAULT_MAX_ANGULAR_SPEED, DEFAULT_MAX_LINEAR_SPEED,
-                                DEFAULT_POSITION_TOLERANCE, InteractionChoice, ServoSession,
+from slvs_phase.features import as_features, seam_point
+from slvs_phase.parameters import param
+from slvs_servo.control import (ControlLaw, InteractionChoice, ServoLawParams, ServoSession,
                                 SessionState, StopCriteria)
-from slvs_servo.features import as_features, seam_point
 from slvs_servo.gains import AdaptiveGain, ConstantGain
 from slvs_servo.interaction import check_features
 
@@ -158,11 +157,44 @@ class WorkingVolume:
 
 
 @dataclass(frozen=True)
-class ServoParams:
-    """Every setting of the servo controller, with its default (the one home of them).
+class SequencerParams:
+    """The servo_controller's sequencing parameters (ROS parameters of the node).
 
-    The servo_controller node declares a ROS parameter of the same name for each field
-    except `max_future_stamp`. Units: s, m, rad, 1/s, Hz as named.
+    The law's are `ServoLawParams`, the stop criteria's `StopCriteria` (slvs_servo.control).
+    """
+
+    mode: str = param('step', "'step' (move step_time, stop, capture, as in the paper) or "
+                      "'continuous' (one iteration per new valid feature set)", choices=MODES)
+    feature_max_age: float = param(
+        2.0, 'features older than this (now - header.stamp) never move the robot', 's',
+        lo=0.01, hi=60.0)
+    step_time: float = param(0.2, 'step mode: duration of each move', 's', lo=0.001,
+                             hi=60.0)
+    settle_time: float = param(0.05, 'step mode: wait after each stop before capturing', 's',
+                               lo=0.0, hi=60.0)
+    capture_timeout: float = param(
+        10.0, 'step mode: longest wait from a capture request to its features (then counted '
+        'as lost)', 's', lo=0.1, hi=600.0)
+    status_period: float = param(
+        1.0, 'while idle, the last status is republished at this period (0: only on change)',
+        's', lo=0.0, hi=3600.0)
+    republish_rate: float = param(
+        50.0, 'rate at which the current twist is republished while moving (downstream '
+        'stops 0.1 s after the last Twist)', 'Hz', lo=10.0, hi=1000.0, read_only=True)
+    camera_frame: str = param('camera_optical_frame', 'frame_id of the status header',
+                              read_only=True)
+
+
+_L, _C, _S = ServoLawParams, StopCriteria, SequencerParams
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    """Every setting of one goal's sequencing, flat (the node builds it from its parameters).
+
+    Each default is that of the parameter class holding it (SequencerParams, ServoLawParams,
+    StopCriteria): one home. `max_future_stamp` and `volume` are not ROS parameters.
+    Units: s, m, rad, 1/s, Hz as named.
 
     Raises
     ------
@@ -171,30 +203,30 @@ class ServoParams:
         gain_at_zero, or any value the law or the stop criteria refuse.
     """
 
-    mode: str = 'step'                      # 'step' or 'continuous'
-    interaction: str = 'mean'               # InteractionChoice value
-    gain: float = DEFAULT_GAIN              # constant lambda, 1/s
-    adaptive_gain: bool = False
-    gain_at_zero: float = AdaptiveGain.at_zero            # 1/s
-    gain_at_infinity: float = AdaptiveGain.at_infinity    # 1/s
-    gain_slope_at_zero: float = AdaptiveGain.slope_at_zero
-    max_linear_speed: float = DEFAULT_MAX_LINEAR_SPEED    # m/s
-    max_angular_speed: float = DEFAULT_MAX_ANGULAR_SPEED  # rad/s
-    max_linear_acceleration: float = 0.1    # m/s^2, 0: none
-    max_angular_acceleration: float = 0.5   # rad/s^2, 0: none
-    position_tolerance: float = DEFAULT_POSITION_TOLERANCE  # m
-    angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE        # rad
-    max_iterations: int = StopCriteria.max_iterations
-    divergence_iterations: int = StopCriteria.divergence_iterations
-    divergence_ratio: float = StopCriteria.divergence_ratio
-    max_lost_features: int = StopCriteria.max_lost
-    feature_max_age: float = 2.0            # s
-    step_time: float = 0.2                  # s
-    settle_time: float = 0.05               # s
-    capture_timeout: float = 10.0           # s
-    status_period: float = 1.0              # s, idle status heartbeat (0: none)
-    republish_rate: float = 50.0            # Hz, tick rate of the node
-    camera_frame: str = 'camera_optical_frame'
+    mode: str = _S.mode
+    interaction: str = _L.interaction
+    gain: float = _L.gain
+    adaptive_gain: bool = _L.adaptive_gain
+    gain_at_zero: float = _L.gain_at_zero
+    gain_at_infinity: float = _L.gain_at_infinity
+    gain_slope_at_zero: float = _L.gain_slope_at_zero
+    max_linear_speed: float = _L.max_linear_speed
+    max_angular_speed: float = _L.max_angular_speed
+    max_linear_acceleration: float = _L.max_linear_acceleration
+    max_angular_acceleration: float = _L.max_angular_acceleration
+    position_tolerance: float = _C.position_tolerance
+    angle_tolerance: float = _C.angle_tolerance
+    max_iterations: int = _C.max_iterations
+    divergence_iterations: int = _C.divergence_iterations
+    divergence_ratio: float = _C.divergence_ratio
+    max_lost_features: int = _C.max_lost
+    feature_max_age: float = _S.feature_max_age
+    step_time: float = _S.step_time
+    settle_time: float = _S.settle_time
+    capture_timeout: float = _S.capture_timeout
+    status_period: float = _S.status_period
+    republish_rate: float = _S.republish_rate
+    camera_frame: str = _S.camera_frame
     max_future_stamp: float = 0.1           # s, tolerated clock skew of feature stamps
     volume: WorkingVolume = field(default_factory=WorkingVolume)
 

@@ -10,7 +10,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from slvs_servo.features import features_from_pose, pose_from_features
+from slvs_phase.features import features_from_pose, pose_from_features
 from slvs_servo.sequencer import (Command, FeatureSet, Feedback, Finish, Log, NS, ns_to_stamp,
                                   RequestCapture, Sequencer, ServoParams, ServoState,
                                   stamp_to_ns, Status, Stop, UNKNOWN_ERROR, WorkingVolume)

@@ -21,7 +21,7 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
-from slvs_servo.features import features_from_pose, pose_from_features
+from slvs_phase.features import features_from_pose, pose_from_features
 
 S_STAR = [0.05, 0.0, 0.45, 0.8, 1.0]
 S_0 = [0.03, 0.0, 0.5, 0.5, -0.2]
@@ -504,7 +504,7 @@ def test_bad_goals_and_teach_say_why_status_is_latched_with_a_heartbeat(peer):
 
 
 def test_state_values_and_defaults_match_the_messages_and_parameters():
-    from slvs_servo.nodes.servo_controller import PARAMETERS, ServoController
+    from slvs_servo.nodes.servo_controller import ServoController
     from slvs_servo.sequencer import ServoParams, ServoState
     for s in ServoState:
         assert getattr(ServoStatus, s.name) == s.value
@@ -514,7 +514,9 @@ def test_state_values_and_defaults_match_the_messages_and_parameters():
         node = ServoController(context=ctx)
         try:
             defaults = ServoParams()
-            for name in PARAMETERS:
+            names = [n for n in node.parameters.specs if hasattr(defaults, n)]
+            assert len(names) == len(node.parameters.specs) == 24
+            for name in names:
                 assert node.get_parameter(name).value == getattr(defaults, name), name
         finally:
             node.destroy_node()

@@ -3,9 +3,9 @@
 Interfaces (namespace /slvs, docs/CONVENTIONS.md):
 - subscribes `features` (slvs_msgs/ServoFeatures);
 - publishes `cmd_vel` (geometry_msgs/Twist, camera velocity in the camera optical frame)
-  and `servo/status` (slvs_msgs/ServoStatus, reliable, transient local, depth 1: a late
-  joiner gets the last status) on every change and iteration, and every `status_period`
-  while idle;
+  and `servo/status` (slvs_msgs/ServoStatus, reliable, transient local, depth 10: a late
+  joiner gets the last statuses, newest last) on every change and iteration, and every
+  `status_period` while idle;
 - action server `servo/servo_to` (slvs_msgs/action/ServoTo), one goal at a time; a goal
   with bad tolerances, iteration limit or desired features is accepted and aborted at once
   with the reason in the result's `message`;
@@ -28,39 +28,36 @@ keeps that executor polling. Finished goals are kept by the action server for
 last 15 minutes).
 """
 
-import functools
-import math
 import threading
 
 from geometry_msgs.msg import Twist
-import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
-import rclpy
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
-from slvs_servo.control import InteractionChoice
-from slvs_servo.sequencer import (Command, FeatureSet, Feedback, Finish, Log, MODES,
-                                  ns_to_stamp, RequestCapture, Sequencer, ServoParams,
+from slvs_phase.ros.conversions import array_to_twist as twist_to_msg, features_to_array
+from slvs_phase.ros.entry import run_node
+from slvs_phase.ros.params import NodeParameters
+from slvs_servo.control import ServoLawParams, StopCriteria
+from slvs_servo.sequencer import (Command, FeatureSet, Feedback, Finish, Log, ns_to_stamp,
+                                  RequestCapture, Sequencer, SequencerParams, ServoParams,
                                   Status, Stop)
 
 #: How long the action server keeps a finished goal's result, s.
 RESULT_TIMEOUT = 30.0
-#: servo/status: reliable, transient local, the last message only (ROS 1 "latched").
-STATUS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+#: ServoParams fields that are node parameters.
+_SERVO_PARAMS = tuple(f for f in ServoParams.__dataclass_fields__
+                      if f not in ('max_future_stamp', 'volume'))
+#: servo/status: reliable, transient local, keep last 10. Depth 1 ("latched") lost statuses
+#: published back to back (a CONVERGED replaced by the IDLE after it before delivery, seen
+#: under load): 10 keeps every live status and gives a late joiner the last ones, newest last.
+STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def features_to_array(msg):
-    """Convert a ServoFeatures message to a (5,) float64 array [x_o, y_s, z_o, u, w]."""
-    return np.array([msg.x_o, msg.y_s, msg.z_o, msg.u, msg.w], dtype=np.float64)
 
 
 def feature_set_from_msg(msg):
@@ -72,14 +69,6 @@ def feature_set_from_msg(msg):
                                  (msg.seam_stamp.sec, msg.seam_stamp.nanosec), source=msg)
 
 
-def twist_to_msg(twist):
-    """Convert a (6,) twist [v (m/s), omega (rad/s)] to a geometry_msgs/Twist."""
-    msg = Twist()
-    msg.linear.x, msg.linear.y, msg.linear.z = (float(v) for v in twist[:3])
-    msg.angular.x, msg.angular.y, msg.angular.z = (float(v) for v in twist[3:])
-    return msg
-
-
 def _stamp_msg(msg, ns):
     msg.sec, msg.nanosec = ns_to_stamp(ns)
     return msg
@@ -87,77 +76,21 @@ def _stamp_msg(msg, ns):
 
 def _guarded(method):
     """Run a callback under the node's lock; an exception stops the robot, never the node."""
-    @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
         with self._lock:
             try:
                 return method(self, *args, **kwargs)
             except Exception as exc:  # noqa: B902 - a callback must never kill the node
                 self._internal_error(method.__name__, exc)
+    wrapper.__name__ = method.__name__
+    wrapper.__doc__ = method.__doc__
     return wrapper
 
 
-def _range_f(lo, hi):
-    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
-
-
-def _range_i(lo, hi):
-    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-
-
-#: The defaults of every parameter (one home: slvs_servo.sequencer.ServoParams).
-_D = ServoParams()
-# name: (description, float range, int range, read_only)
-PARAMETERS = {
-    'mode': ("'step' (move step_time, stop, capture, as in the paper) or "
-             "'continuous' (one iteration per new valid feature set)", None, None, False),
-    'interaction': ('where L is evaluated: current (L(s)), desired (L(s*)), mean '
-                    '((L(s) + L(s*)) / 2) or mean_features (L((s + s*) / 2))',
-                    None, None, False),
-    'gain': ('constant gain lambda, 1/s (used when adaptive_gain is false)',
-             (1e-3, 100.0), None, False),
-    'adaptive_gain': ("ViSP's adaptive gain (l0 - linf) exp(-l0' |e| / (l0 - linf))"
-                      ' + linf instead of the constant gain', None, None, False),
-    'gain_at_zero': ('adaptive gain l0 at zero error, 1/s', (1e-3, 100.0), None, False),
-    'gain_at_infinity': ('adaptive gain linf for large errors, 1/s (<= gain_at_zero)',
-                         (1e-3, 100.0), None, False),
-    'gain_slope_at_zero': ("adaptive gain l0', minus its slope at zero error",
-                           (0.0, 1e4), None, False),
-    'max_linear_speed': ('|v| limit, m/s (the whole twist is scaled)',
-                         (1e-5, 1.0), None, False),
-    'max_angular_speed': ('|omega| limit, rad/s (the whole twist is '
-                          'scaled)', (1e-5, math.pi), None, False),
-    'max_linear_acceleration': ('limit on the change of v between commands, m/s^2 '
-                                '(0: none)', (0.0, 100.0), None, False),
-    'max_angular_acceleration': ('limit on the change of omega between commands, '
-                                 'rad/s^2 (0: none)', (0.0, 100.0), None, False),
-    'position_tolerance': ('converged when max(|e_x|, |e_y|, |e_z|) is below, m '
-                           '(goal may override)', (1e-9, 0.1), None, False),
-    'angle_tolerance': ('converged when the axis direction error is '
-                        'below, rad (goal may override)', (1e-9, 0.5), None, False),
-    'max_iterations': ('abort after this many moves (goal may override)', None,
-                       (1, 1000000), False),
-    'divergence_iterations': ('abort when the error grew on this many consecutive '
-                              'iterations ...', None, (1, 1000), False),
-    'divergence_ratio': ('... and exceeds this factor times its minimum', (1.0, 1e6),
-                         None, False),
-    'max_lost_features': ('abort after this many consecutive invalid, stale or missing '
-                          'feature sets', None, (1, 1000), False),
-    'feature_max_age': ('features older than this (now - header.stamp) never move the '
-                        'robot, s', (0.01, 60.0), None, False),
-    'step_time': ('step mode: duration of each move, s', (0.001, 60.0), None, False),
-    'settle_time': ('step mode: wait after each stop before capturing, s',
-                    (0.0, 60.0), None, False),
-    'capture_timeout': ('step mode: longest wait from a capture request to its '
-                        'features, s (then counted as lost)', (0.1, 600.0), None, False),
-    'republish_rate': ('rate at which the current twist is republished while moving, '
-                       'Hz (downstream stops 0.1 s after the last Twist)', (10.0, 1000.0),
-                       None, True),
-    'status_period': ('while idle, the last status is republished at this period, s (0: only '
-                      'on change)', (0.0, 3600.0), None, False),
-    'camera_frame': ('frame_id of the status header', None, None,
-                     True),
-}
+#: The node's parameter classes, in declaration order (README table, YAML tests).
+PARAMETER_CLASSES = (SequencerParams, ServoLawParams, StopCriteria)
+#: The former name of the sequencing parameters.
+ServoControllerNodeParams = SequencerParams
 
 
 class ServoController(Node):
@@ -165,21 +98,8 @@ class ServoController(Node):
 
     def __init__(self, **kwargs):
         super().__init__('servo_controller', namespace='slvs', **kwargs)
-        for name, (text, frange, irange, read_only) in PARAMETERS.items():
-            d = ParameterDescriptor(description=text, read_only=read_only)
-            if frange is not None:
-                d.floating_point_range = _range_f(*frange)
-            if irange is not None:
-                d.integer_range = _range_i(*irange)
-            self.declare_parameter(name, getattr(_D, name), d)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        refused = self._check_parameters({n: self.get_parameter(n).value for n in PARAMETERS})
-        if not refused and self._p('gain_at_infinity') > self._p('gain_at_zero'):
-            refused = (f"gain_at_infinity ({self._p('gain_at_infinity')}) must not exceed "
-                       f"gain_at_zero ({self._p('gain_at_zero')})")
-        if refused:
-            raise ValueError(f'servo_controller: invalid parameters: {refused}')
-
+        self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
+                                         on_change=self._on_parameters_set)
         self._lock = threading.RLock()
         self._shutting_down = False
         self._seq = Sequencer(self._params())
@@ -197,7 +117,6 @@ class ServoController(Node):
                                     cancel_callback=self._on_cancel,
                                     callback_group=ReentrantCallbackGroup(),
                                     result_timeout=RESULT_TIMEOUT)
-        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._tick = self.create_timer(1.0 / self._seq.params.republish_rate, self._on_tick)
         self._wake = self.create_timer(1.0, self._on_wake, autostart=False)
         with self._lock:
@@ -206,42 +125,21 @@ class ServoController(Node):
     # -- parameters --------------------------------------------------------------------------
 
     def _p(self, name):
-        return self.get_parameter(name).value
-
-    @staticmethod
-    def _check_parameters(values):
-        if 'mode' in values and values['mode'] not in MODES:
-            return f"mode must be one of {MODES}, got {values['mode']!r}"
-        if 'interaction' in values:
-            try:
-                InteractionChoice.parse(values['interaction'])
-            except ValueError as exc:
-                return str(exc)
-        return ''
-
-    def _on_set_parameters(self, params):
-        values = {p.name: p.value for p in params}
-        reason = self._check_parameters(values)
-        lo = values.get('gain_at_infinity', self._p('gain_at_infinity')) \
-            if self.has_parameter('gain_at_infinity') else None
-        hi = values.get('gain_at_zero', self._p('gain_at_zero')) \
-            if self.has_parameter('gain_at_zero') else None
-        if lo is not None and hi is not None and lo > hi and not reason:
-            reason = f'gain_at_infinity ({lo}) must not exceed gain_at_zero ({hi})'
-        return SetParametersResult(successful=not reason, reason=reason)
-
-    # -- conversions -------------------------------------------------------------------------
+        return self.parameters[name]
 
     def _params(self):
-        """Return the ServoParams of the current parameter values (ValueError: no fit)."""
-        return ServoParams(**{name: self._p(name) for name in PARAMETERS})
+        """Return the ServoParams of the current parameter values."""
+        return ServoParams(**{name: self._p(name) for name in _SERVO_PARAMS
+                              if name in self.parameters.specs})
 
-    def _on_parameters_set(self, params):
+    def _on_parameters_set(self, changed):
+        seq = getattr(self, '_seq', None)
+        if seq is None:
+            return
         with self._lock:
-            try:
-                self._seq.params = self._params()
-            except ValueError as exc:  # pragma: no cover - refused by _on_set_parameters
-                self.get_logger().warning(f'parameters not applied: {exc}')
+            seq.params = self._params()
+
+    # -- conversions -------------------------------------------------------------------------
 
     def _now(self):
         return self.get_clock().now().nanoseconds
@@ -538,19 +436,12 @@ class _ActiveGoal:
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ServoController()
-        # >= 2 threads: the action's execute callback blocks one while a goal runs
-        rclpy.spin(node, executor=MultiThreadedExecutor(num_threads=3))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the servo_controller (exit status: 0, or 2 for a refused start-up parameter).
+
+    >= 2 executor threads: the action's execute callback blocks one while a goal runs.
+    """
+    return run_node(ServoController, args, threads=3, name='servo_controller')
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())
