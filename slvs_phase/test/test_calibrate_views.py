@@ -81,7 +81,8 @@ def test_bad_views_are_skipped_with_the_reason(rig):
     # a projector of a narrower field (fy 3000 px: rows lit within +-0.085 m at 0.45 m)
     narrow = copy.deepcopy(rig)
     narrow.projector.fy = 3000.0
-    nr = target.TargetRenderer(narrow, board)
+    # (ambient light bright enough that the unlit corners are found in the white frame)
+    nr = target.TargetRenderer(narrow, board, radiometry=render.Radiometry(ambient_dn=60.0))
     low = frontal(board, dy=0.05)
     v = analyse_view('p', nr.sequence_frames(nr.geometry(low), SEQ, rng), board, SEQ)
     assert v.used and v.projector_reason.startswith('partly outside the projector field')
