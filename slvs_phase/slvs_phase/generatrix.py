@@ -68,7 +68,9 @@ class GeneratrixParams:
         Use every row_step-th row.
     close_px : int
         Invalid runs up to this many pixels inside the pipe are bridged when finding the
-        pipe's extent per row (the seam gap, dropouts).
+        pipe's extent per row (the seam gap, dropouts, a specular highlight's saturated
+        stripe); 0 (default) = 48 px per 1280 px of map width, so a 1280 px map is
+        bridged as before and a highlight keeps its share of the pipe at 2560 px.
     col_step : int
         Column stride of the vertex-fit window (the fit and the debiasing use the same
         samples); 0 = max(1, W // 1280), so a 2560 px wide map is fitted on every other
@@ -92,7 +94,7 @@ class GeneratrixParams:
     outlier_sigma: float = 3.5
     min_rows: int = 30
     row_step: int = 1
-    close_px: int = 48
+    close_px: int = 0
     col_step: int = 0
     centring: str = 'line'
 
@@ -131,17 +133,18 @@ class PipeRuns:
     valid_fraction: float   # fraction of valid pixels in the (subsampled) map
 
 
-def pipe_runs(up, row_step=1, close_px=48, min_run_px=None, backend='auto'):
+def pipe_runs(up, row_step=1, close_px=0, min_run_px=None, backend='auto'):
     """The longest lit run per row (after bridging short invalid runs): the pipe's extent.
 
     Columns are sampled every `col_step` = max(1, W // 640) pixels, so run ends are known to
     that step. Rows whose longest run is shorter than `min_run_px` (default W / 50) are
-    left out. `backend`: a name or object of `extraction_backend.backend`.
+    left out. Invalid runs up to `close_px` px (0: 48 px per 1280 px of width) are bridged.
+    `backend`: a name or object of `extraction_backend.backend`.
     """
     H, W = up.shape
     cs = max(1, W // 640)
     rows = np.arange(0, H, row_step)
-    g = max(1, int(close_px) // cs)
+    g = max(1, int(close_px or 48 * W // 1280) // cs)
     min_run = max(3, (W // 50 if min_run_px is None else int(min_run_px)) // cs)
     s0, e0, keep, n_valid = get_backend(backend).pipe_runs(up, row_step, cs, g, min_run)
     Wc = (W + cs - 1) // cs
