@@ -1,35 +1,13 @@
 """Small rclpy helpers of the bringup package.
 
-A private-context peer node, pose conversions, bounded waits on futures.
+A private-context peer node and bounded waits on futures (message conversions:
+slvs_phase.ros.conversions).
 """
 
 import threading
 import time
 
 import numpy as np
-from slvs_phase import geometry
-
-
-def pose_to_vector(T):
-    """[x, y, z, qx, qy, qz, qw] (m) of a 4 x 4 pose as a list of float (a parameter value)."""
-    return [float(v) for v in geometry.pose_to_vector(T)]
-
-
-def pose_msg_to_matrix(pose, what='pose'):
-    """geometry_msgs/Pose -> 4 x 4; ValueError if it is not finite or its quaternion is 0."""
-    p, q = pose.position, pose.orientation
-    return geometry.pose_from_vector([p.x, p.y, p.z, q.x, q.y, q.z, q.w], what)
-
-
-def matrix_to_pose_msg(T, pose=None):
-    """4 x 4 -> geometry_msgs/Pose (filled in place when given)."""
-    from geometry_msgs.msg import Pose
-    pose = Pose() if pose is None else pose
-    v = pose_to_vector(T)
-    pose.position.x, pose.position.y, pose.position.z = v[:3]
-    (pose.orientation.x, pose.orientation.y, pose.orientation.z,
-     pose.orientation.w) = v[3:]
-    return pose
 
 
 class GraphPeer:
