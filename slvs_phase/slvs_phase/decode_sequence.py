@@ -11,8 +11,15 @@ Sequence ids compare in serial-number arithmetic (uint32, RFC 1982): while a seq
 being assembled, a frame of a newer sequence drops it (its frames are missing) and starts
 the new one; frames of older sequences are ignored. When no sequence is in progress an
 index-0 frame starts a new one whatever its id, so a restarted driver is followed.
+
+Untrusted input is screened before any work or allocation (`SequenceLimits`): frame and
+step counts, group counts, image and projector sizes have upper bounds, and every frame's
+stamp must be a valid builtin_interfaces/Time (sec >= 0, nanosec < 1e9) not far ahead of
+the clock, so a bad frame costs microseconds and a map's stamp is always one a frame
+carried. Every dropped sequence has a reason and a cause (`CAUSES`), counted per cause.
 """
 
+from collections import Counter
 from dataclasses import dataclass, field
 import math
 import time
@@ -24,9 +31,84 @@ from slvs_phase.decode import DecoderParams, PhaseResult, StreamingDecoder
 from slvs_phase.patterns import from_metadata
 
 
+#: why a sequence was dropped (`SequenceEvent.cause`, `SequenceAssembler.drop_counts`)
+CAUSES = ('limits', 'stamp', 'metadata', 'order', 'image', 'superseded', 'timeout')
+
+_INT32_MAX = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class SequenceLimits:
+    """Upper bounds a sequence must keep, checked before any work is done for it.
+
+    Attributes
+    ----------
+    max_frames : int
+        Frames of a set (FringeFrame.count); the default sets have 20.
+    max_groups : int
+        Frequency groups of a set.
+    max_steps : int
+        Phase steps of one group.
+    max_image_side : int
+        Camera image width or height, pixels.
+    max_image_pixels : int
+        Camera image width x height, pixels: a streaming decoder keeps about 17 bytes per
+        pixel (float32 sums and outputs), 570 MB at the default 2^25.
+    max_projector_side : int
+        Projector width_px / height_px of the pattern metadata, pixels.
+    max_future_s : float
+        A frame stamped more than this ahead of the stamp clock is refused, s.
+    """
+
+    max_frames: int = 256
+    max_groups: int = 16
+    max_steps: int = 64
+    max_image_side: int = 16384
+    max_image_pixels: int = 2**25
+    max_projector_side: int = 65535
+    max_future_s: float = 5.0
+
+    def __post_init__(self):
+        for name in ('max_frames', 'max_groups', 'max_steps', 'max_image_side',
+                     'max_image_pixels', 'max_projector_side'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f'{name} must be an integer >= 1, got {v!r}')
+        if not (math.isfinite(self.max_future_s) and self.max_future_s >= 0):
+            raise ValueError(f'max_future_s must be a finite number >= 0 s, '
+                             f'got {self.max_future_s!r}')
+
+
+def stamp_problem(sec, nanosec, now_ns, max_future_s):
+    """Why a builtin_interfaces/Time stamp is refused, or None when it is valid.
+
+    Parameters
+    ----------
+    sec, nanosec : int
+        The stamp's fields as received (the message types are int32 and uint32).
+    now_ns : int
+        The stamp clock's time, ns; 0 (a simulated clock not started yet) skips the
+        future check.
+    max_future_s : float
+        Largest allowed lead of the stamp over `now_ns`, s.
+    """
+    if not (0 <= sec <= _INT32_MAX):
+        return f'stamp sec {sec} is outside 0 .. {_INT32_MAX}'
+    if not (0 <= nanosec < 10**9):
+        return f'stamp nanosec {nanosec} is outside 0 .. 999999999'
+    lead = sec * 10**9 + nanosec - int(now_ns)
+    if now_ns > 0 and lead > max_future_s * 1e9:
+        return (f'stamp {sec}.{nanosec:09d} s is {lead * 1e-9:.3g} s ahead of the clock '
+                f'(at most {max_future_s:g} s allowed)')
+    return None
+
+
 @dataclass(frozen=True)
 class FrameMeta:
-    """What a FringeFrame says about itself (everything but the pixels)."""
+    """What a FringeFrame says about itself (everything but the pixels), unvalidated.
+
+    `stamp_sec` and `stamp_nanosec` are the header stamp's fields as received.
+    """
 
     sequence_id: int
     index: int
@@ -39,17 +121,28 @@ class FrameMeta:
     height_px: int
     group_periods_px: tuple
     group_steps: tuple
-    stamp_ns: int = 0
+    stamp_sec: int = 0
+    stamp_nanosec: int = 0
     frame_id: str = ''
+
+    @property
+    def stamp_ns(self):
+        """The stamp in ns (meaningful once `stamp_problem` accepted it)."""
+        return int(self.stamp_sec) * 10**9 + int(self.stamp_nanosec)
 
 
 @dataclass
 class SequenceEvent:
-    """Outcome of a frame: kind 'map' (result set), 'dropped' or 'ignored' (reason set)."""
+    """Outcome of a frame: kind 'map' (result set), 'dropped' or 'ignored' (reason set).
+
+    A dropped sequence's `cause` is one of `CAUSES`; `stamp_ns` is a valid stamp (that of
+    the map's last frame, or of the dropped sequence's first frame if it was valid, else 0).
+    """
 
     kind: str
     sequence_id: int
     reason: str = ''
+    cause: str = ''
     result: Optional[PhaseResult] = None
     stamp_ns: int = 0
     frame_id: str = ''
@@ -75,6 +168,8 @@ class _Sequence:
     patterns: list = field(default_factory=list)
     state: str = 'active'          # 'active', 'done' (map returned) or 'dropped'
     frame_times: list = field(default_factory=list)
+    stamp_ns: int = 0              # frame 0's stamp once it was found valid
+    dtype: object = None           # frame 0's image dtype
 
 
 class SequenceAssembler:
@@ -87,20 +182,42 @@ class SequenceAssembler:
     clock : callable, optional
         Monotonic time in s (default time.perf_counter), for the timing figures and
         `expire`.
+    limits : SequenceLimits, optional
+        Bounds on sizes, counts and stamps (default `SequenceLimits()`).
+    stamp_clock : callable, optional
+        The clock frame stamps are compared with, ns (default time.time_ns; a node passes
+        its ROS clock, which reads 0 while simulated time has not started).
     """
 
-    def __init__(self, params=None, clock=time.perf_counter):
+    def __init__(self, params=None, clock=time.perf_counter, limits=None,
+                 stamp_clock=time.time_ns):
         self._params = DecoderParams() if params is None else params
+        self._limits = SequenceLimits() if limits is None else limits
+        if not isinstance(self._limits, SequenceLimits):
+            raise TypeError(f'limits must be a SequenceLimits, got '
+                            f'{type(self._limits).__name__}')
         self._clock = clock
+        self._stamp_clock = stamp_clock
         self._seq = None
         self._last_frame_time = None
         self._decoders = {}
+        self._drops = Counter()
 
     def set_params(self, params):
         """Decoder parameters for sequences that start from now on."""
         if not isinstance(params, DecoderParams):
             raise TypeError(f'params must be a DecoderParams, got {type(params).__name__}')
         self._params = params
+
+    @property
+    def limits(self):
+        """The SequenceLimits in force."""
+        return self._limits
+
+    @property
+    def drop_counts(self):
+        """Sequences dropped so far, per cause: {cause: count} over all of `CAUSES`."""
+        return {c: self._drops[c] for c in CAUSES}
 
     @property
     def in_progress(self):
@@ -116,7 +233,8 @@ class SequenceAssembler:
         if idle <= timeout_s:
             return []
         s = self._seq
-        return [self._drop(f'sequence {s.sequence_id} dropped: no frame for {idle:.1f} s '
+        return [self._drop('timeout',
+                           f'sequence {s.sequence_id} dropped: no frame for {idle:.1f} s '
                            f'after frame {s.decoder.next_index - 1 if s.decoder else "?"} '
                            f'of {s.meta0.count}')]
 
@@ -142,9 +260,10 @@ class SequenceAssembler:
                                           f'sequence {sid} ignored (assembling sequence '
                                           f'{seq.sequence_id})')]
                 got = seq.decoder.next_index if seq.decoder else 0
-                events.append(self._drop(
-                    f'sequence {seq.sequence_id} dropped incomplete ({got} of '
-                    f'{seq.meta0.count} frames): sequence {sid} began'))
+                events.append(self._drop('superseded',
+                                         f'sequence {seq.sequence_id} dropped incomplete '
+                                         f'({got} of {seq.meta0.count} frames): sequence '
+                                         f'{sid} began'))
             elif meta.index != 0 and not newer(sid, seq.sequence_id):
                 return [SequenceEvent('ignored', sid, f'late frame {meta.index} of older '
                                       f'sequence {sid} ignored')]
@@ -152,21 +271,25 @@ class SequenceAssembler:
         if seq is not None and seq.state != 'active':
             return [SequenceEvent('ignored', sid, f'frame {meta.index} of sequence {sid} '
                                   f'ignored: the sequence is already {seq.state}')]
-        if seq is None:
+        starts = seq is None
+        if starts:
             seq = self._seq = _Sequence(sid, meta)
+        # bounds and stamp first: nothing is built for a frame that breaks them
+        problem = self._screen(meta, image)
+        if problem is None and starts:
+            seq.stamp_ns = meta.stamp_ns
             problem = self._start(seq, meta, image)
-            if problem:
-                events.append(self._drop(problem))
-                return events
-        problem = error and f'frame {meta.index}: {error}'
+        if problem is None and error:
+            problem = 'image', f'frame {meta.index}: {error}'
         problem = problem or self._check(seq, meta, image)
         if problem:
-            events.append(self._drop(f'sequence {sid} dropped: {problem}'))
+            cause, what = problem
+            events.append(self._drop(cause, f'sequence {sid} dropped: {what}'))
             return events
         try:
             seq.decoder.add(meta.index, image)
         except ValueError as e:
-            events.append(self._drop(f'sequence {sid} dropped: {e}'))
+            events.append(self._drop('order', f'sequence {sid} dropped: {e}'))
             return events
         dt = self._clock() - t0
         if seq.decoder.complete:
@@ -183,24 +306,57 @@ class SequenceAssembler:
 
     # -- internals ---------------------------------------------------------------------
 
-    def _drop(self, reason):
+    def _drop(self, cause, reason):
         s = self._seq
         s.state = 'dropped'
         if s.decoder is not None:
             s.decoder.reset()
-        return SequenceEvent('dropped', s.sequence_id, reason, stamp_ns=s.meta0.stamp_ns,
-                             frame_id=s.meta0.frame_id)
+        self._drops[cause] += 1
+        return SequenceEvent('dropped', s.sequence_id, reason, cause=cause,
+                             stamp_ns=s.stamp_ns, frame_id=s.meta0.frame_id)
+
+    def _screen(self, meta, image):
+        """(cause, problem) when a frame breaks a limit or has an invalid stamp, else None.
+
+        Comparisons of integers only, before anything is built or allocated for the frame.
+        """
+        lim = self._limits
+        i = meta.index
+        if meta.count > lim.max_frames:
+            return 'limits', (f'frame {i} claims a set of {meta.count} frames (at most '
+                              f'{lim.max_frames})')
+        n_groups = max(len(meta.group_steps), len(meta.group_periods_px))
+        if n_groups > lim.max_groups:
+            return 'limits', (f'frame {i} claims a set of {n_groups} groups (at most '
+                              f'{lim.max_groups})')
+        steps = max(meta.group_steps, default=0)
+        if steps > lim.max_steps or meta.steps > lim.max_steps:
+            return 'limits', (f'frame {i} claims a group of {max(steps, meta.steps)} phase '
+                              f'steps (at most {lim.max_steps})')
+        if max(meta.width_px, meta.height_px) > lim.max_projector_side:
+            return 'limits', (f'frame {i} claims a projector of {meta.width_px} x '
+                              f'{meta.height_px} px (at most {lim.max_projector_side} a side)')
+        if image is not None and getattr(image, 'ndim', 0) == 2:
+            h, w = image.shape
+            if max(h, w) > lim.max_image_side or h * w > lim.max_image_pixels:
+                return 'limits', (f'frame {i} is a {w} x {h} image (at most '
+                                  f'{lim.max_image_side} px a side and '
+                                  f'{lim.max_image_pixels} px)')
+        why = stamp_problem(int(meta.stamp_sec), int(meta.stamp_nanosec),
+                            self._stamp_clock(), lim.max_future_s)
+        if why is not None:
+            return 'stamp', f'frame {i}: {why}'
+        return None
 
     def _start(self, seq, meta, image):
-        sid = seq.sequence_id
         try:
             ps = from_metadata(meta.group_periods_px, meta.group_steps, meta.width_px,
                                meta.height_px)
         except (TypeError, ValueError) as e:
-            return f'sequence {sid} dropped: its pattern metadata is invalid: {e}'
+            return 'metadata', f'its pattern metadata is invalid: {e}'
         if meta.count != ps.count:
-            return (f'sequence {sid} dropped: count {meta.count} does not match the '
-                    f'{ps.count} frames of its pattern set {list(meta.group_steps)}')
+            return 'metadata', (f'count {meta.count} does not match the {ps.count} frames of '
+                                f'its pattern set {list(meta.group_steps)}')
         if image is None or getattr(image, 'ndim', 0) != 2:
             return None     # _check reports it
         h, w = image.shape
@@ -211,34 +367,47 @@ class SequenceAssembler:
             try:
                 dec = StreamingDecoder(ps, h, w, self._params)
             except (TypeError, ValueError) as e:
-                return f'sequence {sid} dropped: no decoder for it: {e}'
+                return 'metadata', f'no decoder for it: {e}'
             self._decoders = {key: dec}
         dec.reset()
         seq.decoder = dec
         seq.pattern_set = ps
         seq.patterns = ps.patterns()
+        seq.dtype = image.dtype
         return None
 
     def _check(self, seq, meta, image):
+        """(cause, problem) when a frame does not belong to its sequence, else None."""
         m0 = seq.meta0
         i = meta.index
         if image is None:
-            return f'frame {i} has no image'
+            return 'image', f'frame {i} has no image'
         if seq.decoder is None:
-            return f'frame {i}: the image is not a 2-D mono8 / mono16 array'
+            return 'image', f'frame {i}: the image is not a 2-D mono8 / mono16 array'
+        if getattr(image, 'ndim', 0) != 2 or image.shape != (seq.decoder.height,
+                                                             seq.decoder.width):
+            return 'image', (f'frame {i} has shape {getattr(image, "shape", None)}, expected '
+                             f'({seq.decoder.height}, {seq.decoder.width})')
+        if image.dtype not in (np.uint8, np.uint16):
+            return 'image', f'frame {i} must be a uint8 or uint16 image, got {image.dtype}'
+        if image.dtype != seq.dtype:
+            return 'image', f'frame {i} is {image.dtype} but the sequence started as {seq.dtype}'
         if meta.count != m0.count:
-            return f'frame {i} says the sequence has {meta.count} frames, frame 0 said {m0.count}'
+            return 'metadata', (f'frame {i} says the sequence has {meta.count} frames, '
+                                f'frame 0 said {m0.count}')
         if (tuple(meta.group_periods_px) != tuple(m0.group_periods_px)
                 or tuple(meta.group_steps) != tuple(m0.group_steps)
                 or (meta.width_px, meta.height_px) != (m0.width_px, m0.height_px)):
-            return f'frame {i} carries a different pattern set from frame 0'
+            return 'metadata', f'frame {i} carries a different pattern set from frame 0'
         if meta.frame_id != m0.frame_id:
-            return f'frame {i} has frame_id {meta.frame_id!r}, frame 0 had {m0.frame_id!r}'
+            return 'metadata', (f'frame {i} has frame_id {meta.frame_id!r}, frame 0 had '
+                                f'{m0.frame_id!r}')
         if 0 <= i < len(seq.patterns):
             p = seq.patterns[i]
             if (meta.group, meta.steps, meta.step) != (p.group, p.steps, p.step) or \
                     not math.isclose(meta.period_px, p.period_px, rel_tol=1e-9):
-                return (f'frame {i} shows pattern group {meta.group} step {meta.step}/'
-                        f'{meta.steps} (period {meta.period_px} px) where the set has group '
-                        f'{p.group} step {p.step}/{p.steps} (period {p.period_px} px)')
+                return 'metadata', (
+                    f'frame {i} shows pattern group {meta.group} step {meta.step}/'
+                    f'{meta.steps} (period {meta.period_px} px) where the set has group '
+                    f'{p.group} step {p.step}/{p.steps} (period {p.period_px} px)')
         return None

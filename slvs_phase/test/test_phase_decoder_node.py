@@ -251,6 +251,33 @@ def test_degenerate_frames_give_honest_maps(rig, kind):
     check_map(rig.wait_map(41), 41)
 
 
+def test_oversized_claims_and_bad_stamps_are_dropped_and_the_next_map_comes(rig):
+    # the fuzzer's findings: frames 0 claiming a 65535-step set (each cost 0.27-0.46 s and
+    # 60 of them delayed the next map by 10 s), and a sequence stamped sec = 2^31 - 1,
+    # nanosec = 2^32 - 1 (it came out as a map stamped sec = -2147483645)
+    good = frames_of()
+    flood = []
+    for sid in range(100, 140):
+        m = frame_msg(sid, 0, good[0])
+        m.count, m.group_steps = 65535, [65532, 3]
+        flood.append(m)
+    stamped = sequence(140)
+    for m in stamped:
+        m.header.stamp.sec, m.header.stamp.nanosec = 2**31 - 1, 2**32 - 1
+    rig.send(flood)                         # fewer than queue_depth: none is lost
+    diag = rig.wait_diag(139, DiagnosticStatus.ERROR)
+    assert 'claims a set of 65535 frames' in diag.status[0].message
+    vals = {kv.key: kv.value for kv in diag.status[0].values}
+    assert vals['dropped_limits'] == '40'
+    rig.send(stamped + sequence(141))
+    check_map(rig.wait_map(141), 141)
+    diag = rig.wait_diag(140, DiagnosticStatus.ERROR)
+    assert 'stamp nanosec 4294967295 is outside' in diag.status[0].message
+    assert rig.node._assembler.drop_counts['stamp'] == 1
+    assert [m.header.stamp.sec for m in rig.maps.messages] == [141]
+    assert rig.node._counts['queue_overflows'] == 0
+
+
 def test_parameters_are_validated():
     rig = Rig()
     try:

@@ -103,7 +103,8 @@ def _meta(msg):
                      height_px=int(p.height_px),
                      group_periods_px=tuple(float(v) for v in msg.group_periods_px),
                      group_steps=tuple(int(v) for v in msg.group_steps),
-                     stamp_ns=int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec),
+                     stamp_sec=int(msg.header.stamp.sec),
+                     stamp_nanosec=int(msg.header.stamp.nanosec),
                      frame_id=str(msg.header.frame_id))
 
 
@@ -125,7 +126,8 @@ class PhaseDecoder(Node):
         if self._values['backend'] not in BACKENDS:
             raise ValueError(f'parameter backend must be one of {", ".join(BACKENDS)}, '
                              f'got {self._values["backend"]!r}')
-        self._assembler = SequenceAssembler(_params_from(self._values))
+        self._assembler = SequenceAssembler(
+            _params_from(self._values), stamp_clock=lambda: self.get_clock().now().nanoseconds)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         depth = int(self._values['queue_depth'])
@@ -283,6 +285,7 @@ class PhaseDecoder(Node):
             st.message = ev.reason
         values.update({f'sequences_{k}' if k in ('published', 'dropped') else k: v
                        for k, v in self._counts.items()})
+        values.update({f'dropped_{k}': v for k, v in self._assembler.drop_counts.items()})
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
