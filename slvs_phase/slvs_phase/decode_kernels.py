@@ -4,14 +4,24 @@ Same definitions as the numpy reference `slvs_phase.decode_numpy` (which the tes
 against); `NumbaBackend` offers them to `slvs_phase.decode` with the reference's methods.
 This module imports only the modules below it (decode_layout, parallel, patterns).
 
-The batch kernel reads every frame once, in blocks of rows, keeping the running sums of a
-block in L2: a group's frames are added in as few passes as the row helpers allow
-(frames n and n + N/2 of an even-N group carry opposite weights, so their difference is
-added; 10 steps take 2 passes), the first pass assigning the sums rather than adding to
-zeroed ones; the last group is unwrapped, classified, counted (int32 lanes) and written out
-in one loop. Saturation is tested in the frames' own dtype (v > top). The streaming kernels
-add one frame into full-size float32 sums and mark saturation by poisoning the sine sum
-with NaN, so no extra per-pixel state is written.
+The batch kernel reads every frame once, row by row: each thread takes chunks of rows and
+finishes a row (all groups, then the outputs) before the next one, so its working set is
+one row's sums, column, reason and maximum (9 to 13 bytes a pixel of a row, 23 to 33 KiB
+at 2560 px) whatever the image height and whatever the cache sizes of the CPU; frames are
+read in order, at most six frame rows at a time, with no buffer placed at a chosen offset.
+A group's frames are added in as few passes as the row helpers allow (frames n and n + N/2
+of an even-N group carry opposite weights, so their difference is added; 10 steps take 2
+passes), the first pass assigning the sums rather than adding to zeroed ones; the last
+group is unwrapped, classified, counted (int32 lanes) and written out in one loop.
+Saturation is tested in the frames' own dtype (v > top). The streaming kernels add one
+frame into full-size float32 sums and mark saturation by poisoning the sine sum with NaN,
+so no extra per-pixel state is written.
+
+The blocks of 16 rows the batch kernel used before kept 16 rows of sums in L2 and read six
+frames' blocks at the same offset modulo the frame size: on an AMD EPYC (1 MiB 8-way L2)
+that took 39-68 ms at 2560 x 2048 (issue 15). Simulated with callgrind (1 MiB 8-way L2 as
+the last level, one decode of 20 uint8 frames of 2560 x 256): 405k L2 line misses before,
+309k now, where reading the frames and writing the outputs once is 297k.
 
 Outputs: `up` (float32), modulation (float32) and `reason` (uint8); `PhaseResult.valid` is
 `reason == VALID`, computed on first use, not written. The output arrays come from the
@@ -25,12 +35,7 @@ threading layer aborts on concurrent parallel launches) and the kernels are comp
 nogil=True, so other Python threads run while a decode does. Compiled with cache=True: the
 first call in a fresh checkout, or after an edit of this file, compiles for about 30 s of
 CPU, later processes load the cache; `warm_up()` compiles every kernel for uint8 and uint16.
-
-Measured (bench/bench_decode.py, 2560 x 2048, 10 + 10 steps, uint8, 2 cores, numba 0.68):
-best wall 8.9 ms (floor 4.5 ms, i.e. 2.0 x the time to read the frames once), where the
-kernels of before took 21.9 ms; on one thread 15.5 ms for the whole decode (was 29.5 ms).
-Still compute-bound (about 2 vector instructions per cycle): the atan2 of both groups and
-the accumulation passes take most of it.
+Figures: bench/bench_decode.py (see the package README).
 """
 
 from collections import OrderedDict
@@ -71,13 +76,13 @@ _U8_VALID = np.uint8(Reason.VALID)
 _U8_LOW = np.uint8(Reason.LOW_MODULATION)
 _U8_ORDER = np.uint8(Reason.ORDER_INCONSISTENT)
 _U8_SAT = np.uint8(Reason.SATURATED)
-#: rows per block of the batch kernel (sums of a block stay in L2; frames read in runs)
-_BLOCK_ROWS = 16
+#: row chunks per thread of the batch kernel (dynamic scheduling: a thread that loses its
+#: core to another process leaves its chunks to the others)
+_CHUNKS_PER_THREAD = 64
 #: offsets modulo 4 KiB of the large arrays (outputs, streaming sums) and of the batch
 #: kernel's row buffers, chosen pairwise apart (see `aligned_empty`)
 _OFFSET_UP, _OFFSET_MOD, _OFFSET_REASON = 0, 2048, 1024
 _OFFSET_S, _OFFSET_C = 512, 2560
-_BLOCK_OFFSET = 256
 
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
@@ -319,8 +324,11 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, u, r, mx, u
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
-    """Add the frames k0 .. k1 - 1 of one group into the sums of rows y0 .. y0 + rows - 1."""
+def _row_group(frames, sins, coss, k0, k1, y, sa, ca, mx):
+    """Add row y of the frames k0 .. k1 - 1 of one group into sa, ca; their maximum into mx.
+
+    The first pass assigns the sums. At most six frame rows are read at once (dif3).
+    """
     n = k1 - k0
     first = True
     if n % 2 == 0:
@@ -331,25 +339,16 @@ def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
             a = k0 + i
             b = a + half
             if half - i >= 3:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_dif3(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
-                              frames[a + 2, y], frames[b + 2, y], sins[a], coss[a],
-                              sins[a + 1], coss[a + 1], sins[a + 2], coss[a + 2], first,
-                              sa[j], ca[j], mx[j])
+                _row_dif3(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
+                          frames[a + 2, y], frames[b + 2, y], sins[a], coss[a], sins[a + 1],
+                          coss[a + 1], sins[a + 2], coss[a + 2], first, sa, ca, mx)
                 i += 3
             elif half - i == 2:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_dif2(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
-                              sins[a], coss[a], sins[a + 1], coss[a + 1], first, sa[j],
-                              ca[j], mx[j])
+                _row_dif2(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
+                          sins[a], coss[a], sins[a + 1], coss[a + 1], first, sa, ca, mx)
                 i += 2
             else:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_dif1(frames[a, y], frames[b, y], sins[a], coss[a], first, sa[j],
-                              ca[j], mx[j])
+                _row_dif1(frames[a, y], frames[b, y], sins[a], coss[a], first, sa, ca, mx)
                 i += 1
             first = False
     else:
@@ -357,64 +356,49 @@ def _block_group(frames, sins, coss, k0, k1, y0, rows, sa, ca, mx):
         while k < k1:
             # frames in fours, then twos, then one: fewer passes over the sums
             if k1 - k >= 4:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y],
-                              frames[k + 3, y], sins[k], coss[k], sins[k + 1], coss[k + 1],
-                              sins[k + 2], coss[k + 2], sins[k + 3], coss[k + 3], first,
-                              sa[j], ca[j], mx[j])
+                _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y], frames[k + 3, y],
+                          sins[k], coss[k], sins[k + 1], coss[k + 1], sins[k + 2],
+                          coss[k + 2], sins[k + 3], coss[k + 3], first, sa, ca, mx)
                 k += 4
             elif k1 - k >= 2:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k], sins[k + 1],
-                              coss[k + 1], first, sa[j], ca[j], mx[j])
+                _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k], sins[k + 1],
+                          coss[k + 1], first, sa, ca, mx)
                 k += 2
             else:
-                for j in range(rows):
-                    _row_acc1(frames[k, y0 + j], sins[k], coss[k], first, sa[j], ca[j],
-                              mx[j])
+                _row_acc1(frames[k, y], sins[k], coss[k], first, sa, ca, mx)
                 k += 1
             first = False
 
 
 @nb.njit(parallel=True, nogil=True, fastmath=_FM, cache=True)
 def _decode_batch(frames, sins, coss, group_start, periods, norms, thr2, lo, tol, top, wrap,
-                  n_blocks, up, mod, reason, counts):
+                  n_chunks, up, mod, reason, counts):
+    """Decode rows chunk by chunk (prange), each row completely before the next one.
+
+    Per chunk five row buffers (sums, column, reason, maximum; 9 to 13 bytes a pixel of
+    one row): the working set does not grow with the image height and stays in the
+    first-level caches of any x86-64 core up to widths of about 2500 px (L2 beyond).
+    """
     n_frames, h, w = frames.shape
     n_groups = periods.shape[0]
-    for b in nb.prange(n_blocks):
-        y0 = b * h // n_blocks
-        y1 = (b + 1) * h // n_blocks
-        rows = y1 - y0
-        # the three float row buffers of the block sit 1 KiB apart modulo 4 KiB, and away
-        # from the outputs' offsets: a load after a store to an address 4 KiB apart
-        # stalls (4K aliasing), which otherwise happens on every pixel
-        region = ((rows * w * 4 + 4095) // 4096) * 1024          # float32 elements
-        fbuf = np.empty(3 * region + 2048, np.float32)
-        f0 = ((_BLOCK_OFFSET - fbuf.ctypes.data % 4096) % 4096) // 4
-        sa = fbuf[f0:f0 + rows * w].reshape((rows, w))
-        f1 = f0 + region + 256
-        ca = fbuf[f1:f1 + rows * w].reshape((rows, w))
-        f2 = f1 + region + 256
-        u = fbuf[f2:f2 + rows * w].reshape((rows, w))
-        mx = np.zeros((rows, w), frames.dtype)
-        r = np.empty((rows, w), np.uint8)
-        for g in range(n_groups):
-            _block_group(frames, sins, coss, group_start[g], group_start[g + 1], y0, rows, sa,
-                         ca, mx)
-            if g == n_groups - 1:
-                for j in range(rows):
-                    y = y0 + j
-                    _row_final(sa[j], ca[j], g == 0, norms[g], periods[g], lo, thr2[g], tol,
-                               wrap, top, u[j], r[j], mx[j], up[y], mod[y], reason[y],
-                               counts[b])
-            elif g == 0:
-                for j in range(rows):
-                    _row_unit(sa[j], ca[j], periods[g], lo, thr2[g], u[j], r[j])
-            else:
-                for j in range(rows):
-                    _row_step(sa[j], ca[j], periods[g], thr2[g], tol, u[j], r[j])
+    for b in nb.prange(n_chunks):
+        sa = np.empty(w, np.float32)
+        ca = np.empty(w, np.float32)
+        u = np.empty(w, np.float32)
+        r = np.empty(w, np.uint8)
+        mx = np.empty(w, frames.dtype)
+        for y in range(b * h // n_chunks, (b + 1) * h // n_chunks):
+            mx[:] = 0
+            for g in range(n_groups):
+                _row_group(frames, sins, coss, group_start[g], group_start[g + 1], y, sa, ca,
+                           mx)
+                if g == n_groups - 1:
+                    _row_final(sa, ca, g == 0, norms[g], periods[g], lo, thr2[g], tol, wrap,
+                               top, u, r, mx, up[y], mod[y], reason[y], counts[b])
+                elif g == 0:
+                    _row_unit(sa, ca, periods[g], lo, thr2[g], u, r)
+                else:
+                    _row_step(sa, ca, periods[g], thr2[g], tol, u, r)
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -650,14 +634,14 @@ class NumbaBackend:
         frames = np.ascontiguousarray(frames)
         _, h, w = frames.shape
         up, mod, reason = self._outputs((h, w))
-        n_blocks = max(1, min(h // _BLOCK_ROWS, 64 * nb.get_num_threads()))
-        counts = np.zeros((n_blocks, 4), np.int64)
+        n_chunks = max(1, min(h, _CHUNKS_PER_THREAD * nb.get_num_threads()))
+        counts = np.zeros((n_chunks, 4), np.int64)
         with PARALLEL_LOCK, nb.parallel_chunksize(1):
             _decode_batch(frames, layout.sin, layout.cos, layout.group_start,
                           layout.periods.astype(np.float32), layout.norm.astype(np.float32),
                           _thr2(thresholds, layout.norm), np.float32(layout.lo),
                           np.float32(tol), _top(saturation, frames.dtype),
-                          np.float32(layout.wrap), n_blocks, up, mod, reason, counts)
+                          np.float32(layout.wrap), n_chunks, up, mod, reason, counts)
         return up, mod, reason, counts.sum(axis=0)
 
     def streaming_sums(self, layout, shape):
