@@ -1,6 +1,6 @@
 """The decoder's modules import downwards only: kernels and reference never import callers.
 
-Layers, bottom first: patterns, parallel -> decode_layout -> decode_numpy, decode_kernels
+Layers, bottom first: patterns, parallel, parameters -> decode_layout -> decode_numpy, decode_kernels
 -> decode -> decode_sequence -> nodes. Read from the sources (ast), so nothing is imported.
 """
 
@@ -16,8 +16,8 @@ ALLOWED = {
     'decode_layout': {'patterns'},
     'decode_numpy': {'decode_layout'},
     'decode_kernels': {'decode_layout', 'parallel', 'patterns'},
-    'decode': {'decode_layout', 'decode_numpy', 'decode_kernels'},
-    'decode_sequence': {'decode', 'patterns'},
+    'decode': {'decode_layout', 'decode_numpy', 'decode_kernels', 'parameters'},
+    'decode_sequence': {'decode', 'parameters', 'patterns'},
     'warmup': set(),
 }
 
