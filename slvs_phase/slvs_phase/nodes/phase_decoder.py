@@ -70,7 +70,8 @@ def _meta(msg):
                      height_px=int(p.height_px),
                      group_periods_px=tuple(float(v) for v in msg.group_periods_px),
                      group_steps=tuple(int(v) for v in msg.group_steps),
-                     stamp_ns=int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec),
+                     stamp_sec=int(msg.header.stamp.sec),
+                     stamp_nanosec=int(msg.header.stamp.nanosec),
                      frame_id=str(msg.header.frame_id))
 
 
@@ -88,7 +89,9 @@ class PhaseDecoder(Node):
         self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
                                          on_change=self._on_parameters_changed)
         self._values = self.parameters.values
-        self._assembler = SequenceAssembler(self.parameters.build(DecoderParams))
+        self._assembler = SequenceAssembler(
+            self.parameters.build(DecoderParams),
+            stamp_clock=lambda: self.get_clock().now().nanoseconds)
 
         depth = int(self._values['queue_depth'])
         reliable_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(depth, 50),
@@ -223,6 +226,7 @@ class PhaseDecoder(Node):
             st.message = ev.reason
         values.update({f'sequences_{k}' if k in ('published', 'dropped') else k: v
                        for k, v in self._counts.items()})
+        values.update({f'dropped_{k}': v for k, v in self._assembler.drop_counts.items()})
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
