@@ -125,7 +125,7 @@ def main():
             t_rgeom = best(lambda: rr.geometry(c_T_pipe), repeat)
             gr = rr.geometry(c_T_pipe)
             t_rframes = best(lambda: rr.frames(gr, rng), repeat)
-            print(f'  ideal vs realistic world (goal: realistic <= 2 x ideal):')
+            print('  ideal vs realistic world (goal: realistic <= 2 x ideal):')
             print(f'    geometry pass   ideal {t_geom:8.1f}   realistic {t_rgeom:8.1f}   '
                   f'{t_rgeom / t_geom:4.1f} x ideal')
             print(f'    per frame       ideal {t_frames / ps.count:8.2f}   realistic '
