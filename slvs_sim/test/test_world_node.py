@@ -10,10 +10,9 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe
 from slvs_msgs.msg import PatternRequest
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.features import pose_from_features
-from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set
+from slvs_phase.ros.conversions import image_to_array, matrix_to_pose, pose_to_matrix
 from slvs_sim import ground_truth as gt
-from slvs_sim.nodes.node_common import pose_from_msg, pose_to_msg
 from slvs_sim.render import Renderer
 from slvs_sim.robot_model import RobotModel
 from slvs_sim.scene import PipeScene
@@ -43,16 +42,16 @@ def test_sim_camera_renders_the_world_from_the_reached_flange(tmp_path):
         peer.wait_for_subscribers(flange, timeout=20.0)
         msg = PoseStamped()
         msg.header.frame_id = 'world'
-        pose_to_msg(w_T_e, msg.pose)
+        matrix_to_pose(w_T_e, msg.pose)
         flange.publish(msg)
         expect = robot.reached(w_T_e) @ rig.e_T_c          # the mean reached camera pose
 
         def close(m):
-            T = pose_from_msg(m.pose, 'test')
+            T = pose_to_matrix(m.pose, 'test')
             return np.linalg.norm(T[:3, 3] - expect[:3, 3]) < 2e-5
 
         got = poses.wait_for(timeout=20.0, predicate=close)
-        w_T_c = pose_from_msg(got.pose, 'test')
+        w_T_c = pose_to_matrix(got.pose, 'test')
         # the camera is off the commanded pose by the absolute error (~0.4 mm), not by more
         # than the repeatability around the reached one
         off = np.linalg.norm(w_T_c[:3, 3] - (w_T_e @ rig.e_T_c)[:3, 3])
@@ -69,7 +68,7 @@ def test_sim_camera_renders_the_world_from_the_reached_flange(tmp_path):
         peer.wait_for_subscribers(pub, timeout=20.0)
         pub.publish(req)
         m = images.wait_for(timeout=60.0)
-        img = image_to_array(m.height, m.width, m.encoding, m.is_bigendian, m.step, m.data)
+        img = image_to_array(m)
         ref = Renderer(rig, world.apply_to_scene(PipeScene()), ps, noise=None,
                        radiometry=world.radiometry, optics=world.optics)
         g = ref.geometry(gt.camera_pipe_pose(w_T_c, np.eye(4)))
