@@ -12,8 +12,10 @@ import time
 
 import numpy as np
 from slvs_phase.geometry import quaternion_wxyz_to_matrix
-from slvs_sim.rapid_emulator import RAPID_MODULE
 
+#: The RAPID module whose PERS variables the path optimiser uses (docs/rapid/SLVS_PathOpt.mod;
+#: slvs_sim.rapid_emulator names the module it emulates the same way).
+RAPID_MODULE = 'SLVS_PathOpt'
 _ROBTARGET = re.compile(r'\[\[([^\]]*)\],\[([^\]]*)\]')
 
 __all__ = ['RAPID_MODULE', 'parse_robtarget', 'RwsRapidLink']

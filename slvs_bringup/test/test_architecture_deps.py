@@ -75,5 +75,5 @@ def test_every_import_has_an_exec_depend(pkg):
 
 def test_the_walk_finds_the_known_third_party_imports():
     assert 'python3-numba' in required('slvs_phase')
-    assert 'python3-scipy' in required('slvs_bringup')
+    assert 'python3-scipy' in required('slvs_sim')
     assert 'python3-abb-robot-client-pip' in required('slvs_sim')

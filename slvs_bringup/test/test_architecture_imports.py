@@ -36,6 +36,10 @@ ROS_TOOLS = {
     'slvs_bringup.recorder', 'slvs_bringup.rosutil', 'slvs_bringup.simrun',
     'slvs_bringup.supervisor', 'slvs_bringup.testing', 'slvs_bringup.bringup',
     'slvs_bringup.demo',
+    # the path optimiser's parts (issue 16 split): its ROS client, cells, and the
+    # simulated RAPID program with the pose tracker it shares with them
+    'slvs_bringup.cells', 'slvs_bringup.servo_client',
+    'slvs_sim.pose_tracker', 'slvs_sim.rapid_emulator',
 }
 
 
