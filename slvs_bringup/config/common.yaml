@@ -4,9 +4,9 @@
 /slvs/trigger_driver:
   ros__parameters:
     mode: on_demand
-    pattern.frequencies: 2
-    pattern.steps: [10]
-    pattern.fringes: [16.0]
+    pattern.frequencies: 3               # patterns.default_pattern_set(): orders hold at 8 DN
+    pattern.steps: [6, 6, 8]
+    pattern.fringes: [4.0, 24.0]
 /slvs/servo_controller:
   ros__parameters:
     # step mode as in the paper, but lambda * step_time = 0.9 (the paper: 0.5 * 0.2 = 0.1):

@@ -1,5 +1,6 @@
 # State of the servo controller, published on every change and every iteration, and every
-# status_period while idle (servo_controller: reliable, transient local, depth 1).
+# status_period while idle (servo_controller: reliable, transient local, depth 10: a late
+# joiner gets the last ten, newest last).
 
 uint8 IDLE = 0              # no goal
 uint8 WAITING_FEATURES = 1  # goal active, waiting for fresh valid features

@@ -9,9 +9,9 @@
     free_running.period: 0.0  # free running: shortest time between sequence starts [s]; 0 .. 3600 s
     frame_id: 'camera_optical_frame'  # frame_id of the fringe frames
     projector_frame_id: 'projector_optical_frame'  # frame_id of the pattern requests (sim)
-    pattern.frequencies: 2  # frequency groups: 2 (dual) or 3 (triple); 2 .. 3
-    pattern.steps: [10]  # phase steps per group (one value for all groups, or one per group); <= 1000
-    pattern.fringes: [16.0]  # fringes across the projector width of each non-unit group (frequencies - 1 values); 1 .. 10000
+    pattern.frequencies: 3  # frequency groups: 2 (dual) or 3 (triple); 2 .. 3
+    pattern.steps: [6, 6, 8]  # phase steps per group (one value for all groups, or one per group); <= 1000
+    pattern.fringes: [4.0, 24.0]  # fringes across the projector width of each non-unit group (frequencies - 1 values); 1 .. 10000
     pattern.width: 912  # projector width [px]; 1 .. 16384 px
     pattern.height: 1140  # projector height [px]; 1 .. 16384 px
     timing.settle: 0.0  # delay between showing a pattern and triggering [s]; 0 .. 10 s

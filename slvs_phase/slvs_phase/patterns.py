@@ -214,8 +214,16 @@ def _extent(width, height, direction):
 
 
 def default_pattern_set():
-    """The default configuration: dual frequency, 10 + 10 steps, 912 x 1140."""
-    return dual_frequency()
+    """The default configuration: triple frequency, 6 + 6 + 8 steps, 4 and 24 fringes.
+
+    20 frames, as the paper's dual set (10 + 10 steps, 16 fringes), but its fringe orders
+    hold where steel is dark: at 8 DN modulation with 2 DN read noise (8-bit frames) the
+    dual set unwrapped 1.0e-2 of the pixels to a wrong order and kept 62 % valid, this set
+    9.5e-7 and 91 %; its U_p noise is 25 % lower too (0.153 vs 0.205 px rms at 40 DN),
+    from the shorter finest period (38 px). Measured on 8.4 M pixels per set;
+    slvs_phase/test/test_fringe_order.py re-measures 2 M.
+    """
+    return triple_frequency()
 
 
 def from_metadata(group_periods_px, group_steps, width, height, direction='columns'):

@@ -54,14 +54,14 @@ def test_phase_noise_matches_theory(backend, steps, noise_ratio):
     assert sigma == pytest.approx(theory, rel=0.1)
 
 
-def test_fringe_order_error_rate_default_configuration():
-    """sigma_I / B = 0.02, default 10 + 10 set, uint8 (B = 100 DN): count wrong orders.
+def test_fringe_order_error_rate_dual_configuration():
+    """sigma_I / B = 0.02, the paper's 10 + 10 set, uint8 (B = 100 DN): count wrong orders.
 
     A pixel has a wrong fringe order when its decoded column is off by more than half a
     high-frequency period. Over 2^20 pixels spanning every projector column, the rate must
     be below 1e-5 (at most 10 pixels); invalidated pixels are counted separately.
     """
-    ps = P.default_pattern_set()
+    ps = P.dual_frequency()        # the paper's set (the default's: test_fringe_order.py)
     t_h = ps.groups[-1].period_px
     rng = np.random.default_rng(2024)
     h = w = 1024

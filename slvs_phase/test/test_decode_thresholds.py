@@ -29,7 +29,7 @@ def test_subsample_has_about_the_reference_size(shape):
 @pytest.fixture(scope='module')
 def wide_scene():
     """512 x 2048 px (subsample strides (32, 2)), amplitudes spread, some pixels saturated."""
-    ps = P.default_pattern_set()
+    ps = P.dual_frequency()        # two groups of 10 steps: the sums below
     rng = np.random.default_rng(11)
     h, w = 512, 2048
     up = np.broadcast_to(np.linspace(0.0, 911.0, w), (h, w))

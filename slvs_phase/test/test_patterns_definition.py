@@ -8,9 +8,16 @@ import pytest
 from slvs_phase import patterns as P
 
 
-def test_default_set_is_the_papers_dual_frequency():
+def test_default_set_is_the_triple_frequency_of_20_frames():
     ps = P.default_pattern_set()
     assert (ps.width, ps.height) == (912, 1140)
+    assert [g.steps for g in ps.groups] == [6, 6, 8]
+    assert [g.period_px for g in ps.groups] == [912.0, 228.0, 38.0]
+    assert ps.count == 20
+
+
+def test_the_papers_dual_frequency_set():
+    ps = P.dual_frequency()
     assert [g.steps for g in ps.groups] == [10, 10]
     assert [g.period_px for g in ps.groups] == [912.0, 57.0]
     assert ps.count == 20

@@ -25,7 +25,8 @@ from slvs_phase.ros.conversions import (
     array_to_image_fields, image_fields_to_array as image_to_array)
 
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.steps': [3],
+SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.frequencies': 2,
+         'pattern.steps': [3],
          'pattern.fringes': [4.0], 'timing.frame_timeout': 2.0, 'timing.max_retries': 1}
 PSET = dual_frequency(steps=3, fringes=4.0, width=64, height=8)
 
@@ -337,7 +338,7 @@ def test_installed_config_file_declares_valid_parameters():
     try:
         node = TriggerDriver(context=context, parameter_overrides=[
             Parameter(k, value=v) for k, v in values.items()])
-        assert node.get_parameter('pattern.steps').value == [10]
+        assert node.get_parameter('pattern.steps').value == [6, 6, 8]
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)

@@ -107,7 +107,7 @@ def _reference_decode(frames, pattern_set):
 
 @pytest.mark.parametrize('s', [S_DESIRED, S_INITIAL])
 def test_decoded_phase_matches_true_column(small_rig, s):
-    ps = default_pattern_set()
+    ps = dual_frequency()          # _reference_decode is a two-group decoder
     r = Renderer(small_rig, PipeScene(), ps)
     g, frames = r.render(pose_from_features(s), np.random.default_rng(6))
     # well-lit pixels away from the silhouette and from the projector's last columns, where

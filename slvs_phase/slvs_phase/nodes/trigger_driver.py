@@ -96,14 +96,15 @@ class TriggerDriverParams:
     frame_id: str = param('camera_optical_frame', 'frame_id of the fringe frames')
     projector_frame_id: str = param('projector_optical_frame',
                                     'frame_id of the pattern requests (sim)')
-    pattern_frequencies: int = param(2, 'frequency groups: 2 (dual) or 3 (triple)', lo=2,
+    # the default set is patterns.default_pattern_set() (its docstring says why)
+    pattern_frequencies: int = param(3, 'frequency groups: 2 (dual) or 3 (triple)', lo=2,
                                      hi=3, name='pattern.frequencies')
     pattern_steps: tuple = param(
-        (10,), 'phase steps per group (one value for all groups, or one per group)',
+        (6, 6, 8), 'phase steps per group (one value for all groups, or one per group)',
         hi=1000, name='pattern.steps')
     pattern_fringes: tuple = param(
-        (16.0,), 'fringes across the projector width of each non-unit group (frequencies - '
-        '1 values)', lo=1.0, hi=1e4, name='pattern.fringes')
+        (4.0, 24.0), 'fringes across the projector width of each non-unit group '
+        '(frequencies - 1 values)', lo=1.0, hi=1e4, name='pattern.fringes')
     pattern_width: int = param(PROJECTOR_WIDTH, 'projector width', 'px', lo=1, hi=16384,
                                name='pattern.width')
     pattern_height: int = param(PROJECTOR_HEIGHT, 'projector height', 'px', lo=1,
