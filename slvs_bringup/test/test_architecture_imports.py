@@ -5,10 +5,6 @@
 - pure cores import neither rclpy nor message packages: only `slvs_phase.ros.*`, the
   `*.nodes.*` modules and slvs_bringup's ROS tools (ROS_TOOLS) may;
 - kernels (`*_kernels.py`) import nothing of their callers.
-
-KNOWN_KERNEL_CIRCLES lists the modules still caught in a circle while their fix is under
-way (issue 16); the test fails when a listed module is out of its circle, so the list only
-shrinks. Empty it, then delete it.
 """
 
 import ast
@@ -19,14 +15,6 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PACKAGES = ('slvs_phase', 'slvs_servo', 'slvs_sim', 'slvs_bringup')
-
-#: modules known to sit in an import circle today (the kernels import their callers:
-#: decode_kernels -> decode, extraction_kernels -> extraction); fixed by other work
-KNOWN_KERNEL_CIRCLES = {
-    'slvs_phase.decode', 'slvs_phase.decode_kernels',
-    'slvs_phase.extraction', 'slvs_phase.extraction_kernels',
-    'slvs_phase.generatrix', 'slvs_phase.cylinder_fit', 'slvs_phase.seam',
-}
 
 #: slvs_bringup modules that are ROS tools by nature (graph start-up, recording, the
 #: path optimiser's ROS client, test harness); everything else in the project is a core
@@ -149,17 +137,9 @@ def test_the_graph_sees_known_edges():
     assert len(g) > 60
 
 
-def test_no_import_circles_outside_the_known_list():
+def test_no_import_circles():
     circles = strongly_connected(graph())
-    unknown = [sorted(c) for c in circles if not c <= KNOWN_KERNEL_CIRCLES]
-    assert not unknown, f'import circles: {unknown}'
-
-
-def test_known_circles_are_still_circles():
-    """KNOWN_KERNEL_CIRCLES only shrinks: a module that left its circle leaves the list."""
-    in_circles = set().union(set(), *strongly_connected(graph()))
-    stale = sorted(KNOWN_KERNEL_CIRCLES - in_circles)
-    assert not stale, f'no longer in an import circle; remove from KNOWN_KERNEL_CIRCLES: {stale}'
+    assert not circles, f'import circles: {[sorted(c) for c in circles]}'
 
 
 def test_cores_import_neither_rclpy_nor_messages():
@@ -191,8 +171,4 @@ def test_kernels_import_nothing_of_their_callers(kernel):
         callers |= frontier
         frontier = {m for m, deps in g.items() if deps & frontier} - callers
     imported = g[kernel] & callers
-    if kernel in KNOWN_KERNEL_CIRCLES:
-        assert imported, f'{kernel} no longer imports its callers: remove it from ' \
-                         'KNOWN_KERNEL_CIRCLES'
-    else:
-        assert not imported, f'{kernel} imports its callers {sorted(imported)}'
+    assert not imported, f'{kernel} imports its callers {sorted(imported)}'
