@@ -109,9 +109,8 @@ def twist_transform(b_T_a):
 
 def rotation_exp(rotvec):
     """The rotation matrix (3, 3) of a rotation vector (3,), rad (Rodrigues' formula)."""
-    r = np.asarray(rotvec, dtype=np.float64)
-    th2 = float(r @ r)
-    K = hat(r)
+    x, y, z = np.asarray(rotvec, dtype=np.float64).reshape(3).tolist()
+    th2 = x * x + y * y + z * z
     if th2 < _SMALL_ANGLE ** 2:
         # sin(th) / th and (1 - cos th) / th^2 by their series: no 0 / 0 at th = 0
         a = 1.0 - th2 / 6.0
@@ -120,7 +119,11 @@ def rotation_exp(rotvec):
         th = math.sqrt(th2)
         a = math.sin(th) / th
         b = 2.0 * math.sin(0.5 * th) ** 2 / th2  # (1 - cos th) / th^2 without cancellation
-    return np.eye(3) + a * K + b * (K @ K)
+    # I + a [r]x + b [r]x^2, with [r]x^2 = r r^T - th^2 I, written out
+    return np.array([
+        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
 
 
 def rotation_log(R):
@@ -204,11 +207,11 @@ def quaternion_to_matrix(q_xyzw):
     Raises ValueError when the quaternion is not 4 finite numbers of non-zero norm.
     """
     q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1)
-    n = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
-    if q.shape != (4,) or not math.isfinite(n) or n < 1e-9:
+    n = math.sqrt(float(q @ q)) if q.shape == (4,) else 0.0
+    if not (math.isfinite(n) and n >= 1e-9):
         raise ValueError(f'a quaternion must be 4 finite numbers [x, y, z, w] of non-zero '
                          f'norm, got {np.atleast_1d(q_xyzw).tolist()!r}')
-    x, y, z, w = q / n
+    x, y, z, w = (v / n for v in q.tolist())
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
