@@ -31,6 +31,8 @@ import time
 
 import numpy as np
 
+from machine import print_machine  # bench/machine.py (beside this script)
+
 
 def render_sequences(binning):
     from slvs_phase.calibration import default_rig
@@ -68,8 +70,6 @@ _ECHO = r'''
 import sys, time, rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-
-from machine import print_machine  # bench/machine.py (beside this script)
 rclpy.init()
 n = rclpy.create_node('bench_echo', namespace='slvs')
 pub = n.create_publisher(Image, 'bench/back', 10)
@@ -120,7 +120,7 @@ def map_transport_ms(width, height, n=8):
 def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
     from geometry_msgs.msg import Twist
     from slvs_bringup.bringup import NODES
-    from slvs_bringup.path_optimizer import ServoClient
+    from slvs_bringup.servo_client import ServoClient
     from slvs_bringup.rosutil import GraphPeer
     from slvs_bringup.supervisor import NodeSpec, Supervisor
     from slvs_msgs.msg import FringeFrame, FringePattern, ServoFeatures

@@ -12,13 +12,17 @@ import os
 import time
 
 import numpy as np
-from slvs_bringup import bringup, evaluation, path_io
-from slvs_bringup.path_optimizer import (_LatestPose, CellError, PathOptimizer, pose_close,
-                                         RapidCell, ServoClient, SimCameraCell,
-                                         SimRapidController)
-from slvs_bringup.rosutil import GraphPeer, matrix_to_pose_msg, pose_to_vector, wait_until
+from slvs_bringup import bringup, evaluation, path_io, rapid
+from slvs_bringup.cells import CellError, RapidCell, SimCameraCell
+from slvs_bringup.path_optimizer import callback_logger, PathOptimizer
+from slvs_bringup.rosutil import GraphPeer, wait_until
+from slvs_bringup.servo_client import pose_close, PoseTracker, ServoClient
 from slvs_bringup.supervisor import Supervisor
 from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.ros.conversions import (matrix_to_pose as matrix_to_pose_msg,
+                                        matrix_to_vector as pose_to_vector)
+from slvs_sim.pose_tracker import LatestMessage
+from slvs_sim.rapid_emulator import SimRapidController
 
 
 def demo_path(n_points, step_deg=5.0):
@@ -85,11 +89,14 @@ class SimRun:
     start_at : {'teach', 'olp'}
         Where the robot starts: the exact pose of point 0 (to teach) or its OLP target
         (an attribute; read by `start`).
+    world : str, optional
+        slvs_sim world preset or file for sim_camera (its robot errors also move the
+        evaluated torch: reached = RobotModel.reached(commanded)); None: the ideal world.
     """
 
     def __init__(self, variant, run_dir, n_points=8, seed=2, magnitudes=None,
                  camera_binning=2, composed=False, overrides=None, echo=False, log=print,
-                 start_at='teach'):
+                 start_at='teach', world=None):
         if variant not in ('sim_egm', 'sim_twist'):
             raise ValueError(f'SimRun runs sim_egm or sim_twist, not {variant!r}')
         self.variant, self.run_dir, self.seed = variant, os.path.abspath(run_dir), seed
@@ -104,6 +111,20 @@ class SimRun:
                     for p in self.path]
         self.log = log
         self.start_at = start_at
+        # world: a slvs_sim.world preset name (None: the nodes' defaults, the ideal world)
+        from slvs_sim.robot_model import RobotModel
+        from slvs_sim.world import load_world
+        self.world = load_world(world) if world else None
+        # the robot errors act where a robot moves the camera: sim_egm
+        self.robot = RobotModel(self.world.robot) if self.world and variant == 'sim_egm' \
+            else RobotModel()
+        if self.world:
+            # a world renders a heavier scene: longer frame and capture timeouts
+            overrides = merge_overrides({'sim_camera': {'world': world},
+                                         'sim_egm_robot': {'lag': self.world.robot.egm_lag},
+                                         'trigger_driver': {'timing.frame_timeout': 60.0},
+                                         'servo_controller': {'capture_timeout': 120.0}},
+                                        overrides)
         self._overrides = overrides
         self._sup_args = {'composed': composed, 'echo': echo, 'on_death': 'keep', 'log': log}
         self.specs = None
@@ -111,12 +132,12 @@ class SimRun:
         self.peer = None
         self.servo = None
         self._link = None
-        self._features = []
+        self._features = None
 
     def exact_pose(self, k):
         """The flange pose that puts the true torch exactly at point k of the true pipe."""
-        return evaluation.flange_target(self.scenario.world_T_pipe_true, self.path[k].pipe_T_t,
-                                        self.scenario.rig_true.e_T_t)
+        return self.robot.command_for(evaluation.flange_target(
+            self.scenario.world_T_pipe_true, self.path[k].pipe_T_t, self.scenario.rig_true.e_T_t))
 
     def start(self, timeout=120.0):
         from slvs_msgs.msg import ServoFeatures
@@ -137,8 +158,7 @@ class SimRun:
                               and node.count_publishers('projector/pattern') > 0
                               and node.count_subscribers('phase/map') > 0, timeout):
                 raise CellError(f'the graph did not connect within {timeout} s')
-            self.peer.node.create_subscription(ServoFeatures, 'features',
-                                               self._features.append, 10)
+            self._features = LatestMessage(self.peer.node, ServoFeatures, 'features')
         except BaseException:
             self.close()
             raise
@@ -151,44 +171,49 @@ class SimRun:
         if not hasattr(self, '_place_pub'):
             topic = 'sim/move_flange' if self.variant == 'sim_egm' else 'sim/set_camera_pose'
             self._place_pub = node.create_publisher(PoseStamped, topic, 10)
-            self._place_pose = _LatestPose(node, 'sim/flange_pose' if self.variant == 'sim_egm'
+            self._place_pose = PoseTracker(node, 'sim/flange_pose' if self.variant == 'sim_egm'
                                            else 'sim/camera_pose')
         T = world_T_e if self.variant == 'sim_egm' else \
             world_T_e @ self.scenario.rig_true.e_T_c
         msg = PoseStamped()
         msg.header.frame_id = 'world'
         matrix_to_pose_msg(T, msg.pose)
+        # rclpy has no event for a matched subscription: a bounded graph poll
         wait_until(lambda: self._place_pub.get_subscription_count() > 0, timeout)
-        sent = time.monotonic()
-        here = wait_until(lambda: self._place_pose.fresh(sent - 1.0), 5.0)
+        sent = self._place_pose.clock()
+        here = self._place_pose.wait_for(after=sent - 1.0, timeout=5.0)
         if here is not None and pose_close(here, T, 1e-7, 1e-6):
             return      # already there (the emulator's timed MoveL cannot move by zero)
         self._place_pub.publish(msg)
-        if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T))(
-                self._place_pose.fresh(sent)), timeout):
+        if self._place_pose.wait_close(T, sent, timeout) is None:
             raise CellError(f'the simulator did not take the pose within {timeout} s')
         if self.variant == 'sim_egm':   # and the simulated camera followed the flange
             if not hasattr(self, '_camera_pose'):
-                self._camera_pose = _LatestPose(node, 'sim/camera_pose')
-            T_c = T @ self.scenario.rig_true.e_T_c
-            if not wait_until(lambda: (lambda P: P is not None and pose_close(P, T_c))(
-                    self._camera_pose.fresh(sent)), timeout):
+                self._camera_pose = PoseTracker(node, 'sim/camera_pose')
+            T_c = self.robot.reached(T) @ self.scenario.rig_true.e_T_c
+            if self._camera_pose.wait_close(T_c, sent, timeout) is None:
                 raise CellError(f'the simulated camera did not follow within {timeout} s')
 
-    def capture_features(self, timeout=180.0):
-        """One capture; returns the ServoFeatures it produced (valid or not)."""
-        n0 = len(self._features)
-        for attempt in range(3):
+    def capture_features(self, timeout=180.0, attempts=3, retry_interval=1.0):
+        """One capture; returns the ServoFeatures it produced (valid or not).
+
+        A refused capture (discovery between the driver and the simulator may lag) is
+        asked again up to `attempts` times, `retry_interval` s apart.
+        """
+        asked = self._features.clock()
+        for attempt in range(attempts):
             try:
                 self.servo.capture(timeout)
                 break
-            except CellError:  # discovery between the driver and the simulator may lag
-                if attempt == 2:
+            except CellError:
+                if attempt == attempts - 1:
                     raise
-                time.sleep(1.0)
-        if not wait_until(lambda: len(self._features) > n0, timeout):
+                self.log(f'capture refused, asking again in {retry_interval} s')
+                time.sleep(retry_interval)
+        f = self._features.wait_for(after=asked, timeout=timeout)
+        if f is None:
             raise CellError(f'no features within {timeout} s of a capture')
-        return self._features[-1]
+        return f
 
     def teach(self, k=0, timeout=300.0):
         """Place the torch exactly at point k, capture, teach s* from those features.
@@ -214,23 +239,29 @@ class SimRun:
         node = self.peer.node
         if self.variant == 'sim_egm':
             targets = [T @ self.e_T_t for T in self.olp]
-            self._link = SimRapidController(node, targets, self.e_T_t,
-                                            e_T_c_sim=self.scenario.rig_true.e_T_c)
-            return RapidCell(self._link, self.e_T_t), _LatestPose(node, 'robot/pose', True)
+            # the camera-follows check compares with flange e_T_c: without robot errors only
+            self._link = SimRapidController(
+                node, targets, self.e_T_t, rapid.robtarget_literal,
+                e_T_c_sim=self.scenario.rig_true.e_T_c if self.robot.errors.exact else None)
+            return RapidCell(self._link, self.e_T_t), PoseTracker(node, 'robot/pose', True)
         return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
-                _LatestPose(node, 'sim/camera_pose', True))
+                PoseTracker(node, 'sim/camera_pose', True))
 
     def optimizer(self, store, out=print, **kwargs):
+        """A PathOptimizer on this graph; its progress lines go to `out(text)`."""
         cell, traj = self.make_cell()
         return PathOptimizer(self.path, self.e_T_t, cell, self.servo, store, trajectory=traj,
-                             out=out, **kwargs)
+                             log=callback_logger(out), **kwargs)
 
     def evaluate(self, results):
         """Rows and summary of the paper's measures: OLP vs the stored corrected poses."""
         by_index = {r['index']: r for r in results}
         corrected = [np.asarray(by_index[k]['world_T_e']) if k in by_index else None
                      for k in range(len(self.path))]
-        rows = evaluation.evaluate_points(self.scenario, self.olp, corrected)
+        # the torch is where the robot really put the flange (the world's robot errors)
+        rows = evaluation.evaluate_points(
+            self.scenario, [self.robot.reached(T) for T in self.olp],
+            [None if T is None else self.robot.reached(T) for T in corrected])
         return rows, evaluation.summarize(rows)
 
     def close(self):
