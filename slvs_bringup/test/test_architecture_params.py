@@ -131,6 +131,10 @@ def test_config_values_are_declared_and_allowed(path):
                 scene[name].check(value)
                 assert value == scene[name].default, f'{path}: {name} is not the default'
                 checked += 1
+    if os.path.basename(path).startswith('world_'):
+        from slvs_sim.world import load_world      # a simulator world: its own loader checks
+        load_world(os.path.join(ROOT, path))
+        checked += 1
     if 'rig_sim' not in path:
         assert checked, f'{path}: nothing checked'
 

@@ -10,10 +10,11 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe
 from slvs_msgs.msg import PatternRequest
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.features import pose_from_features
-from slvs_phase.image_conversions import image_to_array
 from slvs_phase.patterns import default_pattern_set
+from slvs_phase.ros.conversions import (
+    image_fields_to_array as image_to_array, matrix_to_pose as pose_to_msg,
+    pose_to_matrix as pose_from_msg)
 from slvs_sim import ground_truth as gt
-from slvs_sim.nodes.node_common import pose_from_msg, pose_to_msg
 from slvs_sim.render import Renderer
 from slvs_sim.robot_model import RobotModel
 from slvs_sim.scene import PipeScene

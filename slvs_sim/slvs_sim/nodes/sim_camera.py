@@ -69,6 +69,9 @@ class SimCameraNodeParams:
                          read_only=True)
     scene_file: str = param('', 'pipe scene YAML (empty: the scene parameters)',
                             read_only=True)
+    world: str = param('', "world preset ('ideal', 'realistic') or world YAML: its effects, "
+                       'radiometry, noise, optics and robot errors replace the radiometry and '
+                       'noise parameters (empty: those parameters)', read_only=True)
     pipe_pose: tuple = param(IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, qw]; '
                              'origin at the seam centre, z along the axis', 'm', length=7,
                              read_only=True)
