@@ -23,6 +23,7 @@
   <exec_depend>python3-pygame</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-usb</exec_depend>
   <!-- pip-only: rosdep pip keys (python3-<name>-pip); the bootstrap installs them into the venv -->
   <!-- genicam backend only -->
