@@ -290,7 +290,9 @@ class DecoderFrames(Target):
         self.pub.publish(item)
 
     def check(self, seq):
-        sid = 100 + seq
+        # newer than every fuzzed id (1e6 .. 2e6): while a (junk) sequence is being
+        # assembled, frames of older ids are ignored by design (decode_sequence)
+        sid = 3_000_000 + seq
         for m in self.ff.sequence(sid):
             self.pub.publish(m)
         try:
