@@ -16,7 +16,7 @@ import time
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from slvs_msgs.msg import EgmStatus
 from slvs_phase.parameters import param
@@ -113,7 +113,11 @@ class EgmBridge(Node):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pose_pub = self.create_publisher(PoseStamped, 'robot/pose', qos)
         self._joint_pub = self.create_publisher(JointState, 'robot/joint_states', qos)
-        self._status_pub = self.create_publisher(EgmStatus, 'robot/egm_status', qos)
+        # transient local: a late joiner (ros2 topic echo --once, a recorder) gets the
+        # latest statuses at once
+        latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._status_pub = self.create_publisher(EgmStatus, 'robot/egm_status', latched)
         self.create_subscription(Twist, 'cmd_vel', self._on_twist, qos)
         self._last_published_seqno = None
         self._warned_clip = 0.0
