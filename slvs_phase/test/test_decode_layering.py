@@ -1,7 +1,8 @@
 """The decoder's modules import downwards only: kernels and reference never import callers.
 
-Layers, bottom first: patterns, parallel, parameters -> decode_layout -> decode_numpy, decode_kernels
--> decode -> decode_sequence -> nodes. Read from the sources (ast), so nothing is imported.
+Layers, bottom first: patterns, parallel, parameters -> decode_layout -> decode_numpy,
+decode_kernels -> decode -> decode_sequence -> nodes. Read from the sources (ast), so
+nothing is imported.
 """
 
 import ast
