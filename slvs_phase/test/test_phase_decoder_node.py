@@ -20,7 +20,7 @@ from slvs_phase import patterns as P
 from slvs_phase.ros.conversions import image_fields_to_array as image_to_array
 
 H, W = 24, 32
-PS = P.default_pattern_set()
+PS = P.dual_frequency()    # the expectations below name its groups (10 + 10 steps)
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
                       reliability=ReliabilityPolicy.RELIABLE)
 
