@@ -879,8 +879,10 @@ class EgmBridgeInputs(TwistInputs):
             self.why = repr(exc)
             return False
 
-    # kinds after which the commanded reference must not have moved at all
-    FROZEN = ('nan_inf', 'huge', 'mixed', 'udp_random', 'udp_truncated', 'udp_foreign')
+    # kinds after which the commanded reference must not have moved at all (non-finite
+    # Twists and bad datagrams; a huge finite Twist is clipped to the speed limits and
+    # moves, as egm_core documents)
+    FROZEN = ('nan_inf', 'mixed', 'udp_random', 'udp_truncated', 'udp_foreign')
 
     def arm(self):
         """Wait until the reference is at rest (the stop ramp is over), then watch it."""
