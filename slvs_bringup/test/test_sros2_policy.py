@@ -39,6 +39,11 @@ def test_malformed_interface_lists_are_refused():
         sros2_policy.load_interfaces({})
 
 
+# endpoints a node makes in one variant only: (node, kind, name) -> variant
+VARIANT_ONLY = {('sim_camera', 'subscribe', 'cmd_vel'): 'sim_twist',
+                ('sim_camera', 'subscribe', 'sim/flange_pose'): 'sim_egm'}
+
+
 @pytest.mark.process
 def test_interface_list_matches_the_running_graphs(tmp_path):
     """Each node of sim_egm and sim_twist uses what the list says, and nothing else."""
@@ -55,14 +60,19 @@ def test_interface_list_matches_the_running_graphs(tmp_path):
                 # node shows at least its publishers
                 wait_until(lambda: set(names) <= set(peer.node.get_node_names()), 30.0,
                            what=f'the nodes {names}')
+                # every endpoint this variant's nodes make, seen (a node may create one late:
+                # feature_extractor subscribes to phase/map after its kernels are warm)
+                expected = {n: {k: set(v) - {t for (node, kind, t), only in VARIANT_ONLY.items()
+                                             if node == n and kind == k and only != variant}
+                                for k, v in declared[n].items()} for n in names}
                 last = [None]
 
-                def stable():
+                def complete():
                     got = sros2_policy.observed_interfaces(peer.node, names)
-                    same = got == last[0] and all(got[n]['publish'] for n in names)
                     last[0] = got
-                    return same
-                wait_until(stable, 30.0, interval=0.5, what='a stable view of the graph')
+                    return all(expected[n][k] <= set(got[n][k]) for n in names
+                               for k in sros2_policy.KINDS)
+                wait_until(complete, 90.0, interval=0.5, what='every declared endpoint')
                 observed = last[0]
             finally:
                 peer.close()
