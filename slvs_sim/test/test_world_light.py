@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import brentq
 from slvs_phase.calibration import default_rig
 from slvs_phase.features import pose_from_features
-from slvs_phase.patterns import default_pattern_set, Pattern
+from slvs_phase.patterns import default_pattern_set, dual_frequency, Pattern
 from slvs_sim.render import Optics, Radiometry, Renderer
 from slvs_sim.scene import PipeScene
 
@@ -97,7 +97,7 @@ def test_specular_highlight_at_the_mirror_direction(rig, alpha):
 
 def test_specular_highlight_saturates_at_high_exposure(rig):
     T = pose_from_features(S_UW0)
-    ps = default_pattern_set()
+    ps = dual_frequency()      # its frame 5 lights the highlight near full (chosen for it)
     p = ps.patterns()[5]
     for gain, expect in ((0.6, False), (1.0, True)):
         r = Renderer(rig, PipeScene(), ps, noise=None, radiometry=Radiometry(
