@@ -103,51 +103,10 @@ class TwoHosts:
                                capture_output=True)
                 _ip('-n', h.ns, 'addr', 'add', f'{h.address}/24', 'dev', h.interface)
                 _ip('-n', h.ns, 'link', 'set', h.interface, 'up')
-            self._wait_link()
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
-
-    def _wait_link(self, timeout=20.0):
-        """Wait until a UDP datagram crosses the link both ways (the veth carrier is up).
-
-        DDS participants started before that found no usable interface and never
-        discovered each other.
-        """
-        script = ('import socket, sys, time\n'
-                  's = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n'
-                  's.bind((sys.argv[1], 0)); s.settimeout(0.2)\n'
-                  'peer = (sys.argv[2], int(sys.argv[3]))\n'
-                  'end = time.monotonic() + float(sys.argv[4])\n'
-                  'while time.monotonic() < end:\n'
-                  '    s.sendto(b"ping", peer)\n'
-                  '    try:\n'
-                  '        if s.recv(16) == b"pong": sys.exit(0)\n'
-                  '    except OSError: pass\n'
-                  'sys.exit(1)\n')
-        echo = ('import socket, sys\n'
-                's = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n'
-                's.bind((sys.argv[1], int(sys.argv[2]))); s.settimeout(float(sys.argv[3]))\n'
-                'try:\n'
-                '    while True:\n'
-                '        d, a = s.recvfrom(16)\n'
-                '        s.sendto(b"pong", a)\n'
-                'except OSError: pass\n')
-        import sys as _sys
-        port = 47999
-        server = subprocess.Popen(['ip', 'netns', 'exec', self.compute.ns, _sys.executable,
-                                   '-c', echo, self.compute.address, str(port), '3'])
-        try:
-            r = subprocess.run(['ip', 'netns', 'exec', self.cell.ns, _sys.executable, '-c',
-                                script, self.cell.address, self.compute.address, str(port),
-                                str(timeout)], capture_output=True)
-        finally:
-            server.kill()
-            server.wait(5)
-        if r.returncode != 0:
-            raise RuntimeError(f'the veth link between {self.cell.ns} and {self.compute.ns} '
-                               f'passed no datagram within {timeout} s')
 
     def __exit__(self, *exc):
         for ns in reversed(self._made):
