@@ -121,6 +121,9 @@ class ServoController(Node):
         self._wake = self.create_timer(1.0, self._on_wake, autostart=False)
         with self._lock:
             self._do([self._seq.status('ready', now=self._now())])
+        self.get_logger().info(
+            f'servo_controller ready ({self._p("mode")} mode): features -> cmd_vel, '
+            f'action servo/servo_to')
 
     # -- parameters --------------------------------------------------------------------------
 
