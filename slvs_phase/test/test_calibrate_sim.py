@@ -17,7 +17,7 @@ from slvs_phase.calibrate.capture import Capture, CaptureWriter
 from slvs_phase.calibrate.checks import DegenerateSetError
 from slvs_phase.calibrate.rig import analyse_view, calibrate_rig
 from slvs_phase.calibrate.workflow import run_hand_eye, run_rig
-from slvs_phase.calibration import default_rig, load_rig
+from slvs_phase.calibration import default_rig, load_rig, save_rig
 from slvs_phase.geometry import make_pose
 from slvs_phase.patterns import calibration_sequence
 
@@ -70,20 +70,18 @@ def session(tmp_path_factory):
 
 
 def test_rig_recovers_the_truth(session):
+    """Issue 14's figures, in the realistic simulated world of the module docstring."""
     truth, _, _, _, _, _, res = session
     c, p = res.rig.camera, res.rig.projector
-    assert abs(c.fx / truth.camera.fx - 1) < 5e-4 and abs(c.fy / truth.camera.fy - 1) < 5e-4
-    assert abs(c.cx - truth.camera.cx) < 0.5 and abs(c.cy - truth.camera.cy) < 0.5
-    assert abs(p.fx / truth.projector.fx - 1) < 1e-3
-    assert abs(p.fy / truth.projector.fy - 1) < 1e-3
-    dt = 1000 * np.linalg.norm(res.rig.p_T_c[:3, 3] - truth.p_T_c[:3, 3])
-    # issue 14 asks 0.05 mm / 0.01 deg and 0.1 px projector RMS: at 640 x 512 the camera
-    # corners (0.04-0.1 px RMS) limit all three; measured 0.065 mm, 0.009-0.0102 deg and
-    # 0.128 px (see the report)
-    assert dt < 0.1
-    assert angle_deg(truth.p_T_c, res.rig.p_T_c) < 0.015
+    assert abs(c.fx / truth.camera.fx - 1) <= 5e-4 and abs(c.fy / truth.camera.fy - 1) <= 5e-4
+    assert abs(c.cx - truth.camera.cx) <= 0.5 and abs(c.cy - truth.camera.cy) <= 0.5
+    assert abs(p.fx / truth.projector.fx - 1) <= 1e-3
+    assert abs(p.fy / truth.projector.fy - 1) <= 1e-3
+    # measured (seeds as here): p_T_c 0.015 mm / 0.0013 deg, RMS 0.020 / 0.011 px
+    assert 1000 * np.linalg.norm(res.rig.p_T_c[:3, 3] - truth.p_T_c[:3, 3]) <= 0.05
+    assert angle_deg(truth.p_T_c, res.rig.p_T_c) <= 0.01
     assert res.camera_rms <= 0.1
-    assert res.projector_rms <= 0.15
+    assert res.projector_rms <= 0.1
 
 
 def test_hand_eye_with_the_calibrated_camera(session, tmp_path):
@@ -96,7 +94,6 @@ def test_hand_eye_with_the_calibrated_camera(session, tmp_path):
         w.add_view(white, b_T_e)
     w.close()
     rig_yaml = tmp_path / 'rig.yaml'
-    from slvs_phase.calibration import save_rig
     save_rig(res.rig, rig_yaml)
     out = run_hand_eye(tmp_path / 'he', load_rig(rig_yaml), tmp_path / 'rig_he.yaml',
                        tmp_path / 'report')
@@ -105,21 +102,20 @@ def test_hand_eye_with_the_calibrated_camera(session, tmp_path):
     assert angle_deg(truth.e_T_c, e) < 0.05
     assert os.path.exists(tmp_path / 'report' / 'hand_eye_report.yaml')
     np.testing.assert_allclose(load_rig(tmp_path / 'rig_he.yaml').e_T_c, e, atol=1e-9)
+    cap = Capture(tmp_path / 'he')
+    views = [he.analyse_view(n, cap.frames(n)[0], cap.poses[n], board, res.rig.camera)
+             for n in cap.views]
     for m in ('park', 'daniilidis'):
-        views = [he.analyse_view(n, Capture(tmp_path / 'he').frames(n)[0],
-                                 Capture(tmp_path / 'he').poses[n], board, res.rig.camera)
-                 for n in Capture(tmp_path / 'he').views]
         o = he.calibrate_hand_eye(views, board, res.rig.camera, m)
         assert 1000 * np.linalg.norm(o.e_T_c[:3, 3] - truth.e_T_c[:3, 3]) < 0.1
 
 
 def test_replay_from_the_saved_capture_is_bit_for_bit(session, tmp_path):
-    _, _, _, _, folder, _, _ = session
-    nominal = default_rig(binning=4)
-    run_rig(folder, nominal, tmp_path / 'a.yaml', tmp_path / 'rep')
-    run_rig(folder, nominal, tmp_path / 'b.yaml')
-    a, b = (tmp_path / 'a.yaml').read_bytes(), (tmp_path / 'b.yaml').read_bytes()
-    assert a == b
+    """The capture folder replayed gives the YAML of the live calibration, byte for byte."""
+    _, _, _, _, folder, _, res = session
+    save_rig(res.rig, tmp_path / 'live.yaml')
+    run_rig(folder, default_rig(binning=4), tmp_path / 'replay.yaml', tmp_path / 'rep')
+    assert (tmp_path / 'replay.yaml').read_bytes() == (tmp_path / 'live.yaml').read_bytes()
     assert os.path.exists(tmp_path / 'rep' / 'rig_report.yaml')
 
 

@@ -30,7 +30,7 @@ from scipy.sparse import lil_matrix
 from slvs_phase.calibrate.board import Board, detect, subpix_half_window
 from slvs_phase.calibrate.checks import (blur_sigma_px, check_view_spread, coverage,
                                          DegenerateSetError, saturated_fraction)
-from slvs_phase.calibrate.phase import corner_projector_coords
+from slvs_phase.calibrate.phase import board_windows, corner_projector_coords
 from slvs_phase.calibration import Intrinsics, Rig
 from slvs_phase.decode import decode, DecoderParams
 from slvs_phase.geometry import make_pose
@@ -57,6 +57,20 @@ class RigOptions:
     outlier_sigma, outlier_floor_px : float
         Corner rejection threshold max(outlier_sigma RMS, outlier_floor_px), px.
     outlier_rounds : int
+    phase_window_squares : float
+        Half size of the board-aligned window of each corner's phase fit, board squares
+        (calibrate.phase.board_windows).
+    phase_min_relative_modulation : float
+        Pixels of a phase-fit window with a modulation below this fraction of the
+        window's 95th percentile are left out (black squares, markers).
+    phase_reject_sigma : float
+        Robust round of the phase fit: pixels beyond this many RMS are dropped.
+    projector_at_model_corner : bool
+        In the joint refinement, read each corner's projector coordinates where the
+        camera model puts the corner, not at the detected corner: (U_p, V_p) + G (x_model
+        - x_detected) with G the phase fit's gradient (projector_grad), so the camera
+        corners' detection noise (scaled by G: 1.25 in U_p, 2.5 in V_p) does not enter
+        the projector residuals.
     free_k3 : bool
         Estimate k3 too (default: held at 0).
     min_tilt_deg : float
@@ -71,6 +85,10 @@ class RigOptions:
     outlier_sigma: float = 4.0
     outlier_floor_px: float = 0.3
     outlier_rounds: int = 3
+    phase_window_squares: float = 1.25
+    phase_min_relative_modulation: float = 0.7
+    phase_reject_sigma: float = 5.0
+    projector_at_model_corner: bool = True
     free_k3: bool = False
     min_tilt_deg: float = 10.0
     decoder: DecoderParams = DecoderParams(min_modulation_dn=3.0, min_modulation_rel=0.0)
@@ -88,6 +106,9 @@ class ViewData:
     projector_reason : str
         '' when the view serves the projector too, else why not.
     ids : ndarray (N,) int64, camera_px : (N, 2), projector_px : (N, 2) (NaN: unlit)
+    projector_grad : ndarray (N, 2, 2)
+        d(U_p, V_p) / d(camera x, y) of the phase maps at each corner (the local fit's
+        gradient), projector px per camera px.
     blur_px, saturated : float
     """
 
@@ -97,6 +118,7 @@ class ViewData:
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     camera_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     projector_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    projector_grad: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
     blur_px: float = float('nan')
     saturated: float = 0.0
 
@@ -151,9 +173,12 @@ def analyse_view(name, frames, board, sequence, options=RigOptions()):
         return v
     ru = decode(parts['columns'], sequence.columns, options.decoder)
     rv = decode(parts['rows'], sequence.rows, options.decoder)
-    pp, reasons = corner_projector_coords(det.points, ru.up, rv.up, ru.modulation,
-                                          rv.modulation, half)
-    v.projector_px = pp
+    axes, bounds = board_windows(board, det.ids, det.points, options.phase_window_squares)
+    pp, grads, reasons = corner_projector_coords(
+        det.points, ru.up, rv.up, ru.modulation, rv.modulation, axes=axes, bounds=bounds,
+        min_relative_modulation=options.phase_min_relative_modulation,
+        reject_sigma=options.phase_reject_sigma, gradients=True)
+    v.projector_px, v.projector_grad = pp, grads
     lit = np.all(np.isfinite(pp), axis=1)
     if lit.mean() < options.min_lit_fraction:
         v.projector_reason = (f'partly outside the projector field: {lit.sum()} of '
@@ -337,7 +362,7 @@ def calibrate_rig(views, board, nominal=None, options=RigOptions(), camera_size=
     rejected = 0
     for rnd in range(options.outlier_rounds + 1):
         xc, xp, p_T_c, c_T_t, res = _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c,
-                                            keep_p)
+                                            keep_p, options.projector_at_model_corner)
         allr = np.concatenate([r for r, _ in res.values()] + [r for _, r in res.values()])
         rms = math.sqrt(np.mean(allr ** 2)) if allr.size else 0.0
         thr = max(options.outlier_sigma * rms, options.outlier_floor_px)
@@ -394,8 +419,13 @@ def calibrate_rig(views, board, nominal=None, options=RigOptions(), camera_size=
                           proj_cov, rejected, messages)
 
 
-def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p):
-    """Joint least squares over both intrinsics, p_T_c and the board poses."""
+def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p, at_model_corner):
+    """Joint least squares over both intrinsics, p_T_c and the board poses.
+
+    With `at_model_corner` the projector observation of a corner is the phase maps' value
+    at the camera model's image of the corner (first order: projector_px + projector_grad
+    (model - detected)), so its residuals depend on the camera intrinsics too.
+    """
     nI = xc.size
     objs = {v.name: board.object_points(v.ids) for v in used}
     x0 = np.concatenate([xc, xp, _pose_vec(p_T_c)] + [_pose_vec(c_T_t[v.name]) for v in used])
@@ -413,6 +443,8 @@ def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p):
         S[a:a + 2 * nc, 0:nI] = 1
         S[a:a + 2 * nc, pv] = 1
         S[b:b + 2 * npj, nI:2 * nI] = 1
+        if at_model_corner:
+            S[b:b + 2 * npj, 0:nI] = 1
         S[b:b + 2 * npj, 2 * nI:2 * nI + 6] = 1
         S[b:b + 2 * npj, pv] = 1
 
@@ -429,8 +461,11 @@ def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p):
             if nc:
                 out[a:a + 2 * nc] = (project(o[kc], T, Kc, dc) - v.camera_px[kc]).ravel()
             if npj:
-                out[b:b + 2 * npj] = (project(o[kp], pTc @ T, Kp, dp)
-                                      - v.projector_px[kp]).ravel()
+                obs = v.projector_px[kp]
+                if at_model_corner:
+                    shift = project(o[kp], T, Kc, dc) - v.camera_px[kp]
+                    obs = obs + np.einsum('nij,nj->ni', v.projector_grad[kp], shift)
+                out[b:b + 2 * npj] = (project(o[kp], pTc @ T, Kp, dp) - obs).ravel()
         return out
 
     sol = least_squares(fun, x0, jac_sparsity=S, method='trf', x_scale='jac', xtol=1e-10,
