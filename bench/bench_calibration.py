@@ -6,7 +6,9 @@ Realistic simulation (slvs_sim.target: 8-bit, read noise 2 DN, shot noise, 0.7 p
 `--views` board views and `--poses` robot poses. Prints the machine line first, then the
 errors against the truth beside the issue-14 targets, and the render / calibrate times.
 
-    python bench/bench_calibration.py [--binning 2] [--views 20] [--poses 12]
+    python bench/bench_calibration.py [--binning 2] [--views 20] [--poses 12] [--steps 10]
+
+(`--binning 4` is the test's world: the same views, seeds and figures.)
 """
 
 import argparse
@@ -34,10 +36,12 @@ def main():
     ap.add_argument('--binning', type=int, default=2)
     ap.add_argument('--views', type=int, default=20)
     ap.add_argument('--poses', type=int, default=12)
+    ap.add_argument('--steps', type=int, default=10,
+                    help='phase steps of every group of the calibration sets')
     a = ap.parse_args()
     print_machine()
     truth = true_rig(a.binning)
-    board, seq = Board(), calibration_sequence()
+    board, seq = Board(), calibration_sequence(steps=a.steps)
     t0 = time.perf_counter()
     r = target.TargetRenderer(truth, board)
     views = []

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from slvs_phase.calibrate.board import Board, detect
 from slvs_phase.calibrate.capture import Capture, CaptureWriter
-from slvs_phase.calibrate.phase import corner_projector_coords
+from slvs_phase.calibrate.phase import board_windows, corner_projector_coords
 from slvs_phase.calibrate.rig import analyse_view
 from slvs_phase.calibration import default_rig
 from slvs_phase.geometry import make_pose
@@ -55,6 +55,9 @@ def test_projector_coordinates_by_local_fit(rig):
     # corner error of ~0.02 camera px carries over scaled by the projector's resolution
     err = v.projector_px[lit] - proj[v.ids[lit]]
     assert np.sqrt(np.mean(np.sum(err ** 2, axis=1))) < 0.2
+    # the board-aligned +-1.25 square window over the white paper (measured 0.034 px with
+    # these 4-step sets; the 13 x 13 px window of before: 0.10 px)
+    assert np.sqrt(np.mean(np.sum(err ** 2, axis=1))) < 0.06
     # not the nearest pixel: a map constant over pixels but linear in the fit is exact
     yy, xx = np.mgrid[0:40, 0:40].astype(np.float64)
     up, vp = (3.0 * xx + 0.5 * yy).astype(np.float32), (2.0 * yy - xx).astype(np.float32)
@@ -62,6 +65,39 @@ def test_projector_coordinates_by_local_fit(rig):
     c, why = corner_projector_coords(pts, up, vp, np.ones_like(up), np.ones_like(up), 5)
     np.testing.assert_allclose(c[0], [3 * 20.3 + 0.5 * 19.6, 2 * 19.6 - 20.3], atol=1e-4)
     assert why == ['']
+
+
+def test_board_aligned_windows_and_gradients():
+    """A sheared grid of corners: its windows follow the board; the fit's gradient is exact."""
+    board = Board()
+    n = board.squares_x - 1
+    ids = np.arange(board.n_corners)
+    i, j = ids % n, ids // n
+    # 12 px squares, sheared: pixel = origin + i a + j b
+    a, b = np.array([12.0, 1.5]), np.array([-2.0, 11.0])
+    pts = np.array([30.0, 20.0]) + i[:, None] * a + j[:, None] * b
+    axes, bounds = board_windows(board, ids, pts, extent=1.25)
+    np.testing.assert_allclose(axes[0] @ a, [1, 0], atol=1e-9)
+    np.testing.assert_allclose(axes[0] @ b, [0, 1], atol=1e-9)
+    # corner (0, 0) may reach 1 square + a quarter left and up (the printed edge), 1.25 in
+    np.testing.assert_allclose(bounds[0], [[-1.25, 1.25], [-1.25, 1.25]])
+    np.testing.assert_allclose(bounds[n - 1, 0], [-1.25, 1.25])
+    yy, xx = np.mgrid[0:130, 0:140].astype(np.float64)
+    up = (3.0 * xx + 0.5 * yy + 0.01 * xx * yy).astype(np.float64)
+    vp = (2.0 * yy - xx).astype(np.float64)
+    mod = np.ones_like(up)
+    c, g, why = corner_projector_coords(pts, up, vp, mod, mod, axes=axes, bounds=bounds,
+                                        min_relative_modulation=0.7, reject_sigma=5.0,
+                                        gradients=True)
+    ok = np.array([w == '' for w in why])
+    assert ok.sum() >= 20
+    x, y = pts[ok, 0], pts[ok, 1]
+    np.testing.assert_allclose(c[ok, 0], 3 * x + 0.5 * y + 0.01 * x * y, atol=1e-6)
+    np.testing.assert_allclose(g[ok, 0, 0], 3 + 0.01 * y, atol=1e-6)
+    np.testing.assert_allclose(g[ok, 1], np.tile([-1.0, 2.0], (ok.sum(), 1)), atol=1e-6)
+    assert set(why) - {''} == {'window leaves the image'}
+    with pytest.raises(ValueError, match='axes and bounds'):
+        corner_projector_coords(pts, up, vp, mod, mod, axes=axes)
 
 
 def test_bad_views_are_skipped_with_the_reason(rig):

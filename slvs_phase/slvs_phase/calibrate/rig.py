@@ -59,7 +59,8 @@ class RigOptions:
     outlier_rounds : int
     phase_window_squares : float
         Half size of the board-aligned window of each corner's phase fit, board squares
-        (calibrate.phase.board_windows).
+        (calibrate.phase.board_windows); >= 1 (within one square of a corner two of its
+        quadrants are black and have no usable phase).
     phase_min_relative_modulation : float
         Pixels of a phase-fit window with a modulation below this fraction of the
         window's 95th percentile are left out (black squares, markers).
@@ -92,6 +93,14 @@ class RigOptions:
     free_k3: bool = False
     min_tilt_deg: float = 10.0
     decoder: DecoderParams = DecoderParams(min_modulation_dn=3.0, min_modulation_rel=0.0)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.phase_window_squares) and self.phase_window_squares >= 1):
+            raise ValueError(f'phase_window_squares must be >= 1 board square, got '
+                             f'{self.phase_window_squares!r}')
+        if not (0.0 <= self.phase_min_relative_modulation < 1.0):
+            raise ValueError(f'phase_min_relative_modulation must be in [0, 1), got '
+                             f'{self.phase_min_relative_modulation!r}')
 
 
 @dataclass
