@@ -51,11 +51,17 @@ class ServoClient:
         self._closed = threading.Event()
 
     def close(self):
-        """Interrupt a pending goal retry (the client is going away)."""
+        """Interrupt a pending goal retry and refuse further calls (the client is going away).
+
+        Call it before the executor spinning the node shuts down: a call still waiting in
+        another thread then ends with a CellError instead of reaching a dead executor.
+        """
         self._closed.set()
 
     def _call(self, make_future, timeout):
         """The result of the future `make_future()`, created in the executor when known."""
+        if self._closed.is_set():
+            raise CellError('the servo client is closed (its graph peer is shutting down)')
         if self._executor is None:
             return wait_future(make_future(), timeout)
 

@@ -265,6 +265,8 @@ class SimRun:
         return rows, evaluation.summarize(rows)
 
     def close(self):
+        if getattr(self, 'servo', None) is not None:
+            self.servo.close()
         if self._link is not None:
             self._link.close()
             self._link = None

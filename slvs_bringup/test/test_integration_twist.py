@@ -112,14 +112,23 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
     with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam:
         out = []
         first_feedback = threading.Event()
-        th = threading.Thread(target=lambda: out.append(run.servo.servo(
-            on_feedback=lambda fb: first_feedback.set(), timeout=120.0)))
+
+        def servo():
+            # the outcome or the exception: nothing escapes the thread into a later test
+            try:
+                out.append(run.servo.servo(on_feedback=lambda fb: first_feedback.set(),
+                                           timeout=CAPTURE_TIMEOUT + 50.0))
+            except Exception as exc:  # noqa: B902 - reported by the assertions below
+                out.append(exc)
+            first_feedback.set()
+        th = threading.Thread(target=servo, daemon=True)
         th.start()
-        assert first_feedback.wait(60.0), 'the servo never started'
+        assert first_feedback.wait(60.0) and not out, f'the servo never started: {out}'
         run.supervisor.children['feature_extractor'].proc.kill()
         t_kill = time.monotonic()
         th.join(CAPTURE_TIMEOUT + 60.0)
         assert not th.is_alive(), 'the servo goal did not end after the extractor died'
+        assert not isinstance(out[0], Exception), f'the servo call failed: {out[0]!r}'
         result, _, status = out[0]
         t_end = time.monotonic()
         assert status == GoalStatus.STATUS_ABORTED
