@@ -588,9 +588,21 @@ class ServoInputs(Target):
             del self.goals[:-20]
 
     def _send_goal(self, timeout):
-        fut = self.client.send_goal_async(self._goal())
-        handle = self.peer.wait_future(fut, timeout, 'goal response')
-        return handle if handle is not None and handle.accepted else None
+        """A valid goal, offered again while refused (a burst's goal may still be ending)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            fut = self.client.send_goal_async(self._goal())
+            handle = self.peer.wait_future(fut, timeout, 'goal response')
+            if handle is not None and handle.accepted:
+                return handle
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.1)
+
+    def _end(self, handle):
+        """Cancel a goal and wait for its result (the server is free for the next goal)."""
+        self.peer.wait_future(handle.cancel_goal_async(), self.check_timeout, 'cancel')
+        self.peer.wait_future(handle.get_result_async(), self.check_timeout, 'result')
 
     def check(self, seq):
         """A new goal with fresh valid features moves; cancelled, it stops."""
@@ -598,8 +610,7 @@ class ServoInputs(Target):
         m.armed = False
         try:
             if self._armed_goal is not None:
-                self.peer.wait_future(self._armed_goal.cancel_goal_async(), self.check_timeout,
-                                      'cancel')
+                self._end(self._armed_goal)
                 self._armed_goal = None
             handle = self._send_goal(self.check_timeout)
             if handle is None:
@@ -612,7 +623,7 @@ class ServoInputs(Target):
                 m.nonzero_seen.wait(0.1)
             moved = m.nonzero_seen.is_set()
             m.zero_seen.clear()
-            self.peer.wait_future(handle.cancel_goal_async(), self.check_timeout, 'cancel')
+            self._end(handle)
             stopped = m.zero_seen.wait(self.check_timeout)
             self.why = f'moved {moved}, stopped {stopped}'
             return moved and stopped

@@ -14,9 +14,7 @@ pytestmark = pytest.mark.process
 PER_KIND = 8
 
 
-# ServoInputs (features, goals, teach) runs in bench/bench_fuzz.py only: its valid-input
-# check did not pass in this session's last suite run and is not yet understood (issue 17)
-@pytest.mark.parametrize('make', [fuzz.DecoderFrames, fuzz.ExtractorInputs,
+@pytest.mark.parametrize('make', [fuzz.DecoderFrames, fuzz.ExtractorInputs, fuzz.ServoInputs,
                                   fuzz.EgmBridgeInputs, fuzz.SimCameraTwist],
                          ids=lambda c: c.__name__)
 def test_node_survives_every_mutation_kind_and_stays_safe(make):

@@ -396,7 +396,8 @@ class ServoController(Node):
             if self._goal is g:
                 self._drop_capture(g)
                 self._goal = None
-                if self._seq.busy:
+                # at shutdown destroy_node has stopped the sequencer and the publishers go
+                if self._seq.busy and not self._shutting_down:
                     try:
                         self._do(self._seq.close(self._now()))
                     except Exception as exc:  # noqa: B902 - shutdown may have begun
