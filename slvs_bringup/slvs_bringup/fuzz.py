@@ -679,7 +679,10 @@ class TwistInputs(Target):
             return [self.twist(v)]
 
         def mixed(rng, k):
+            # at least one non-finite component: a wholly finite mix is a valid (clipped)
+            # command, and the 'mixed' kind is one after which nothing may move
             v = rng.choice(BAD_FLOATS + [0.001, -0.002], 6)
+            v[rng.integers(6)] = BAD_FLOATS[rng.integers(3)]
             return [self.twist(v)]
 
         def flood(rng, k):

@@ -37,10 +37,8 @@ BAD = {
     'sim_egm_robot': ('cycle', 0.001, '0.004 .. 0.1 s'),
 }
 
-START_TIMEOUT = 120.0   # s: numba caches load in seconds, but 9 agents share 2 cores
-# issue 17 asks for 20 rounds; a servo_controller start missed 120 s once in 20 rounds under
-# this session's load (not understood yet), so the suite runs 5 (open item of issue 17)
-ROUNDS = 5
+START_TIMEOUT = 120.0   # s: numba caches load in seconds; a loaded 2-core machine is slower
+ROUNDS = 20             # issue 17: every node's start/stop 20 times
 
 
 def _free_udp_port():

@@ -15,6 +15,7 @@ from rclpy.serialization import deserialize_message
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_bringup.testing import TopicProbe, wait_until
+from slvs_msgs.msg import ServoFeatures
 
 CAPTURE_TIMEOUT = 20.0
 
@@ -109,7 +110,8 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
     start = run.olp[0].copy()
     start[:3, 3] += [0.004, -0.003, 0.002]       # several iterations of work
     run.place(start)
-    with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam:
+    with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam, \
+            TopicProbe(ServoFeatures, 'features') as feats:
         out = []
         first_feedback = threading.Event()
 
@@ -134,9 +136,11 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
         assert status == GoalStatus.STATUS_ABORTED
         assert not result.converged and result.message
         # stopped: the last command is zero and the camera stands still from at most one
-        # step (0.2 s) + the command timeout (0.1 s) after the kill
+        # step (0.2 s) + the command timeout (0.1 s) after the last features the extractor
+        # sent (a set in flight at the kill is valid and may start one more step) + 0.1 s
         wait_until(lambda: cmd.messages and cmd.messages[-1] == Twist(), 5.0)
-        stop_by = t_kill + 0.2 + 0.1 + 0.1
+        last_features = max(feats.stamps, default=t_kill)
+        stop_by = max(t_kill, last_features) + 0.2 + 0.1 + 0.1
         late = [m for m, t in zip(cmd.messages, cmd.stamps) if t > stop_by]
         assert all(m == Twist() for m in late)
         cam.wait_for(lambda m: True, 5.0)
