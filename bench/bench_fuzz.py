@@ -28,7 +28,7 @@ def main():
             continue
         t0 = time.monotonic()
         got = fuzz.run_target(target, per_input=a.per_input, seed=a.seed,
-                              log=lambda s: print('  ' + s[:160], flush=True))
+                              log=lambda s: print('  ' + s, flush=True))
         print(f'{name}: {sum(r.inputs for r in got)} inputs in '
               f'{time.monotonic() - t0:.1f} s', flush=True)
         rows += got

@@ -618,10 +618,21 @@ class ServoInputs(Target):
                 return False
             m.nonzero_seen.clear()
             deadline = time.monotonic() + self.check_timeout
+            result = handle.get_result_async()
             while not m.nonzero_seen.is_set() and time.monotonic() < deadline:
+                if result.done():
+                    # the burst's tail (still queued when the goal began) ended it with
+                    # "features lost": right, and a fresh goal must work once it is drained
+                    handle = self._send_goal(max(0.1, deadline - time.monotonic()))
+                    if handle is None:
+                        break
+                    result = handle.get_result_async()
                 self.pub.publish(self._features((0.052, 0.0, 0.45, 0.8, 1.0)))
                 m.nonzero_seen.wait(0.1)
             moved = m.nonzero_seen.is_set()
+            if handle is None:
+                self.why = 'a valid goal was not accepted after the first one ended'
+                return False
             m.zero_seen.clear()
             self._end(handle)
             stopped = m.zero_seen.wait(self.check_timeout)
