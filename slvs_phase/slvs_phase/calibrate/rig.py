@@ -477,8 +477,10 @@ def _refine(used, board, xc, xp, p_T_c, c_T_t, keep_c, keep_p, at_model_corner):
                 out[b:b + 2 * npj] = (project(o[kp], pTc @ T, Kp, dp) - obs).ravel()
         return out
 
-    sol = least_squares(fun, x0, jac_sparsity=S, method='trf', x_scale='jac', xtol=1e-10,
-                        ftol=1e-10, gtol=1e-10, max_nfev=60)
+    # tolerances 1e-8: at 1e-10 the finite-difference steps creep on to max_nfev for a
+    # relative cost change of 1e-7 and focal changes of 1e-8 (5 times the time; simulated)
+    sol = least_squares(fun, x0, jac_sparsity=S, method='trf', x_scale='jac', xtol=1e-8,
+                        ftol=1e-8, gtol=1e-8, max_nfev=60)
     x = sol.x
     r = sol.fun
     res = {}
