@@ -110,6 +110,18 @@ class NodeProcess:
             self.proc.kill()
             self.proc.wait(10)
 
+    def stacks(self, wait=3.0):
+        """Ask a live node to print its threads' stacks (SIGUSR1, see run_node); all output."""
+        if self.alive():
+            n = len(self.output())
+            self.proc.send_signal(signal.SIGUSR1)
+            try:
+                wait_until(lambda: 'File ' in self.output()[n:] or not self.alive(), wait,
+                           what='a stack dump')
+            except WaitTimeout:
+                pass              # no dump (not a run_node process): the output as it is
+        return self.output()
+
     def stop(self, timeout=10.0):
         """Ctrl-C (SIGINT) the node; returns its exit code (SIGKILL after `timeout`)."""
         if self.proc is None:

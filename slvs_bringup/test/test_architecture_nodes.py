@@ -130,8 +130,9 @@ def test_every_node_exits_0_on_sigint_and_sigterm_every_time():
             for exe, proc in procs.items():
                 code = _wait_exit(proc, 30.0)
                 if code != 0:
+                    text = proc.stacks() if code is None else proc.output()
                     failures.append(f'round {rnd} {signal.Signals(sig).name} {exe}: exit '
-                                    f'{code}\n{proc.output()[-3000:]}')
+                                    f'{code}\n{text[-6000:]}')
         finally:
             for proc in procs.values():
                 proc.close()

@@ -18,9 +18,13 @@ with two guarantees:
   given context is not valid' from a wait set built just after the handler ran) is
   recognised by the context no longer being ok and taken as the shutdown it is.
 
+`kill -USR1 <pid>` prints every thread's stack on stderr (faulthandler), for a node that
+seems stuck; the node goes on.
+
 Console scripts call `sys.exit(main())`, so the returned status is the exit code.
 """
 
+import faulthandler
 import signal
 import sys
 
@@ -77,6 +81,7 @@ def run_node(node_factory, args=None, threads=None, name=None):
         parameters. Any other error propagates (a traceback, status 1).
     """
     label = name or getattr(node_factory, '__name__', 'node')
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     signals = _Signals()
     signals.install()
     rclpy.init(args=args)
