@@ -348,8 +348,11 @@ class ExtractorInputs(Target):
         self.pp.publish(self.infos[1])
 
     def ready(self, timeout):
+        from slvs_bringup.testing import wait_until
         self.peer.wait_for_subscribers(self.pub, 1, timeout)
         self.peer.wait_for_subscribers(self.pc, 1, timeout)
+        wait_until(lambda: self.feats.sub.get_publisher_count() > 0, timeout,
+                   what='the features publisher')
 
     def _map(self, arr, sec, encoding='32FC1', nanosec=0):
         from sensor_msgs.msg import Image
@@ -434,14 +437,30 @@ class ExtractorInputs(Target):
             self.pub.publish(item)
 
     def check(self, seq):
+        """A valid map gives valid features (offered again, newly stamped, until they come).
+
+        The map of a single offer can be dropped without fault: a drop-oldest queue behind
+        a burst, or camera_info not yet taken after a restart.
+        """
         self._publish_infos()
-        sec = 50_000 + seq
-        self.pub.publish(self._map(self.up, sec))
-        try:
-            m = self.feats.wait_for(lambda m: m.header.stamp.sec == sec, self.check_timeout)
-            return bool(m.valid)
-        except Exception:
-            return False
+        deadline = time.monotonic() + self.check_timeout
+        n = len(self.feats.messages)
+        attempt = 0
+        while time.monotonic() < deadline:
+            sec = 50_000 + 1000 * seq + attempt
+            attempt += 1
+            self.pub.publish(self._map(self.up, sec))
+            try:
+                m = self.feats.wait_for(lambda m: 50_000 + 1000 * seq <= m.header.stamp.sec
+                                        < 50_000 + 1000 * (seq + 1),
+                                        min(1.0, max(0.01, deadline - time.monotonic())),
+                                        start=n)
+                self.why = f'features after {attempt} offer(s)'
+                return bool(m.valid)
+            except Exception:
+                continue
+        self.why = f'no features for {attempt} offers in {self.check_timeout} s'
+        return False
 
     def close(self):
         if hasattr(self, 'feats'):
