@@ -246,10 +246,10 @@ class TargetRenderer:
             on_sheet = front & (bx >= -m) & (bx < W_b + m) & (by >= -m) & (by < H_b + m)
             on_sq = front & (bx >= 0) & (bx < W_b) & (by >= 0) & (by < H_b)
             refl = np.where(on_sheet, sf.white, sf.background)
-            iu = np.clip((bx / self._texel_m).astype(np.int64, copy=False), 0, tw - 1)
-            iv = np.clip((by / self._texel_m).astype(np.int64, copy=False), 0, th - 1)
             k = np.flatnonzero(on_sq)
-            refl[k] = self._texture[iv[k] * tw + iu[k]]
+            iu = np.clip((bx[k] / self._texel_m).astype(np.int64, copy=False), 0, tw - 1)
+            iv = np.clip((by[k] / self._texel_m).astype(np.int64, copy=False), 0, th - 1)
+            refl[k] = self._texture[iv * tw + iu]
             # projector
             Xp = Rp[0, 0] * bx + Rp[0, 1] * by + tp[0]
             Yp = Rp[1, 0] * bx + Rp[1, 1] * by + tp[1]
