@@ -2,18 +2,35 @@
 
 `TwoHosts` makes two namespaces joined by one veth pair on a private /24 of the test's own
 (nothing leaves the machine: the namespaces have no route elsewhere), and removes them
-again on exit, also when the test failed. Each host gets a hostname of its own (a UTS
-namespace per command), so Fast DDS does not take the two for one machine and use shared
-memory between them: every byte crosses the veth link, as it would cross a cable.
+again on exit, also when the test failed. Each host has an address of its own (Fast DDS
+derives its host id from the machine's IPv4 addresses, so it does not take the two for one
+machine and use shared memory between them: every byte crosses the veth link, as it would
+cross a cable) and a hostname of its own (a UTS namespace per command, for logs).
+
+A participant binds the whitelisted addresses it finds on interfaces that are up *and
+running* when it starts, and never looks again. A veth end is running only once the
+kernel's link watch has seen the carrier of both ends, some time after `ip link set up`
+(up to ~1 s here); a node started before that binds 127.0.0.1 only and is never found
+from the other host. So `TwoHosts` hands the hosts out only when both ends are running
+(`wait_running`, a bounded wait on the kernel's link events). (A link taken down and up
+again under running nodes is no such problem: their sockets stay bound to the address.)
 
 Needs root and iproute2 (`ip`); `unavailable()` says why not where they are missing, so a
 test can skip with that reason.
 """
 
+import fcntl
 import os
+import select
 import shutil
+import socket
+import struct
 import subprocess
+import sys
+import time
 import uuid
+
+_IFF_UP, _IFF_RUNNING, _SIOCGIFFLAGS, _RTMGRP_LINK = 0x1, 0x40, 0x8913, 0x1
 
 
 def unavailable():
@@ -29,6 +46,33 @@ def unavailable():
         return f'ip netns add failed: {r.stderr.strip()}'
     subprocess.run(['ip', 'netns', 'del', probe], capture_output=True)
     return None
+
+
+def interface_flags(name):
+    """The flags (IFF_*, int) of interface `name` in this process's network namespace.
+
+    The same flags getifaddrs(3) gives Fast DDS when it looks for its interfaces.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        ifreq = struct.pack('16sH22x', name.encode(), 0)
+        return struct.unpack('16sH22x', fcntl.ioctl(s, _SIOCGIFFLAGS, ifreq))[1]
+
+
+def wait_interface_running(name, timeout):
+    """Wait until interface `name` (this namespace) is up and running; False after `timeout` s.
+
+    Woken by the kernel's link events (rtnetlink), not by polling.
+    """
+    want = _IFF_UP | _IFF_RUNNING
+    with socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, socket.NETLINK_ROUTE) as events:
+        events.bind((0, _RTMGRP_LINK))      # subscribed before the first look: none missed
+        deadline = time.monotonic() + timeout
+        while interface_flags(name) & want != want:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([events], [], [], left)[0]:
+                return False
+            events.recv(65536)
+    return True
 
 
 def _ip(*args, check=True):
@@ -59,6 +103,17 @@ class Host:
     def link(self, up):
         """Take this host's link to the other down (False) or up (True)."""
         _ip('-n', self.ns, 'link', 'set', self.interface, 'up' if up else 'down')
+
+    def wait_running(self, timeout=10.0):
+        """Wait until this host's link interface is up and running (at most `timeout` s).
+
+        Raises RuntimeError naming the interface and its flags when it is not.
+        """
+        r = subprocess.run(['ip', 'netns', 'exec', self.ns, sys.executable, '-m',
+                            'slvs_bringup.netns', 'wait-running', self.interface, str(timeout)],
+                           capture_output=True, text=True, timeout=timeout + 30)
+        if r.returncode != 0:
+            raise RuntimeError(f'{self.ns}: {(r.stdout + r.stderr).strip()}')
 
     def counters(self):
         """(rx_bytes, tx_bytes) of this host's link interface."""
@@ -103,12 +158,34 @@ class TwoHosts:
                                capture_output=True)
                 _ip('-n', h.ns, 'addr', 'add', f'{h.address}/24', 'dev', h.interface)
                 _ip('-n', h.ns, 'link', 'set', h.interface, 'up')
+            self.wait_running()
         except BaseException:
             self.__exit__(None, None, None)
             raise
         return self
 
+    def wait_running(self, timeout=10.0):
+        """Wait until both ends of the link are up and running (each at most `timeout` s)."""
+        for h in (self.cell, self.compute):
+            h.wait_running(timeout)
+
     def __exit__(self, *exc):
         for ns in reversed(self._made):
             _ip('netns', 'del', ns, check=False)
         self._made = []
+
+
+def _main(argv):
+    if len(argv) != 3 or argv[0] != 'wait-running':
+        print('usage: python -m slvs_bringup.netns wait-running INTERFACE TIMEOUT_S',
+              file=sys.stderr)
+        return 2
+    name, timeout = argv[1], float(argv[2])
+    if wait_interface_running(name, timeout):
+        return 0
+    print(f'{name} not running after {timeout} s (flags {interface_flags(name):#x})')
+    return 1
+
+
+if __name__ == '__main__':
+    sys.exit(_main(sys.argv[1:]))
