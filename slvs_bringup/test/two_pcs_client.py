@@ -59,19 +59,24 @@ def main():
             time.sleep(0.1)          # polling the graph: rclpy has no graph-change event here
         if missing:
             raise RuntimeError(f'graph not complete after 60 s: nobody on {missing}')
-        # ready end to end: one capture through the link succeeds (bounded tries)
+        # ready end to end: one capture through the link succeeds. The graph above is what
+        # this client has discovered; trigger_driver may match sim_camera's pattern
+        # subscription later than that and refuses a capture at once until it has, so
+        # tries go on until one succeeds (bounded by a deadline, not a count of tries).
         cap = node.create_client(Capture, 'capture')
         if not cap.wait_for_service(timeout_sec=30.0):
             raise RuntimeError('capture service not available within 30 s')
-        for attempt in range(10):
+        deadline = time.monotonic() + 60.0
+        while True:
             ev = threading.Event()
             cf = cap.call_async(Capture.Request(timeout=10.0))
             cf.add_done_callback(lambda _: ev.set())
             if ev.wait(20.0) and cf.result().success:
                 break
-        else:
-            raise RuntimeError('no capture succeeded in 10 tries: '
-                               f'{cf.result().message if cf.done() else "no answer"}')
+            if time.monotonic() > deadline:
+                raise RuntimeError('no capture succeeded within 60 s: '
+                                   f'{cf.result().message if cf.done() else "no answer"}')
+            time.sleep(0.2)          # pacing between refused tries
         goal = ServoTo.Goal()
         goal.use_taught = False
         goal.desired.x_o, goal.desired.y_s, goal.desired.z_o, goal.desired.u, \
