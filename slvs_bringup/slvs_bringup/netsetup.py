@@ -8,9 +8,17 @@ PC a profile made by `profile_xml` (or `python -m slvs_bringup.netsetup profile 
 - shared memory between the nodes of the same PC (32 MiB segments, as on one machine);
 - socket buffers large enough for a burst of image fragments (default 4 MiB; the kernel
   caps them at net.core.rmem_max / wmem_max, which `check_socket_buffers` compares);
-- discovery by unicast to the other PCs: ROS_STATIC_PEERS (Jazzy) with
-  ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, so nothing is multicast on the cell network and
-  only the listed PCs are contacted (`static_peers_env` gives the line).
+- discovery by unicast only: the participant listens for discovery on its cell address
+  and 127.0.0.1 (no multicast locator) and announces itself to 127.0.0.1 (its own PC) and
+  to the other PCs (the profile's initial peers). The nodes run with
+  ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (`NODE_ENV`), which leaves discovery to
+  the profile.
+
+Why not ROS_STATIC_PEERS with the LOCALHOST range (Jazzy's own way to name peers): with
+that range rmw_fastrtps adds an any-address discovery locator, and with a whitelisted UDP
+transport the participant then sends every datagram twice, from an output socket bound to
+its address and from one bound to 0.0.0.0: twice the bytes on the link (measured in
+network namespaces: 54 MB on the veth for 26 MB of frames; 27 MB with this profile).
 
 `check_socket_buffers(profile)` returns a warning for each buffer the kernel would cap;
 `python -m slvs_bringup.netsetup check [PROFILE]` prints them and the sysctl lines to fix
@@ -36,25 +44,41 @@ def _address(a, what):
         raise ValueError(f'{what} must be an IPv4 address, got {a!r}') from exc
 
 
-def static_peers_env(peers):
-    """The environment of a node on a PC whose peers are `peers` (list of IPv4 str)."""
-    peers = [_address(p, 'peer') for p in peers]
-    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_STATIC_PEERS': ';'.join(peers)}
+# The environment of every node that uses a profile of `profile_xml`, beside
+# FASTRTPS_DEFAULT_PROFILES_FILE: discovery as the profile says (no ROS_STATIC_PEERS).
+NODE_ENV = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SYSTEM_DEFAULT'}
 
 
-def profile_xml(address, buffer_bytes=DEFAULT_BUFFER, shm=True, name='slvs_cell_network'):
+def node_env(profile):
+    """The environment variables (dict) of a node on a PC with the profile file `profile`."""
+    return dict(NODE_ENV, FASTRTPS_DEFAULT_PROFILES_FILE=os.path.abspath(profile))
+
+
+def _locators(addresses, indent):
+    return ''.join(f'\n{indent}<locator><udpv4><address>{a}</address></udpv4></locator>'
+                   for a in addresses)
+
+
+def profile_xml(address, peers=(), buffer_bytes=DEFAULT_BUFFER, shm=True,
+                name='slvs_cell_network'):
     """Fast DDS profile text for a PC at `address` on the cell network.
 
     Parameters
     ----------
     address : str
         This PC's IPv4 address on the cell network (UDP binds it and 127.0.0.1 only).
+    peers : sequence of str
+        The IPv4 addresses of the other PCs on the cell network (discovery is unicast to
+        them and to 127.0.0.1).
     buffer_bytes : int
         UDP send and receive socket buffer, bytes (>= 65536).
     shm : bool
         Shared memory between the nodes of this PC.
     """
     address = _address(address, 'address')
+    if isinstance(peers, str):
+        raise TypeError(f'peers must be a list of IPv4 addresses, got the string {peers!r}')
+    peers = [_address(p, 'peer') for p in peers]
     buffer_bytes = int(buffer_bytes)
     if buffer_bytes < 65536:
         raise ValueError(f'buffer_bytes must be >= 65536, got {buffer_bytes}')
@@ -72,7 +96,8 @@ def profile_xml(address, buffer_bytes=DEFAULT_BUFFER, shm=True, name='slvs_cell_
   SLVS cell network profile for the PC at {address} (made by slvs_bringup.netsetup).
   UDP on {address} and 127.0.0.1 only; {shm_note}
   socket buffers {buffer_bytes} bytes (need net.core.rmem_max and wmem_max >= that).
-  Discovery: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and ROS_STATIC_PEERS=<the other PCs>.
+  Discovery: unicast only, to 127.0.0.1 and the peers {', '.join(peers) or '(none)'};
+  start the nodes with ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (leaves it to this file).
 -->
 <profiles xmlns="{_NS}">
   <transport_descriptors>{shm_desc}
@@ -89,6 +114,12 @@ def profile_xml(address, buffer_bytes=DEFAULT_BUFFER, shm=True, name='slvs_cell_
   </transport_descriptors>
   <participant profile_name="{name}" is_default_profile="true">
     <rtps>
+      <builtin>
+        <metatrafficUnicastLocatorList>{_locators((address, '127.0.0.1'), ' ' * 10)}
+        </metatrafficUnicastLocatorList>
+        <initialPeersList>{_locators(('127.0.0.1', *peers), ' ' * 10)}
+        </initialPeersList>
+      </builtin>
       <sendSocketBufferSize>{buffer_bytes}</sendSocketBufferSize>
       <listenSocketBufferSize>{buffer_bytes}</listenSocketBufferSize>
       <userTransports>{shm_use}
@@ -162,13 +193,12 @@ def _main(argv=None):
     a = ap.parse_args(argv)
     try:
         if a.cmd == 'profile':
-            text = profile_xml(a.address, a.buffer, shm=not a.no_shm)
+            text = profile_xml(a.address, a.peer, a.buffer, shm=not a.no_shm)
             from slvs_phase.atomic import write_text
             write_text(a.output, text)
             print(f'wrote {a.output}; start every node of this PC with:')
-            print(f'  export FASTRTPS_DEFAULT_PROFILES_FILE={os.path.abspath(a.output)}')
-            for k, v in static_peers_env(a.peer).items():
-                print(f"  export {k}='{v}'")
+            for k, v in node_env(a.output).items():
+                print(f'  export {k}={v}')
             for w in check_socket_buffers(a.output):
                 print(f'warning: {w}', file=sys.stderr)
             return 0

@@ -38,9 +38,24 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match='buffer_bytes must be >= 65536'):
         netsetup.profile_xml('10.0.0.1', buffer_bytes=1000)
     with pytest.raises(ValueError, match='peer must be an IPv4 address'):
-        netsetup.static_peers_env(['10.0.0.2', 'x'])
-    assert netsetup.static_peers_env(['10.0.0.2', '10.0.0.3']) == {
-        'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_STATIC_PEERS': '10.0.0.2;10.0.0.3'}
+        netsetup.profile_xml('10.0.0.1', ['10.0.0.2', 'x'])
+    with pytest.raises(TypeError, match='peers must be a list'):
+        netsetup.profile_xml('10.0.0.1', '10.0.0.2')
+    assert netsetup.node_env('/p/cell.xml') == {
+        'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SYSTEM_DEFAULT',
+        'FASTRTPS_DEFAULT_PROFILES_FILE': '/p/cell.xml'}
+
+
+def test_discovery_is_unicast_to_loopback_and_the_peers():
+    root = ET.fromstring(netsetup.profile_xml('10.1.2.3', ['10.1.2.4', '10.1.2.5']))
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    builtin = root.find('.//f:participant/f:rtps/f:builtin', ns)
+
+    def addresses(tag):
+        return [a.text for a in builtin.iterfind(f'f:{tag}/f:locator/f:udpv4/f:address', ns)]
+    assert addresses('metatrafficUnicastLocatorList') == ['10.1.2.3', '127.0.0.1']
+    assert addresses('initialPeersList') == ['127.0.0.1', '10.1.2.4', '10.1.2.5']
+    assert builtin.find('f:metatrafficMulticastLocatorList', ns) is None
 
 
 def test_socket_buffer_check_warns_with_the_fix(tmp_path):
@@ -65,6 +80,7 @@ def test_command_line_writes_the_profile_and_the_environment(tmp_path, capsys):
                            '-o', str(out)]) == 0
     text = capsys.readouterr().out
     assert f'FASTRTPS_DEFAULT_PROFILES_FILE={out}' in text
-    assert "ROS_STATIC_PEERS='10.9.0.2'" in text
+    assert 'ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT' in text
+    assert '<address>10.9.0.2</address>' in out.read_text()   # the peer: an initial peer
     assert '10.9.0.1' in out.read_text()
     assert netsetup._main(['profile', '--address', 'nope', '-o', str(out)]) == 2

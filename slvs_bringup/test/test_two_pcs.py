@@ -3,8 +3,9 @@
 The cell PC runs trigger_driver and sim_camera (the camera, the projector and the robot
 side), the compute PC phase_decoder, feature_extractor and servo_controller. Each PC has
 the profile `slvs_bringup.netsetup` makes for it (UDP on its cell address and loopback,
-shared memory inside the PC, the other PC as its ROS_STATIC_PEERS), exactly as the README's
-"Running on two PCs" tells a user. Needs root; skips with the reason elsewhere.
+shared memory inside the PC, unicast discovery to loopback and the other PC) and its
+environment (`netsetup.node_env`), exactly as the README's "Running on two PCs" tells a
+user. Needs root; skips with the reason elsewhere.
 """
 
 import json
@@ -45,9 +46,9 @@ def net(tmp_path_factory):
         for h, other in ((hosts.cell, hosts.compute), (hosts.compute, hosts.cell)):
             profile = str(d / f'{h.hostname}.xml')
             with open(profile, 'w') as f:
-                f.write(netsetup.profile_xml(h.address))
-            env[h.ns] = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=profile,
-                             PYTHONUNBUFFERED='1', **netsetup.static_peers_env([other.address]))
+                f.write(netsetup.profile_xml(h.address, [other.address]))
+            env[h.ns] = dict(os.environ, PYTHONUNBUFFERED='1', **netsetup.node_env(profile))
+            env[h.ns].pop('ROS_STATIC_PEERS', None)
         hosts.env = env
         hosts.dir = d
         yield hosts
