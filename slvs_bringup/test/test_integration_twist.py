@@ -15,6 +15,7 @@ from rclpy.serialization import deserialize_message
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_bringup.testing import TopicProbe, wait_until
+from slvs_msgs.msg import ServoFeatures
 
 CAPTURE_TIMEOUT = 20.0
 
@@ -109,25 +110,37 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
     start = run.olp[0].copy()
     start[:3, 3] += [0.004, -0.003, 0.002]       # several iterations of work
     run.place(start)
-    with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam:
+    with TopicProbe(Twist, 'cmd_vel') as cmd, TopicProbe(PoseStamped, 'sim/camera_pose') as cam, \
+            TopicProbe(ServoFeatures, 'features') as feats:
         out = []
         first_feedback = threading.Event()
-        th = threading.Thread(target=lambda: out.append(run.servo.servo(
-            on_feedback=lambda fb: first_feedback.set(), timeout=120.0)))
+
+        def servo():
+            # the outcome or the exception: nothing escapes the thread into a later test
+            try:
+                out.append(run.servo.servo(on_feedback=lambda fb: first_feedback.set(),
+                                           timeout=CAPTURE_TIMEOUT + 50.0))
+            except Exception as exc:  # noqa: B902 - reported by the assertions below
+                out.append(exc)
+            first_feedback.set()
+        th = threading.Thread(target=servo, daemon=True)
         th.start()
-        assert first_feedback.wait(60.0), 'the servo never started'
+        assert first_feedback.wait(60.0) and not out, f'the servo never started: {out}'
         run.supervisor.children['feature_extractor'].proc.kill()
         t_kill = time.monotonic()
         th.join(CAPTURE_TIMEOUT + 60.0)
         assert not th.is_alive(), 'the servo goal did not end after the extractor died'
+        assert not isinstance(out[0], Exception), f'the servo call failed: {out[0]!r}'
         result, _, status = out[0]
         t_end = time.monotonic()
         assert status == GoalStatus.STATUS_ABORTED
         assert not result.converged and result.message
         # stopped: the last command is zero and the camera stands still from at most one
-        # step (0.2 s) + the command timeout (0.1 s) after the kill
+        # step (0.2 s) + the command timeout (0.1 s) after the last features the extractor
+        # sent (a set in flight at the kill is valid and may start one more step) + 0.1 s
         wait_until(lambda: cmd.messages and cmd.messages[-1] == Twist(), 5.0)
-        stop_by = t_kill + 0.2 + 0.1 + 0.1
+        last_features = max(feats.stamps, default=t_kill)
+        stop_by = max(t_kill, last_features) + 0.2 + 0.1 + 0.1
         late = [m for m, t in zip(cmd.messages, cmd.stamps) if t > stop_by]
         assert all(m == Twist() for m in late)
         cam.wait_for(lambda m: True, 5.0)
