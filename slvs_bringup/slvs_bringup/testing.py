@@ -111,7 +111,7 @@ class NodeProcess:
             self.proc.wait(10)
 
     def stacks(self, wait=3.0):
-        """Ask a live node to print its threads' stacks (SIGUSR1, see run_node); all output."""
+        """Ask a live node to print each thread's stack (SIGUSR1, see run_node); all output."""
         if self.alive():
             n = len(self.output())
             self.proc.send_signal(signal.SIGUSR1)
