@@ -54,6 +54,20 @@ def net(tmp_path_factory):
         yield hosts
 
 
+def test_hosts_are_handed_out_with_both_link_ends_running():
+    """A participant started right away finds its cell address (IFF_UP and IFF_RUNNING)."""
+    if REASON:
+        pytest.skip(REASON)
+    with netns.TwoHosts(subnet='10.231.18') as hosts:
+        for h in (hosts.cell, hosts.compute):
+            r = subprocess.run(['ip', 'netns', 'exec', h.ns, sys.executable, '-c',
+                                'from slvs_bringup.netns import interface_flags; '
+                                f'print(interface_flags("{h.interface}"))'],
+                               capture_output=True, text=True, check=True)
+            flags = int(r.stdout)
+            assert flags & 0x41 == 0x41, f'{h.interface}: flags {flags:#x}'   # UP, RUNNING
+
+
 def _probe(net, src, dst, size, count=20, period=0.05):
     """(received, median ms, p90 ms, bytes on dst's link) for `count` frames src -> dst."""
     c0 = dst.counters()
