@@ -44,15 +44,27 @@ class GraphPeer:
 
 
 def spin_until_shutdown(executor, context):
-    """Spin `executor` until its `context` shuts down (a thread target); errors otherwise."""
+    """Spin `executor` until its `context` shuts down (a thread target); errors otherwise.
+
+    An entity destroyed from another thread while the executor builds its wait set (a
+    probe closing its subscription) raises InvalidHandle in rclpy; the executor then spins
+    on without it.
+    """
+    from rclpy._rclpy_pybind11 import InvalidHandle
     from rclpy.executors import ExternalShutdownException
-    try:
-        executor.spin()
-    except ExternalShutdownException:
-        pass
-    except Exception:  # the context was shut down under a waiting executor
-        if context.ok():
-            raise
+    while True:
+        try:
+            executor.spin()
+            return
+        except ExternalShutdownException:
+            return
+        except InvalidHandle:
+            if not context.ok():
+                return
+        except Exception:  # the context was shut down under a waiting executor
+            if context.ok():
+                raise
+            return
 
 
 def wait_future(future, timeout):

@@ -115,6 +115,7 @@ def executable_path(pkg, exe):
 class _Child:
     def __init__(self, spec, cmd, env, log_path, echo):
         self.spec = spec
+        self.log_path = log_path
         self.log = open(log_path, 'wb')
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      env=env, start_new_session=True)
@@ -350,8 +351,12 @@ class Supervisor:
         for name, ch in self.children.items():
             for sig in (None, signal.SIGTERM, signal.SIGKILL):
                 if sig is not None and ch.proc.poll() is None:
+                    if sig == signal.SIGTERM:
+                        # run_node prints every thread's stack on SIGUSR1: the log says
+                        # where the node hangs
+                        ch.proc.send_signal(signal.SIGUSR1)
                     self.log(f'[supervisor] {name} ignored the previous signal; sending '
-                             f'{signal.Signals(sig).name}')
+                             f'{signal.Signals(sig).name} (its stacks: {ch.log_path})')
                     ch.proc.send_signal(sig)
                 try:
                     ch.proc.wait(max(0.1, deadline - time.monotonic()) if sig is None else 5)

@@ -248,7 +248,10 @@ def test_invalid_or_stale_features_never_move(peer, case):
     rig = FakeRig(peer, S_0, valid=(case != 'invalid'),
                   stamp_age=30.0 if case == 'older_than_stop' else 0.0,
                   latency=0.3 if case == 'stale' else 0.0)
-    params = dict(FAST, max_lost_features=3, feature_max_age=0.1, capture_timeout=0.5)
+    # capture_timeout: long where features do come (a loaded machine delays them past a
+    # short window, which would read as 'no features'), short where none ever counts
+    params = dict(FAST, max_lost_features=3, feature_max_age=0.1,
+                  capture_timeout=0.5 if case == 'older_than_stop' else 5.0)
     expected = {'invalid': 'axis fit failed', 'stale': 'stale features',
                 'older_than_stop': 'no features within capture_timeout'}[case]
     with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:

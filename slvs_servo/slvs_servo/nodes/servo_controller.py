@@ -405,9 +405,13 @@ class ServoController(Node):
         return result
 
     def destroy_node(self):
-        with self._lock:
+        # bounded: a callback wedged while holding the lock must not keep the process alive
+        locked = self._lock.acquire(timeout=5.0)
+        try:
             self._shutting_down = True
             g = self._goal
+            if not locked:
+                self.get_logger().error('shutting down while a callback holds the lock')
             try:
                 # best effort: the context may already be shut down
                 self._do(self._seq.shutdown(self._now()))
@@ -415,6 +419,9 @@ class ServoController(Node):
                 pass
             if g is not None:
                 g.release()   # the execute callback must not block the exit
+        finally:
+            if locked:
+                self._lock.release()
         self._action.destroy()
         super().destroy_node()
 
