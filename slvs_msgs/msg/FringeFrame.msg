@@ -1,5 +1,6 @@
 # One camera exposure of one projected fringe pattern, with the pattern's metadata.
 # A sequence is complete when frames index = 0 .. count-1 of one sequence_id arrived in order.
+# An HDR capture is exposure_count such sequences in consecutive sequence_ids, one per exposure.
 
 std_msgs/Header header      # stamp = exposure time (camera clock); frame_id = camera optical frame
 uint32 sequence_id          # increments for every capture sequence; frames of one sequence share it
@@ -9,3 +10,6 @@ FringePattern pattern       # the pattern that lit this exposure
 float64[] group_periods_px  # fringe period of every group of the set, projector pixels (group order)
 uint16[] group_steps        # phase steps N of every group of the set (group order)
 sensor_msgs/Image image     # the exposure: mono8 or mono16, same header as above
+float64 exposure_time       # s, the camera exposure the driver set for this frame; 0 = not set (unknown)
+uint8 exposure_index        # 0-based exposure of an HDR capture this frame's sequence is (0: single)
+uint8 exposure_count        # exposures (sequences, consecutive sequence_id) of the capture; 1 (or 0) = no HDR

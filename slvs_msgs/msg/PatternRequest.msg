@@ -7,3 +7,4 @@ uint32 sequence_id      # capture sequence this pattern belongs to
 uint16 index            # 0-based frame index within the sequence
 uint16 count            # number of frames in the whole sequence
 FringePattern pattern   # what to project
+float64 exposure_time   # s, camera exposure for this frame; 0 = the simulated camera's nominal exposure

@@ -17,6 +17,12 @@ step counts, group counts, image and projector sizes have upper bounds, and ever
 stamp must be a valid builtin_interfaces/Time (sec >= 0, nanosec < 1e9) not far ahead of
 the clock, so a bad frame costs microseconds and a map's stamp is always one a frame
 carried. Every dropped sequence has a reason and a cause (`CAUSES`), counted per cause.
+
+High-dynamic-range captures (FringeFrame.exposure_count > 1) are sequences with
+consecutive ids, one per exposure; `CaptureAssembler` takes the assembler's events, keeps
+the maps of a capture until its last exposure is decoded and returns one fused map
+(slvs_phase.hdr) stamped with the last exposure. A capture with a member dropped, missing
+or out of place is dropped whole, with a reason.
 """
 
 from collections import Counter
@@ -28,6 +34,7 @@ from typing import Optional
 import numpy as np
 
 from slvs_phase.decode import DecoderParams, PhaseResult, StreamingDecoder
+from slvs_phase.hdr import fused_result
 from slvs_phase.patterns import from_metadata
 
 
@@ -35,6 +42,8 @@ from slvs_phase.patterns import from_metadata
 CAUSES = ('limits', 'stamp', 'metadata', 'order', 'image', 'superseded', 'timeout')
 
 _INT32_MAX = 2**31 - 1
+#: most exposures of one HDR capture (FringeFrame.exposure_count)
+MAX_EXPOSURES = 8
 
 
 @dataclass(frozen=True)
@@ -124,6 +133,9 @@ class FrameMeta:
     stamp_sec: int = 0
     stamp_nanosec: int = 0
     frame_id: str = ''
+    exposure_time: float = 0.0     # s; 0: unknown
+    exposure_index: int = 0        # this sequence's exposure within its capture
+    exposure_count: int = 1        # exposures of the capture (1: no HDR)
 
     @property
     def stamp_ns(self):
@@ -151,6 +163,11 @@ class SequenceEvent:
     #: mean time to fold one frame into the running sums, s
     frame_time: float = 0.0
     pattern_set: object = None
+    exposure_time: float = 0.0
+    exposure_index: int = 0
+    exposure_count: int = 1
+    #: pixels of the fused map taken from each exposure (HDR maps only)
+    exposure_pixels: tuple = ()
 
 
 def newer(a, b):
@@ -299,7 +316,9 @@ class SequenceAssembler:
                 'map', sid, result=result, stamp_ns=meta.stamp_ns,
                 frame_id=seq.meta0.frame_id, finish_time=dt,
                 frame_time=float(np.mean(seq.frame_times)) if seq.frame_times else dt,
-                pattern_set=seq.pattern_set))
+                pattern_set=seq.pattern_set, exposure_time=float(seq.meta0.exposure_time),
+                exposure_index=int(seq.meta0.exposure_index),
+                exposure_count=int(seq.meta0.exposure_count)))
         else:
             seq.frame_times.append(dt)
         return events
@@ -333,6 +352,9 @@ class SequenceAssembler:
         if steps > lim.max_steps or meta.steps > lim.max_steps:
             return 'limits', (f'frame {i} claims a group of {max(steps, meta.steps)} phase '
                               f'steps (at most {lim.max_steps})')
+        if meta.exposure_count > MAX_EXPOSURES:
+            return 'limits', (f'frame {i} claims a capture of {meta.exposure_count} exposures '
+                              f'(at most {MAX_EXPOSURES})')
         if max(meta.width_px, meta.height_px) > lim.max_projector_side:
             return 'limits', (f'frame {i} claims a projector of {meta.width_px} x '
                               f'{meta.height_px} px (at most {lim.max_projector_side} a side)')
@@ -354,6 +376,12 @@ class SequenceAssembler:
                                meta.height_px)
         except (TypeError, ValueError) as e:
             return 'metadata', f'its pattern metadata is invalid: {e}'
+        if not (1 <= meta.exposure_count and 0 <= meta.exposure_index < meta.exposure_count):
+            return 'metadata', (f'exposure index {meta.exposure_index} is outside its capture '
+                                f'of {meta.exposure_count} exposures')
+        if not (math.isfinite(meta.exposure_time) and meta.exposure_time >= 0):
+            return 'metadata', (f'exposure time {meta.exposure_time!r} s is not a finite time '
+                                f'>= 0')
         if meta.count != ps.count:
             return 'metadata', (f'count {meta.count} does not match the {ps.count} frames of '
                                 f'its pattern set {list(meta.group_steps)}')
@@ -399,6 +427,13 @@ class SequenceAssembler:
                 or tuple(meta.group_steps) != tuple(m0.group_steps)
                 or (meta.width_px, meta.height_px) != (m0.width_px, m0.height_px)):
             return 'metadata', f'frame {i} carries a different pattern set from frame 0'
+        if (meta.exposure_index, meta.exposure_count) != (m0.exposure_index,
+                                                          m0.exposure_count) \
+                or meta.exposure_time != m0.exposure_time:
+            return 'metadata', (f'frame {i} is exposure {meta.exposure_index} of '
+                                f'{meta.exposure_count} ({meta.exposure_time} s), frame 0 was '
+                                f'{m0.exposure_index} of {m0.exposure_count} '
+                                f'({m0.exposure_time} s)')
         if meta.frame_id != m0.frame_id:
             return 'metadata', (f'frame {i} has frame_id {meta.frame_id!r}, frame 0 had '
                                 f'{m0.frame_id!r}')
@@ -411,3 +446,104 @@ class SequenceAssembler:
                     f'{meta.steps} (period {meta.period_px} px) where the set has group '
                     f'{p.group} step {p.step}/{p.steps} (period {p.period_px} px)')
         return None
+
+
+class CaptureAssembler:
+    """Group the decoded sequences of HDR captures and fuse each into one map.
+
+    `feed(events)` takes `SequenceAssembler` events and returns the events to publish:
+    a single-exposure map passes through unchanged; the maps of an HDR capture (exposure
+    0 .. n-1 in consecutive sequences, one frame_id and image size) are held until the
+    last and come out as one 'map' event whose result is their fusion
+    (`slvs_phase.hdr.fused_result`; stamp, sequence id and timing of the last exposure).
+    A dropped member, a member missing or out of place, or a capture left unfinished
+    by the next one drops the capture with a 'dropped' event of cause 'hdr' (the dropped
+    member's own event says why it broke); later members of a broken capture are
+    'ignored'.
+
+    Parameters
+    ----------
+    clock : callable, optional
+        Monotonic time in s, for `expire` and the fusion time.
+    """
+
+    def __init__(self, clock=time.perf_counter):
+        self._clock = clock
+        self._members = []
+        self._last_time = None
+        self.dropped = 0
+
+    @property
+    def in_progress(self):
+        """(first sequence id, exposures decoded, exposures) of the capture held, or None."""
+        m = self._members
+        return (m[0].sequence_id, len(m), m[0].exposure_count) if m else None
+
+    def feed(self, events):
+        """The events to publish for `events` (list of SequenceEvent)."""
+        out = []
+        for ev in events:
+            self._last_time = self._clock()
+            if ev.kind == 'map':
+                out.extend(self._map(ev))
+            elif ev.kind == 'dropped' and self._members:
+                out.append(ev)
+                out.append(self._drop(f'sequence {ev.sequence_id} of it was dropped'))
+            else:
+                out.append(ev)
+        return out
+
+    def expire(self, timeout_s):
+        """Drop a capture held longer than `timeout_s` s without a new map (events list)."""
+        if not self._members or self._last_time is None:
+            return []
+        idle = self._clock() - self._last_time
+        if idle <= timeout_s:
+            return []
+        return [self._drop(f'no further exposure for {idle:.1f} s')]
+
+    def _drop(self, why):
+        m = self._members
+        self._members = []
+        self.dropped += 1
+        first, last = m[0], m[-1]
+        return SequenceEvent(
+            'dropped', first.sequence_id,
+            f'HDR capture of sequences {first.sequence_id}..{last.sequence_id} dropped '
+            f'({len(m)} of {first.exposure_count} exposures decoded): {why}',
+            cause='hdr', stamp_ns=first.stamp_ns, frame_id=first.frame_id)
+
+    def _map(self, ev):
+        out = []
+        n, k = int(ev.exposure_count), int(ev.exposure_index)
+        m = self._members
+        if m:
+            last = m[-1]
+            if (n == last.exposure_count and k == len(m)
+                    and ev.sequence_id == (last.sequence_id + 1) % (1 << 32)
+                    and ev.frame_id == last.frame_id
+                    and ev.result.up.shape == last.result.up.shape):
+                m.append(ev)
+            else:
+                out.append(self._drop(f'sequence {ev.sequence_id} (exposure {k + 1} of {n}) '
+                                      f'does not continue it'))
+                m = None
+        if not m:
+            if n <= 1:
+                return out + [ev]
+            if k != 0:
+                return out + [SequenceEvent(
+                    'ignored', ev.sequence_id, f'sequence {ev.sequence_id} (exposure {k + 1} '
+                    f'of {n}) ignored: the earlier exposures of its capture are missing')]
+            self._members = m = [ev]
+        if len(m) < n:
+            return out
+        t0 = self._clock()
+        result, fused = fused_result([e.result for e in m])
+        self._members = []
+        out.append(SequenceEvent(
+            'map', ev.sequence_id, result=result, stamp_ns=ev.stamp_ns, frame_id=ev.frame_id,
+            finish_time=ev.finish_time + (self._clock() - t0), frame_time=ev.frame_time,
+            pattern_set=ev.pattern_set, exposure_time=ev.exposure_time, exposure_index=k,
+            exposure_count=n, exposure_pixels=tuple(fused.counts)))
+        return out

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slvs_phase.decode import (
+    LOW_MODULATION, ORDER_INCONSISTENT, PhaseResult, SATURATED, VALID)
+
 
 @dataclass
 class FusedPhase:
@@ -89,3 +92,38 @@ def fuse(results):
         counts.append(int(np.count_nonzero(sel)))
     modulation = np.where(source >= 0, best, np.nan).astype(np.float32)
     return FusedPhase(up, modulation, source, tuple(counts))
+
+
+def fused_result(results):
+    """The fused map of decoded exposures as a slvs_phase.decode.PhaseResult.
+
+    `up` and `modulation` are those of `fuse`. A pixel no exposure gave keeps a reason
+    from the exposures: SATURATED when it saturated in all of them, else the reason of the
+    longest exposure where it did not saturate (`results` in ascending exposure order).
+    `thresholds_dn` are those of the first exposure.
+
+    Parameters
+    ----------
+    results : sequence of slvs_phase.decode.PhaseResult
+        Decoded maps of one pose, ascending exposure.
+
+    Returns
+    -------
+    (PhaseResult, FusedPhase)
+    """
+    results = list(results)
+    fused = fuse(results)
+    reason = np.full(fused.up.shape, SATURATED, np.uint8)
+    for r in results:
+        rr = np.asarray(r.reason)
+        np.copyto(reason, rr, where=rr != SATURATED)
+    reason[fused.valid] = VALID
+    counts = np.bincount(reason.ravel(), minlength=max(map(int, (
+        VALID, LOW_MODULATION, ORDER_INCONSISTENT, SATURATED))) + 1)
+    result = PhaseResult(up=fused.up, modulation=fused.modulation, reason=reason,
+                         n_valid=int(counts[VALID]),
+                         n_low_modulation=int(counts[LOW_MODULATION]),
+                         n_order_inconsistent=int(counts[ORDER_INCONSISTENT]),
+                         n_saturated=int(counts[SATURATED]),
+                         thresholds_dn=tuple(getattr(results[0], 'thresholds_dn', ())))
+    return result, fused

@@ -907,7 +907,7 @@ class Renderer:
             out += wj * b
         return out
 
-    def frame(self, geom, pattern, rng=None, time_s=None):
+    def frame(self, geom, pattern, rng=None, time_s=None, light_scale=1.0):
         """One camera image under `pattern` (a slvs_phase.patterns.Pattern), (H, W).
 
         Parameters
@@ -920,12 +920,19 @@ class Renderer:
             Noise source (a fresh unseeded one when None and noise is on).
         time_s : float, optional
             Exposure time, s (the ambient flicker's phase; default `frame_time(pattern)`).
+        light_scale : float
+            Factor on the collected light (projector and ambient) before noise and
+            saturation: a camera exposure of light_scale x the radiometry's (>= 0).
 
         Returns
         -------
         ndarray, uint8 (8-bit) or uint16 (12-bit), shape (H, W)
         """
+        if not (math.isfinite(light_scale) and light_scale >= 0):
+            raise ValueError(f'light_scale must be a finite factor >= 0, got {light_scale!r}')
         sig = self.signal(geom, pattern, time_s)
+        if light_scale != 1.0:
+            sig *= np.float32(light_scale)
         rad, noise = self.radiometry, self.noise
         scale = np.float32(rad.full_scale / 255.0)
         if noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0):

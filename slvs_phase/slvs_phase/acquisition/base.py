@@ -107,6 +107,13 @@ class FrameSource(abc.ABC):
     def begin(self, sequence_id, count):
         """A sequence of `count` frames with id `sequence_id` starts. Default: nothing."""
 
+    def set_exposure(self, exposure_s):
+        """Expose the following frames for `exposure_s` seconds (exposure control, HDR).
+
+        Default: DeviceError, the source cannot set its exposure (a recording).
+        """
+        raise DeviceError(f'{type(self).__name__} cannot set its exposure')
+
     def trigger(self):
         """Start the exposure of the next frame (software trigger).
 

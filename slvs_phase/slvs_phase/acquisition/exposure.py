@@ -4,7 +4,11 @@ After each sequence the trigger driver knows, over the pixels that saw fringes, 
 saturated and how strong the modulation was. `ExposureController.update` turns that into
 the next exposure: down when more than `max_saturated` of the lit pixels saturated, up when
 the modulation's high percentile is below `target_modulation_dn`, by at most `max_step`
-per sequence, inside [min_exposure, max_exposure]. With `hdr_exposures` > 1 the plan is a
+per sequence, inside [min_exposure, max_exposure]. An exposure that saturated becomes a
+ceiling: later steps up go at most to the geometric mean of the current exposure and it
+(bisection, so a surface whose highlight saturates before its flanks reach the target does
+not make the controller hunt), and the ceiling rises by `CEILING_RELAX` per unsaturated
+sequence, so a scene that darkens is followed. With `hdr_exposures` > 1 the plan is a
 bracket of exposures `hdr_ratio` apart around the controlled one (each decoded on its own
 and fused by slvs_phase.hdr.fuse), for steel whose highlight and flanks no one exposure
 covers. Exposure is a time in seconds (the camera's ExposureTime, or the projector's
@@ -42,7 +46,7 @@ class ExposureParams:
     min_exposure: float = 20e-6
     max_exposure: float = 0.1
     target_modulation_dn: float = 60.0
-    max_saturated: float = 0.002
+    max_saturated: float = 0.02
     max_step: float = 4.0
     hdr_exposures: int = 1
     hdr_ratio: float = 4.0
@@ -103,11 +107,17 @@ class Adjustment:
     message: str
 
 
+#: factor by which the saturation ceiling rises per sequence that did not saturate
+CEILING_RELAX = 1.1
+
+
 class ExposureController:
     """Bounded multiplicative exposure control (see the module docstring)."""
 
     def __init__(self, params=None, exposure=None):
         self.params = params or ExposureParams()
+        #: exposure known to saturate, s (inf: none yet)
+        self.ceiling = math.inf
         p = self.params
         start = math.sqrt(p.min_exposure * p.max_exposure) if exposure is None else exposure
         self.exposure = self._clip(float(start))
@@ -136,6 +146,7 @@ class ExposureController:
                 factor = max(1.0 / p.max_step, min(0.8, p.max_saturated / sat) ** 0.5)
                 why = (f'{100 * sat:.2f} % of lit pixels saturated '
                        f'(> {100 * p.max_saturated:.2f} %)')
+                self.ceiling = old
             elif not math.isfinite(stats.modulation_p90_dn) or stats.modulation_p90_dn <= 0:
                 factor, why = p.max_step, 'no valid modulation: brighter'
             else:
@@ -143,8 +154,12 @@ class ExposureController:
                 factor = min(max(factor, 1.0 / p.max_step), p.max_step)
                 why = (f'modulation p90 {stats.modulation_p90_dn:.1f} DN, target '
                        f'{p.target_modulation_dn:.1f} DN')
+                if factor > 1.0 and old * factor > math.sqrt(old * self.ceiling):
+                    factor = math.sqrt(self.ceiling / old)
+                    why += f', held below {self.ceiling * 1e3:.3f} ms where it saturated'
                 if 0.9 <= factor <= 1.1:        # dead band: no hunting around the target
                     factor = 1.0
+                self.ceiling *= CEILING_RELAX
         self.exposure = self._clip(old * factor)
         changed = self.exposure != old
         bound = ''
@@ -153,3 +168,162 @@ class ExposureController:
         msg = (f'exposure {old * 1e3:.3f} -> {self.exposure * 1e3:.3f} ms{bound}: {why}'
                if changed else f'exposure {old * 1e3:.3f} ms kept: {why}')
         return Adjustment(self.exposure, self.plan(), changed, msg)
+
+
+#: an unsaturated pixel is lit when its finest-group B' reaches the larger of these two
+#: (the decoder's default thresholds, slvs_phase.decode.DecoderParams min_modulation_dn and
+#: min_modulation_rel, the latter of the 99th percentile of B')
+LIT_MODULATION_DN = 4.0
+LIT_MODULATION_REL = 0.05
+#: the statistics look at about this many pixels (a regular subsample of larger frames)
+STATS_PIXELS = 1 << 17
+
+
+def _stride(shape, max_pixels):
+    h, w = shape
+    return max(1, int(math.ceil(math.sqrt(h * w / max_pixels))))
+
+
+def member_statistics(images, patterns, saturation_dn=None, max_pixels=STATS_PIXELS):
+    """Saturation mask and finest-group modulation of one captured sequence (subsampled).
+
+    Parameters
+    ----------
+    images : sequence of ndarray
+        The sequence's frames in projection order, each (H, W) uint8 / uint16.
+    patterns : sequence of slvs_phase.patterns.Pattern
+        The pattern of each frame (`group`, `phase_shift`).
+    saturation_dn : int, optional
+        A pixel at or above it in any frame is saturated, DN; None: the dtype's maximum.
+    max_pixels : int
+        Frames larger than this are read on a regular subsample of about that many pixels.
+
+    Returns
+    -------
+    saturated : ndarray, (h, w) bool
+        Saturated in some frame of the sequence.
+    modulation : ndarray, (h, w) float32
+        B' = (2 / N) |sum_n I_n exp(-i delta_n)| of the finest (last) group, DN.
+
+    Raises
+    ------
+    ValueError
+        No frames, frames and patterns of different lengths, or frames of unlike shapes.
+    """
+    images = list(images)
+    patterns = list(patterns)
+    if not images or len(images) != len(patterns):
+        raise ValueError(f'member_statistics needs one pattern per frame, got '
+                         f'{len(images)} frames and {len(patterns)} patterns')
+    shape = np.shape(images[0])
+    if len(shape) != 2 or any(np.shape(im) != shape for im in images):
+        raise ValueError('the frames of one sequence must all be 2-D and of one shape')
+    s = _stride(shape, max_pixels)
+    sat_level = (int(np.iinfo(np.asarray(images[0]).dtype).max) if saturation_dn is None
+                 else int(saturation_dn))
+    finest = max(p.group for p in patterns)
+    saturated = None
+    c = sn = None
+    n = 0
+    for im, p in zip(images, patterns):
+        sub = np.asarray(im)[::s, ::s]
+        hit = sub >= sat_level
+        saturated = hit if saturated is None else (saturated | hit)
+        if p.group == finest:
+            f = sub.astype(np.float32)
+            if c is None:
+                c, sn = np.zeros_like(f), np.zeros_like(f)
+            c += f * np.float32(math.cos(p.phase_shift))
+            sn += f * np.float32(math.sin(p.phase_shift))
+            n += 1
+    modulation = (2.0 / n) * np.hypot(c, sn)
+    return saturated, modulation.astype(np.float32)
+
+
+def capture_statistics(members, min_modulation_dn=LIT_MODULATION_DN,
+                       min_modulation_rel=LIT_MODULATION_REL):
+    """The SequenceStats of one capture: one sequence, or the exposures of an HDR bracket.
+
+    For a bracket the numbers describe what fusion (slvs_phase.hdr.fuse) can make of it:
+    a pixel is saturated when it saturated in every exposure, and its modulation is the
+    highest unsaturated one, so the controller keeps the fused map, not one member, in
+    range.
+
+    Parameters
+    ----------
+    members : sequence of (saturated, modulation)
+        `member_statistics` of each exposure, of one shape.
+    min_modulation_dn, min_modulation_rel : float
+        An unsaturated pixel counts as lit (and valid) when its B' reaches
+        max(min_modulation_dn, min_modulation_rel x the 99th percentile of B'), DN.
+
+    Returns
+    -------
+    SequenceStats
+    """
+    members = list(members)
+    if not members:
+        raise ValueError('capture_statistics needs at least one exposure')
+    all_saturated = None
+    best = None
+    for saturated, modulation in members:
+        if all_saturated is not None and np.shape(saturated) != np.shape(all_saturated):
+            raise ValueError('the exposures of one capture must have one image size')
+        mod = np.where(saturated, -np.inf, modulation)
+        best = mod if best is None else np.maximum(best, mod)
+        all_saturated = saturated if all_saturated is None else (all_saturated & saturated)
+    finite = best[np.isfinite(best)]
+    ref = float(np.percentile(finite, 99)) if finite.size else 0.0
+    valid = best >= max(min_modulation_dn, min_modulation_rel * ref)
+    n_sat = int(np.count_nonzero(all_saturated))
+    lit = int(np.count_nonzero(valid)) + n_sat
+    p90 = float(np.percentile(best[valid], 90)) if valid.any() else math.nan
+    return SequenceStats(lit, n_sat, p90)
+
+
+class ExposurePlanner:
+    """What the trigger driver captures per pose and how it learns from it.
+
+    Parameters
+    ----------
+    params : ExposureParams
+    control : bool
+        Adjust the exposure after every capture (`ExposureController.update`).
+    initial : float
+        Starting exposure, s; also the fixed exposure of an HDR bracket without control.
+    saturation_dn : int, optional
+        Saturation level of the frames, DN; None: their dtype's maximum.
+
+    With control off and one exposure per capture the planner leaves the camera's
+    exposure alone (`plan()` is `(None,)`): captures are exactly what they were without it.
+    """
+
+    def __init__(self, params, control=False, initial=0.008, saturation_dn=None):
+        self.params = params
+        self.control = bool(control)
+        self.controller = ExposureController(params, initial)
+        self.saturation_dn = saturation_dn
+
+    @property
+    def active(self):
+        """True when the planner sets exposures (control on, or an HDR bracket)."""
+        return self.control or self.params.hdr_exposures > 1
+
+    def plan(self):
+        """Exposure of every sequence of the next capture, s, ascending; (None,): leave."""
+        return self.controller.plan() if self.active else (None,)
+
+    def observe(self, members):
+        """Learn from a complete capture; the Adjustment (None when control is off).
+
+        Parameters
+        ----------
+        members : sequence of (images, patterns)
+            Every exposure's frames, (H, W) arrays in projection order, and their patterns.
+        """
+        if not self.control:
+            return None
+        stats = capture_statistics(
+            member_statistics(images, patterns, self.saturation_dn)
+            for images, patterns in members)
+        return self.controller.update(stats)

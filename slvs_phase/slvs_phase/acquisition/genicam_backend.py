@@ -224,8 +224,7 @@ class GenICamCamera(FrameSource):
             if self.trigger_delay_s > 0:
                 self._set(nm, 'TriggerDelay', self.trigger_delay_s * 1e6, 'us')
         if self.exposure_time_s > 0:
-            name = 'ExposureTime' if nm.has_node('ExposureTime') else 'ExposureTimeAbs'
-            self._set(nm, name, self.exposure_time_s * 1e6, 'us')
+            self._set_exposure(nm, self.exposure_time_s)
         for name, text in self.features:
             if not nm.has_node(name):
                 raise DeviceError(f'camera {self.name} has no GenICam feature {name}')
@@ -234,6 +233,18 @@ class GenICamCamera(FrameSource):
             except ValueError as exc:
                 raise DeviceError(f'GenICam feature {name}: {exc}') from exc
             self._set(nm, name, value)
+
+    def _set_exposure(self, nm, exposure_s):
+        name = 'ExposureTime' if nm.has_node('ExposureTime') else 'ExposureTimeAbs'
+        self._set(nm, name, exposure_s * 1e6, 'us')
+
+    def set_exposure(self, exposure_s):
+        """Set the ExposureTime of the following frames, s (exposure control, HDR brackets)."""
+        if self._ia is None:
+            raise DeviceError('the GenICam camera is not open')
+        self._set_exposure(self._ia.remote_device.node_map, float(exposure_s))
+        # frames exposed before the change must not answer the next trigger
+        self._flush()
 
     @property
     def node_map(self):

@@ -122,6 +122,11 @@ class SequenceResult:
         Why it was aborted (a sentence naming the frame and the cause); empty on success.
     retries : int
         Attempts beyond the first, summed over the frames.
+    exposure_time : float
+        Exposure the camera was set to for this sequence, s; 0: left as it was (unknown).
+    exposure_index, exposure_count : int
+        Place of this sequence in its capture: exposure_index 0 .. exposure_count - 1 of
+        an HDR bracket (slvs_phase.acquisition.exposure); 0 and 1 for a plain capture.
     """
 
     sequence_id: int
@@ -130,6 +135,9 @@ class SequenceResult:
     reason: AbortReason = None
     message: str = ''
     retries: int = 0
+    exposure_time: float = 0.0
+    exposure_index: int = 0
+    exposure_count: int = 1
 
     @property
     def success(self):

@@ -5,7 +5,9 @@ node gives, which publishes slvs_msgs/PatternRequest on 'projector/pattern'); si
 renders the pattern on the simulated pipe and answers with a sensor_msgs/Image on
 'camera/image_raw' whose header.stamp equals the request's. The node hands every image to
 `SimRig.on_image`, and `grab` returns the one whose stamp matches the last request; answers
-to earlier requests (a late frame of a retried attempt) are dropped.
+to earlier requests (a late frame of a retried attempt) are dropped. `set_exposure` sets
+`exposure_s`, which the node puts into every following request (0: sim_camera's nominal
+exposure); sim_camera scales the light by it.
 
 No ROS here: the node converts messages to (stamp_ns, array) and back.
 """
@@ -42,6 +44,8 @@ class SimRig(Projector, FrameSource):
         self._pattern_set = None
         self._open = False
         self.dropped = 0
+        #: exposure of the following requests, s; 0: the simulated camera's nominal one
+        self.exposure_s = 0.0
 
     def open(self, pattern_set=None):  # noqa: A003 (the backend interface)
         if pattern_set is not None:
@@ -50,6 +54,12 @@ class SimRig(Projector, FrameSource):
 
     def begin(self, sequence_id, count):
         self._sequence = (sequence_id, count)
+
+    def set_exposure(self, exposure_s):
+        exposure_s = float(exposure_s)
+        if not (exposure_s > 0 and exposure_s < float('inf')):
+            raise DeviceError(f'exposure must be a finite time > 0 s, got {exposure_s!r}')
+        self.exposure_s = exposure_s
 
     def show(self, pattern):
         if not self._open:

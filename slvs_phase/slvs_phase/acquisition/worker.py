@@ -7,6 +7,11 @@ Devices are opened lazily in the worker thread (windows and USB handles stay on 
 and closed after a device failure, so the next request opens them again: a camera unplugged
 and plugged back, or a display that appears later, recovers without restarting the node.
 
+One capture is one sequence, or with an exposure planner (slvs_phase.acquisition.exposure)
+that brackets, one sequence per exposure of the plan, run back to back and published only
+when every one of them is complete. After a published capture the planner sees its frames
+and may change the next capture's exposure (one logged line per capture).
+
 No ROS here.
 """
 
@@ -68,12 +73,17 @@ class CaptureWorker:
     first_sequence_id : int
         Id of the first sequence; every started sequence takes the next id.
     on_result : callable, optional
-        on_result(result) after every sequence attempt, successful or not (diagnostics);
-        called in the worker thread, exceptions are logged and ignored.
+        on_result(result) after every capture attempt, successful or not (diagnostics;
+        for an HDR bracket the last sequence's result); called in the worker thread,
+        exceptions are logged and ignored.
+    exposure : slvs_phase.acquisition.exposure.ExposurePlanner, optional
+        Plans each capture's exposures (`plan()`, s, None = leave the camera's) and learns
+        from the published captures (`observe`); None: one sequence, exposure untouched.
     """
 
     def __init__(self, open_backends, settings, publish, free_running=False, period_s=0.0,
-                 log_info=None, log_warn=None, first_sequence_id=1, on_result=None):
+                 log_info=None, log_warn=None, first_sequence_id=1, on_result=None,
+                 exposure=None):
         self._open_backends = open_backends
         self._settings = settings
         self._publish = publish
@@ -83,6 +93,8 @@ class CaptureWorker:
         self._warn = log_warn or (lambda msg: None)
         self._next_id = int(first_sequence_id)
         self._on_result = on_result
+        self.exposure = exposure
+        self.adjustment = None
         self._requests = collections.deque()
         self._cv = threading.Condition()
         self._stop = threading.Event()
@@ -203,27 +215,71 @@ class CaptureWorker:
             return result
         pattern_set = self._backend_pattern_set or settings.pattern_set
         projector, source = self._backends
-        sequencer = Sequencer(projector, source, pattern_set, settings.config,
-                              log=self._warn)
-        self.sequencer = sequencer
+        plan = (None,) if self.exposure is None else tuple(self.exposure.plan())
         deadline = timeout_s if timeout_s > 0 else (settings.sequence_timeout_s or None)
-        sequence_id = self._next_id
-        self._next_id += 1
-        result = sequencer.run(sequence_id, deadline_s=deadline, cancel=self._stop)
+        members = []
+        for k, exposure in enumerate(plan):
+            result = self._run_sequence(projector, source, pattern_set, settings, deadline,
+                                        exposure, k, len(plan))
+            if not result.success:
+                break
+            members.append(result)
         if result.success:
             try:
-                self._publish(result, pattern_set)
-                self.published += 1
-                return result
+                for member in members:
+                    self._publish(member, pattern_set)
+                    self.published += 1
             except Exception as exc:
                 result.reason = AbortReason.DEVICE
-                result.message = (f'sequence {sequence_id} was captured but publishing it '
-                                  f'failed: {type(exc).__name__}: {exc}')
+                result.message = (f'sequence {result.sequence_id} was captured but publishing '
+                                  f'it failed: {type(exc).__name__}: {exc}')
+            else:
+                self._observe(members)
+                return result
         self.aborted += 1
-        self._warn(f'sequence {sequence_id} aborted ({result.reason.value}): {result.message}')
+        self._warn(f'sequence {result.sequence_id} aborted ({result.reason.value}): '
+                   f'{result.message}')
         if result.reason is AbortReason.DEVICE:
             self._close_backends()
         return result
+
+    def _run_sequence(self, projector, source, pattern_set, settings, deadline, exposure,
+                      index, count):
+        sequence_id = self._next_id
+        self._next_id += 1
+        where = '' if count == 1 else f'exposure {index + 1} of {count}: '
+        if exposure is not None:
+            try:
+                source.set_exposure(float(exposure))
+            except Exception as exc:
+                kind = '' if isinstance(exc, AcquisitionError) else f'{type(exc).__name__}: '
+                return SequenceResult(sequence_id, pattern_set.count, reason=AbortReason.DEVICE,
+                                      message=f'{where}cannot set the exposure to '
+                                              f'{exposure * 1e3:.3f} ms: {kind}{exc}',
+                                      exposure_index=index, exposure_count=count)
+        sequencer = Sequencer(projector, source, pattern_set, settings.config,
+                              log=self._warn)
+        self.sequencer = sequencer
+        result = sequencer.run(sequence_id, deadline_s=deadline, cancel=self._stop)
+        result.exposure_time = 0.0 if exposure is None else float(exposure)
+        result.exposure_index, result.exposure_count = index, count
+        if not result.success and where:
+            result.message = where + result.message
+        return result
+
+    def _observe(self, members):
+        if self.exposure is None:
+            return
+        try:
+            adj = self.exposure.observe(
+                ([cf.frame.image for cf in m.frames], [cf.pattern for cf in m.frames])
+                for m in members)
+        except Exception as exc:
+            self._warn(f'exposure control skipped this capture: {type(exc).__name__}: {exc}')
+            return
+        if adj is not None:
+            self.adjustment = adj
+            self._info(adj.message)
 
     def _close_backends(self):
         backends, self._backends = self._backends, None

@@ -20,6 +20,12 @@ one frame after the last exposure. A broken sequence (missing, duplicate, out-of
 mismatched frame, unreadable image) is dropped whole with a diagnostic: nothing is
 published on phase/map for it.
 
+HDR captures (FringeFrame.exposure_count > 1: one sequence per exposure, consecutive
+sequence ids) give ONE map: every exposure is decoded as it streams in, and after the
+last one the maps are fused per pixel by the highest unsaturated modulation
+(slvs_phase.hdr); stamp = the last exposure's. A broken member drops the whole capture
+with a diagnostic (cause 'hdr').
+
 Parameters: `PARAMETER_CLASSES` (DecoderParams and PhaseDecoderNodeParams); the table in
 the package README ("Phase decoding") is generated from them.
 """
@@ -37,7 +43,7 @@ from sensor_msgs.msg import Image
 from slvs_msgs.msg import FringeFrame
 
 from slvs_phase.decode import DecoderParams, kernels_available
-from slvs_phase.decode_sequence import FrameMeta, SequenceAssembler
+from slvs_phase.decode_sequence import CaptureAssembler, FrameMeta, SequenceAssembler
 from slvs_phase.nodes import intra_process
 from slvs_phase.parameters import param
 from slvs_phase.ros.conversions import array_to_image, image_to_array
@@ -72,7 +78,11 @@ def _meta(msg):
                      group_steps=tuple(int(v) for v in msg.group_steps),
                      stamp_sec=int(msg.header.stamp.sec),
                      stamp_nanosec=int(msg.header.stamp.nanosec),
-                     frame_id=str(msg.header.frame_id))
+                     frame_id=str(msg.header.frame_id),
+                     exposure_time=float(msg.exposure_time),
+                     exposure_index=int(msg.exposure_index),
+                     # 0: a driver that predates HDR, one exposure
+                     exposure_count=max(1, int(msg.exposure_count)))
 
 
 def _image(msg):
@@ -92,6 +102,7 @@ class PhaseDecoder(Node):
         self._assembler = SequenceAssembler(
             self.parameters.build(DecoderParams),
             stamp_clock=lambda: self.get_clock().now().nanoseconds)
+        self._captures = CaptureAssembler()
 
         depth = int(self._values['queue_depth'])
         reliable_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(depth, 50),
@@ -159,8 +170,10 @@ class PhaseDecoder(Node):
             try:
                 if msg is None:
                     events = self._assembler.expire(timeout) if timeout > 0 else []
+                    events = self._captures.feed(events)
+                    events += self._captures.expire(timeout) if timeout > 0 else []
                 else:
-                    events = self._handle(msg)
+                    events = self._captures.feed(self._handle(msg))
                 for ev in events:
                     self._emit(ev)
             except Exception as e:  # noqa: B902 - the worker must survive any bad frame
@@ -220,13 +233,18 @@ class PhaseDecoder(Node):
                           decode_time_ms=f'{1e3 * ev.finish_time:.3f}',
                           frame_time_ms=f'{1e3 * ev.frame_time:.3f}',
                           thresholds_dn=' '.join(f'{t:.2f}' for t in r.thresholds_dn),
-                          width=r.up.shape[1], height=r.up.shape[0])
+                          width=r.up.shape[1], height=r.up.shape[0],
+                          exposure_time_s=f'{ev.exposure_time:.6g}',
+                          exposure_count=ev.exposure_count)
+            if ev.exposure_pixels:
+                values['exposure_pixels'] = ' '.join(str(c) for c in ev.exposure_pixels)
         else:
             st.level = DiagnosticStatus.ERROR
             st.message = ev.reason
         values.update({f'sequences_{k}' if k in ('published', 'dropped') else k: v
                        for k, v in self._counts.items()})
         values.update({f'dropped_{k}': v for k, v in self._assembler.drop_counts.items()})
+        values['dropped_hdr'] = self._captures.dropped
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -17,6 +17,18 @@ Interfaces (relative to the node's namespace, /slvs by default):
   'camera/image_raw' (sensor_msgs/Image, in), answered by sim_camera with the request's
   stamp.
 
+Exposure (`exposure.*`, off by default): with `exposure.control` the driver measures every
+published capture from its own frames (the fraction of lit pixels that saturated and the
+90th percentile of the finest group's modulation, on a subsample; the driver has the frames
+already, so the next capture's exposure is known before it starts, whether or not a decoder
+runs) and sets the next exposure (ExposureController: bounded steps inside [exposure.min,
+exposure.max], one logged line per capture). With `exposure.hdr_exposures` 2 or 3 a
+capture is that many sequences at a bracket of exposures `exposure.hdr_ratio` apart, in
+consecutive sequence ids, published only when all are complete; every frame carries its
+exposure (FringeFrame.exposure_time / exposure_index / exposure_count) and the
+phase_decoder fuses them into one map. The actuator is the camera's exposure time
+(genicam: ExposureTime; sim: PatternRequest.exposure_time, which sim_camera honours).
+
 Parameters: `TriggerDriverParams`; the package README's table ("Trigger driver and
 backends") and config/trigger_driver.yaml are generated from it.
 """
@@ -33,6 +45,7 @@ from slvs_msgs.msg import FringeFrame, FringePattern, PatternRequest
 from slvs_msgs.srv import Capture
 
 from slvs_phase.acquisition.base import DeviceError, Projector
+from slvs_phase.acquisition.exposure import ExposureParams, ExposurePlanner
 from slvs_phase.acquisition.sequencer import SequencerConfig
 from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
@@ -168,6 +181,34 @@ class TriggerDriverParams:
                                    name='lightcrafter.mode')
     lightcrafter_exposure: float = param(1 / 60, 'pattern-mode exposure', 's', lo=0.0001,
                                          hi=1.0, read_only=True, name='lightcrafter.exposure')
+    exposure_control: bool = param(
+        False, 'set the next exposure from the saturation and modulation of the last capture',
+        read_only=True, name='exposure.control')
+    exposure_initial: float = param(
+        0.008, 'first exposure of the control, and the centre of the HDR bracket (unused '
+        'when control is off and hdr_exposures is 1: the camera keeps its own)', 's',
+        lo=1e-6, hi=10.0, read_only=True, name='exposure.initial')
+    exposure_min: float = param(1e-4, 'shortest exposure the control sets', 's', lo=1e-6,
+                                hi=10.0, read_only=True, name='exposure.min')
+    exposure_max: float = param(0.1, 'longest exposure the control sets', 's', lo=1e-6,
+                                hi=10.0, read_only=True, name='exposure.max')
+    exposure_target_modulation: float = param(
+        60.0, "wanted 90th percentile of the lit pixels' modulation B' of the finest group",
+        'DN', lo=1.0, hi=65535.0, read_only=True, name='exposure.target_modulation')
+    exposure_max_saturated: float = param(
+        0.02, 'largest tolerated fraction of lit pixels saturated in some frame', lo=0.0,
+        hi=0.99, read_only=True, name='exposure.max_saturated')
+    exposure_max_step: float = param(4.0, 'largest exposure factor per capture', lo=1.01,
+                                     hi=100.0, read_only=True, name='exposure.max_step')
+    exposure_hdr_exposures: int = param(
+        1, 'sequences per capture at a bracket of exposures (1: no HDR)', choices=(1, 2, 3),
+        read_only=True, name='exposure.hdr_exposures')
+    exposure_hdr_ratio: float = param(4.0, 'factor between neighbouring exposures of the '
+                                      'HDR bracket', lo=1.01, hi=100.0, read_only=True,
+                                      name='exposure.hdr_ratio')
+    exposure_saturation_dn: int = param(
+        0, 'a pixel at or above this in some frame is saturated; 0: the frame full scale',
+        'DN', lo=0, hi=65535, read_only=True, name='exposure.saturation_dn')
 
     def __post_init__(self):
         check_fields(self)
@@ -183,6 +224,20 @@ class TriggerDriverParams:
         for text in self.genicam_features:
             if text and '=' not in text:
                 raise ValueError(f"genicam.features entries are 'Name=value', got {text!r}")
+        planner = self.exposure_planner()
+        if planner.active and self.backend == 'files':
+            raise ValueError('exposure.control and exposure.hdr_exposures > 1 need a camera '
+                             'that sets its exposure; a recording (files backend) cannot')
+
+    def exposure_planner(self):
+        """The ExposurePlanner of the exposure.* parameters (ValueError naming what is wrong)."""
+        params = ExposureParams(
+            min_exposure=self.exposure_min, max_exposure=self.exposure_max,
+            target_modulation_dn=self.exposure_target_modulation,
+            max_saturated=self.exposure_max_saturated, max_step=self.exposure_max_step,
+            hdr_exposures=self.exposure_hdr_exposures, hdr_ratio=self.exposure_hdr_ratio)
+        return ExposurePlanner(params, self.exposure_control, self.exposure_initial,
+                               self.exposure_saturation_dn or None)
 
     def pattern_set(self):
         """The PatternSet of the pattern.* parameters (ValueError naming what is wrong)."""
@@ -227,7 +282,8 @@ class TriggerDriver(Node):
             self._open_backends, self._settings, self._publish_sequence,
             free_running=p['mode'] == 'free_running', period_s=p['free_running.period'],
             log_info=self.get_logger().info, log_warn=self.get_logger().warning,
-            on_result=self._publish_diagnostics)
+            on_result=self._publish_diagnostics,
+            exposure=self.parameters.build(TriggerDriverParams).exposure_planner())
         self.create_service(Capture, 'capture', self._on_capture,
                             callback_group=ReentrantCallbackGroup())
         self._worker.start()
@@ -314,6 +370,7 @@ class TriggerDriver(Node):
         msg.index = int(index)
         msg.count = int(count)
         msg.pattern = self._pattern_msg(pattern, pattern_set)
+        msg.exposure_time = float(self._sim.exposure_s)
         if self._pattern_pub.get_subscription_count() == 0:
             raise DeviceError('nobody subscribes to projector/pattern: is sim_camera running?')
         self._pattern_pub.publish(msg)
@@ -361,6 +418,9 @@ class TriggerDriver(Node):
             msg.pattern = self._pattern_msg(cf.pattern, pattern_set)
             msg.group_periods_px = periods
             msg.group_steps = steps
+            msg.exposure_time = float(result.exposure_time)
+            msg.exposure_index = int(result.exposure_index)
+            msg.exposure_count = int(result.exposure_count)
             array_to_image(cf.frame.image, header=msg.header, msg=msg.image)
             msgs.append(msg)
         for msg in msgs:
@@ -376,7 +436,13 @@ class TriggerDriver(Node):
                   'count': result.count, 'retries': result.retries,
                   'abort_reason': '' if result.reason is None else result.reason.value,
                   'published_total': self._worker.published,
-                  'aborted_total': self._worker.aborted, 'retries_total': self._retries_total}
+                  'aborted_total': self._worker.aborted, 'retries_total': self._retries_total,
+                  'exposure_time_s': f'{result.exposure_time:.6g}',
+                  'exposure_count': result.exposure_count}
+        adj = self._worker.adjustment
+        if adj is not None:
+            values['next_exposure_s'] = f'{adj.exposure:.6g}'
+            values['exposure_adjustment'] = adj.message
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -396,7 +462,7 @@ class TriggerDriver(Node):
         result = self._worker.capture(timeout, wait_s=bound)
         response.success = result.success
         response.sequence_id = result.sequence_id if result.success else 0
-        response.frames = len(result.frames) if result.success else 0
+        response.frames = len(result.frames) * result.exposure_count if result.success else 0
         response.message = result.message
         if not result.success:
             self.get_logger().warning(f'capture failed: {result.message}')

@@ -12,6 +12,9 @@ header.stamp equals the request's, and publishes the rig as `camera/camera_info`
 - `motion_source: flange_pose`: geometry_msgs/PoseStamped on `sim/flange_pose` (flange in
   world, from sim_egm_robot); camera = flange e_T_c.
 
+A request's `exposure_time` (s, > 0) scales the collected light (projector and ambient) by
+exposure_time / nominal exposure before noise and saturation, so exposure control and HDR
+brackets meet the world's physics; 0 renders at the nominal exposure.
 `sim/set_camera_pose` (PoseStamped, camera in world) places the camera. Ground truth:
 `sim/camera_pose` (PoseStamped, camera in world) and `sim/ground_truth`
 (slvs_msgs/ServoFeatures, the exact features). Rendering runs on a worker thread; the
@@ -57,6 +60,8 @@ QUEUE_DEPTH = 64
 #: Far above any welding robot (~2 m/s, ~10 rad/s at the flange).
 MAX_TWIST_LINEAR_SPEED = 10.0
 MAX_TWIST_ANGULAR_SPEED = 100.0
+#: nominal exposure when neither the parameter nor the world's radiometry gives one, s
+DEFAULT_NOMINAL_EXPOSURE = 0.008
 
 
 @dataclass(frozen=True)
@@ -101,6 +106,10 @@ class SimCameraNodeParams:
         True, 'render all frames of a sequence at the pose of its first request (one ray '
         'trace per sequence)')
     world_frame: str = param('world', 'frame_id of poses in the world', read_only=True)
+    nominal_exposure: float = param(
+        0.0, "exposure the light levels hold at (a request's exposure_time scales the light "
+        "by exposure_time / this); 0: the radiometry's exposure_time, or 8 ms when it is 0",
+        's', lo=0.0, hi=10.0, read_only=True)
 
     def __post_init__(self):
         vector_to_matrix(self.pipe_pose, 'pipe_pose')
@@ -154,6 +163,8 @@ class SimCamera(Node):
                                        self._p('amplitude_offset'), self._p('amplitude'))
         self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
                                   radiometry=self._radiometry, optics=optics)
+        self._nominal_exposure = (self._p('nominal_exposure') or self._radiometry.exposure_time
+                                  or DEFAULT_NOMINAL_EXPOSURE)
         seed = self._p('seed')
         self._rng = np.random.default_rng(None if seed < 0 else seed)
 
@@ -328,6 +339,12 @@ class SimCamera(Node):
         except ValueError as exc:
             self.get_logger().warning(f'projector/pattern ignored: {exc}')
             return
+        exposure = float(msg.exposure_time)
+        if not (math.isfinite(exposure) and 0.0 <= exposure <= 10.0):
+            self.get_logger().warning(f'projector/pattern ignored: exposure_time {exposure!r} s '
+                                      f'is not in 0 .. 10 s')
+            return
+        light = exposure / self._nominal_exposure if exposure > 0 else 1.0
         w_T_c = self._current_pose()
         if self._p('freeze_pose_per_sequence'):
             seq = int(msg.sequence_id)
@@ -338,7 +355,7 @@ class SimCamera(Node):
             if len(self._queue) >= QUEUE_DEPTH:
                 self._queue.popleft()
                 self.get_logger().warning('render queue full: dropped the oldest request')
-            self._queue.append((msg.header.stamp, pattern, w_T_c))
+            self._queue.append((msg.header.stamp, pattern, w_T_c, light))
             self._queue_cond.notify()
 
     def _geometry(self, w_T_c):
@@ -357,10 +374,10 @@ class SimCamera(Node):
                     self._queue_cond.wait()
                 if self._stopping:
                     return
-                stamp, pattern, w_T_c = self._queue.popleft()
+                stamp, pattern, w_T_c, light = self._queue.popleft()
             try:
                 img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng,
-                                           stamp.sec + 1e-9 * stamp.nanosec)
+                                           stamp.sec + 1e-9 * stamp.nanosec, light_scale=light)
             except ValueError as exc:
                 self.get_logger().warning(f'cannot render this pose: {exc}')
                 continue
