@@ -3,8 +3,9 @@
 The cell PC runs trigger_driver and sim_camera (the camera, the projector and the robot
 side), the compute PC phase_decoder, feature_extractor and servo_controller. Each PC has
 the profile `slvs_bringup.netsetup` makes for it (UDP on its cell address and loopback,
-shared memory inside the PC, the other PC as its ROS_STATIC_PEERS), exactly as the README's
-"Running on two PCs" tells a user. Needs root; skips with the reason elsewhere.
+shared memory inside the PC, unicast discovery to loopback and the other PC) and its
+environment (`netsetup.node_env`), exactly as the README's "Running on two PCs" tells a
+user. Needs root; skips with the reason elsewhere.
 """
 
 import json
@@ -45,12 +46,26 @@ def net(tmp_path_factory):
         for h, other in ((hosts.cell, hosts.compute), (hosts.compute, hosts.cell)):
             profile = str(d / f'{h.hostname}.xml')
             with open(profile, 'w') as f:
-                f.write(netsetup.profile_xml(h.address))
-            env[h.ns] = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=profile,
-                             PYTHONUNBUFFERED='1', **netsetup.static_peers_env([other.address]))
+                f.write(netsetup.profile_xml(h.address, [other.address]))
+            env[h.ns] = dict(os.environ, PYTHONUNBUFFERED='1', **netsetup.node_env(profile))
+            env[h.ns].pop('ROS_STATIC_PEERS', None)
         hosts.env = env
         hosts.dir = d
         yield hosts
+
+
+def test_hosts_are_handed_out_with_both_link_ends_running():
+    """A participant started right away finds its cell address (IFF_UP and IFF_RUNNING)."""
+    if REASON:
+        pytest.skip(REASON)
+    with netns.TwoHosts(subnet='10.231.18') as hosts:
+        for h in (hosts.cell, hosts.compute):
+            r = subprocess.run(['ip', 'netns', 'exec', h.ns, sys.executable, '-c',
+                                'from slvs_bringup.netns import interface_flags; '
+                                f'print(interface_flags("{h.interface}"))'],
+                               capture_output=True, text=True, check=True)
+            flags = int(r.stdout)
+            assert flags & 0x41 == 0x41, f'{h.interface}: flags {flags:#x}'   # UP, RUNNING
 
 
 def _probe(net, src, dst, size, count=20, period=0.05):
