@@ -199,6 +199,40 @@ def test_good_sequences_give_maps_with_diagnostics(rig):
     check_map(rig.wait_map(2), 2)
 
 
+def hdr_member(sid, k, n, scale):
+    """Sequence `sid` as exposure k of n: light x scale x a 0.3 .. 1 column ramp, clipped."""
+    r = np.linspace(0.3, 1.0, W)
+    f = np.clip(np.round(frames_of().astype(np.float64) * scale * r), 0, 255).astype(np.uint8)
+    msgs = [frame_msg(sid, i, f[i]) for i in range(PS.count)]
+    for m in msgs:
+        m.exposure_time, m.exposure_index, m.exposure_count = 0.004 * scale, k, n
+    return msgs
+
+
+def test_hdr_capture_gives_one_fused_map_and_a_broken_member_drops_it(rig):
+    # exposure 1 of 2 is dim, exposure 2 saturates the bright columns
+    rig.send(hdr_member(40, 0, 2, 0.25) + hdr_member(41, 1, 2, 1.8))
+    msg = rig.wait_map(41)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (41, 19000)   # the last one
+    up = image_to_array(msg.height, msg.width, msg.encoding, msg.is_bigendian, msg.step,
+                        msg.data)
+    np.testing.assert_allclose(up, truth(), atol=0.5)    # frames re-quantised by the scale
+    diag = rig.wait_diag(41, DiagnosticStatus.OK)
+    vals = {kv.key: kv.value for kv in diag.status[0].values}
+    assert vals['exposure_count'] == '2'
+    counts = [int(c) for c in vals['exposure_pixels'].split()]
+    assert sum(counts) == H * W and min(counts) > 0      # both exposures contributed
+    assert float(vals['valid_fraction']) == 1.0
+    # the second member loses a frame: no map for the capture, an 'hdr' diagnostic
+    second = hdr_member(43, 1, 2, 1.8)
+    rig.send(hdr_member(42, 0, 2, 0.25) + second[:5] + second[6:])
+    rig.send(sequence(44))
+    check_map(rig.wait_map(44), 44)
+    diag = rig.wait_diag(42, DiagnosticStatus.ERROR)
+    assert 'HDR capture of sequences 42..42' in diag.status[0].message
+    assert [m.header.stamp.sec for m in rig.maps.messages] == [41, 44]
+
+
 @pytest.mark.parametrize('kind', BROKEN_KINDS)
 def test_broken_sequence_publishes_nothing_and_the_next_one_works(rig, kind):
     msgs, words = broken(kind, 10)
