@@ -121,3 +121,18 @@ def test_device_timestamps_are_carried_and_aligned_to_the_host_clock():
     assert raw.stamp_ns == 5_000_000_000 and raw.clock == 'camera'
     none = cam._frame(image, 0, host0)
     assert none.stamp_ns == host0 and none.clock == 'host'
+
+
+def test_set_exposure_names_the_missing_feature_or_sets_it(camera):
+    # the exposure control's actuator: ExposureTime (us) between sequences
+    nm = camera.node_map
+    if nm.has_node('ExposureTime') or nm.has_node('ExposureTimeAbs'):
+        camera.set_exposure(0.004)
+        name = 'ExposureTime' if nm.has_node('ExposureTime') else 'ExposureTimeAbs'
+        assert nm.get_node(name).value == pytest.approx(4000.0, rel=0.01)
+    else:  # viky.cti has none: a DeviceError naming it, which fails the capture cleanly
+        with pytest.raises(DeviceError, match='has no GenICam feature ExposureTimeAbs'):
+            camera.set_exposure(0.004)
+    camera.close()
+    with pytest.raises(DeviceError, match='not open'):
+        camera.set_exposure(0.004)

@@ -246,3 +246,21 @@ def test_stats_from_a_decoded_result_agree_with_the_driver_side(exposure):
     assert from_frames.saturated == from_map.saturated
     assert from_frames.lit == pytest.approx(from_map.lit, rel=0.15)
     assert from_frames.modulation_p90_dn == pytest.approx(from_map.modulation_p90_dn, rel=0.05)
+
+
+def test_control_moves_the_whole_bracket():
+    rig = ExposedRig()
+    params = ExposureParams(min_exposure=1e-4, max_exposure=1.0, hdr_exposures=2,
+                            hdr_ratio=4.0)
+    planner = ExposurePlanner(params, control=True, initial=0.128)   # both members clip
+    results, published, logs = run_worker(rig, planner, 4)
+    assert all(r.success for r in results)
+    pairs = [(a.exposure_time, b.exposure_time) for a, b in zip(published[::2],
+                                                               published[1::2])]
+    assert all(b == pytest.approx(4 * a) for a, b in pairs)          # ratio kept
+    assert pairs[1][0] < pairs[0][0]                                   # backed off
+    assert sum(m.startswith('exposure ') for m in logs) == 4
+    # the fused view of the last bracket keeps its saturation within the bound
+    f = [rig.cache[round(e / 0.008, 9)] for e in pairs[-1]]
+    st = capture_statistics(member_statistics(x, PS.patterns()) for x in f)
+    assert st.saturated / st.lit <= params.max_saturated
