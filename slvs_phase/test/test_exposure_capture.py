@@ -255,8 +255,8 @@ def test_control_moves_the_whole_bracket():
     planner = ExposurePlanner(params, control=True, initial=0.128)   # both members clip
     results, published, logs = run_worker(rig, planner, 4)
     assert all(r.success for r in results)
-    pairs = [(a.exposure_time, b.exposure_time) for a, b in zip(published[::2],
-                                                               published[1::2])]
+    pairs = [(a.exposure_time, b.exposure_time)
+             for a, b in zip(published[::2], published[1::2])]
     assert all(b == pytest.approx(4 * a) for a, b in pairs)          # ratio kept
     assert pairs[1][0] < pairs[0][0]                                   # backed off
     assert sum(m.startswith('exposure ') for m in logs) == 4
