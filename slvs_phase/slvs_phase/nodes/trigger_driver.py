@@ -458,7 +458,9 @@ class TriggerDriver(Node):
         count = self._pattern_set(p).count
         worst = count * (p['timing.max_retries'] + 1) * (p['timing.settle'] +
                                                          p['timing.frame_timeout'])
-        bound = (timeout or p['timing.sequence_timeout'] or worst) * 2 + 10.0
+        # every sequence of an HDR bracket has the deadline of its own
+        bound = (timeout or p['timing.sequence_timeout'] or worst) * 2 * \
+            p['exposure.hdr_exposures'] + 10.0
         result = self._worker.capture(timeout, wait_s=bound)
         response.success = result.success
         response.sequence_id = result.sequence_id if result.success else 0
