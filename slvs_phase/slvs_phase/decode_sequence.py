@@ -455,7 +455,8 @@ class CaptureAssembler:
     a single-exposure map passes through unchanged; the maps of an HDR capture (exposure
     0 .. n-1 in consecutive sequences, one frame_id and image size) are held until the
     last and come out as one 'map' event whose result is their fusion
-    (`slvs_phase.hdr.fused_result`; stamp, sequence id and timing of the last exposure).
+    (`slvs_phase.hdr.fused_result`; stamp, sequence id and timing of the last exposure;
+    modulation in DN of the last exposure when the frames carry their exposure times).
     A dropped member, a member missing or out of place, or a capture left unfinished
     by the next one drops the capture with a 'dropped' event of cause 'hdr' (the dropped
     member's own event says why it broke); later members of a broken capture are
@@ -539,7 +540,10 @@ class CaptureAssembler:
         if len(m) < n:
             return out
         t0 = self._clock()
-        result, fused = fused_result([e.result for e in m])
+        times = [e.exposure_time for e in m]
+        # B' in DN of the last exposure when every exposure is known
+        scales = [ev.exposure_time / t for t in times] if min(times) > 0 else None
+        result, fused = fused_result([e.result for e in m], scales)
         self._members = []
         out.append(SequenceEvent(
             'map', ev.sequence_id, result=result, stamp_ns=ev.stamp_ns, frame_id=ev.frame_id,

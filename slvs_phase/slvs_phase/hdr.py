@@ -94,10 +94,14 @@ def fuse(results):
     return FusedPhase(up, modulation, source, tuple(counts))
 
 
-def fused_result(results):
+def fused_result(results, modulation_scales=None):
     """The fused map of decoded exposures as a slvs_phase.decode.PhaseResult.
 
-    `up` and `modulation` are those of `fuse`. A pixel no exposure gave keeps a reason
+    `up` is that of `fuse`; `modulation` too, each pixel's B' multiplied by its exposure's
+    entry of `modulation_scales` when given (exposure_ref / exposure_k puts every pixel in
+    DN of the reference exposure, so the map has no steps where the source changes; the
+    choice of the source stays on each exposure's own B'). A pixel no exposure gave keeps a
+    reason
     from the exposures: SATURATED when it saturated in all of them, else the reason of the
     longest exposure where it did not saturate (`results` in ascending exposure order).
     `thresholds_dn` are those of the first exposure.
@@ -106,6 +110,8 @@ def fused_result(results):
     ----------
     results : sequence of slvs_phase.decode.PhaseResult
         Decoded maps of one pose, ascending exposure.
+    modulation_scales : sequence of float, optional
+        One finite factor > 0 per result.
 
     Returns
     -------
@@ -113,6 +119,15 @@ def fused_result(results):
     """
     results = list(results)
     fused = fuse(results)
+    modulation = fused.modulation
+    if modulation_scales is not None:
+        scales = [float(k) for k in modulation_scales]
+        if len(scales) != len(results) or not all(np.isfinite(scales)) or \
+                min(scales) <= 0:
+            raise ValueError(f'modulation_scales needs one finite factor > 0 per exposure '
+                             f'({len(results)}), got {modulation_scales!r}')
+        lut = np.asarray(scales + [np.nan], np.float32)   # source -1 -> NaN
+        modulation = (fused.modulation * lut[fused.source]).astype(np.float32)
     reason = np.full(fused.up.shape, SATURATED, np.uint8)
     for r in results:
         rr = np.asarray(r.reason)
@@ -120,7 +135,7 @@ def fused_result(results):
     reason[fused.valid] = VALID
     counts = np.bincount(reason.ravel(), minlength=max(map(int, (
         VALID, LOW_MODULATION, ORDER_INCONSISTENT, SATURATED))) + 1)
-    result = PhaseResult(up=fused.up, modulation=fused.modulation, reason=reason,
+    result = PhaseResult(up=fused.up, modulation=modulation, reason=reason,
                          n_valid=int(counts[VALID]),
                          n_low_modulation=int(counts[LOW_MODULATION]),
                          n_order_inconsistent=int(counts[ORDER_INCONSISTENT]),

@@ -201,6 +201,10 @@ def test_capture_assembler_fuses_a_bracket_and_drops_a_broken_one():
     singles = [D.decode(f, PS, D.DecoderParams(backend='numpy')) for f in (low, high)]
     assert fused.result.n_valid > max(s.n_valid for s in singles)
     assert sum(fused.exposure_pixels) == fused.result.n_valid
+    # the fused B' is in DN of the last exposure: the short one's scaled by 0.064 / 0.001
+    src0 = singles[0].valid & ~singles[1].valid
+    np.testing.assert_allclose(fused.result.modulation[src0],
+                               64.0 * singles[0].modulation[src0], rtol=1e-5)
     up, _ = scene()
     v = fused.result.valid
     assert np.sqrt(np.mean((fused.result.up[v] - up[v]) ** 2)) < 0.5
@@ -264,3 +268,13 @@ def test_control_moves_the_whole_bracket():
     f = [rig.cache[round(e / 0.008, 9)] for e in pairs[-1]]
     st = capture_statistics(member_statistics(x, PS.patterns()) for x in f)
     assert st.saturated / st.lit <= params.max_saturated
+
+
+def test_fused_result_refuses_bad_modulation_scales():
+    from slvs_phase.hdr import fused_result
+    r = D.decode(render(1.0, np.random.default_rng(9)), PS, D.DecoderParams(backend='numpy'))
+    for bad in ([1.0], [1.0, 0.0], [1.0, math.nan]):
+        with pytest.raises(ValueError, match='modulation_scales'):
+            fused_result([r, r], bad)
+    same, _ = fused_result([r])
+    assert np.array_equal(same.valid, r.valid) and same.n_saturated == r.n_saturated

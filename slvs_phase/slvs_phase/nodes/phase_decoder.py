@@ -23,8 +23,9 @@ published on phase/map for it.
 HDR captures (FringeFrame.exposure_count > 1: one sequence per exposure, consecutive
 sequence ids) give ONE map: every exposure is decoded as it streams in, and after the
 last one the maps are fused per pixel by the highest unsaturated modulation
-(slvs_phase.hdr); stamp = the last exposure's. A broken member drops the whole capture
-with a diagnostic (cause 'hdr').
+(slvs_phase.hdr); stamp = the last exposure's; phase/modulation in DN of the last
+exposure (each pixel's B' x exposure_last / its exposure). A broken member drops the whole
+capture with a diagnostic (cause 'hdr').
 
 Parameters: `PARAMETER_CLASSES` (DecoderParams and PhaseDecoderNodeParams); the table in
 the package README ("Phase decoding") is generated from them.
