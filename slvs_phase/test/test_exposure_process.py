@@ -15,6 +15,7 @@ from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
 from slvs_msgs.msg import FringeFrame
 from slvs_msgs.srv import Capture
 
+from slvs_phase.acquisition.exposure import capture_statistics, member_statistics
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.decode import decode
 from slvs_phase.extraction import extract
@@ -116,19 +117,26 @@ def test_exposure_control_brings_an_overexposed_capture_back(tmp_path):
             r, msg = g.capture()
             frames = g.sequence_frames(r.sequence_id)
             assert {f.exposure_count for f in frames} == {1}
-            ex = extract(array_of(msg), g.rig)
+            up = array_of(msg)
+            ex = extract(up, g.rig)
+            st = capture_statistics([member_statistics(
+                [array_of(f.image) for f in frames], default_pattern_set().patterns())])
             outcomes.append((frames[0].exposure_time, bool(ex.axis_valid and ex.seam_valid),
-                             ex.reason))
+                             ex.reason, st.saturated / st.lit, float(np.isfinite(up).mean())))
             if outcomes[-1][1]:
                 break
         out = g.driver.output()
     finally:
         codes = g.close()
     print(outcomes)
-    # x 2: the saturated highlight breaks the seam band (README margin table)
-    assert outcomes[0][0] == pytest.approx(2 * NOMINAL) and not outcomes[0][1]
-    assert outcomes[-1][1], outcomes                # valid features again
+    # x 2: the highlight saturates (the seam band fails today, README margin table; the
+    # extraction's outcome is printed, not asserted, so a better extractor keeps this test)
+    assert outcomes[0][0] == pytest.approx(2 * NOMINAL)
+    assert outcomes[0][3] > 0.2                      # > 20 % of the lit pixels saturated
+    assert outcomes[-1][1], outcomes                # valid features
     assert outcomes[-1][0] < outcomes[0][0]
+    assert outcomes[-1][3] <= 0.02                   # exposure.max_saturated
+    assert outcomes[-1][4] > 1.5 * outcomes[0][4]    # the highlight's pixels are back
     assert 'exposure 16.000 -> ' in out and 'saturated' in out, out[-2000:]
     lines = [ln for ln in out.splitlines() if ': exposure ' in ln]
     assert len(lines) == len(outcomes)              # one logged adjustment per capture
