@@ -40,13 +40,13 @@
     window.video_driver: ''  # SDL video driver; '' default, 'dummy' headless; read-only
     lightcrafter.mode: 'video'  # 'video' or 'pattern' (hardware trigger out); one of video, pattern; read-only
     lightcrafter.exposure: 0.016666666666666666  # pattern-mode exposure [s]; 0.0001 .. 1 s; read-only
-    exposure.control: false  # set the next exposure from the saturation and modulation of the last capture; read-only
-    exposure.initial: 0.008  # first exposure of the control, and the centre of the HDR bracket (unused when control is off and hdr_exposures is 1: the camera keeps its own) [s]; 1e-06 .. 10 s; read-only
-    exposure.min: 0.0001  # shortest exposure the control sets [s]; 1e-06 .. 10 s; read-only
-    exposure.max: 0.1  # longest exposure the control sets [s]; 1e-06 .. 10 s; read-only
-    exposure.target_modulation: 60.0  # wanted 90th percentile of the lit pixels' modulation B' of the finest group [DN]; 1 .. 65535 DN; read-only
-    exposure.max_saturated: 0.02  # largest tolerated fraction of lit pixels saturated in some frame; 0 .. 0.99; read-only
-    exposure.max_step: 4.0  # largest exposure factor per capture; 1.01 .. 100; read-only
-    exposure.hdr_exposures: 1  # sequences per capture at a bracket of exposures (1: no HDR); one of 1, 2, 3; read-only
-    exposure.hdr_ratio: 4.0  # factor between neighbouring exposures of the HDR bracket; 1.01 .. 100; read-only
-    exposure.saturation_dn: 0  # a pixel at or above this in some frame is saturated; 0: the frame full scale [DN]; 0 .. 65535 DN; read-only
+    exposure.control: false  # set the next exposure from the saturation and modulation of the last capture
+    exposure.initial: 0.008  # first exposure of the control, and the centre of the HDR bracket (unused when control is off and hdr_exposures is 1: the camera keeps its own) [s]; 1e-06 .. 10 s
+    exposure.min: 0.0001  # shortest exposure the control sets [s]; 1e-06 .. 10 s
+    exposure.max: 0.1  # longest exposure the control sets [s]; 1e-06 .. 10 s
+    exposure.target_modulation: 60.0  # wanted 90th percentile of the lit pixels' modulation B' of the finest group [DN]; 1 .. 65535 DN
+    exposure.max_saturated: 0.02  # largest tolerated fraction of lit pixels saturated in some frame; 0 .. 0.99
+    exposure.max_step: 4.0  # largest exposure factor per capture; 1.01 .. 100
+    exposure.hdr_exposures: 1  # sequences per capture at a bracket of exposures (1: no HDR); one of 1, 2, 3
+    exposure.hdr_ratio: 4.0  # factor between neighbouring exposures of the HDR bracket; 1.01 .. 100
+    exposure.saturation_dn: 0  # a pixel at or above this in some frame is saturated; 0: the frame full scale [DN]; 0 .. 65535 DN

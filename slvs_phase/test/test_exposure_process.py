@@ -103,7 +103,8 @@ class Graph:
         return [m for m in self.frames.messages if m.sequence_id == sequence_id]
 
     def close(self):
-        codes = [p.stop() for p in self.procs]
+        # generous: three processes end at once on a loaded 2-core machine
+        codes = [p.stop(timeout=30.0) for p in self.procs]
         self.peer.close()
         return codes
 

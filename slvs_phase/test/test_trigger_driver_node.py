@@ -285,6 +285,30 @@ def test_parameter_changes_are_checked(graph_factory):
     assert r.success and r.frames == 9  # the new triple-frequency set: 3 + 3 + 3
 
 
+def test_exposure_parameters_change_the_next_capture(graph_factory):
+    g = graph_factory()
+    d = g.driver
+    assert d._worker.exposure.plan() == (None,)          # off: the camera keeps its own
+    res = d.set_parameters([Parameter('exposure.min', value=0.5)])   # above exposure.max
+    assert not res[0].successful and 'min_exposure <= max_exposure' in res[0].reason
+    res = d.set_parameters_atomically([Parameter('exposure.hdr_exposures', value=2),
+                                       Parameter('exposure.initial', value=0.01)])
+    assert res.successful
+    assert d._worker.exposure.plan() == pytest.approx((0.005, 0.02))
+    wait_subscribed(g)
+    r = g.capture()
+    assert r.success and r.frames == 2 * PSET.count
+    frames = g.wait_frames(2 * PSET.count)
+    assert [(f.sequence_id, f.exposure_index, f.exposure_count) for f in frames[::PSET.count]] \
+        == [(r.sequence_id - 1, 0, 2), (r.sequence_id, 1, 2)]
+    assert [f.exposure_time for f in frames[::PSET.count]] == pytest.approx([0.005, 0.02])
+    # control on keeps what it learnt when a bound changes
+    assert d.set_parameters([Parameter('exposure.control', value=True)])[0].successful
+    d._worker.exposure.controller.exposure = 0.03
+    assert d.set_parameters([Parameter('exposure.max', value=0.025)])[0].successful
+    assert d._worker.exposure.controller.exposure == 0.025
+
+
 @pytest.mark.parametrize('params, match', [
     ({'backend': 'camera'}, 'backend must be one of sim, files, genicam'),
     ({'projector': 'window'}, 'works with the genicam backend only'),

@@ -125,6 +125,11 @@ class ExposureController:
     def _clip(self, e):
         return min(max(e, self.params.min_exposure), self.params.max_exposure)
 
+    def carry_over(self, other):
+        """Continue from `other`'s exposure (clipped to these bounds) and saturation ceiling."""
+        self.exposure = self._clip(other.exposure)
+        self.ceiling = other.ceiling
+
     def plan(self):
         """Exposures per pose, s, ascending (one, or the HDR bracket clipped to the range)."""
         p = self.params

@@ -183,32 +183,32 @@ class TriggerDriverParams:
                                          hi=1.0, read_only=True, name='lightcrafter.exposure')
     exposure_control: bool = param(
         False, 'set the next exposure from the saturation and modulation of the last capture',
-        read_only=True, name='exposure.control')
+        name='exposure.control')
     exposure_initial: float = param(
         0.008, 'first exposure of the control, and the centre of the HDR bracket (unused '
         'when control is off and hdr_exposures is 1: the camera keeps its own)', 's',
-        lo=1e-6, hi=10.0, read_only=True, name='exposure.initial')
+        lo=1e-6, hi=10.0, name='exposure.initial')
     exposure_min: float = param(1e-4, 'shortest exposure the control sets', 's', lo=1e-6,
-                                hi=10.0, read_only=True, name='exposure.min')
+                                hi=10.0, name='exposure.min')
     exposure_max: float = param(0.1, 'longest exposure the control sets', 's', lo=1e-6,
-                                hi=10.0, read_only=True, name='exposure.max')
+                                hi=10.0, name='exposure.max')
     exposure_target_modulation: float = param(
         60.0, "wanted 90th percentile of the lit pixels' modulation B' of the finest group",
-        'DN', lo=1.0, hi=65535.0, read_only=True, name='exposure.target_modulation')
+        'DN', lo=1.0, hi=65535.0, name='exposure.target_modulation')
     exposure_max_saturated: float = param(
         0.02, 'largest tolerated fraction of lit pixels saturated in some frame', lo=0.0,
-        hi=0.99, read_only=True, name='exposure.max_saturated')
+        hi=0.99, name='exposure.max_saturated')
     exposure_max_step: float = param(4.0, 'largest exposure factor per capture', lo=1.01,
-                                     hi=100.0, read_only=True, name='exposure.max_step')
+                                     hi=100.0, name='exposure.max_step')
     exposure_hdr_exposures: int = param(
         1, 'sequences per capture at a bracket of exposures (1: no HDR)', choices=(1, 2, 3),
-        read_only=True, name='exposure.hdr_exposures')
+        name='exposure.hdr_exposures')
     exposure_hdr_ratio: float = param(4.0, 'factor between neighbouring exposures of the '
-                                      'HDR bracket', lo=1.01, hi=100.0, read_only=True,
+                                      'HDR bracket', lo=1.01, hi=100.0,
                                       name='exposure.hdr_ratio')
     exposure_saturation_dn: int = param(
         0, 'a pixel at or above this in some frame is saturated; 0: the frame full scale',
-        'DN', lo=0, hi=65535, read_only=True, name='exposure.saturation_dn')
+        'DN', lo=0, hi=65535, name='exposure.saturation_dn')
 
     def __post_init__(self):
         check_fields(self)
@@ -283,7 +283,7 @@ class TriggerDriver(Node):
             free_running=p['mode'] == 'free_running', period_s=p['free_running.period'],
             log_info=self.get_logger().info, log_warn=self.get_logger().warning,
             on_result=self._publish_diagnostics,
-            exposure=self.parameters.build(TriggerDriverParams).exposure_planner())
+            exposure=self._new_planner())
         self.create_service(Capture, 'capture', self._on_capture,
                             callback_group=ReentrantCallbackGroup())
         self._worker.start()
@@ -310,6 +310,15 @@ class TriggerDriver(Node):
         self._values = self.parameters.values
         if self._worker is not None:
             self._worker.period_s = self._values['free_running.period']
+            if any(k.startswith('exposure.') for k in changed):
+                self._worker.exposure = self._new_planner(self._worker.exposure)
+
+    def _new_planner(self, old=None):
+        """The planner of the exposure.* values, keeping `old`'s learnt exposure when on."""
+        planner = self.parameters.build(TriggerDriverParams).exposure_planner()
+        if old is not None and old.control and planner.control:
+            planner.controller.carry_over(old.controller)
+        return planner
 
     def _settings(self):
         p = self._values
