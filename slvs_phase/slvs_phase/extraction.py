@@ -5,7 +5,8 @@
 1. the pipe's lit run in every row (`generatrix.pipe_runs`);
 2. the axis, by the generatrix route (`generatrix`, default) or by the full-surface
    cylinder fit started from it (`cylinder_fit`);
-3. the seam centre along that axis (`seam`);
+3. the seam centre along that axis (`seam`): the binary gap detector, refined to the gap's
+   sub-pixel edges when the decoder's modulation map is given;
 4. the servo features s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md).
 
 It never raises on the map's content: a map of the wrong dtype, shape or size, no pipe,
@@ -97,6 +98,13 @@ class ExtractionResult:
     seam_width : float
         Gap width, m.
     seam_valid, seam_reason, seam_points_used
+    seam_method : str
+        'edges' (sub-pixel gap edges in the modulation map) or 'binary' (the centroid of
+        the invalid band; no modulation map, or the edges failed).
+    seam_fallback_reason : str
+        Why 'binary' although a modulation map was given ('' otherwise).
+    seam_binary_point : ndarray (3,)
+        The binary detector's seam centre, m (the same as `seam_point` for 'binary').
     timings : dict
         Stage durations, s.
     """
@@ -118,6 +126,9 @@ class ExtractionResult:
     seam_reason: str = ''
     seam_points_used: int = 0
     timings: dict = field(default_factory=dict)
+    seam_method: str = ''
+    seam_fallback_reason: str = ''
+    seam_binary_point: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 def _invalid(reason, method, radius, **kw):
@@ -159,7 +170,7 @@ def rig_geometry(rig):
     return _cached_geometry(_RigKey(rig))
 
 
-def extract(up_map, rig, params=ExtractionParams()):
+def extract(up_map, rig, params=ExtractionParams(), modulation=None):
     """Axis, seam and servo features from a U_p phase map.
 
     Parameters
@@ -169,6 +180,13 @@ def extract(up_map, rig, params=ExtractionParams()):
         rig camera's size.
     rig : slvs_phase.calibration.Rig
     params : ExtractionParams
+    modulation : ndarray (H, W) float, callable or None
+        The decoder's modulation map B' (DN, `decode(...).modulation`) of the same frames:
+        the seam is then the mean of the gap's two edges located to sub-pixel precision
+        (`seam.edge_seam`). A callable is called once, without arguments, when the seam
+        step needs the map (after the axis), and returns the map or None: a node can wait
+        for the map's message meanwhile. None, or a map that does not fit (dtype, shape),
+        gives the binary seam with the reason in `seam_fallback_reason`.
 
     Returns
     -------
@@ -178,10 +196,28 @@ def extract(up_map, rig, params=ExtractionParams()):
         raise TypeError(f'params must be an ExtractionParams, got {type(params).__name__}')
     be = get_backend(params.backend)  # ValueError when 'numba' is asked for but cannot import
     with be.threads(params.threads):
-        return _extract(up_map, rig, params, be)
+        return _extract(up_map, rig, params, be, modulation)
 
 
-def _extract(up_map, rig, params, backend):
+def _modulation_map(modulation, shape, camera):
+    """(map or None, reason): the modulation on the map's pinhole grid, or why not."""
+    if callable(modulation):
+        modulation = modulation()
+    if modulation is None:
+        return None, 'no modulation map'
+    if not isinstance(modulation, np.ndarray) or modulation.dtype.kind != 'f':
+        what = modulation.dtype if isinstance(modulation, np.ndarray) \
+            else type(modulation).__name__
+        return None, f'the modulation map must be a float array (32FC1), got {what}'
+    if modulation.shape != shape:
+        return None, (f'the modulation map is of shape {modulation.shape} but the phase '
+                      f'map {shape}')
+    if camera.has_distortion:
+        modulation = undistort_phase_map(modulation, camera)
+    return modulation, ''
+
+
+def _extract(up_map, rig, params, backend, modulation=None):
     geom = rig_geometry(rig)
     method, radius = params.method, params.radius
     t0 = time.perf_counter()
@@ -217,12 +253,21 @@ def _extract(up_map, rig, params, backend):
     t2 = time.perf_counter()
     keep = ~runs.cut
     half = float(np.median(0.5 * (runs.right[keep] - runs.left[keep])))
-    seam = find_seam(up, geom, axis, r_used, half, params.seam, backend)
-    timings['seam'] = time.perf_counter() - t2
+    mod, mod_reason = None, ''
+    if modulation is not None and params.seam.subpixel:
+        mod, mod_reason = _modulation_map(modulation, up_map.shape, rig.camera)
+        timings['seam_modulation_wait'] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    seam = find_seam(up, geom, axis, r_used, half, params.seam, backend, modulation=mod)
+    timings['seam'] = time.perf_counter() - t3
     timings['total'] = time.perf_counter() - t0
     res = ExtractionResult(np.full(5, np.nan), False, '', axis, True, '', r_used, rms, used,
                            method, gen.points, seam.point, seam.width, seam.valid,
-                           seam.reason, seam.points_used, timings)
+                           seam.reason, seam.points_used, timings,
+                           seam.method if seam.valid else '',
+                           (seam.fallback_reason or mod_reason) if seam.valid else '')
+    if seam.valid:
+        res.seam_binary_point = axis.point + seam.binary_axial * axis.direction
     if seam.valid:
         res.s = np.array([axis.x_o, seam.point[1], axis.z_o, axis.u, axis.w])
         res.valid = True

@@ -11,15 +11,36 @@ chosen gap's centre is the centroid of its excess off fraction, its width the in
 of that excess. Candidates narrower than `min_width`, wider than `max_width`, or without
 observed surface on both sides are rejected with a reason.
 
+That binary profile snaps to image rows when the seam runs along them (u = w = 0): every
+row flips on or off as a whole, so a_c moves in steps of a row pitch (issue 13). Given the
+decoder's modulation map B' (DN, same pixels) the binary result is only the detector:
+`edge_seam` then locates the gap's two edges to sub-pixel precision in every image column
+(or row, whichever crosses the gap more steeply) of the band near the coarse gap, from the
+modulation profile across it. With pixel-area integration a pixel a fraction f over the
+surface has about f of the surface's modulation, so the edge sits where the integral of the
+normalised profile (surface level from the side, gap floor from its middle) says:
+e = k_first - 1/2 + sum over the edge window of (B' - floor) / (side - floor) (exact for a
+box-filtered straight edge of any slant, unbiased under any symmetric blur, as long as the
+window holds the whole transition; docs/feature_extraction.md section 6). Each edge's
+fractional pixel is turned into an axial coordinate by the same ray-cylinder intersection
+as the band's pixels, the line's centre is the mean of its two edges, and the centres of
+the lines are combined robustly (lines with a tack weld bridging the gap, invalid sides or
+an edge outside its window are left out, then a median / MAD-trimmed mean). When that fails
+the binary centroid stands, with the reason (`SeamResult.fallback_reason`).
+
 The seam centre S = A + a_c d is a point of the axis; its camera y is the feature y_s.
 """
 
 from dataclasses import dataclass, field
 import math
+import warnings
 
 import numpy as np
 
+from slvs_phase.cylinder import ray_cylinder_depth
 from slvs_phase.extraction_backend import backend as get_backend
+
+METHODS = ('edges', 'binary')
 
 
 @dataclass(frozen=True)
@@ -44,6 +65,19 @@ class SeamParams:
     col_step : int
         Column stride of the band's samples; 0 = max(1, W // 1280) (every other column of
         a 2560 px wide map, so each row has as many samples as at 1280 px).
+    subpixel : bool
+        Locate the gap's edges in the modulation map when one is given (`edge_seam`);
+        False keeps the binary centroid.
+    edge_px : int
+        Half-width of each edge's integration window, px along the profile: it must hold
+        the whole edge transition (the coarse edge's error, about a pixel, plus the blur).
+    side_px : int
+        Pixels beside each edge window that give the surface level.
+    min_contrast : float
+        Least depth of the gap in a line: (side - floor) / side (0 .. 1); lines where the
+        gap is shallower (a tack weld bridging it) are left out.
+    min_lines : int
+        Least number of lines (image columns or rows) with both edges found.
     """
 
     band: float = 0.3
@@ -54,6 +88,11 @@ class SeamParams:
     min_side: float = 0.002
     bin_px: float = 1.0
     col_step: int = 0
+    subpixel: bool = True
+    edge_px: int = 3
+    side_px: int = 4
+    min_contrast: float = 0.5
+    min_lines: int = 8
 
     def __post_init__(self):
         if not (0.01 <= self.band <= 0.95):
@@ -67,27 +106,116 @@ class SeamParams:
             raise ValueError('seam bin_px must be positive')
         if not (isinstance(self.col_step, (int, np.integer)) and self.col_step >= 0):
             raise ValueError(f'seam col_step must be an integer >= 0, got {self.col_step!r}')
+        for name, lo in (('edge_px', 1), ('side_px', 1), ('min_lines', 1)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and lo <= v <= 1000):
+                raise ValueError(f'seam {name} must be an integer in [{lo}, 1000], got {v!r}')
+        if not (0.0 < self.min_contrast <= 1.0):
+            raise ValueError(f'seam min_contrast must be in (0, 1], got {self.min_contrast!r}')
 
 
 @dataclass
 class SeamResult:
-    point: np.ndarray     # (3,) seam centre S in the camera frame, m (NaN when invalid)
-    width: float          # gap width along the axis, m
+    """The seam finder's answer.
+
+    Attributes
+    ----------
+    point : ndarray (3,)
+        Seam centre S in the camera frame, m (NaN when invalid).
+    width : float
+        Gap width along the axis, m.
+    valid, reason : bool, str
+    points_used : int
+        'binary': off pixels that located the gap; 'edges': lines (image columns or rows)
+        whose two edges located it.
+    axial : float
+        a_c, m along the axis from its point on y = 0.
+    profile : tuple
+        (bin centres m, off fraction) of the binary detector.
+    method : str
+        'edges' (sub-pixel edges in the modulation map) or 'binary' (the centroid).
+    fallback_reason : str
+        Why the binary centroid stands although a modulation map was given ('' otherwise).
+    binary_axial : float
+        The binary detector's a_c, m (the same as `axial` for 'binary').
+    """
+
+    point: np.ndarray
+    width: float
     valid: bool
     reason: str
-    points_used: int      # off pixels that located the gap
-    axial: float = math.nan          # a_c, m from the axis point on y = 0
-    profile: tuple = field(default=(), repr=False)   # (bin centres m, off fraction)
+    points_used: int
+    axial: float = math.nan
+    profile: tuple = field(default=(), repr=False)
+    method: str = 'binary'
+    fallback_reason: str = ''
+    binary_axial: float = math.nan
+
+
+@dataclass
+class EdgeSeam:
+    """What `edge_seam` found (numbers meaningless unless `valid`).
+
+    Attributes
+    ----------
+    valid, reason : bool, str
+    axial, width : float
+        Centre a_c and width of the gap along the axis, m.
+    lines_used, lines_tried : int
+        Lines whose centres were combined, lines that crossed the gap window.
+    line_centres : ndarray (n,)
+        a_c of every line with both edges found, m (before the outlier trimming).
+    along_rows : bool
+        True: the profiles run down image columns (the seam runs along the rows).
+    """
+
+    valid: bool
+    reason: str
+    axial: float = math.nan
+    width: float = math.nan
+    lines_used: int = 0
+    lines_tried: int = 0
+    line_centres: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    along_rows: bool = True
 
 
 def _invalid(reason, profile=()):
     return SeamResult(np.full(3, np.nan), math.nan, False, reason, 0, math.nan, profile)
 
 
-def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backend='auto'):
+def _axial(geom, axis, radius, cols, rows):
+    """Axial coordinate a (m) of the model cylinder's points seen at image (cols, rows) px.
+
+    Fractional pixels allowed (the maps are on the pinhole grid: u, v linear in them).
+    """
+    uc = (np.asarray(cols, np.float64) - geom.cx) / geom.fx
+    vc = (np.asarray(rows, np.float64) - geom.cy) / geom.fy
+    Z = ray_cylinder_depth(uc, vc, axis, radius)
+    P = np.stack(np.broadcast_arrays(uc * Z, vc * Z, Z), axis=-1)
+    return (P - axis.point) @ axis.direction
+
+
+def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backend='auto',
+              modulation=None):
     """Locate the gap along the pipe; `half_width_px` is the pipe's apparent half-width.
 
-    `backend`: a name or object of `extraction_backend.backend`.
+    Parameters
+    ----------
+    up : ndarray (H, W) float
+        U_p map on the pinhole grid, NaN invalid.
+    geom, axis, radius
+        `triangulation.RigGeometry`, the fitted `cylinder.Axis`, its radius (m).
+    half_width_px : float
+    params : SeamParams
+    backend : str or backend object of `extraction_backend.backend`
+    modulation : ndarray (H, W) float or None
+        The decoder's modulation B' (DN) of the same pixels: the gap's edges are then
+        located to sub-pixel precision (`edge_seam`). Of another shape or not finite
+        enough: the binary centroid, with the reason in `fallback_reason`.
+
+    Returns
+    -------
+    SeamResult
     """
     be = get_backend(backend)
     H, W = up.shape
@@ -171,5 +299,189 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
         return _invalid('no seam in view: ' + ('; '.join(reasons) if reasons else
                                                'no gap found'), profile)
     _, a_c, width, used = best
+    method, fallback = 'binary', ''
+    a_bin = a_c
+    if modulation is not None and params.subpixel:
+        edges = edge_seam(modulation, up, geom, axis, radius, a_c, width, Ug,
+                          B * st, step, params)
+        if edges.valid:
+            method, a_c, width, used = 'edges', edges.axial, edges.width, edges.lines_used
+        else:
+            fallback = edges.reason
     S = A + a_c * d
-    return SeamResult(S, width, True, '', used, a_c, profile)
+    return SeamResult(S, width, True, '', used, a_c, profile, method, fallback, a_bin)
+
+
+def edge_seam(modulation, up, geom, axis, radius, a0, w0, ug, half_band, row_step,
+              params=SeamParams()):
+    """The gap's centre and width from its two edges in the modulation map, sub-pixel.
+
+    Parameters
+    ----------
+    modulation : ndarray (H, W) float
+        B' per pixel (DN; any positive scale: only ratios within a line count).
+    up : ndarray (H, W) float
+        U_p map (NaN invalid): the surface beside each edge must be valid in it.
+    geom, axis, radius
+        `triangulation.RigGeometry`, `cylinder.Axis`, m.
+    a0, w0 : float
+        The coarse gap (the binary detector's centre and width), m along the axis.
+    ug : ndarray (H,) float
+        The camera-facing generatrix's column in every row, px (NaN where none).
+    half_band : float
+        Half-width of the band around the generatrix, px.
+    row_step : float
+        Axial extent of one image row along the generatrix, m.
+    params : SeamParams
+
+    Returns
+    -------
+    EdgeSeam
+        Invalid with the reason when the map does not fit, the gap is not found in
+        `min_lines` lines, or the edges disagree with the coarse gap.
+    """
+    def fail(reason, **kw):
+        return EdgeSeam(False, reason, **kw)
+
+    mod = modulation
+    if not isinstance(mod, np.ndarray) or mod.dtype.kind != 'f':
+        what = mod.dtype if isinstance(mod, np.ndarray) else type(mod).__name__
+        return fail(f'the modulation map must be a float array, got {what}')
+    if mod.shape != up.shape:
+        return fail(f'the modulation map is of shape {mod.shape} but the phase map '
+                    f'{up.shape}')
+    H, W = up.shape
+    E, S = int(params.edge_px), int(params.side_px)
+    # the local axial gradient at the coarse centre picks the profile direction
+    rows_g = np.flatnonzero(np.isfinite(ug))
+    a_gen = _axial(geom, axis, radius, ug[rows_g], rows_g)
+    ok = np.isfinite(a_gen)
+    if not np.any(ok):
+        return fail('no generatrix point to place the edge profiles')
+    i = int(np.argmin(np.abs(np.where(ok, a_gen, np.inf) - a0)))
+    r_c, c_c = float(rows_g[i]), float(ug[rows_g[i]])
+    a3 = _axial(geom, axis, radius, [c_c, c_c + 1.0, c_c], [r_c, r_c, r_c + 1.0])
+    da_dc, da_dr = a3[1] - a3[0], a3[2] - a3[0]
+    along_rows = bool(abs(da_dr) >= abs(da_dc))
+    p = max(abs(da_dr), abs(da_dc))
+    if not (np.isfinite(p) and p > 0):
+        return fail('the pipe does not extend along the image near the gap')
+    reach = 0.5 * w0 + (E + S + 2) * p
+    # bounding box of the band's pixels within reach of the coarse centre
+    sel = np.isfinite(a_gen) & (np.abs(a_gen - a0) <= reach + 2.0 * half_band * p)
+    if not np.any(sel):
+        return fail('the gap window is outside the band')
+    rr = rows_g[sel]
+    r0, r1 = int(rr.min()), int(rr.max())
+    cg = ug[rr]
+    c0 = max(0, int(math.floor(np.min(cg) - half_band)))
+    c1 = min(W - 1, int(math.ceil(np.max(cg) + half_band)))
+    if r1 - r0 < 2 or c1 - c0 < 2:
+        return fail('the gap window is too small')
+    rows = np.arange(r0, r1 + 1)
+    cols = np.arange(c0, c1 + 1)
+    a = _axial(geom, axis, radius, cols[None, :], rows[:, None])
+    M = np.asarray(mod[r0:r1 + 1, c0:c1 + 1], np.float64)
+    V = np.isfinite(up[r0:r1 + 1, c0:c1 + 1])
+    inband = np.abs(cols[None, :] - ug[rows][:, None]) <= half_band
+    usable = inband & np.isfinite(a) & np.isfinite(M)
+    if not along_rows:                      # profiles along the rows: one line per row
+        a, M, V, usable = a.T, M.T, V.T, usable.T
+    # profile index k along axis 0, with a increasing in k
+    flip = np.nanmedian(np.diff(a, axis=0)) < 0
+    if flip:
+        a, M, V, usable = a[::-1], M[::-1], V[::-1], usable[::-1]
+    n_k = a.shape[0]
+    a_lo0, a_hi0 = a0 - 0.5 * w0, a0 + 0.5 * w0
+    with np.errstate(invalid='ignore'):
+        side_lo = (a >= a_lo0 - (E + S) * p) & (a < a_lo0 - E * p)
+        win_lo = (a >= a_lo0 - E * p) & (a <= min(a0, a_lo0 + E * p))
+        win_hi = (a > max(a0, a_hi0 - E * p)) & (a <= a_hi0 + E * p)
+        side_hi = (a > a_hi0 + E * p) & (a <= a_hi0 + (E + S) * p)
+        inner = (a > a_lo0 + 1.5 * p) & (a < a_hi0 - 1.5 * p)
+    need = side_lo | win_lo | win_hi | side_hi
+    tried = np.any(win_lo, axis=0) & np.any(win_hi, axis=0)
+    n_tried = int(tried.sum())
+    good = (tried & np.all(usable | ~need, axis=0)
+            & (side_lo.sum(0) >= 2) & (side_hi.sum(0) >= 2)
+            & (win_lo.sum(0) >= 2) & (win_hi.sum(0) >= 2)
+            & np.all(V | ~(side_lo | side_hi), axis=0))
+    if not np.any(good):
+        return fail(f'no line with both sides of the gap observed ({n_tried} crossed it)',
+                    lines_tried=n_tried, along_rows=along_rows)
+    with np.errstate(invalid='ignore'), warnings.catch_warnings():
+        warnings.simplefilter('ignore', RuntimeWarning)     # all-NaN lines: no floor there
+        s_lo = np.nanmedian(np.where(side_lo, M, np.nan)[:, good], axis=0)
+        s_hi = np.nanmedian(np.where(side_hi, M, np.nan)[:, good], axis=0)
+        n_in = inner[:, good].sum(0)
+        f_in = np.nanmedian(np.where(inner, M, np.nan)[:, good], axis=0) \
+            if np.any(n_in >= 2) else np.full(int(good.sum()), np.nan)
+    Mg = M[:, good]
+    wl, wh = win_lo[:, good], win_hi[:, good]
+    f_min = np.min(np.where(wl | wh, Mg, np.inf), axis=0)
+    floor = np.where(n_in >= 2, f_in, f_min)
+    depth_lo, depth_hi = s_lo - floor, s_hi - floor
+    with np.errstate(invalid='ignore', divide='ignore'):
+        deep = (np.minimum(depth_lo / s_lo, depth_hi / s_hi) >= params.min_contrast) \
+            & (s_lo > 0) & (s_hi > 0)
+        p_lo = (Mg - floor) / depth_lo
+        p_hi = (Mg - floor) / depth_hi
+    k_lo0 = np.argmax(wl, axis=0)                        # first row of the lo window
+    k_lo1 = n_k - 1 - np.argmax(wl[::-1], axis=0)        # its last
+    k_hi0 = np.argmax(wh, axis=0)
+    k_hi1 = n_k - 1 - np.argmax(wh[::-1], axis=0)
+    e_lo = k_lo0 - 0.5 + np.sum(np.where(wl, p_lo, 0.0), axis=0)
+    e_hi = k_hi1 + 0.5 - np.sum(np.where(wh, p_hi, 0.0), axis=0)
+    j = np.arange(Mg.shape[1])
+    # the whole transition inside each window: surface at the outer end, gap at the inner
+    inside = ((np.abs(p_lo[k_lo0, j] - 1.0) <= 0.25) & (p_lo[k_lo1, j] <= 0.25)
+              & (np.abs(p_hi[k_hi1, j] - 1.0) <= 0.25) & (p_hi[k_hi0, j] <= 0.25)
+              & (e_lo > k_lo0 - 0.5) & (e_lo < k_lo1 + 0.5)
+              & (e_hi > k_hi0 - 0.5) & (e_hi < k_hi1 + 0.5))
+    keep = deep & inside
+    if int(keep.sum()) < params.min_lines:
+        shallow = int(np.sum(~deep))
+        return fail(f'gap edges found in {int(keep.sum())} of {n_tried} lines (fewer than '
+                    f'{params.min_lines}; {shallow} without a gap as deep as '
+                    f'{params.min_contrast:.2f} of the surface)',
+                    lines_tried=n_tried, along_rows=along_rows)
+    # fractional profile index -> image pixel -> axial coordinate on the model cylinder
+    lines = (cols if along_rows else rows)[good][keep]
+    k0 = r0 if along_rows else c0
+    k_end = (r1 if along_rows else c1)
+
+    def pixel(e):
+        return (k_end - e) if flip else (k0 + e)
+
+    pe_lo, pe_hi = pixel(e_lo[keep]), pixel(e_hi[keep])
+    if along_rows:
+        a_lo = _axial(geom, axis, radius, lines, pe_lo)
+        a_hi = _axial(geom, axis, radius, lines, pe_hi)
+    else:
+        a_lo = _axial(geom, axis, radius, pe_lo, lines)
+        a_hi = _axial(geom, axis, radius, pe_hi, lines)
+    centre = 0.5 * (a_lo + a_hi)
+    width = a_hi - a_lo
+    fin = np.isfinite(centre) & np.isfinite(width)
+    centre, width = centre[fin], width[fin]
+    if centre.size < params.min_lines:
+        return fail('gap edges off the model cylinder', lines_tried=n_tried,
+                    along_rows=along_rows)
+    # robust combination: lines of another width (a tack's end, a hole) out, then the
+    # centres trimmed at 3 MAD about their median
+    wm = np.median(width)
+    wmad = 1.4826 * np.median(np.abs(width - wm))
+    inl = np.abs(width - wm) <= max(3.0 * wmad, 0.25 * p)
+    cm = np.median(centre[inl])
+    cmad = 1.4826 * np.median(np.abs(centre[inl] - cm))
+    inl &= np.abs(centre - cm) <= max(3.0 * cmad, 0.02 * p)
+    if int(inl.sum()) < params.min_lines:
+        return fail(f'gap edges consistent in {int(inl.sum())} lines (fewer than '
+                    f'{params.min_lines})', lines_tried=n_tried, along_rows=along_rows)
+    a_c, w_c = float(np.mean(centre[inl])), float(np.mean(width[inl]))
+    if abs(a_c - a0) > 1.5 * max(p, row_step) or not (params.min_width <= w_c
+                                                      <= params.max_width):
+        return fail(f'gap edges ({a_c * 1e3:.3f} mm, {w_c * 1e3:.2f} mm wide) disagree with '
+                    f'the detector ({a0 * 1e3:.3f} mm, {w0 * 1e3:.2f} mm)',
+                    lines_tried=n_tried, along_rows=along_rows)
+    return EdgeSeam(True, '', a_c, w_c, int(inl.sum()), n_tried, centre, along_rows)

@@ -229,12 +229,18 @@ class Optics:
         n: pixels where the surface, its lighting or the groove changes within the pixel's
         3 x 3 neighbourhood integrate n x n sub-pixel rays over the pixel area (the box
         filter of the pixel; 1: pixel centre only).
+    subsample_rooks : bool
+        False: the n x n rays on a square grid (an edge along the rows or columns sees n
+        coverage levels); True: one ray per cell of the grid but offset so that the n^2
+        rays take n^2 distinct rows and columns (n-rooks), so that such an edge sees n^2
+        levels (a sensor's continuous area integral has infinitely many).
     """
 
     aperture_m: float = 0.0
     focus_distance_m: float = 0.45
     focal_length_m: float = 0.016
     supersampling: int = 1
+    subsample_rooks: bool = False
 
     def __post_init__(self):
         if not (math.isfinite(self.aperture_m) and 0.0 <= self.aperture_m <= 0.1):
@@ -708,6 +714,9 @@ class Renderer:
         ns = self.optics.supersampling
         off = (np.arange(ns) + 0.5) / ns - 0.5
         ou, ov = np.meshgrid(off, off)
+        if self.optics.subsample_rooks:
+            j, i = np.meshgrid(np.arange(ns), np.arange(ns))
+            ou, ov = (j + (i + 0.5) / ns) / ns - 0.5, (i + (j + 0.5) / ns) / ns - 0.5
         Us = (U[:, None] + ou.ravel()[None]).ravel()
         Vs = (V[:, None] + ov.ravel()[None]).ravel()
         tr = self._trace(pipe_T_c, self._pixel_rays(Us, Vs))

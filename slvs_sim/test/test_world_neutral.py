@@ -72,7 +72,7 @@ NEUTRAL_SCENE = {
     'albedo_length': 0.02, 'albedo_seed': 9, 'ink_marks': 0, 'ink_albedo': 0.1,
     'ink_width': 0.01}
 NEUTRAL_OPTICS = {'aperture_m': 0.0, 'focus_distance_m': 0.3, 'focal_length_m': 0.025,
-                  'supersampling': 1}
+                  'supersampling': 1, 'subsample_rooks': True}
 
 
 def test_every_scene_effect_key_has_a_neutral_case():
