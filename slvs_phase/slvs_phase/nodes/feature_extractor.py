@@ -8,14 +8,27 @@ Subscribes:
     camera/camera_info, projector/camera_info (sensor_msgs/CameraInfo; reliable, transient
     local) unless `calibration_file` is set; the projector convention is
     slvs_phase.calibration.rig_to_camera_info_fields.
+    phase/modulation (sensor_msgs/Image 32FC1, the decoder's B'; sensor data QoS), for the
+    sub-pixel seam (`seam_modulation`): subscribed once a phase map comes over the
+    middleware (a composed decoder hands its modulation over with the map instead, so
+    then nothing is subscribed and the decoder converts nothing).
 
 Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
 
 ROS parameters: `PARAMETER_CLASSES` (ExtractionParams: radius, method, threads;
-FeatureExtractorNodeParams: calibration_file); the package README's table is generated
-from them.
+FeatureExtractorNodeParams: calibration_file, seam_modulation, seam_modulation_wait); the
+package README's table is generated from them.
+
+The sub-pixel seam needs the modulation map of the same sequence as the phase map. Across
+processes the two messages are paired by exact header stamp and frame_id: the worker
+extracts the axis first and only then waits for the modulation, at most
+`seam_modulation_wait` (the decoder publishes it right after the map, so the wait mostly
+overlaps the axis extraction). A modulation that does not come, or that does not fit
+(encoding, size), leaves the binary seam, with the reason logged once per reason; no
+modulation message for a while (a decoder with publish_modulation off) turns the wait off
+until one arrives again.
 
 Every map gets an answer: invalid input (wrong encoding or size, no calibration yet, no
 pipe, ...) is published as invalid features with the reason, never as numbers. Extraction
@@ -26,11 +39,12 @@ the executor.
 import collections
 from dataclasses import dataclass
 import threading
+import time
 
 from geometry_msgs.msg import Point
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 # (flake8 google order, slvs_phase counted as third party: one alphabetical block)
@@ -54,6 +68,13 @@ class FeatureExtractorNodeParams:
     calibration_file: str = param(
         '', "rig calibration YAML; '' takes the rig from the camera_info topics",
         read_only=True)
+    seam_modulation: bool = param(
+        True, "sub-pixel seam from the decoder's modulation map (composed: handed over with "
+        'the map; else phase/modulation paired by stamp); false: the binary seam',
+        read_only=True)
+    seam_modulation_wait: float = param(
+        0.1, 'longest wait for the phase/modulation of a map after its axis is extracted; '
+        'then the binary seam', 's', lo=0.0, hi=1.0)
 
 
 #: the parameter classes of this node, in declaration order (README table, YAML tests)
@@ -75,6 +96,7 @@ class FeatureExtractor(Node):
         self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
                                          on_change=self._on_parameters_changed)
         self._params = self.parameters.build(ExtractionParams)
+        self._node_params = self.parameters.build(FeatureExtractorNodeParams)
         self._rig = None
         self._cam_info = self._proj_info = None
         path = self.parameters['calibration_file']
@@ -104,6 +126,10 @@ class FeatureExtractor(Node):
         self._map_sub = self.create_subscription(
             Image, 'phase/map', self._on_map,
             QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        self._modulation = ModulationPairing()
+        self._mod_sub = None
+        self.seam_fallback = ''     # the last reason the binary seam stood (for tests, logs)
+        self._fallbacks_logged = set()
         self._local_seen = intra_process.SeenStamps()
         self._local_sub = intra_process.subscribe(self.context, self._map_sub.topic_name,
                                                   self._on_local_map, also_middleware=True)
@@ -116,8 +142,10 @@ class FeatureExtractor(Node):
 
     def _on_parameters_changed(self, changed):
         params = self.parameters.build(ExtractionParams)
+        node_params = self.parameters.build(FeatureExtractorNodeParams)
         with self._lock:
             self._params = params
+            self._node_params = node_params
 
     def _on_info(self, msg, which):
         if which == 'camera':
@@ -141,7 +169,16 @@ class FeatureExtractor(Node):
         stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         if self._local_seen.take(stamp_ns, msg.header.frame_id):
             return              # the in-process twin of a map already taken
+        if self._mod_sub is None and self._node_params.seam_modulation:
+            # first map over the middleware: its modulation comes the same way
+            self._modulation.started(time.monotonic())
+            self._mod_sub = self.create_subscription(
+                Image, 'phase/modulation', self._on_modulation, qos_profile_sensor_data)
         self._enqueue(msg)
+
+    def _on_modulation(self, msg):
+        stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        self._modulation.add(stamp_ns, msg.header.frame_id, msg, time.monotonic())
 
     def _on_local_map(self, item):
         self._local_seen.add(item.stamp_ns, item.frame_id)
@@ -167,7 +204,7 @@ class FeatureExtractor(Node):
 
     def _process(self, msg):
         with self._lock:
-            rig, params = self._rig, self._params
+            rig, params, node_params = self._rig, self._params, self._node_params
         if isinstance(msg, intra_process.LocalImage):
             header = Header(frame_id=msg.frame_id)
             ns_to_stamp(msg.stamp_ns, header.stamp)
@@ -188,7 +225,29 @@ class FeatureExtractor(Node):
                                           throttle_duration_sec=5.0)
                 self._publish_invalid(header, frame_id, f'phase map refused: {exc}', params)
                 return
-        res = extract(up, rig, params)
+        modulation, why = None, ['']
+        if node_params.seam_modulation:
+            if isinstance(msg, intra_process.LocalImage):
+                modulation = msg.modulation
+                why[0] = '' if modulation is not None else \
+                    'the in-process phase map came without its modulation'
+            else:
+                stamp_ns = header.stamp.sec * 10**9 + header.stamp.nanosec
+
+                def modulation():
+                    mod, why[0] = self._modulation.take(
+                        stamp_ns, header.frame_id, node_params.seam_modulation_wait)
+                    return mod
+        res = extract(up, rig, params, modulation=modulation)
+        if res.seam_valid and node_params.seam_modulation:
+            reason = '' if res.seam_method == 'edges' else \
+                (why[0] or res.seam_fallback_reason)
+            self.seam_fallback = reason
+            kind = reason.split(' (')[0]       # once per kind of reason, not per stamp
+            if reason and kind not in self._fallbacks_logged and \
+                    len(self._fallbacks_logged) < 32:
+                self._fallbacks_logged.add(kind)
+                self.get_logger().warning(f'binary seam (not sub-pixel): {reason}')
         if not res.valid:
             self.get_logger().warning(f'invalid features: {res.reason}',
                                       throttle_duration_sec=5.0)
@@ -262,6 +321,65 @@ class FeatureExtractor(Node):
         if self._worker.is_alive():
             self._worker.join(5.0)
         return super().destroy_node()
+
+
+class ModulationPairing:
+    """The last few phase/modulation messages by (stamp_ns, frame_id), taken by a waiter.
+
+    `add` runs on the executor, `take` on the worker; `take` converts the message it
+    returns (32FC1 only) and never raises: it gives (array or None, reason).
+    """
+
+    #: without a modulation message for this long (s), `take` does not wait
+    IDLE_S = 2.0
+
+    def __init__(self, size=4):
+        self._msgs = collections.OrderedDict()
+        self._size = size
+        self._cond = threading.Condition()
+        self._last = None           # monotonic time of the last message (or of the start)
+        self._last_key = None
+
+    def started(self, now):
+        """The subscription exists from `now` (s, monotonic): wait for its first messages."""
+        with self._cond:
+            self._last = now
+
+    def add(self, stamp_ns, frame_id, msg, now):
+        with self._cond:
+            key = (int(stamp_ns), str(frame_id))
+            self._msgs[key] = msg
+            self._msgs.move_to_end(key)
+            while len(self._msgs) > self._size:
+                self._msgs.popitem(last=False)
+            self._last, self._last_key = now, key
+            self._cond.notify_all()
+
+    def take(self, stamp_ns, frame_id, timeout):
+        """(modulation array or None, reason) of the map with this stamp; waits <= timeout s."""
+        key = (int(stamp_ns), str(frame_id))
+        with self._cond:
+            live = self._last is not None and time.monotonic() - self._last < self.IDLE_S
+            end = time.monotonic() + (timeout if live else 0.0)
+            while key not in self._msgs:
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            msg = self._msgs.pop(key, None)
+            last_key = self._last_key
+        if msg is None:
+            if last_key is None:
+                return None, 'no phase/modulation message received'
+            if not live:
+                return None, 'no phase/modulation message for a while'
+            return None, (f"no phase/modulation with the map's stamp and frame within "
+                          f'{timeout:.3f} s (the last: stamp {last_key[0]} ns, '
+                          f'frame {last_key[1]!r})')
+        try:
+            return image_to_array(msg, accept=('32FC1',)), ''
+        except ValueError as exc:
+            return None, f'phase/modulation refused: {exc}'
 
 
 def main(args=None):

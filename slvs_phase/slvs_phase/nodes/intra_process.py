@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 import itertools
 import threading
+from typing import Optional
 
 import numpy as np
 
@@ -42,11 +43,15 @@ class LocalImage:
         Header frame_id.
     data : ndarray, (H, W)
         The image (read-only for the receiver).
+    modulation : ndarray (H, W) or None
+        A companion image of the same pixels (the phase_decoder's modulation B', DN, beside
+        its phase map), so that a local receiver needs no second topic; read-only too.
     """
 
     stamp_ns: int
     frame_id: str
     data: np.ndarray
+    modulation: Optional[np.ndarray] = None
 
 
 class Subscription:

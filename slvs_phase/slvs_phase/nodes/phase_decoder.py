@@ -195,7 +195,7 @@ class PhaseDecoder(Node):
         # local subscribers first (latency), then the middleware only if someone else listens
         _, errors = intra_process.deliver(
             self.context, self._map_pub.topic_name,
-            intra_process.LocalImage(int(ev.stamp_ns), ev.frame_id, r.up))
+            intra_process.LocalImage(int(ev.stamp_ns), ev.frame_id, r.up, r.modulation))
         for exc in errors:
             self.get_logger().error(f'in-process phase/map subscriber failed: {exc!r}')
         if intra_process.middleware_subscribers(self._map_pub, self.context) > 0:
