@@ -1,6 +1,7 @@
 """Feature extraction: speed at 2560 x 2048 and 1280 x 1024, accuracy on simulated renders.
 
     python bench/bench_features.py [--renders 50] [--rotated-renders 10] [--skip-accuracy]
+                                   [--seam-shifts 11] [--skip-seam]
 
 Speed: median wall time of `extract` per method on a noisy synthetic map (exact U_p plus
 0.1 px Gaussian noise, the decoder's noise level), beside baselines measured in the same
@@ -17,6 +18,15 @@ Accuracy: the simulator renders 8-bit frames (read noise 2 DN, shot noise, modul
 the ground truth are reported as mean and 1-sigma (std) and RMS over the renders, at the
 paper's desired and initial poses, for the default generatrix route, the cylinder fit and
 the paper-faithful variant, then with the projector rotated 5 and 10 deg.
+Seam over sub-pixel shifts (issue 13): the pipe moved along its axis by --seam-shifts
+steps over one row pitch (0.28 mm at 0.45 m) at u = w = 0 (s = [0.05, 0, 0.45, 0, 0], the
+demo's geometry) and at the paper's desired and initial poses, rendered in the ideal world
+with pixel-area integration (8 x 8 n-rooks sub-rays; and the 4 x 4 square grid of the
+realistic preset) and in the realistic world (slvs_sim/config/world_realistic.yaml, and
+the same with n-rooks sub-rays), decoded, and the seam y_s of the same maps from the
+binary centroid (no modulation map: before) and from the gap's edges in the modulation map
+(after): mean, peak-to-peak and max |error| over the shifts (um), and the seam stage's
+median time with and without the edges.
 """
 
 import argparse
@@ -146,6 +156,66 @@ def accuracy(n, rigs, variants):
                       + (f' | invalid {invalid[v]}' if invalid[v] else ''))
 
 
+def seam_shifts(n_shifts):
+    from dataclasses import replace
+    from slvs_phase.decode import decode
+    from slvs_phase.patterns import default_pattern_set
+    from slvs_sim import ground_truth as gt
+    from slvs_sim.render import Noise, Optics, Renderer
+    from slvs_sim.scene import PipeScene
+    from slvs_sim.world import load_world
+    ps = default_pattern_set()
+    rig = default_rig(2)
+    real = load_world('realistic')
+    worlds = {
+        'ideal + pixel area 8x8 rooks': (PipeScene(), Noise(), None,
+                                         Optics(supersampling=8, subsample_rooks=True)),
+        'ideal + pixel area 4x4 grid': (PipeScene(), Noise(), None, Optics(supersampling=4)),
+        'realistic (preset)': (real.apply_to_scene(PipeScene()), real.noise,
+                               real.radiometry, real.optics),
+        'realistic + 4x4 rooks': (real.apply_to_scene(PipeScene()), real.noise,
+                                  real.radiometry, replace(real.optics, subsample_rooks=True)),
+    }
+    poses = {'u=w=0': (0.05, 0.0, 0.45, 0.0, 0.0), 'desired': DESIRED, 'initial': INITIAL}
+    load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
+    print(f'## seam y_s over {n_shifts} axial shifts in one row pitch (0.28 mm), 1280 x 1024, '
+          f'roll 0 (um: mean, peak-to-peak, max |e|); load average {load}')
+    t_bin, t_edge = [], []
+    for wname, (scene, noise, rad, optics) in worlds.items():
+        kw = {} if rad is None else {'radiometry': rad}
+        ren = Renderer(rig, scene, ps, noise=noise, optics=optics, **kw)
+        for pname, s in poses.items():
+            e = {'binary': [], 'edges': []}
+            bad, fallbacks = 0, []
+            for k, dy in enumerate(np.linspace(0.0, 0.28e-3, n_shifts)):
+                x, ys, z, u, w = s
+                T = pose_from_features((x, ys + dy, z, u, w), 0.0)
+                d = decode(ren.frames(ren.geometry(T), np.random.default_rng(k),
+                                      start_time=0.37 * k), ps)
+                true = gt.features(T)
+                before = extract(d.up, rig)
+                after = extract(d.up, rig, modulation=d.modulation)
+                if not (before.seam_valid and after.seam_valid):
+                    bad += 1
+                    continue
+                t_bin.append(before.timings['seam'])
+                t_edge.append(after.timings['seam'])
+                if after.seam_method != 'edges':
+                    fallbacks.append(after.seam_fallback_reason)
+                e['binary'].append(before.s[1] - true[1])
+                e['edges'].append(after.s[1] - true[1])
+            parts = []
+            for m, v in e.items():
+                a = np.array(v) * 1e6
+                parts.append(f'{m} {a.mean():+7.1f} p-p {np.ptp(a):6.1f} '
+                             f'max {np.abs(a).max():6.1f}' if a.size else f'{m} -')
+            extra = (f' | invalid {bad}' if bad else '') + (
+                f' | binary fallback {len(fallbacks)}: {fallbacks[0]}' if fallbacks else '')
+            print(f'  {wname:30s} {pname:8s} ' + ' | '.join(parts) + extra, flush=True)
+    print(f'  seam stage median (ms, same maps): binary {1e3 * np.median(t_bin):.2f}, '
+          f'binary + edges {1e3 * np.median(t_edge):.2f}')
+
+
 def main():
     print_machine()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -154,6 +224,8 @@ def main():
     ap.add_argument('--repeat', type=int, default=15)
     ap.add_argument('--skip-accuracy', action='store_true')
     ap.add_argument('--skip-speed', action='store_true')
+    ap.add_argument('--seam-shifts', type=int, default=11)
+    ap.add_argument('--skip-seam', action='store_true')
     args = ap.parse_args()
     from slvs_phase.extraction_backend import backend
     backend('auto').warm_up(parallel=not args.skip_speed)
@@ -166,6 +238,8 @@ def main():
             accuracy(args.rotated_renders,
                      [(f'projector rotated {a:g} deg', rotated_rig(a)) for a in (5.0, 10.0)],
                      ['generatrix', 'cylinder_fit'])
+    if not args.skip_seam and args.seam_shifts > 1:
+        seam_shifts(args.seam_shifts)
 
 
 if __name__ == '__main__':

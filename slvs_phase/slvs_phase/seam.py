@@ -33,7 +33,6 @@ The seam centre S = A + a_c d is a point of the axis; its camera y is the featur
 
 from dataclasses import dataclass, field
 import math
-import warnings
 
 import numpy as np
 
@@ -181,6 +180,17 @@ class EdgeSeam:
 
 def _invalid(reason, profile=()):
     return SeamResult(np.full(3, np.nan), math.nan, False, reason, 0, math.nan, profile)
+
+
+def _masked_median(X, mask):
+    """Median along axis 0 of X (n, m) over the True entries of mask; NaN where none."""
+    Y = np.sort(np.where(mask, X, np.inf), axis=0)
+    n = mask.sum(axis=0)
+    lo = np.clip((n - 1) // 2, 0, None)[None, :]
+    hi = np.clip(n // 2, 0, None)[None, :]
+    with np.errstate(invalid='ignore'):
+        med = 0.5 * (np.take_along_axis(Y, lo, 0)[0] + np.take_along_axis(Y, hi, 0)[0])
+    return np.where(n > 0, med, np.nan)
 
 
 def _axial(geom, axis, radius, cols, rows):
@@ -367,15 +377,27 @@ def edge_seam(modulation, up, geom, axis, radius, a0, w0, ug, half_band, row_ste
     if not (np.isfinite(p) and p > 0):
         return fail('the pipe does not extend along the image near the gap')
     reach = 0.5 * w0 + (E + S + 2) * p
-    # bounding box of the band's pixels within reach of the coarse centre
-    sel = np.isfinite(a_gen) & (np.abs(a_gen - a0) <= reach + 2.0 * half_band * p)
+    # the window: per row, the band's columns whose axial coordinate is within reach of the
+    # coarse centre (a is close to linear across a row's band: three samples, interpolated)
+    hb = float(half_band)
+    a_l = _axial(geom, axis, radius, ug[rows_g] - hb, rows_g)
+    a_r = _axial(geom, axis, radius, ug[rows_g] + hb, rows_g)
+    with np.errstate(invalid='ignore'):
+        lo_a, hi_a = np.fmin(a_l, a_r), np.fmax(a_l, a_r)
+        sel = (hi_a >= a0 - reach - p) & (lo_a <= a0 + reach + p)
     if not np.any(sel):
         return fail('the gap window is outside the band')
-    rr = rows_g[sel]
+    rr, cg = rows_g[sel], ug[rows_g[sel]]
+    slope = (a_r[sel] - a_l[sel]) / (2.0 * hb)        # da / dcol along each row
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t1 = (a0 - reach - p - a_gen[sel]) / slope
+        t2 = (a0 + reach + p - a_gen[sel]) / slope
+    flat = ~np.isfinite(t1) | ~np.isfinite(t2)
+    c_lo = np.where(flat, cg - hb, np.clip(cg + np.fmin(t1, t2), cg - hb, cg + hb))
+    c_hi = np.where(flat, cg + hb, np.clip(cg + np.fmax(t1, t2), cg - hb, cg + hb))
     r0, r1 = int(rr.min()), int(rr.max())
-    cg = ug[rr]
-    c0 = max(0, int(math.floor(np.min(cg) - half_band)))
-    c1 = min(W - 1, int(math.ceil(np.max(cg) + half_band)))
+    c0 = max(0, int(math.floor(np.min(c_lo))) - 1)
+    c1 = min(W - 1, int(math.ceil(np.max(c_hi))) + 1)
     if r1 - r0 < 2 or c1 - c0 < 2:
         return fail('the gap window is too small')
     rows = np.arange(r0, r1 + 1)
@@ -388,7 +410,11 @@ def edge_seam(modulation, up, geom, axis, radius, a0, w0, ug, half_band, row_ste
     if not along_rows:                      # profiles along the rows: one line per row
         a, M, V, usable = a.T, M.T, V.T, usable.T
     # profile index k along axis 0, with a increasing in k
-    flip = np.nanmedian(np.diff(a, axis=0)) < 0
+    da = np.diff(a, axis=0)
+    da = da[np.isfinite(da)]
+    if da.size == 0:
+        return fail('the gap window is off the model cylinder')
+    flip = bool(np.median(da) < 0)
     if flip:
         a, M, V, usable = a[::-1], M[::-1], V[::-1], usable[::-1]
     n_k = a.shape[0]
@@ -409,14 +435,11 @@ def edge_seam(modulation, up, geom, axis, radius, a0, w0, ug, half_band, row_ste
     if not np.any(good):
         return fail(f'no line with both sides of the gap observed ({n_tried} crossed it)',
                     lines_tried=n_tried, along_rows=along_rows)
-    with np.errstate(invalid='ignore'), warnings.catch_warnings():
-        warnings.simplefilter('ignore', RuntimeWarning)     # all-NaN lines: no floor there
-        s_lo = np.nanmedian(np.where(side_lo, M, np.nan)[:, good], axis=0)
-        s_hi = np.nanmedian(np.where(side_hi, M, np.nan)[:, good], axis=0)
-        n_in = inner[:, good].sum(0)
-        f_in = np.nanmedian(np.where(inner, M, np.nan)[:, good], axis=0) \
-            if np.any(n_in >= 2) else np.full(int(good.sum()), np.nan)
     Mg = M[:, good]
+    s_lo = _masked_median(Mg, side_lo[:, good])
+    s_hi = _masked_median(Mg, side_hi[:, good])
+    n_in = inner[:, good].sum(0)
+    f_in = _masked_median(Mg, inner[:, good])
     wl, wh = win_lo[:, good], win_hi[:, good]
     f_min = np.min(np.where(wl | wh, Mg, np.inf), axis=0)
     floor = np.where(n_in >= 2, f_in, f_min)
