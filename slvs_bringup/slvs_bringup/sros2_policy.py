@@ -33,7 +33,8 @@ GRAPH_INTERFACES = {
     },
     'feature_extractor': {
         'publish': ['features', 'features/axis', 'features/markers', 'features/seam'],
-        'subscribe': ['camera/camera_info', 'phase/map', 'projector/camera_info'],
+        'subscribe': ['camera/camera_info', 'phase/map', 'phase/modulation',
+                      'projector/camera_info'],
     },
     'servo_controller': {
         'publish': ['cmd_vel', 'servo/status'],

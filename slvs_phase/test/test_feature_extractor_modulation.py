@@ -124,9 +124,6 @@ def test_modulation_paired_by_stamp_gives_the_edge_seam(graph):
     assert edges.seam_method == 'edges' and binary.seam_method == 'binary'
     assert abs(edges.s[1] - binary.s[1]) > 0.02e-3      # the test can tell them apart
     until(lambda: graph.map_pub.get_subscription_count() > 0, 30, 'phase/map matched')
-    # the first map over the middleware makes the node subscribe phase/modulation
-    f0 = graph.send(1, up)
-    assert f0.valid, f0.reason
     until(lambda: graph.mod_pub.get_subscription_count() > 0, 30, 'phase/modulation matched')
     ok = []
     for sec in range(2, 12):             # best effort: a lost 1 MB message gets a resend
@@ -159,11 +156,53 @@ def test_in_process_map_brings_its_modulation(graph):
     f = graph.features_of(5)
     assert f.valid and abs(f.y_s - edges.s[1]) < 1e-9
     assert graph.node.seam_fallback == ''
-    assert graph.node._mod_sub is None, 'composed: no phase/modulation subscription'
+    # a composed decoder would build no modulation Image for this node's subscription
+    assert ip.middleware_subscribers(graph.mod_pub, graph.context) == 0
     ip.deliver(graph.context, topic, ip.LocalImage(6 * 10**9, FRAME, up))
     f = graph.features_of(6)
     assert abs(f.y_s - extract(up, RIG).s[1]) < 1e-9
     assert 'without its modulation' in graph.node.seam_fallback
+
+
+@pytest.mark.process
+def test_node_process_pairs_the_modulation_across_processes(tmp_path):
+    """feature_extractor started as `ros2 run` would: map and modulation from another process."""
+    from sensor_msgs.msg import Image
+    from rclpy.qos import qos_profile_sensor_data
+    from slvs_msgs.msg import ServoFeatures
+    up, mod = decoded()
+    edges, binary = extract(up, RIG, modulation=mod), extract(up, RIG)
+    path = str(tmp_path / 'rig.yaml')
+    save_rig(RIG, path)
+    with testing.NodeProcess('slvs_phase', 'feature_extractor',
+                             params={'calibration_file': path,
+                                     'seam_modulation_wait': 1.0}) as proc, \
+            testing.RosPeer() as peer:
+        feats = testing.TopicProbe(ServoFeatures, 'features', peer=peer)
+        pub = peer.node.create_publisher(Image, 'phase/map', 2)
+        mod_pub = peer.node.create_publisher(Image, 'phase/modulation',
+                                             qos_profile_sensor_data)
+        peer.wait_for_subscribers(pub, timeout=60.0)
+        peer.wait_for_subscribers(mod_pub, timeout=60.0)
+        got = None
+        for sec in range(1, 11):          # best effort: a lost 1 MB message gets a resend
+            mod_pub.publish(array_to_image(mod, sec * 10**9, FRAME))
+            pub.publish(array_to_image(up.astype(np.float32), sec * 10**9, FRAME))
+            f = feats.wait_for(lambda m, sec=sec: m.header.stamp.sec == sec, timeout=60.0)
+            assert f.valid, f.reason
+            if abs(f.y_s - edges.s[1]) < 1e-9:
+                got = sec
+                break
+            assert abs(f.y_s - binary.s[1]) < 1e-9
+        assert got is not None, proc.output()[-2000:]
+        # no modulation for a map: the binary seam, and the reason in the log once
+        pub.publish(array_to_image(up.astype(np.float32), 50 * 10**9, FRAME))
+        f = feats.wait_for(lambda m: m.header.stamp.sec == 50, timeout=60.0)
+        assert f.valid and abs(f.y_s - binary.s[1]) < 1e-9
+        logged = 'binary seam (not sub-pixel): no phase/modulation with the map'
+        testing.wait_until(lambda: logged in proc.output(), 30.0, what='the fallback logged')
+        assert 'sub-pixel seam: gap edges in the modulation map (phase/modulation)' \
+            in proc.output()
 
 
 def test_seam_modulation_off_keeps_the_binary_seam(tmp_path):
@@ -173,6 +212,6 @@ def test_seam_modulation_off_keeps_the_binary_seam(tmp_path):
         until(lambda: g.map_pub.get_subscription_count() > 0, 30, 'phase/map matched')
         f = g.send(3, up, mod)
         assert abs(f.y_s - extract(up, RIG).s[1]) < 1e-9
-        assert g.node._mod_sub is None
+        assert g.node._mod_sub is None and g.mod_pub.get_subscription_count() == 0
     finally:
         g.close()

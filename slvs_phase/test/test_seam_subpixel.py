@@ -80,6 +80,18 @@ def test_seam_follows_subpixel_shifts_at_the_papers_poses(s):
     assert np.ptp(edges) <= np.ptp(binary), (edges, binary)
 
 
+def test_seam_steeper_than_the_rows_profiles_along_the_rows(monkeypatch):
+    """At u = 1.15 the seam crosses the image rows more steeply than the columns."""
+    import slvs_phase.seam as seam
+    seen = []
+    edge_seam = seam.edge_seam
+    monkeypatch.setattr(seam, 'edge_seam', lambda *a, **k: seen.append(edge_seam(*a, **k))
+                        or seen[-1])
+    edges, binary = seam_errors((0.0, 0.0, 0.45, 1.15, 0.0), np.linspace(0.0, ROW_PITCH, 4))
+    assert seen and not any(e.along_rows for e in seen)
+    assert np.max(np.abs(edges)) <= 0.01e-3, edges
+
+
 def test_square_grid_subsamples_limit_the_seam_not_the_estimator():
     """With the realistic preset's 4 x 4 grid an edge along the rows has 4 levels.
 

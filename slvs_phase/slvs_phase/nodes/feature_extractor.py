@@ -9,9 +9,10 @@ Subscribes:
     local) unless `calibration_file` is set; the projector convention is
     slvs_phase.calibration.rig_to_camera_info_fields.
     phase/modulation (sensor_msgs/Image 32FC1, the decoder's B'; sensor data QoS), for the
-    sub-pixel seam (`seam_modulation`): subscribed once a phase map comes over the
-    middleware (a composed decoder hands its modulation over with the map instead, so
-    then nothing is subscribed and the decoder converts nothing).
+    sub-pixel seam (`seam_modulation`); a composed decoder hands its modulation over with
+    the map instead, and this subscription is registered in-process too
+    (`intra_process`, also_middleware), so that the decoder builds no modulation Image for
+    it.
 
 Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
@@ -127,9 +128,18 @@ class FeatureExtractor(Node):
             Image, 'phase/map', self._on_map,
             QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
         self._modulation = ModulationPairing()
-        self._mod_sub = None
+        self._mod_sub = self._mod_local = None
+        if self._node_params.seam_modulation:
+            self._modulation.started(time.monotonic())
+            self._mod_sub = self.create_subscription(
+                Image, 'phase/modulation', self._on_modulation, qos_profile_sensor_data)
+            # the map's LocalImage carries the modulation: registered only to be counted
+            self._mod_local = intra_process.subscribe(
+                self.context, self._mod_sub.topic_name, lambda item: None,
+                also_middleware=True)
         self.seam_fallback = ''     # the last reason the binary seam stood (for tests, logs)
         self._fallbacks_logged = set()
+        self._edges_logged = False
         self._local_seen = intra_process.SeenStamps()
         self._local_sub = intra_process.subscribe(self.context, self._map_sub.topic_name,
                                                   self._on_local_map, also_middleware=True)
@@ -169,11 +179,6 @@ class FeatureExtractor(Node):
         stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         if self._local_seen.take(stamp_ns, msg.header.frame_id):
             return              # the in-process twin of a map already taken
-        if self._mod_sub is None and self._node_params.seam_modulation:
-            # first map over the middleware: its modulation comes the same way
-            self._modulation.started(time.monotonic())
-            self._mod_sub = self.create_subscription(
-                Image, 'phase/modulation', self._on_modulation, qos_profile_sensor_data)
         self._enqueue(msg)
 
     def _on_modulation(self, msg):
@@ -243,6 +248,12 @@ class FeatureExtractor(Node):
             reason = '' if res.seam_method == 'edges' else \
                 (why[0] or res.seam_fallback_reason)
             self.seam_fallback = reason
+            if not reason and not self._edges_logged:
+                self._edges_logged = True
+                source = 'in-process' if isinstance(msg, intra_process.LocalImage) \
+                    else 'phase/modulation'
+                self.get_logger().info(f'sub-pixel seam: gap edges in the modulation map '
+                                       f'({source})')
             kind = reason.split(' (')[0]       # once per kind of reason, not per stamp
             if reason and kind not in self._fallbacks_logged and \
                     len(self._fallbacks_logged) < 32:
@@ -315,6 +326,8 @@ class FeatureExtractor(Node):
 
     def destroy_node(self):
         self._local_sub.close()
+        if self._mod_local is not None:
+            self._mod_local.close()
         with self._cond:
             self._stop = True
             self._cond.notify_all()

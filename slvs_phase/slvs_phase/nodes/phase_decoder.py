@@ -10,7 +10,8 @@ Interfaces (relative to the node's namespace, /slvs by default):
   in-process, without a copy (`slvs_phase.nodes.intra_process`); the middleware carries it
   only to subscribers elsewhere.
 - 'phase/modulation' (sensor_msgs/Image 32FC1, out; sensor data QoS): B' of the finest
-  group, DN; same header. Converted and published only while someone subscribes.
+  group, DN; same header. Converted and published only while someone subscribes (a
+  composed feature_extractor gets it with the map, in-process, and is not counted).
 - 'phase/diagnostics' (diagnostic_msgs/DiagnosticArray, out; reliable): after every map
   (OK: valid fraction, decode time, ...) and every dropped sequence (ERROR with the reason).
 
@@ -200,7 +201,8 @@ class PhaseDecoder(Node):
             self.get_logger().error(f'in-process phase/map subscriber failed: {exc!r}')
         if intra_process.middleware_subscribers(self._map_pub, self.context) > 0:
             self._map_pub.publish(self._image_msg(ev, r.up))
-        if self._values['publish_modulation'] and self._mod_pub.get_subscription_count() > 0:
+        if self._values['publish_modulation'] and \
+                intra_process.middleware_subscribers(self._mod_pub, self.context) > 0:
             self._mod_pub.publish(self._image_msg(ev, r.modulation))
         self._counts['published'] += 1
         self._publish_diagnostics(ev)
