@@ -215,3 +215,25 @@ def test_seam_modulation_off_keeps_the_binary_seam(tmp_path):
         assert g.node._mod_sub is None and g.mod_pub.get_subscription_count() == 0
     finally:
         g.close()
+
+
+def test_pairing_takes_by_stamp_and_stops_waiting_after_misses():
+    from slvs_phase.nodes.feature_extractor import ModulationPairing
+    up, mod = decoded()
+    pairing = ModulationPairing()
+    pairing.add(7 * 10**9, FRAME, array_to_image(mod, 7 * 10**9, FRAME))
+    got, why = pairing.take(7 * 10**9, FRAME, 0.0)
+    assert why == '' and np.array_equal(got, mod)
+    got, why = pairing.take(7 * 10**9, FRAME, 0.0)          # taken once only
+    assert got is None and "map's stamp" in why
+    for _ in range(ModulationPairing.MAX_MISSES - 1):
+        assert pairing.take(8 * 10**9, FRAME, 0.0)[0] is None
+    got, why = pairing.take(8 * 10**9, FRAME, 1.0)
+    assert got is None and 'not waiting' in why
+    # a late modulation message resumes the waiting
+    pairing.add(9 * 10**9, 'other_frame', array_to_image(mod, 9 * 10**9, 'other_frame'))
+    assert "map's stamp and frame" in pairing.take(9 * 10**9, FRAME, 0.0)[1]
+    pairing.add(10 * 10**9, FRAME, array_to_image(mod[:, :, None].view(np.uint8)[..., 0],
+                                                  10 * 10**9, FRAME))
+    got, why = pairing.take(10 * 10**9, FRAME, 0.0)
+    assert got is None and 'refused' in why

@@ -27,9 +27,9 @@ processes the two messages are paired by exact header stamp and frame_id: the wo
 extracts the axis first and only then waits for the modulation, at most
 `seam_modulation_wait` (the decoder publishes it right after the map, so the wait mostly
 overlaps the axis extraction). A modulation that does not come, or that does not fit
-(encoding, size), leaves the binary seam, with the reason logged once per reason; no
-modulation message for a while (a decoder with publish_modulation off) turns the wait off
-until one arrives again.
+(encoding, size), leaves the binary seam, with the reason logged once per reason; after
+three maps in a row whose modulation never came (a decoder with publish_modulation off)
+the node stops waiting until a modulation message arrives again.
 
 Every map gets an answer: invalid input (wrong encoding or size, no calibration yet, no
 pipe, ...) is published as invalid features with the reason, never as numbers. Extraction
@@ -130,7 +130,6 @@ class FeatureExtractor(Node):
         self._modulation = ModulationPairing()
         self._mod_sub = self._mod_local = None
         if self._node_params.seam_modulation:
-            self._modulation.started(time.monotonic())
             self._mod_sub = self.create_subscription(
                 Image, 'phase/modulation', self._on_modulation, qos_profile_sensor_data)
             # the map's LocalImage carries the modulation: registered only to be counted
@@ -183,7 +182,7 @@ class FeatureExtractor(Node):
 
     def _on_modulation(self, msg):
         stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        self._modulation.add(stamp_ns, msg.header.frame_id, msg, time.monotonic())
+        self._modulation.add(stamp_ns, msg.header.frame_id, msg)
 
     def _on_local_map(self, item):
         self._local_seen.add(item.stamp_ns, item.frame_id)
@@ -343,36 +342,31 @@ class ModulationPairing:
     returns (32FC1 only) and never raises: it gives (array or None, reason).
     """
 
-    #: without a modulation message for this long (s), `take` does not wait
-    IDLE_S = 2.0
+    #: after this many maps in a row without any modulation message, `take` does not wait
+    MAX_MISSES = 3
 
     def __init__(self, size=4):
         self._msgs = collections.OrderedDict()
         self._size = size
         self._cond = threading.Condition()
-        self._last = None           # monotonic time of the last message (or of the start)
+        self._misses = 0            # takes in a row that timed out with no message since
         self._last_key = None
 
-    def started(self, now):
-        """The subscription exists from `now` (s, monotonic): wait for its first messages."""
-        with self._cond:
-            self._last = now
-
-    def add(self, stamp_ns, frame_id, msg, now):
+    def add(self, stamp_ns, frame_id, msg):
         with self._cond:
             key = (int(stamp_ns), str(frame_id))
             self._msgs[key] = msg
             self._msgs.move_to_end(key)
             while len(self._msgs) > self._size:
                 self._msgs.popitem(last=False)
-            self._last, self._last_key = now, key
+            self._misses, self._last_key = 0, key
             self._cond.notify_all()
 
     def take(self, stamp_ns, frame_id, timeout):
         """(modulation array or None, reason) of the map with this stamp; waits <= timeout s."""
         key = (int(stamp_ns), str(frame_id))
         with self._cond:
-            live = self._last is not None and time.monotonic() - self._last < self.IDLE_S
+            live = self._misses < self.MAX_MISSES
             end = time.monotonic() + (timeout if live else 0.0)
             while key not in self._msgs:
                 left = end - time.monotonic()
@@ -380,12 +374,15 @@ class ModulationPairing:
                     break
                 self._cond.wait(left)
             msg = self._msgs.pop(key, None)
+            if msg is None:
+                self._misses += 1
             last_key = self._last_key
         if msg is None:
+            if not live:
+                return None, (f'no phase/modulation message since {self.MAX_MISSES} maps '
+                              f'(not waiting for it until one comes)')
             if last_key is None:
                 return None, 'no phase/modulation message received'
-            if not live:
-                return None, 'no phase/modulation message for a while'
             return None, (f"no phase/modulation with the map's stamp and frame within "
                           f'{timeout:.3f} s (the last: stamp {last_key[0]} ns, '
                           f'frame {last_key[1]!r})')
