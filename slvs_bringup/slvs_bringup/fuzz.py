@@ -348,8 +348,11 @@ class ExtractorInputs(Target):
         self.pp.publish(self.infos[1])
 
     def ready(self, timeout):
+        from slvs_bringup.testing import wait_until
         self.peer.wait_for_subscribers(self.pub, 1, timeout)
         self.peer.wait_for_subscribers(self.pc, 1, timeout)
+        wait_until(lambda: self.feats.sub.get_publisher_count() > 0, timeout,
+                   what='the features publisher')
 
     def _map(self, arr, sec, encoding='32FC1', nanosec=0):
         from sensor_msgs.msg import Image
@@ -434,14 +437,30 @@ class ExtractorInputs(Target):
             self.pub.publish(item)
 
     def check(self, seq):
+        """A valid map gives valid features (offered again, newly stamped, until they come).
+
+        The map of a single offer can be dropped without fault: a drop-oldest queue behind
+        a burst, or camera_info not yet taken after a restart.
+        """
         self._publish_infos()
-        sec = 50_000 + seq
-        self.pub.publish(self._map(self.up, sec))
-        try:
-            m = self.feats.wait_for(lambda m: m.header.stamp.sec == sec, self.check_timeout)
-            return bool(m.valid)
-        except Exception:
-            return False
+        deadline = time.monotonic() + self.check_timeout
+        n = len(self.feats.messages)
+        attempt = 0
+        while time.monotonic() < deadline:
+            sec = 50_000 + 1000 * seq + attempt
+            attempt += 1
+            self.pub.publish(self._map(self.up, sec))
+            try:
+                m = self.feats.wait_for(lambda m: 50_000 + 1000 * seq <= m.header.stamp.sec
+                                        < 50_000 + 1000 * (seq + 1),
+                                        min(1.0, max(0.01, deadline - time.monotonic())),
+                                        start=n)
+                self.why = f'features after {attempt} offer(s)'
+                return bool(m.valid)
+            except Exception:
+                continue
+        self.why = f'no features for {attempt} offers in {self.check_timeout} s'
+        return False
 
     def close(self):
         if hasattr(self, 'feats'):
@@ -618,10 +637,21 @@ class ServoInputs(Target):
                 return False
             m.nonzero_seen.clear()
             deadline = time.monotonic() + self.check_timeout
+            result = handle.get_result_async()
             while not m.nonzero_seen.is_set() and time.monotonic() < deadline:
+                if result.done():
+                    # the burst's tail (still queued when the goal began) ended it with
+                    # "features lost": right, and a fresh goal must work once it is drained
+                    handle = self._send_goal(max(0.1, deadline - time.monotonic()))
+                    if handle is None:
+                        break
+                    result = handle.get_result_async()
                 self.pub.publish(self._features((0.052, 0.0, 0.45, 0.8, 1.0)))
                 m.nonzero_seen.wait(0.1)
             moved = m.nonzero_seen.is_set()
+            if handle is None:
+                self.why = 'a valid goal was not accepted after the first one ended'
+                return False
             m.zero_seen.clear()
             self._end(handle)
             stopped = m.zero_seen.wait(self.check_timeout)
@@ -679,7 +709,10 @@ class TwistInputs(Target):
             return [self.twist(v)]
 
         def mixed(rng, k):
+            # at least one non-finite component: a wholly finite mix is a valid (clipped)
+            # command, and the 'mixed' kind is one after which nothing may move
             v = rng.choice(BAD_FLOATS + [0.001, -0.002], 6)
+            v[rng.integers(6)] = BAD_FLOATS[rng.integers(3)]
             return [self.twist(v)]
 
         def flood(rng, k):
