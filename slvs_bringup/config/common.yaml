@@ -17,7 +17,11 @@
     gain: 4.5
     step_time: 0.2
     settle_time: 0.15                    # the EGM emulator settles in ~0.15 s (gain 20 /s)
-    position_tolerance: 1.0e-5           # m (the paper: |e_x| < 0.01 mm)
+    # m: the robot's pose repeatability (ISO 9283, 0.02 mm for the cell's arm and the
+    # realistic world's): a step cannot place the camera closer, so a tighter stop only
+    # waits for a lucky capture (the paper: |e_x| < 0.01 mm; with the sub-pixel seam the
+    # realistic demo then took 9-29+ iterations a point)
+    position_tolerance: 2.0e-5
     angle_tolerance: 0.00017453292519943 # rad (0.01 deg)
     max_iterations: 200
     feature_max_age: 10.0                # s; a capture + decode + extraction takes seconds in simulation
