@@ -15,6 +15,7 @@ Exit code 0 on success, 2 on bad input or a degenerate set (the message says wha
 """
 
 import argparse
+import os
 import sys
 
 from slvs_phase.calibrate.checks import DegenerateSetError
@@ -22,7 +23,18 @@ from slvs_phase.calibrate.workflow import run_hand_eye, run_rig
 from slvs_phase.calibration import default_rig, load_rig
 
 
-def _simulate(args):
+#: the board's pose in the robot base of the simulated hand-eye captures (m)
+SIM_B_T_TARGET_EULER_DEG, SIM_B_T_TARGET_POSITION = (180.0, 0.0, 10.0), (0.8, 0.1, 0.2)
+
+
+def simulate_capture(truth, what, out_dir, views=0, seed=0, progress=print):
+    """Write a simulated capture folder of `what` ('rig' | 'hand_eye') rendered with `truth`.
+
+    The board (default `Board()`) is rendered by slvs_sim.target with the optics of the
+    `truth` Rig (camera, projector, p_T_c; e_T_c for the hand-eye robot poses); `views`
+    board poses (0: 20 for rig, 12 for hand_eye) drawn from `seed`, noise from `seed` + 1.
+    Returns `out_dir`.
+    """
     from scipy.spatial.transform import Rotation
     from slvs_phase.calibrate.board import Board
     from slvs_phase.calibrate.capture import CaptureWriter
@@ -30,23 +42,58 @@ def _simulate(args):
     from slvs_phase.patterns import calibration_sequence
     from slvs_sim import target
 
-    truth = load_rig(args.truth) if args.truth else default_rig(binning=args.binning)
+    if what not in ('rig', 'hand_eye'):
+        raise ValueError(f"simulate_capture writes 'rig' or 'hand_eye', not {what!r}")
     board, seq = Board(), calibration_sequence()
     r = target.TargetRenderer(truth, board)
-    w = CaptureWriter(args.out, args.what, board, seq)
-    n = args.views or (20 if args.what == 'rig' else 12)
-    poses = target.random_board_poses(board, n, seed=args.seed)
-    if args.what == 'rig':
-        it = ((f, None) for f in target.simulate_rig_views(r, seq, poses, args.seed + 1))
+    w = CaptureWriter(out_dir, what, board, seq)
+    n = views or (20 if what == 'rig' else 12)
+    poses = target.random_board_poses(board, n, seed=seed)
+    if what == 'rig':
+        it = ((f, None) for f in target.simulate_rig_views(r, seq, poses, seed + 1))
     else:
-        b_T_target = make_pose(Rotation.from_euler('xyz', [180, 0, 10], degrees=True)
-                               .as_matrix(), (0.8, 0.1, 0.2))
-        it = target.simulate_hand_eye_views(r, truth.e_T_c, b_T_target, poses, args.seed + 1)
+        b_T_target = make_pose(Rotation.from_euler('xyz', SIM_B_T_TARGET_EULER_DEG,
+                                                   degrees=True).as_matrix(),
+                               SIM_B_T_TARGET_POSITION)
+        it = target.simulate_hand_eye_views(r, truth.e_T_c, b_T_target, poses, seed + 1)
     for k, (frames, b_T_e) in enumerate(it):
         name = w.add_view(frames, b_T_e)
-        print(f'[{k + 1}/{n}] {name} rendered', flush=True)
+        progress(f'[{k + 1}/{n}] {name} rendered')
     w.close()
-    print(f'capture written to {args.out}')
+    progress(f'capture written to {out_dir}')
+    return out_dir
+
+
+def calibrate_simulated_cell(truth, nominal, folder, rig_views=0, hand_eye_views=0, seed=0,
+                             method='tsai', progress=print):
+    """The whole workflow in simulation: captures, rig, then hand-eye, as the commands do.
+
+    `calibrate simulate rig` + `calibrate rig --nominal` + `calibrate simulate hand_eye` +
+    `calibrate hand_eye --rig` into `folder` (captures rig_capture/, hand_eye_capture/,
+    rig_only.yaml, the final rig.yaml written atomically, the reports in report/).
+
+    Returns
+    -------
+    (Rig, RigCalibration, HandEyeResult)
+        The calibrated rig (e_T_t carried over from `nominal`) and both results.
+    """
+    os.makedirs(folder, exist_ok=True)
+    report = os.path.join(folder, 'report')
+    rig_cap = simulate_capture(truth, 'rig', os.path.join(folder, 'rig_capture'),
+                               rig_views, seed, progress)
+    rig_only = os.path.join(folder, 'rig_only.yaml')
+    rig_res = run_rig(rig_cap, nominal, rig_only, report, progress=progress)
+    he_cap = simulate_capture(truth, 'hand_eye', os.path.join(folder, 'hand_eye_capture'),
+                              hand_eye_views, seed + 10, progress)
+    out = os.path.join(folder, 'rig.yaml')
+    he_res = run_hand_eye(he_cap, load_rig(rig_only), out, report, method, progress=progress)
+    return load_rig(out), rig_res, he_res
+
+
+def _simulate(args):
+    truth = load_rig(args.truth) if args.truth else default_rig(binning=args.binning)
+    simulate_capture(truth, args.what, args.out, args.views, args.seed,
+                     lambda line: print(line, flush=True))
 
 
 def main(argv=None):

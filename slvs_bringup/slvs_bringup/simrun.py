@@ -18,7 +18,7 @@ from slvs_bringup.path_optimizer import callback_logger, PathOptimizer
 from slvs_bringup.rosutil import GraphPeer, wait_until
 from slvs_bringup.servo_client import pose_close, PoseTracker, ServoClient
 from slvs_bringup.supervisor import Supervisor
-from slvs_phase.calibration import default_rig, save_rig
+from slvs_phase.calibration import default_rig, load_rig, save_rig
 from slvs_phase.ros.conversions import (matrix_to_pose as matrix_to_pose_msg,
                                         matrix_to_vector as pose_to_vector)
 from slvs_sim.pose_tracker import LatestMessage
@@ -39,16 +39,19 @@ def nominal_scenario(camera_binning=2):
     return evaluation.Scenario(rig_true=rig, rig_nominal=rig)
 
 
-def graph_overrides(scenario, run_dir, start_world_T_e, seed):
+def graph_overrides(scenario, run_dir, start_world_T_e, seed, rig_file=None):
     """Per-node parameters that put the scenario into the graph.
 
     The simulator renders the true world; the feature extractor and the EGM bridge use
-    the nominal calibration (what a real cell would know).
+    the nominal calibration (what a real cell would know), or the rig YAML `rig_file`
+    (e.g. the cell's calibration) when given.
     """
     true_file = os.path.join(run_dir, 'rig_true.yaml')
     nominal = os.path.join(run_dir, 'rig_nominal.yaml')
     save_rig(scenario.rig_true, true_file)
     save_rig(scenario.rig_nominal, nominal)
+    if rig_file is not None:
+        nominal = os.path.abspath(rig_file)
     return {
         'sim_camera': {
             'rig_file': true_file,
@@ -68,6 +71,16 @@ def merge_overrides(a, b):
     for k, v in (b or {}).items():
         out.setdefault(k, {}).update(v)
     return out
+
+
+class _ModelDesiredOptimizer(PathOptimizer):
+    """A PathOptimizer whose goal of point k carries `desired_of(k)` (per-point model s*)."""
+
+    desired_of = None
+
+    def run_point(self, k):
+        self.desired = self.desired_of(k)
+        return super().run_point(k)
 
 
 class SimRun:
@@ -92,11 +105,14 @@ class SimRun:
     world : str, optional
         slvs_sim world preset or file for sim_camera (its robot errors also move the
         evaluated torch: reached = RobotModel.reached(commanded)); None: the ideal world.
+    rig_file : str, optional
+        Rig YAML the perception and robot side use instead of the nominal rig (the
+        calibrated cell); its e_T_t must be the nominal tool (the offline program's).
     """
 
     def __init__(self, variant, run_dir, n_points=8, seed=2, magnitudes=None,
                  camera_binning=2, composed=False, overrides=None, echo=False, log=print,
-                 start_at='teach', world=None):
+                 start_at='teach', world=None, rig_file=None):
         if variant not in ('sim_egm', 'sim_twist'):
             raise ValueError(f'SimRun runs sim_egm or sim_twist, not {variant!r}')
         self.variant, self.run_dir, self.seed = variant, os.path.abspath(run_dir), seed
@@ -107,6 +123,9 @@ class SimRun:
         self.path = demo_path(n_points)
         self.path.world_T_pipe = self.scenario.world_T_pipe_nominal
         self.e_T_t = self.scenario.rig_nominal.e_T_t
+        self.rig_file = rig_file
+        # the rig the perception and robot side believe (nominal or calibrated)
+        self.rig_used = load_rig(rig_file) if rig_file else self.scenario.rig_nominal
         self.olp = [evaluation.flange_target(self.path.world_T_pipe, p.pipe_T_t, self.e_T_t)
                     for p in self.path]
         self.log = log
@@ -143,7 +162,8 @@ class SimRun:
         from slvs_msgs.msg import ServoFeatures
         start = self.exact_pose(0) if self.start_at == 'teach' else self.olp[0]
         self.specs = bringup.node_specs(self.variant, overrides=merge_overrides(
-            graph_overrides(self.scenario, self.run_dir, start, self.seed), self._overrides))
+            graph_overrides(self.scenario, self.run_dir, start, self.seed, self.rig_file),
+            self._overrides))
         self.supervisor = Supervisor(self.specs, os.path.join(self.run_dir, 'graph'),
                                      **self._sup_args)
         self.supervisor.start()
@@ -234,6 +254,21 @@ class SimRun:
         return self.servo.teach(ServoFeatures(x_o=s[0], y_s=s[1], z_o=s[2], u=s[3], w=s[4],
                                               valid=True))
 
+    def use_rig_file(self, rig_file):
+        """Let the perception and robot side use the rig YAML `rig_file` (before `start`)."""
+        self.rig_file = os.path.abspath(rig_file)
+        self.rig_used = load_rig(self.rig_file)
+
+    def model_desired(self, k, rig=None):
+        """Model s* (5,) of point k: slvs_servo.desired from `rig` (default `rig_used`).
+
+        The camera pose that puts the torch at the path point's pipe_T_t given the rig's
+        hand-eye e_T_c and tool e_T_t, seen as features (no image involved).
+        """
+        from slvs_servo.desired import desired_features_for_rig
+        return desired_features_for_rig(self.rig_used if rig is None else rig,
+                                        self.path[k].pipe_T_t)
+
     def make_cell(self):
         """The cell of the variant and a trajectory pose source for the plots."""
         node = self.peer.node
@@ -247,11 +282,27 @@ class SimRun:
         return (SimCameraCell(node, self.scenario.rig_true.e_T_c),
                 PoseTracker(node, 'sim/camera_pose', True))
 
-    def optimizer(self, store, out=print, **kwargs):
-        """A PathOptimizer on this graph; its progress lines go to `out(text)`."""
+    def optimizer(self, store, out=print, desired='taught', **kwargs):
+        """A PathOptimizer on this graph; its progress lines go to `out(text)`.
+
+        `desired`: 'taught' servos every point to the taught s*; 'model' to
+        `model_desired(k)` of each point k.
+        """
+        if desired not in ('taught', 'model'):
+            raise ValueError(f"desired must be 'taught' or 'model', not {desired!r}")
         cell, traj = self.make_cell()
-        return PathOptimizer(self.path, self.e_T_t, cell, self.servo, store, trajectory=traj,
-                             log=callback_logger(out), **kwargs)
+        cls = PathOptimizer if desired == 'taught' else _ModelDesiredOptimizer
+        opt = cls(self.path, self.e_T_t, cell, self.servo, store, trajectory=traj,
+                  log=callback_logger(out), **kwargs)
+        if desired == 'model':
+            opt.desired_of = self._desired_msg
+        return opt
+
+    def _desired_msg(self, k):
+        from slvs_msgs.msg import ServoFeatures
+        s = self.model_desired(k)
+        return ServoFeatures(x_o=float(s[0]), y_s=float(s[1]), z_o=float(s[2]),
+                             u=float(s[3]), w=float(s[4]), valid=True)
 
     def evaluate(self, results):
         """Rows and summary of the paper's measures: OLP vs the stored corrected poses."""

@@ -1,0 +1,74 @@
+"""The demo's `--desired model [--calibrate]` plumbing, without starting a graph.
+
+Plain pytest: SimRun is only constructed (no node, no DDS participant).
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from slvs_bringup import demo
+from slvs_bringup.simrun import SimRun
+from slvs_phase.calibration import save_rig
+from slvs_phase.features import features_from_pose
+from slvs_phase.geometry import invert_pose
+
+
+@pytest.fixture(scope='module')
+def sim(tmp_path_factory):
+    return SimRun('sim_twist', str(tmp_path_factory.mktemp('demo') / 'run'), 4, seed=2)
+
+
+def test_parser_defaults_keep_the_taught_route():
+    ns = demo.build_parser().parse_args([])
+    assert ns.desired == 'taught' and not ns.calibrate
+    ns = demo.build_parser().parse_args(['--desired', 'model', '--calibrate', '--points', '3'])
+    assert ns.desired == 'model' and ns.calibrate and ns.points == 3
+
+
+def test_calibrate_needs_the_model_route(capsys):
+    assert demo.main(['--calibrate']) == 2
+    assert '--desired model' in capsys.readouterr().err
+
+
+def test_model_desired_from_the_true_rig_is_what_the_camera_sees(sim):
+    """With the true rig, s* of point k is what the camera sees with the torch at point k.
+
+    The features of the true pipe in the camera when the true torch is exactly at point k
+    (the taught s* without extraction errors).
+    """
+    sc = sim.scenario
+    for k in range(len(sim.path)):
+        world_T_c = sim.exact_pose(k) @ sc.rig_true.e_T_c     # sim_twist: no robot errors
+        seen = features_from_pose(invert_pose(world_T_c) @ sc.world_T_pipe_true)
+        np.testing.assert_allclose(sim.model_desired(k, sc.rig_true), seen, atol=1e-12)
+
+
+def test_model_desired_uses_the_rig_file(sim, tmp_path):
+    s_nominal = sim.model_desired(0)
+    np.testing.assert_array_equal(s_nominal, sim.model_desired(0, sim.scenario.rig_nominal))
+    # a rig whose hand-eye is the true one changes s* by the hand-eye error
+    rig = replace(sim.scenario.rig_nominal, e_T_c=sim.scenario.rig_true.e_T_c)
+    f = tmp_path / 'rig.yaml'
+    save_rig(rig, str(f))
+    other = SimRun('sim_twist', str(tmp_path / 'run'), 4, seed=2)
+    other.use_rig_file(str(f))
+    np.testing.assert_allclose(other.model_desired(0), other.model_desired(0, rig), atol=1e-12)
+    assert np.max(np.abs(other.model_desired(0)[:3] - s_nominal[:3])) > 1e-4
+
+
+def test_optimizer_route_is_checked(sim):
+    with pytest.raises(ValueError, match='taught'):
+        sim.optimizer(None, desired='learned')
+
+
+def test_rig_errors_of_the_truth_are_zero(sim):
+    e = demo.rig_errors(sim.scenario.rig_true, sim.scenario.rig_true)
+    assert max(e.values()) < 1e-9
+    n = demo.rig_errors(sim.scenario.rig_nominal, sim.scenario.rig_true)
+    # the injected errors (slvs_bringup.evaluation.ErrorMagnitudes defaults)
+    assert n['camera_focal_pct'] == pytest.approx(0.5 / 0.995, rel=1e-6) or \
+        n['camera_focal_pct'] == pytest.approx(0.5 / 1.005, rel=1e-6)
+    assert n['camera_pp_px'] == pytest.approx(2.0, rel=1e-9)
+    assert n['e_T_c_mm'] == pytest.approx(1.0, rel=1e-9)
+    assert n['e_T_c_deg'] == pytest.approx(0.5, rel=1e-6)
