@@ -40,7 +40,7 @@ from slvs_bringup.path_optimizer import write_corrected_path
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_phase import atomic
-from slvs_phase.calibration import load_rig
+from slvs_phase.calibration import load_rig, save_rig
 from slvs_phase.geometry import invert_pose, rotation_log
 
 
@@ -74,6 +74,39 @@ def rig_errors(rig, truth):
         mm, deg = _pose_error(getattr(rig, name), getattr(truth, name))
         out[f'{name}_mm'], out[f'{name}_deg'] = mm, deg
     return out
+
+
+def projector_distortion_shift_px(intr):
+    """Largest shift (px) the distortion coefficients of `intr` cause over its image."""
+    import cv2
+    u, v = np.meshgrid(np.linspace(0, intr.width - 1, 33), np.linspace(0, intr.height - 1, 27))
+    xy = np.column_stack([(u.ravel() - intr.cx) / intr.fx, (v.ravel() - intr.cy) / intr.fy])
+    P = np.column_stack([xy, np.ones(len(xy))])
+    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1]], float)
+    zero = np.zeros(3)
+    a = cv2.projectPoints(P, zero, zero, K, np.asarray(intr.dist, float))[0]
+    b = cv2.projectPoints(P, zero, zero, K, np.zeros(5))[0]
+    return float(np.max(np.linalg.norm((a - b).reshape(-1, 2), axis=1)))
+
+
+def perception_rig_file(folder, out=print):
+    """The calibrated rig for the graph: `folder`/rig_perception.yaml (written atomically).
+
+    The feature extractor models no projector distortion (slvs_phase.triangulation); the
+    fitted projector coefficients are dropped and the largest shift that costs is printed
+    (the simulated projector has none: the fit's coefficients are noise).
+    """
+    rig = load_rig(os.path.join(folder, 'rig.yaml'))
+    path = os.path.join(folder, 'rig_perception.yaml')
+    if rig.projector.has_distortion:
+        shift = projector_distortion_shift_px(rig.projector)
+        out(f'the feature extractor models no projector distortion: the calibrated '
+            f'coefficients {np.round(rig.projector.dist, 6).tolist()} (at most {shift:.3f} '
+            f'projector px over its image) are dropped for the graph')
+        rig = replace(rig, projector=replace(rig.projector, dist=np.zeros_like(
+            rig.projector.dist)))
+    save_rig(rig, path)
+    return path
 
 
 def calibrate_cell(sim, folder, out=print):
@@ -127,8 +160,9 @@ def format_calibration(figures):
             f"{figures['projector_rms_px']:.3f} px, hand-eye {figures['hand_eye_rms_px']:.3f} px"
             f" ({figures['rig_views']} rig views, {figures['hand_eye_views']} robot poses)",
             'calibrated vs true: ' + row(figures['calibrated_vs_true']),
-            'nominal vs true:    ' + row(figures['nominal_vs_true']),
-            'e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
+            'nominal vs true:    ' + row(figures['nominal_vs_true'])] + \
+        (['e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
+         if figures['calibrated_vs_true']['e_T_t_mm'] > 0 else [])
 
 
 def run_demo(ns, out=print):
@@ -175,7 +209,7 @@ def run_demo(ns, out=print):
         calibration = calibrate_cell(sim, cal_dir, out)
         for line in format_calibration(calibration):
             out(line)
-        sim.use_rig_file(os.path.join(cal_dir, 'rig.yaml'))
+        sim.use_rig_file(perception_rig_file(cal_dir, out))
     if model:
         out(f'desired features from the model, {"calibrated" if calibrated else "nominal"} '
             'rig: s* of point 1 = [' + ', '.join(f'{v:.5f}' for v in sim.model_desired(0))
@@ -194,8 +228,10 @@ def run_demo(ns, out=print):
                     f.write(f'{s.x_o!r} {s.y_s!r} {s.z_o!r} {s.u!r} {s.w!r}\n')
                 out(f'  s* = [{s.x_o:.5f}, {s.y_s:.5f}, {s.z_o:.5f}, {s.u:.5f}, {s.w:.5f}]')
             t0 = time.monotonic()
-            (sim.optimizer(store, out=out, desired='model') if model
-             else sim.optimizer(store, out=out)).run()
+            st = getattr(ns, 'servo_timeout', None)
+            timeout = {} if st is None else {'servo_timeout': st}
+            (sim.optimizer(store, out=out, desired='model', **timeout) if model
+             else sim.optimizer(store, out=out, **timeout)).run()
             out(f'path done in {time.monotonic() - t0:.1f} s')
             if sim.supervisor.poll():
                 raise CellError(f'node(s) died during the run: {sim.supervisor.dead}')
@@ -259,6 +295,8 @@ def build_parser():
     p.add_argument('--tcp-calibrated', action='store_true',
                    help='the TCP e_T_t is known (no tool error injected; the calibration '
                    'workflow does not calibrate the TCP)')
+    p.add_argument('--servo-timeout', type=float, default=None,
+                   help='s a point may servo (default: the path optimizer\'s 300 s)')
     p.add_argument('--out', default=None, help='report folder (default reports/demo)')
     p.add_argument('--restart', action='store_true', help='discard an earlier run')
     p.add_argument('--verbose', action='store_true', help="show the nodes' output")

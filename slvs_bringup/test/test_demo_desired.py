@@ -24,6 +24,20 @@ def test_parser_defaults_keep_the_taught_route():
     assert ns.desired == 'taught' and not ns.calibrate
     ns = demo.build_parser().parse_args(['--desired', 'model', '--calibrate', '--points', '3'])
     assert ns.desired == 'model' and ns.calibrate and ns.points == 3
+    assert ns.servo_timeout is None and not ns.tcp_calibrated
+
+
+def test_projector_distortion_shift():
+    from slvs_phase.calibration import default_rig
+    p = default_rig(2).projector
+    assert demo.projector_distortion_shift_px(p) == 0.0
+    p.dist = np.array([1e-4, 0.0, 0.0, 0.0, 0.0])
+    # k1 r^2 at the image corner farthest from the principal point, px
+    corners = [(x, y) for x in (0, p.width - 1) for y in (0, p.height - 1)]
+    r2 = max(((x - p.cx) / p.fx) ** 2 + ((y - p.cy) / p.fy) ** 2 for x, y in corners)
+    expect = max(1e-4 * r2 * np.hypot(x - p.cx, y - p.cy) for x, y in corners
+                 if ((x - p.cx) / p.fx) ** 2 + ((y - p.cy) / p.fy) ** 2 == r2)
+    assert demo.projector_distortion_shift_px(p) == pytest.approx(expect, rel=1e-6)
 
 
 def test_calibrate_needs_the_model_route(capsys):
