@@ -296,7 +296,7 @@ def build_parser():
                    help='the TCP e_T_t is known (no tool error injected; the calibration '
                    'workflow does not calibrate the TCP)')
     p.add_argument('--servo-timeout', type=float, default=None,
-                   help='s a point may servo (default: the path optimizer\'s 300 s)')
+                   help='seconds a point may servo (default 300, as PathOptimizer)')
     p.add_argument('--out', default=None, help='report folder (default reports/demo)')
     p.add_argument('--restart', action='store_true', help='discard an earlier run')
     p.add_argument('--verbose', action='store_true', help="show the nodes' output")
