@@ -221,7 +221,11 @@ def run_demo(ns, out=print):
             if resume and not model:
                 with open(taught_file) as f:
                     sim.teach_features([float(v) for v in f.read().split()])
-            elif not model:
+            elif model:
+                # the decoder compiles its kernels on first use (teach's warm-up capture)
+                out('warming the graph up (one capture) ...')
+                sim.capture_features()
+            else:
                 out('teaching s* at the exact torch pose of the first point ...')
                 s = sim.teach()
                 with open(taught_file, 'w') as f:
