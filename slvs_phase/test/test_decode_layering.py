@@ -1,8 +1,8 @@
 """The decoder's modules import downwards only: kernels and reference never import callers.
 
 Layers, bottom first: patterns, parallel, parameters -> decode_layout -> decode_numpy,
-decode_kernels -> decode -> decode_sequence -> nodes. Read from the sources (ast), so
-nothing is imported.
+decode_kernels -> decode -> hdr (the fusion of decoded exposures) -> decode_sequence ->
+nodes. Read from the sources (ast), so nothing is imported.
 """
 
 import ast
@@ -18,7 +18,8 @@ ALLOWED = {
     'decode_numpy': {'decode_layout'},
     'decode_kernels': {'decode_layout', 'parallel', 'patterns'},
     'decode': {'decode_layout', 'decode_numpy', 'decode_kernels', 'parameters'},
-    'decode_sequence': {'decode', 'parameters', 'patterns'},
+    'hdr': {'decode'},
+    'decode_sequence': {'decode', 'hdr', 'parameters', 'patterns'},
     'warmup': set(),
 }
 
