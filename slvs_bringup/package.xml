@@ -19,6 +19,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- pip-only: rosdep pip keys (python3-<name>-pip); the bootstrap installs them into the venv -->
   <exec_depend>python3-rosbags-pip</exec_depend>

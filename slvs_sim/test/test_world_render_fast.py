@@ -31,9 +31,12 @@ def pair():
     ps = default_pattern_set()
     new = Renderer(rig, w.apply_to_scene(PipeScene()), ps, noise=w.noise,
                    radiometry=w.radiometry, optics=w.optics)
+    optics = dict(vars(w.optics))
+    # the frozen slow renderer predates the rook sub-ray pattern: compared with it off
+    assert not optics.pop('subsample_rooks', False)
     old = ref.Renderer(rig, w.apply_to_scene(PipeScene()), ps, noise=ref.Noise(),
                        radiometry=ref.Radiometry(**vars(w.radiometry)),
-                       optics=ref.Optics(**vars(w.optics)))
+                       optics=ref.Optics(**optics))
     return new, old
 
 
