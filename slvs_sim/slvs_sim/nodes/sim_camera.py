@@ -198,6 +198,7 @@ class SimCamera(Node):
         self._queue = deque()
         self._queue_cond = threading.Condition()
         self._stopping = False
+        self._publish_lock = threading.Lock()
         self._sequence_pose = {}            # sequence_id -> pose of its first request
         self._geometry_cache = deque(maxlen=2)
         self._warned = set()
@@ -385,16 +386,22 @@ class SimCamera(Node):
             msg.header.stamp = stamp
             msg.header.frame_id = self._rig.camera_frame
             array_to_image(img, header=msg.header, msg=msg)
-            try:
-                self._image_pub.publish(msg)
-            except Exception as exc:           # the context may be shutting down
-                if not self._stopping:
+            # under the publish lock: once destroy_node holds it, no publish starts (a
+            # publisher destroyed under a publish in flight crashed the process, SIGSEGV)
+            with self._publish_lock:
+                if self._stopping:
+                    return
+                try:
+                    self._image_pub.publish(msg)
+                except Exception as exc:           # the context may be shutting down
                     self.get_logger().warning(f'image publish failed: {exc}')
 
     def destroy_node(self):
         with self._queue_cond:
             self._stopping = True
             self._queue_cond.notify_all()
+        with self._publish_lock:
+            pass                       # a publish in flight ends; none starts after this
         self._worker.join(5.0)
         return super().destroy_node()
 
