@@ -442,6 +442,7 @@ class ExtractorInputs(Target):
         The map of a single offer can be dropped without fault: a drop-oldest queue behind
         a burst, or camera_info not yet taken after a restart.
         """
+        from slvs_bringup.testing import WaitTimeout
         self._publish_infos()
         deadline = time.monotonic() + self.check_timeout
         n = len(self.feats.messages)
@@ -457,7 +458,7 @@ class ExtractorInputs(Target):
                                         start=n)
                 self.why = f'features after {attempt} offer(s)'
                 return bool(m.valid)
-            except Exception:
+            except WaitTimeout:
                 continue
         self.why = f'no features for {attempt} offers in {self.check_timeout} s'
         return False
