@@ -113,13 +113,15 @@ fi
 # clears the kernels' cache before the warm-up.
 deps_hash=$(cd "$ROOT/slvs_phase/slvs_phase" && cat decode_layout.py parallel.py warmup.py |
             sha256sum | cut -c1-32)
-kernel_hash=$(cd "$ROOT/slvs_phase/slvs_phase" && cat ./*kernels*.py | sha256sum | cut -c1-32)
+kernel_hash=$(cd "$ROOT" && cat slvs_phase/slvs_phase/*kernels*.py slvs_sim/slvs_sim/*kernels*.py |
+              sha256sum | cut -c1-32)
 kernel_hash=$kernel_hash-$deps_hash
 if [ "$(cat "$VENV/.slvs-kernels" 2>/dev/null)" != "$kernel_hash" ]; then
     if [ "$(cut -d- -f2 "$VENV/.slvs-kernels" 2>/dev/null)" != "$deps_hash" ]; then
-        rm -f "$ROOT"/slvs_phase/slvs_phase/__pycache__/*kernels*.nb[ic]
+        rm -f "$ROOT"/slvs_phase/slvs_phase/__pycache__/*kernels*.nb[ic] \
+              "$ROOT"/slvs_sim/slvs_sim/__pycache__/*kernels*.nb[ic]
     fi
-    say "compiling the numba kernels (decoder, feature extraction)"
+    say "compiling the numba kernels (decoder, feature extraction, renderer)"
     if ! bash -c "source '$ROOT/scripts/env.sh' >/dev/null && python -m slvs_phase.warmup"; then
         echo "bootstrap: compiling the numba kernels failed" >&2
         exit 1

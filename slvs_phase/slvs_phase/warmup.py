@@ -11,8 +11,10 @@ import importlib
 import sys
 import time
 
-#: the kernel modules of slvs_phase, each with a `warm_up()` of its own
-KERNEL_MODULES = ('slvs_phase.decode_kernels', 'slvs_phase.extraction_kernels')
+#: the kernel modules of the project, each with a `warm_up()` of its own (slvs_sim's
+#: renderer kernels too: named, not imported, so slvs_phase does not depend on slvs_sim)
+KERNEL_MODULES = ('slvs_phase.decode_kernels', 'slvs_phase.extraction_kernels',
+                  'slvs_sim.render_kernels')
 
 
 def warm_up(modules=KERNEL_MODULES, log=None):

@@ -35,6 +35,7 @@ from slvs_phase.calibration import Rig
 from slvs_phase.parameters import param
 from slvs_phase.patterns import Pattern, PatternSet
 
+from . import render_kernels as _k
 from .scene import PipeScene
 
 
@@ -319,12 +320,17 @@ def standard_normal(rng, shape):
     The table holds the normal quantiles at (k + 0.5) / 65536, k = 0 .. 65535, so the draws
     have the exact distribution up to a 1e-4 sigma rounding and |z| <= 4.33.
     """
+    n = int(np.prod(shape))
+    raw = rng.bit_generator.random_raw((n + 3) // 4)
+    return _normal_table()[raw.view(np.uint16)[:n]].reshape(shape)
+
+
+def _normal_table():
+    """The 65536 normal quantiles of `standard_normal`, float32 (built once)."""
     global _NORMAL_TABLE
     if _NORMAL_TABLE is None:
         _NORMAL_TABLE = ndtri((np.arange(65536) + 0.5) / 65536).astype(np.float32)
-    n = int(np.prod(shape))
-    raw = rng.bit_generator.random_raw((n + 3) // 4)
-    return _NORMAL_TABLE[raw.view(np.uint16)[:n]].reshape(shape)
+    return _NORMAL_TABLE
 
 
 def _distort(x, y, dist):
@@ -761,12 +767,8 @@ class Renderer:
                 n = (1 << rad.compensation_bits) - 1
                 q = np.float32(n)
                 k = np.round(np.power(v, np.float32(1.0 / rad.gamma)) * q).astype(np.intp)
-                table = self._gamma_table
-                if table is None:
-                    table = np.power(np.arange(n + 1, dtype=np.float32) / q,
-                                     np.float32(rad.gamma))
-                    self._gamma_table = table
-                return table[k]
+                return np.power(np.arange(n + 1, dtype=np.float32) / q,
+                                np.float32(rad.gamma))[k]
             v = np.power(v, np.float32(rad.gamma))
         return v
 
@@ -800,6 +802,10 @@ class Renderer:
         if geom.shape != self.shape:
             raise ValueError(f'geometry of shape {geom.shape} does not belong to this '
                              f'renderer ({self.shape})')
+        return self._signal(geom, pattern, time_s)
+
+    def _signal(self, geom, pattern, time_s, defocus=True):
+        """`signal`, the defocus left out when `defocus` is False (frame fuses it)."""
         rad = self.radiometry
         base = geom._cache.get('ambient32')
         if base is None:
@@ -812,30 +818,69 @@ class Renderer:
         else:
             sig = base.copy()
         flat = sig.reshape(-1)
-        flat[geom.lit_index] += geom._shade_lit * self._pattern_values(
-            geom, pattern.period_px, pattern.phase_shift)
+        emit = self._emit_args(pattern.phase_shift)
+        c, s = self._kernel_cos_sin(geom, 'cs', geom._U_lit, pattern, emit)
+        _k.add_lit(flat, geom.lit_index, geom._shade_lit, c, s, *emit)
         edges = geom._cache.get('edges')
         if edges is not None:
             fl, lit_sub, U_sub, shade_sub, amb_px, S = edges
-            key = ('edge_cs', float(pattern.period_px))
-            cs = geom._cache.get(key)
-            if cs is None:
-                cs = self._cos_sin(U_sub, pattern.period_px)
-                geom._cache[key] = cs
-            acc = np.zeros(fl.size * S, dtype=np.float32)
-            acc[lit_sub] = shade_sub * self._emit(cs, pattern.phase_shift)
-            flat[fl] = acc.reshape(-1, S).mean(1) + amb_px * np.float32(amb_k)
-        if self.optics.aperture_m > 0.0:
+            c, s = self._kernel_cos_sin(geom, 'edge_cs', U_sub, pattern, emit)
+            _k.set_edges(flat, fl, lit_sub, shade_sub, c, s, amb_px, np.float32(amb_k), S,
+                         *emit)
+        if defocus and self.optics.aperture_m > 0.0:
             sig = self._defocus(geom, sig)
         return sig
+
+    def _cached_cos_sin(self, geom, name, x, period_px):
+        key = (name, float(period_px))
+        cs = geom._cache.get(key)
+        if cs is None:
+            cs = self._cos_sin(x, period_px)
+            geom._cache[key] = cs
+        return cs
+
+    def _emit_args(self, phase_shift):
+        """The pattern scalars and tables of render_kernels._emit (float32)."""
+        rad = self.radiometry
+        A, B = self.pattern_set.amplitude_offset, self.pattern_set.amplitude
+        f32 = np.float32
+        q = f32((1 << rad.projector_bits) - 1) if rad.projector_bits else f32(0.0)
+        thresholds = table = np.zeros(1, np.float32)
+        start = np.zeros(1, np.int32)
+        if rad.gamma == 1.0:
+            mode = _k.EMIT_LINEAR
+        elif rad.gamma_compensation:
+            mode = _k.EMIT_TABLE
+            if self._gamma_table is None:
+                n = (1 << rad.compensation_bits) - 1
+                # the same float32 power of the same float32 level as `_emit`
+                thresholds = _k.compensation_thresholds(rad.gamma, rad.compensation_bits)
+                self._gamma_table = (
+                    np.power(np.arange(n + 1, dtype=np.float32) / f32(n), f32(rad.gamma)),
+                    thresholds, _k.level_starts(thresholds))
+            table, thresholds, start = self._gamma_table
+        else:
+            mode = _k.EMIT_GIVEN
+        return (f32(B * math.cos(phase_shift)), f32(B * math.sin(phase_shift)), f32(A), q,
+                mode, thresholds, start, table)
+
+    def _kernel_cos_sin(self, geom, name, x, pattern, emit):
+        """(c, s) for the kernels: cos / sin of the phase, or (emitted light, -) in numpy."""
+        cs = self._cached_cos_sin(geom, name, x, pattern.period_px)
+        if emit[4] == _k.EMIT_GIVEN:
+            return self._emit(cs, pattern.phase_shift), cs[1]
+        return cs
 
     def _defocus_mix(self, geom):
         """Blur levels and per-pixel weights of the defocus, once per geometry (cached).
 
         Returns (levels, weights) as the reference mix (`_reference_defocus`) uses them, and
-        the plan of the fast route: the weight of level 0 (float32 (H, W) or None) and, per
+        the plan of the fast route: the weight of level 0 (float32 (H, W) or None); per
         blurred level, (sigma px, crop slices of the input, slices of the output inside the
-        crop, the level's weights over the output box, float32).
+        crop, the level's weights over the output box, float32); the per-pixel form the
+        kernels read (lower level int8, its weight and the next level's, float32, flat;
+        per level the offset of its blurred crop in one buffer, the crop's origin and width;
+        the buffer's size).
         """
         plan = geom._cache.get('defocus')
         if plan is not None:
@@ -882,7 +927,26 @@ class Renderer:
                             (slice(r0 - i0, r1 - i0), slice(c0 - j0, c1 - j0)),
                             (slice(r0, r1), slice(c0, c1)),
                             np.ascontiguousarray(wj[r0:r1, c0:c1])))
-        plan = (levels, weights, w0, blurred)
+        # per pixel: the lower level and the two weights (zero where a level is not used),
+        # and where each blurred level's crop sits in one flat buffer
+        lo8 = lo.astype(np.int8).ravel()
+        wl = np.zeros(H * W, np.float32)
+        wh = np.zeros(H * W, np.float32)
+        for j, wj in enumerate(weights):
+            f = wj.ravel()
+            wl[lo8 == j] = f[lo8 == j]
+            wh[lo8 + 1 == j] = f[lo8 + 1 == j]
+        L = len(levels)
+        off, i0s, j0s, cws = (np.zeros(L, np.int64) for _ in range(4))
+        total = 0
+        for s_px, crop, _, _, _ in blurred:
+            j = levels.index(s_px)
+            i0s[j], j0s[j] = crop[0].start, crop[1].start
+            cws[j] = crop[1].stop - crop[1].start
+            off[j] = total
+            total += (crop[0].stop - crop[0].start) * cws[j]
+        mix = (lo8, wl, wh, off, i0s, j0s, cws, total)
+        plan = (levels, weights, w0, blurred, mix)
         geom._cache['defocus'] = plan
         return plan
 
@@ -893,20 +957,36 @@ class Renderer:
         levels by increasing sigma), each level blurred only over the box where it has
         weight (plus its kernel radius).
         """
-        _, _, w0, blurred = self._defocus_mix(geom)
-        out = np.zeros_like(sig) if w0 is None else w0 * sig
-        for s_px, crop, inner, box, wj in blurred:
-            b = cv2.GaussianBlur(sig[crop], (0, 0), s_px, borderType=cv2.BORDER_REPLICATE)
-            o = out[box]
-            o += wj * b[inner]
+        out = np.empty_like(sig)
+        _k.mix_levels(sig.reshape(-1), *self._blur_levels(geom, sig), out.reshape(-1))
         return out
+
+    def _blur_levels(self, geom, sig):
+        """Blur each level's crop of `sig` into the geometry's buffer.
+
+        Returns the arguments of render_kernels.mix_levels / mix_expose between the image
+        and the rest.
+        """
+        levels, _, _, blurred, (lo8, wl, wh, off, i0s, j0s, cws, total) = \
+            self._defocus_mix(geom)
+        buf = geom._cache.get('defocus_buffer')
+        if buf is None:
+            buf = np.empty(max(total, 1), np.float32)
+            geom._cache['defocus_buffer'] = buf
+        for s_px, crop, _, _, _ in blurred:
+            j = levels.index(s_px)
+            h, w = crop[0].stop - crop[0].start, crop[1].stop - crop[1].start
+            cv2.GaussianBlur(sig[crop], (0, 0), s_px,
+                             dst=buf[off[j]:off[j] + h * w].reshape(h, w),
+                             borderType=cv2.BORDER_REPLICATE)
+        return sig.shape[1], lo8, wl, wh, buf, off, i0s, j0s, cws
 
     def _reference_defocus(self, geom, sig):
         """The whole-image form of `_defocus` (every level blurred over the whole image).
 
         Kept as the reference of slvs_sim/test/test_world_render_fast.py.
         """
-        levels, weights, _, _ = self._defocus_mix(geom)
+        levels, weights = self._defocus_mix(geom)[:2]
         out = np.zeros_like(sig)
         for s_px, wj in zip(levels, weights):
             if not wj.any():
@@ -939,23 +1019,34 @@ class Renderer:
         """
         if not (math.isfinite(light_scale) and light_scale >= 0):
             raise ValueError(f'light_scale must be a finite factor >= 0, got {light_scale!r}')
-        sig = self.signal(geom, pattern, time_s)
-        if light_scale != 1.0:
-            sig *= np.float32(light_scale)
+        if not isinstance(pattern, Pattern):
+            raise TypeError(f'pattern must be a slvs_phase.patterns.Pattern, got {type(pattern)}')
+        if geom.shape != self.shape:
+            raise ValueError(f'geometry of shape {geom.shape} does not belong to this '
+                             f'renderer ({self.shape})')
+        sig = self._signal(geom, pattern, time_s, defocus=False)
         rad, noise = self.radiometry, self.noise
         scale = np.float32(rad.full_scale / 255.0)
-        if noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0):
+        noise_on = noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0)
+        n = sig.size
+        if noise_on:
             if rng is None:
                 rng = np.random.default_rng()
-            var = sig * np.float32(rad.gain * noise.shot_factor)
-            var += np.float32(noise.read_noise_dn ** 2)
-            np.sqrt(var, out=var)
-            var *= standard_normal(rng, sig.shape)
-            sig += var
-        sig += np.float32(rad.black_level_dn + 0.5 / scale)
-        sig *= scale
-        np.clip(sig, 0.0, rad.full_scale, out=sig)
-        return np.floor(sig, out=sig).astype(rad.dtype)
+            raw = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)
+            shot_k = np.float32(rad.gain * noise.shot_factor)
+            read2 = np.float32(noise.read_noise_dn ** 2)
+        else:
+            raw, shot_k, read2 = np.zeros(1, np.uint16), np.float32(0.0), np.float32(0.0)
+        out = np.empty(sig.shape, dtype=rad.dtype)
+        camera = (np.float32(light_scale), light_scale != 1.0, noise_on, raw, _normal_table(),
+                  shot_k, read2, np.float32(rad.black_level_dn + 0.5 / scale), scale,
+                  np.float32(rad.full_scale), out.reshape(-1))
+        if self.optics.aperture_m > 0.0:
+            # the defocus mix and the camera in one pass
+            _k.mix_expose(sig.reshape(-1), *self._blur_levels(geom, sig), *camera)
+        else:
+            _k.expose(sig.reshape(-1), *camera)
+        return out
 
     def frames(self, geom, rng=None, start_time=0.0):
         """The image stack of the whole pattern set, (count, H, W) uint8 / uint16.

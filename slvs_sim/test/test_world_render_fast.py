@@ -58,3 +58,31 @@ def test_fast_realistic_render_matches_the_slow_one(pair, s, roll):
     diff = np.abs(fn.astype(np.int32) - fo)
     assert diff.max() <= 1
     assert np.mean(diff == 0) >= 0.999
+
+
+@pytest.mark.parametrize('gamma, bits', [(2.2, 8), (1.8, 10), (2.6, 6)])
+def test_compensation_levels_by_thresholds_are_numpys_power(gamma, bits):
+    """The kernels' table level (thresholds, no power) is numpy's float32 level exactly.
+
+    Checked on every float32 within 256 ulps of each threshold (where the level steps) and
+    on 10^6 uniform values in [0, 1].
+    """
+    from slvs_sim import render_kernels as K
+    thr = K.compensation_thresholds(gamma, bits)
+    start = K.level_starts(thr)
+    near = (thr.view(np.uint32)[:, None].astype(np.int64) + np.arange(-256, 257)[None])
+    near = np.clip(near, 0, np.float32(1.0).view(np.uint32)).astype(np.uint32)
+    v = np.concatenate([near.view(np.float32).ravel(),
+                        np.random.default_rng(3).uniform(0, 1, 10 ** 6).astype(np.float32),
+                        np.float32([0.0, 1.0])])
+    q = np.float32((1 << bits) - 1)
+    want = np.round(np.power(v, np.float32(1.0 / gamma)) * q).astype(np.int64)
+    np.testing.assert_array_equal(np.searchsorted(thr, v, side='right'), want)
+    # and the kernel's bin start + scan (through add_lit with a table of level numbers)
+    table = np.arange(thr.size + 1, dtype=np.float32)
+    sig = np.zeros(v.size, np.float32)
+    one = np.ones(v.size, np.float32)
+    K.add_lit(sig, np.arange(v.size, dtype=np.int64), one, v, np.zeros_like(v),
+              np.float32(1.0), np.float32(0.0), np.float32(0.0), np.float32(0.0),
+              K.EMIT_TABLE, thr, start, table)
+    np.testing.assert_array_equal(sig.astype(np.int64), want)
