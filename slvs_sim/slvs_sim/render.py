@@ -36,7 +36,7 @@ from slvs_phase.parameters import param
 from slvs_phase.patterns import Pattern, PatternSet
 
 from . import render_kernels as _k
-from .scene import PipeScene
+from .scene import ALBEDO_STEP, PipeScene
 
 
 @dataclass(frozen=True)
@@ -478,50 +478,36 @@ class Renderer:
         else:
             idx, t, (x, y, z), (nx, ny, nz), in_groove, on_pipe = self._hit_imperfect(o, d)
 
-        # projector: centre, visibility (facing), projection, shading
+        # projector: centre, visibility (facing), projection, shading (one pass per hit,
+        # render_kernels.shade_hits)
         pipe_T_p = pipe_T_c @ self.c_T_p
-        cp = pipe_T_p[:3, 3]
-        lx, ly, lz = cp[0] - x, cp[1] - y, cp[2] - z
-        dist = np.sqrt(lx * lx + ly * ly + lz * lz)
-        cos_i = (nx * lx + ny * ly + nz * lz) / dist
         p_T_pipe = np.linalg.inv(pipe_T_p)
-        Pr, Pt = p_T_pipe[:3, :3], p_T_pipe[:3, 3]
-        X = Pr[0, 0] * x + Pr[0, 1] * y + Pr[0, 2] * z + Pt[0]
-        Y = Pr[1, 0] * x + Pr[1, 1] * y + Pr[1, 2] * z + Pt[1]
-        Z = Pr[2, 0] * x + Pr[2, 1] * y + Pr[2, 2] * z + Pt[2]
         proj = self.rig.projector
-        with np.errstate(divide='ignore', invalid='ignore'):
-            xp, yp = X / Z, Y / Z
+        kdist = np.zeros(5)
         if proj.has_distortion:
-            xp, yp = _distort(xp, yp, proj.dist)
-        Up = proj.fx * xp + proj.cx
-        Vp = proj.fy * yp + proj.cy
-        in_fov = (Z > 0) & (Up >= -0.5) & (Up <= proj.width - 0.5) \
-            & (Vp >= -0.5) & (Vp <= proj.height - 0.5)
-        lit = on_pipe & (cos_i > 0.0) & in_fov
-
-        k = rad.gain * rad.albedo
-        falloff = (rad.reference_distance / dist) ** 2 if rad.reference_distance > 0 else 1.0
-        shade = k * rad.projector_dn * np.clip(cos_i, 0.0, None) * falloff
-        amb = k * rad.ambient_dn
+            kdist[:min(5, proj.dist.size)] = proj.dist[:5]
+        alb_on, grid, n_s, z_max = 0, np.ones((1, 1)), 1, 0.0
+        marks = np.zeros((0, 2))
         if not sc.uniform_albedo:
-            # albedo only on the surface (the maps use shade where lit, amb on the pipe)
-            on = np.flatnonzero(on_pipe)
-            alb = np.ones_like(z)
-            alb[on] = sc.albedo(np.arctan2(y[on], x[on]), z[on])
-            shade = shade * alb
-            amb = amb * alb
-        if rad.specular_weight > 0.0:
-            # the lobe only where the shading is used (lit)
-            li = np.flatnonzero(lit)
-            fl = falloff[li] if np.ndim(falloff) else falloff
-            dl = dist[li]
-            spec = np.zeros_like(shade)
-            spec[li] = k * rad.specular_weight * rad.projector_dn * fl * _ggx_lobe(
-                (nx[li], ny[li], nz[li]), (lx[li] / dl, ly[li] / dl, lz[li] / dl),
-                (o[0] - x[li], o[1] - y[li], o[2] - z[li]), rad.specular_roughness,
-                rad.fresnel_f0)
-            shade = shade + spec
+            alb_on = 1
+            marks = np.ascontiguousarray(sc._albedo_waves()[2], dtype=np.float64)
+            if sc.albedo_variation > 0.0:
+                alb_on = 2
+                sc._albedo_field(np.zeros(1), np.zeros(1))        # builds the table
+                grid, n_s, z_max = sc._albedo_grid
+        n = idx.size
+        lit = np.empty(n, dtype=bool)
+        Up, Vp, shade, amb = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        c64 = np.ascontiguousarray
+        k = rad.gain * rad.albedo
+        _k.shade_hits(
+            c64(x), c64(y), c64(z), c64(nx), c64(ny), c64(nz), c64(on_pipe), o,
+            c64(pipe_T_p[:3, 3]), c64(p_T_pipe[:3, :3]), c64(p_T_pipe[:3, 3]),
+            np.array([proj.fx, proj.fy, proj.cx, proj.cy, proj.width, proj.height], float),
+            kdist, bool(proj.has_distortion), k, rad.projector_dn, rad.ambient_dn,
+            rad.reference_distance, alb_on, grid, n_s, z_max, ALBEDO_STEP, marks, sc.radius,
+            sc.ink_width, sc.ink_albedo, rad.specular_weight, rad.specular_roughness,
+            rad.fresnel_f0, lit, Up, Vp, shade, amb)
         return {'idx': idx, 'lit': lit, 'on_pipe': on_pipe, 'in_groove': in_groove,
                 'Up': Up, 'Vp': Vp, 't': t, 'z': z, 'shade': shade, 'amb': amb}
 
@@ -569,140 +555,50 @@ class Renderer:
         deviations (fixed-point steps). The nearest valid hit wins (a pipe hit counts only
         on its own side of its end at -+ gap(theta) / 2); rays into the gap of either pipe
         that hit nothing are the groove. Not modelled: the end faces of the pipes (seen in
-        the groove) and shadows cast by one pipe or a tack onto the other.
+        the groove) and shadows cast by one pipe or a tack onto the other. One pass per ray
+        (render_kernels.hit_imperfect).
         """
         sc = self.scene
         R = sc.radius
         # only rays that meet a cylinder bounding both pipes and the tacks can hit anything
         bound = R * (1.0 + 0.5 * sc.ovality) + 0.5 * sc.high_low \
             + sc.length * math.sin(0.5 * sc.kink) + sc.tack_height + 6.0 * sc.roughness + 1e-4
-        dx, dy = d[0], d[1]
-        b = o[0] * dx + o[1] * dy
-        cand = np.flatnonzero((b * b - (dx * dx + dy * dy) * (o[0] ** 2 + o[1] ** 2 - bound ** 2)
-                               > 0.0) & (b < 0.0))
-        d = d[:, cand]
-        N = d.shape[1]
-        best = np.full(N, np.inf)
-        owner = np.zeros(N, dtype=np.int8)              # 0 none, -1 / +1 pipe A / B, 2 tack
-        P = np.zeros((3, N))
-        groove = np.zeros(N, dtype=bool)
-        gapP = np.zeros((3, N))
-        gapT = np.zeros(N)
-        parts = {}
-        for side in (-1, 1):
+        ae, be = R * (1.0 + 0.5 * sc.ovality), R * (1.0 - 0.5 * sc.ovality)
+        M, oe, Rs, cphi, sphi = np.zeros((2, 3, 3)), np.zeros((2, 3)), np.zeros((2, 3, 3)), \
+            np.zeros(2), np.zeros(2)
+        for j, side in enumerate((-1, 1)):
             Tj = sc.pipe_T_part(side)
             Rj, pj = Tj[:3, :3], Tj[:3, 3]
             phi = sc.ovality_angle if side < 0 else sc.ovality_angle_b
             c, s = math.cos(phi), math.sin(phi)
-            ae, be = R * (1.0 + 0.5 * sc.ovality), R * (1.0 - 0.5 * sc.ovality)
             # rays in the ellipse-normalised frame of the part: X / ae, Y / be
-            M = np.diag([1.0 / ae, 1.0 / be, 1.0]) @ np.array(
+            M[j] = np.diag([1.0 / ae, 1.0 / be, 1.0]) @ np.array(
                 [[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ Rj.T
-            oe = M @ (o - pj)
-            if oe[0] ** 2 + oe[1] ** 2 <= 1.0:
+            oe[j] = M[j] @ (o - pj)
+            if oe[j, 0] ** 2 + oe[j, 1] ** 2 <= 1.0:
                 raise ValueError('the camera centre is inside a pipe')
-            Dx = M[0, 0] * d[0] + M[0, 1] * d[1] + M[0, 2] * d[2]
-            Dy = M[1, 0] * d[0] + M[1, 1] * d[1] + M[1, 2] * d[2]
-            qa = Dx * Dx + Dy * Dy
-            qb = oe[0] * Dx + oe[1] * Dy
-            disc = qb * qb - qa * (oe[0] ** 2 + oe[1] ** 2 - 1.0)
-            hi = np.flatnonzero((disc > 0.0) & (qb < 0.0))
-            t = (-qb[hi] - np.sqrt(disc[hi])) / qa[hi]
-            dh = d[:, hi]
-            X = o[:, None] + t * dh
-            n = None
-            if sc.roughness > 0.0:
-                n = self._ellipse_normal(M, oe, Dx[hi], Dy[hi], t, Rj, phi, ae, be)
-                rate = np.minimum((dh * n).sum(0), -1e-6)
-                t0 = t
-                for _ in range(2):
-                    h, h_s, h_z = sc.surface_deviation(np.arctan2(X[1], X[0]), X[2])
-                    t = t0 + h / rate
-                    X = o[:, None] + t * dh
-                n = np.stack([n[0] + h_s * n[1], n[1] - h_s * n[0], n[2] - h_z])
-                n /= np.linalg.norm(n, axis=0)
-            half = np.full(t.size, 0.5 * sc.gap)
-            if sc.gap_variation > 0:
-                # gap(theta) only near the seam; cos(theta - a) from x, y without atan2
-                near = np.flatnonzero(np.abs(X[2]) < 0.5 * (sc.gap + sc.gap_variation))
-                xn, yn = X[0, near], X[1, near]
-                ca, sa = math.cos(sc.gap_angle), math.sin(sc.gap_angle)
-                half[near] = 0.5 * (sc.gap + sc.gap_variation * (xn * ca + yn * sa)
-                                    / np.hypot(xn, yn))
-            zs = side * X[2]
-            valid = (zs >= half) & (zs <= half + sc.length)
-            in_gap = np.abs(X[2]) < half
-            k = hi[in_gap]
-            gapP[:, k], gapT[k] = X[:, in_gap], t[in_gap]
-            groove[k] = True
-            take = valid & (t < best[hi])
-            k = hi[take]
-            best[k], P[:, k], owner[k] = t[take], X[:, take], side
-            parts[side] = (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take)
-        if sc.tacks:
-            dx, dy = d[0], d[1]
-            a = dx * dx + dy * dy
-            b = o[0] * dx + o[1] * dy
-            disc = b * b - a * (o[0] ** 2 + o[1] ** 2 - R * R)
-            hi = np.flatnonzero((disc > 0.0) & (b < 0.0))
-            t0 = (-b[hi] - np.sqrt(disc[hi])) / a[hi]
-            X = o[:, None] + t0 * d[:, hi]
-            # rays near a tack (its length and 6 mm of slack) go through the iteration
-            half_z = 0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap + 0.003
-            near = np.flatnonzero(np.abs(X[2]) < half_z)
-            th = np.arctan2(X[1, near], X[0, near])
-            close = np.zeros(near.size, dtype=bool)
-            for c in sc.tack_centres():
-                close |= np.abs(np.mod(th - c + np.pi, 2.0 * np.pi) - np.pi) \
-                    < (sc.tack_length + 0.006) / R
-            sel = near[close]
-            sub = hi[sel]
-            if sub.size:
-                ds, t0s, Xs = d[:, sub], t0[sel], X[:, sel]
-                rate = np.minimum((ds[0] * Xs[0] + ds[1] * Xs[1]) / R, -1e-6)
-                t = t0s
-                for _ in range(3):
-                    h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
-                    t = t0s + h / rate
-                    Xs = o[:, None] + t * ds
-                h, h_s, h_z, on = sc.tack_bump(np.arctan2(Xs[1], Xs[0]), Xs[2])
-                rho = np.hypot(Xs[0], Xs[1])
-                nx, ny = Xs[0] / rho, Xs[1] / rho
-                n = np.stack([nx + h_s * ny, ny - h_s * nx, -h_z])
-                n /= np.linalg.norm(n, axis=0)
-                take = on & (t < best[sub])
-                ts = sub[take]
-                best[ts], P[:, ts], owner[ts] = t[take], Xs[:, take], 2
-                tack_n = (ts, n[:, take])
-        # normals of the winners only
-        Nrm = np.zeros((3, N))
-        for side, (M, oe, Rj, phi, ae, be, hi, Dx, Dy, n, take) in parts.items():
-            won = owner[hi] == side
-            k = hi[won]
-            if n is not None:
-                Nrm[:, k] = n[:, won]
-            else:
-                Nrm[:, k] = self._ellipse_normal(M, oe, Dx[k], Dy[k], best[k], Rj, phi, ae, be)
-        if sc.tacks and sub.size:
-            ts, n = tack_n
-            won = owner[ts] == 2
-            Nrm[:, ts[won]] = n[:, won]
-        on_all = owner != 0
-        groove &= ~on_all
-        keep = np.flatnonzero(on_all | groove)
-        on_i = on_all[keep]
-        X = np.where(on_i, P[:, keep], gapP[:, keep])
-        n = np.where(on_i, Nrm[:, keep], np.nan)
-        t = np.where(on_i, best[keep], gapT[keep])
-        return cand[keep], t, (X[0], X[1], X[2]), (n[0], n[1], n[2]), groove[keep], on_i
-
-    @staticmethod
-    def _ellipse_normal(M, oe, Dx, Dy, t, Rj, phi, ae, be):
-        """Outward unit normals (3, n), pipe frame, of hits on a part's elliptic cylinder."""
-        ex, ey = (oe[0] + t * Dx) / ae, (oe[1] + t * Dy) / be     # (X / ae^2, Y / be^2)
-        c, s = math.cos(phi), math.sin(phi)
-        n = Rj @ np.stack([c * ex - s * ey, s * ex + c * ey, np.zeros_like(ex)])
-        return n / np.linalg.norm(n, axis=0)
+            Rs[j], cphi[j], sphi[j] = Rj, c, s
+        if sc.roughness > 0.0:
+            waves, phase, amp = sc._wave_table()
+        else:
+            waves, phase, amp = np.zeros((1, 2)), np.zeros(1), 0.0
+        centres = np.asarray(sc.tack_centres(), dtype=np.float64) if sc.tacks else np.zeros(0)
+        N = d.shape[1]
+        idx, flag = np.empty(N, np.int64), np.empty(N, np.int8)
+        T, X, Nrm = np.empty(N), np.empty((3, N)), np.empty((3, N))
+        n = _k.hit_imperfect(
+            o, np.ascontiguousarray(d), o[0] ** 2 + o[1] ** 2 - bound ** 2, M, oe, Rs, cphi,
+            sphi, ae, be, sc.roughness > 0.0, np.ascontiguousarray(waves, dtype=np.float64),
+            np.ascontiguousarray(phase, dtype=np.float64), float(amp), R, sc.gap,
+            sc.gap_variation, math.cos(sc.gap_angle), math.sin(sc.gap_angle), sc.length,
+            centres, o[0] ** 2 + o[1] ** 2 - R * R,
+            0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap + 0.003,
+            (sc.tack_length + 0.006) / R, 0.5 * sc.tack_length,
+            0.5 * (sc.gap + sc.gap_variation) + sc.tack_overlap, sc.tack_height,
+            idx, flag, T, X, Nrm)
+        on_i = flag[:n] == 1
+        X, Nrm = X[:, :n], Nrm[:, :n]
+        return idx[:n], T[:n], (X[0], X[1], X[2]), (Nrm[0], Nrm[1], Nrm[2]), ~on_i, on_i
 
     def _supersample(self, g, pipe_T_c):
         """Pixel-area integration at the pixels whose 3 x 3 neighbourhood changes state."""
@@ -1063,33 +959,3 @@ class Renderer:
         """Geometry and frames of one pose: (Geometry, (count, H, W) images)."""
         g = self.geometry(c_T_pipe)
         return g, self.frames(g, rng)
-
-
-def _ggx_lobe(n, to_light, v, alpha, f0):
-    """Cook-Torrance GGX specular term pi D G F / (4 cos_o) (dimensionless), per point.
-
-    n, to_light: unit normal and unit direction to the light; v: direction to the camera (any
-    length); tuples of arrays. Zero where the light or the camera is behind the surface.
-    """
-    nx, ny, nz = n
-    lx, ly, lz = to_light
-    vn = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    vx, vy, vz = v[0] / vn, v[1] / vn, v[2] / vn
-    hx, hy, hz = lx + vx, ly + vy, lz + vz
-    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
-    hx, hy, hz = hx / hn, hy / hn, hz / hn
-    cos_i = nx * lx + ny * ly + nz * lz
-    cos_o = nx * vx + ny * vy + nz * vz
-    cos_h = nx * hx + ny * hy + nz * hz
-    cos_d = lx * hx + ly * hy + lz * hz
-    a2 = alpha * alpha
-    den = cos_h * cos_h * (a2 - 1.0) + 1.0
-    D = a2 / (np.pi * den * den)
-
-    def g1(c):
-        c = np.clip(c, 1e-6, 1.0)
-        return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
-
-    F = f0 + (1.0 - f0) * (1.0 - np.clip(cos_d, 0.0, 1.0)) ** 5
-    out = np.pi * D * g1(cos_i) * g1(cos_o) * F / (4.0 * np.clip(cos_o, 1e-3, None))
-    return np.where((cos_i > 0.0) & (cos_o > 0.0), out, 0.0)

@@ -52,6 +52,8 @@ import yaml
 
 #: number of plane waves of the roughness field
 _ROUGHNESS_WAVES = 48
+#: grid step of the tabulated albedo field, m
+ALBEDO_STEP = 0.0005
 
 #: the scene keys of the imperfect-joint and albedo effects (all neutral at their defaults)
 EFFECT_KEYS = ('ovality', 'ovality_angle', 'ovality_angle_b', 'high_low', 'high_low_angle',
@@ -403,7 +405,7 @@ class PipeScene:
         along z.
         """
         tab = self._albedo_grid
-        step = 0.0005
+        step = ALBEDO_STEP
         if tab is None:
             k, phase, _ = self._albedo_waves()
             n_s = int(math.ceil(2.0 * math.pi * self.radius / step))
