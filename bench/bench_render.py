@@ -12,11 +12,18 @@ frequency set), prints the best of several runs (ms):
 - noise floor: drawing 20 float32 standard-normal images alone (the cost of the noise);
 - realistic world: geometry and 20 frames in slvs_sim/config/world_realistic.yaml (every
   effect on: specular, albedo, fall-off, defocus, 4 x 4 edge supersampling, flicker,
-  gamma LUT, imperfect joint), as ratios to the ideal world of the same run;
-and the ratios naive / ours. Run: python bench/bench_render.py [--quick]
+  gamma LUT, imperfect joint), as ratios to the ideal world of the same run, and beside
+  the old path (the frozen pre-numba renderer slvs_sim/test/world_realistic_reference_render.py,
+  same world, 3 frames) and a plain copy of one float32 frame (the memory floor). Each
+  realistic figure is given as wall time and as CPU time of the process (all threads,
+  time.process_time: what one core spends, less sensitive to the load than wall time),
+  with the frame rate it allows against the camera's 60 fps (16.7 ms).
+Run: python bench/bench_render.py [--quick] [--no-old]
 """
 
 import argparse
+import os
+import sys
 import time
 
 import numpy as np
@@ -39,6 +46,62 @@ def best(fn, repeat):
         fn()
         times.append(time.perf_counter() - t0)
     return 1e3 * min(times)
+
+
+def best_wall_cpu(fn, repeat):
+    """Best wall and best process CPU time of `fn` over `repeat` runs, ms."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * min(wall), 1e3 * min(cpu)
+
+
+def old_renderer(rig, world, scene, ps):
+    """The frozen renderer of before the numba kernels (slvs_sim/test), same world."""
+    here = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        'slvs_sim', 'test')
+    sys.path.insert(0, here)
+    import world_realistic_reference_render as ref
+    optics = dict(vars(world.optics))
+    optics.pop('subsample_rooks', None)
+    return ref.Renderer(rig, world.apply_to_scene(scene), ps, noise=ref.Noise(),
+                        radiometry=ref.Radiometry(**vars(world.radiometry)),
+                        optics=ref.Optics(**optics))
+
+
+def realistic(rig, scene, ps, c_T_pipe, repeat, with_old):
+    """Geometry and per-frame figures of the realistic world, new path beside the old."""
+    w = load_world('realistic')
+    rr = Renderer(rig, w.apply_to_scene(scene), ps, noise=w.noise, radiometry=w.radiometry,
+                  optics=w.optics)
+    rng = np.random.default_rng(0)
+    rr.frame(rr.geometry(c_T_pipe), ps.patterns()[0], rng)      # numba kernels loaded
+    g_wall, g_cpu = best_wall_cpu(lambda: rr.geometry(c_T_pipe), repeat)
+    gr = rr.geometry(c_T_pipe)
+    f_wall, f_cpu = best_wall_cpu(lambda: rr.frames(gr, rng), repeat)
+    f_wall, f_cpu = f_wall / ps.count, f_cpu / ps.count
+    img = rr.signal(gr, ps.patterns()[0])
+    c_wall, c_cpu = best_wall_cpu(lambda: img.copy(), 5 * repeat)
+    print('  realistic world (wall / CPU ms; 60 fps = 16.7 ms per frame):')
+    print(f'    geometry pass   {g_wall:8.1f} / {g_cpu:8.1f}')
+    print(f'    per frame       {f_wall:8.2f} / {f_cpu:8.2f}   -> {1e3 / f_wall:5.1f} / '
+          f'{1e3 / f_cpu:5.1f} fps   plain copy of a frame {c_wall:5.2f} / {c_cpu:5.2f}')
+    print(f'    20 frames + geometry {g_wall + ps.count * f_wall:8.1f} / '
+          f'{g_cpu + ps.count * f_cpu:8.1f}   a 60 fps camera: {1e3 * ps.count / 60.0:.0f}')
+    if with_old:
+        old = old_renderer(rig, w, scene, ps)
+        o_wall, o_cpu = best_wall_cpu(lambda: old.geometry(c_T_pipe), 1)
+        go = old.geometry(c_T_pipe)
+        pats = ps.patterns()[:3]
+        of_wall, of_cpu = best_wall_cpu(lambda: [old.frame(go, p, rng) for p in pats], 1)
+        of_wall, of_cpu = of_wall / len(pats), of_cpu / len(pats)
+        print(f'    old path: geometry {o_wall:8.1f} / {o_cpu:8.1f}   per frame '
+              f'{of_wall:8.2f} / {of_cpu:8.2f}   speed-up geometry {o_wall / g_wall:5.1f} x, '
+              f'frame {of_wall / f_wall:5.1f} x (wall)')
+    return g_wall, f_wall
 
 
 def naive_geometry(rig, scene, c_T_pipe):
@@ -88,6 +151,7 @@ def main():
     ap = argparse.ArgumentParser(description='slvs_sim renderer benchmark')
     ap.add_argument('--quick', action='store_true', help='one run each, 1280 x 1024 only')
     ap.add_argument('--ideal-only', action='store_true', help='leave out the realistic world')
+    ap.add_argument('--no-old', action='store_true', help='leave out the old-path baseline')
     a = ap.parse_args()
     repeat = 1 if a.quick else 3
     ps = default_pattern_set()
@@ -101,6 +165,7 @@ def main():
         r_clean = Renderer(rig, scene, ps, noise=None)
         g = r.geometry(c_T_pipe)
         rng = np.random.default_rng(0)
+        r.frames(g, rng)                    # numba kernels loaded before timing
         t_geom = best(lambda: r.geometry(c_T_pipe), repeat)
         t_geom_naive = best(lambda: naive_geometry(rig, scene, c_T_pipe), repeat)
         t_frames = best(lambda: r.frames(g, rng), repeat)
@@ -119,17 +184,12 @@ def main():
         print(f'  per frame         {t_frames / ps.count:8.2f}   geometry + 20 frames '
               f'{t_geom + t_frames:8.1f}')
         if not a.ideal_only:
-            w = load_world('realistic')
-            rr = Renderer(rig, w.apply_to_scene(scene), ps, noise=w.noise,
-                          radiometry=w.radiometry, optics=w.optics)
-            t_rgeom = best(lambda: rr.geometry(c_T_pipe), repeat)
-            gr = rr.geometry(c_T_pipe)
-            t_rframes = best(lambda: rr.frames(gr, rng), repeat)
-            print('  ideal vs realistic world (goal: realistic <= 2 x ideal):')
+            t_rgeom, t_rframe = realistic(rig, scene, ps, c_T_pipe, repeat, not a.no_old)
+            print('  ideal vs realistic world (wall):')
             print(f'    geometry pass   ideal {t_geom:8.1f}   realistic {t_rgeom:8.1f}   '
                   f'{t_rgeom / t_geom:4.1f} x ideal')
             print(f'    per frame       ideal {t_frames / ps.count:8.2f}   realistic '
-                  f'{t_rframes / ps.count:8.2f}   {t_rframes / t_frames:4.1f} x ideal')
+                  f'{t_rframe:8.2f}   {t_rframe * ps.count / t_frames:4.1f} x ideal')
 
 
 if __name__ == '__main__':

@@ -1,5 +1,7 @@
 """sim_camera at process level: pattern requests, camera_info, twist motion and its timeout."""
 
+import time
+
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
@@ -150,4 +152,46 @@ def test_flange_pose_drives_the_camera(small_rig_file):
         pub.publish(msg)
         poses.wait_for(lambda m: np.allclose(pose_of(m), w_T_e @ rig.e_T_c, atol=1e-9),
                        timeout=10.0, what='camera = flange e_T_c')
+        assert node.stop() == 0
+
+
+def _requests(ps, sequence_id, indices):
+    out = []
+    for p in (ps.patterns()[k] for k in indices):
+        req = PatternRequest()
+        req.header.stamp = Time(sec=200, nanosec=1000 * p.index)
+        req.sequence_id, req.index, req.count = sequence_id, p.index, ps.count
+        fp = req.pattern
+        fp.group, fp.period_px, fp.steps, fp.step = p.group, p.period_px, p.steps, p.step
+        fp.phase_shift, fp.width_px, fp.height_px = p.phase_shift, ps.width, ps.height
+        out.append(req)
+    return out
+
+
+@pytest.mark.process
+@pytest.mark.parametrize('frame_rate', [20.0, 10000.0])
+def test_frames_are_paced_at_the_camera_frame_rate(small_rig_file, frame_rate):
+    """Frame k of a sequence arrives no earlier than its first request + k / frame_rate.
+
+    All ten requests are sent at once, so only the pacing spaces the images (a lower bound
+    on the arrival times, which load cannot break); at 10 kHz the renderer cannot keep up
+    and says so, once (at 20 Hz it may too, under load: not checked).
+    """
+    path, rig = small_rig_file
+    ps = default_pattern_set()
+    params = {'rig_file': path, 'noise': False, 'frame_rate': frame_rate}
+    with NodeProcess('slvs_sim', 'sim_camera', params=params) as node, RosPeer() as peer:
+        images = TopicProbe(Image, 'camera/image_raw', RELIABLE, peer=peer)
+        pub = peer.node.create_publisher(PatternRequest, 'projector/pattern', RELIABLE)
+        peer.wait_for_subscribers(pub, timeout=20.0)
+        reqs = _requests(ps, 5, range(10))
+        t0 = time.monotonic()
+        for req in reqs:
+            pub.publish(req)
+        got = images.wait_count(len(reqs), timeout=30.0)
+        assert [m.header.stamp for m in got] == [r.header.stamp for r in reqs]
+        for k, t in enumerate(images.stamps[:len(reqs)]):
+            assert t - t0 >= k / frame_rate - 1e-3, f'frame {k} {t - t0:.4f} s after start'
+        if frame_rate > 1000.0:
+            assert node.output().count('cannot keep') == 1
         assert node.stop() == 0

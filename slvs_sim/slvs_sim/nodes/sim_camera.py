@@ -12,6 +12,9 @@ header.stamp equals the request's, and publishes the rig as `camera/camera_info`
 - `motion_source: flange_pose`: geometry_msgs/PoseStamped on `sim/flange_pose` (flange in
   world, from sim_egm_robot); camera = flange e_T_c.
 
+Frames are paced like a real camera's: frame k of a sequence goes out no earlier than the
+arrival of its first request + k / `frame_rate` (60 Hz, the GO-5000M); a renderer slower than
+that publishes each frame when it is ready and logs once that it cannot keep the rate.
 A request's `exposure_time` (s, > 0) scales the collected light (projector and ambient) by
 exposure_time / nominal exposure before noise and saturation, so exposure control and HDR
 brackets meet the world's physics; 0 renders at the nominal exposure.
@@ -22,7 +25,7 @@ geometry is ray-traced once per pose and cached. See the package README.
 """
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 import threading
 import time
@@ -110,6 +113,11 @@ class SimCameraNodeParams:
         0.0, "exposure the light levels hold at (a request's exposure_time scales the light "
         "by exposure_time / this); 0: the radiometry's exposure_time, or 8 ms when it is 0",
         's', lo=0.0, hi=10.0, read_only=True)
+    frame_rate: float = param(
+        60.0, 'frames per second of the camera simulated (GO-5000M: 60 at 2560 x 2048, binned '
+        'or not): frame k of a sequence is published no earlier than its first request + k / '
+        "frame_rate (monotonic clock), never faster; also the radiometry's frame_rate",
+        'Hz', lo=0.1, hi=10000.0, read_only=True)
 
     def __post_init__(self):
         vector_to_matrix(self.pipe_pose, 'pipe_pose')
@@ -155,6 +163,14 @@ class SimCamera(Node):
             self._radiometry, optics = world.radiometry, world.optics
             noise = world.noise if self._p('noise') else None
             self._robot = RobotModel(world.robot)
+        # the camera's rate is the one of record: the radiometry's (offline sequences'
+        # frame times) follows it; the node's flicker phase is the request stamp
+        self._frame_rate = float(self._p('frame_rate'))
+        if self._radiometry.frame_rate != self._frame_rate:
+            self.get_logger().info(
+                f'radiometry frame_rate {self._radiometry.frame_rate:g} Hz replaced by the '
+                f'camera frame_rate {self._frame_rate:g} Hz')
+            self._radiometry = replace(self._radiometry, frame_rate=self._frame_rate)
         self._motion_source = self._p('motion_source')
         # the amplitudes matter; the set's groups are only a placeholder for the renderer
         pw = self._rig.projector.width
@@ -200,6 +216,7 @@ class SimCamera(Node):
         self._stopping = False
         self._publish_lock = threading.Lock()
         self._sequence_pose = {}            # sequence_id -> pose of its first request
+        self._sequence_start = {}           # sequence_id -> monotonic time of its frame 0
         self._geometry_cache = deque(maxlen=2)
         self._warned = set()
         self._worker = threading.Thread(target=self._work, name='sim_camera_render',
@@ -346,6 +363,13 @@ class SimCamera(Node):
                                       f'is not in 0 .. 10 s')
             return
         light = exposure / self._nominal_exposure if exposure > 0 else 1.0
+        now = time.monotonic()
+        seq = int(msg.sequence_id)
+        if msg.index == 0 or seq not in self._sequence_start:
+            # frame 0's slot: this request's arrival (less the slots of a sequence that is
+            # joined late)
+            self._sequence_start = {seq: now - msg.index / self._frame_rate}
+        not_before = self._sequence_start[seq] + msg.index / self._frame_rate
         w_T_c = self._current_pose()
         if self._p('freeze_pose_per_sequence'):
             seq = int(msg.sequence_id)
@@ -356,7 +380,7 @@ class SimCamera(Node):
             if len(self._queue) >= QUEUE_DEPTH:
                 self._queue.popleft()
                 self.get_logger().warning('render queue full: dropped the oldest request')
-            self._queue.append((msg.header.stamp, pattern, w_T_c, light))
+            self._queue.append((msg.header.stamp, pattern, w_T_c, light, not_before))
             self._queue_cond.notify()
 
     def _geometry(self, w_T_c):
@@ -375,7 +399,7 @@ class SimCamera(Node):
                     self._queue_cond.wait()
                 if self._stopping:
                     return
-                stamp, pattern, w_T_c, light = self._queue.popleft()
+                stamp, pattern, w_T_c, light, not_before = self._queue.popleft()
             try:
                 img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng,
                                            stamp.sec + 1e-9 * stamp.nanosec, light_scale=light)
@@ -386,6 +410,8 @@ class SimCamera(Node):
             msg.header.stamp = stamp
             msg.header.frame_id = self._rig.camera_frame
             array_to_image(img, header=msg.header, msg=msg)
+            if not self._pace(not_before, pattern.index):
+                return
             # under the publish lock: once destroy_node holds it, no publish starts (a
             # publisher destroyed under a publish in flight crashed the process, SIGSEGV)
             with self._publish_lock:
@@ -395,6 +421,26 @@ class SimCamera(Node):
                     self._image_pub.publish(msg)
                 except Exception as exc:           # the context may be shutting down
                     self.get_logger().warning(f'image publish failed: {exc}')
+
+    def _pace(self, not_before, index):
+        """Hold a frame until its slot (monotonic time `not_before`); False when stopping.
+
+        A frame ready more than one frame period after its slot means the renderer cannot
+        keep the camera's rate: logged once, and the frame goes out at once.
+        """
+        late = time.monotonic() - not_before
+        if late > 1.0 / self._frame_rate and 'rate' not in self._warned:
+            self._warned.add('rate')
+            self.get_logger().warning(
+                f'sim_camera cannot keep {self._frame_rate:g} fps: frame {index} was ready '
+                f'{1e3 * late:.0f} ms after its slot; frames go out as they are ready')
+        with self._queue_cond:
+            while not self._stopping:
+                wait = not_before - time.monotonic()
+                if wait <= 0.0:
+                    return True
+                self._queue_cond.wait(wait)
+        return False
 
     def destroy_node(self):
         with self._queue_cond:
