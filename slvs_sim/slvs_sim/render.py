@@ -437,26 +437,16 @@ class Renderer:
         Up, Vp, t, z, shade, amb = tr['Up'], tr['Vp'], tr['t'], tr['z'], tr['shade'], tr['amb']
 
         H, W = self.shape
-        n = H * W
-
-        def full(values, mask, fill):
-            out = np.full(n, fill, dtype=np.float64)
-            out[idx[mask]] = values[mask] if np.ndim(values) else values
-            return out.reshape(H, W)
-
-        def flag(mask):
-            out = np.zeros(n, dtype=bool)
-            out[idx[mask]] = True
-            return out.reshape(H, W)
-
+        maps = [np.empty((H, W)) for _ in range(6)]
+        masks = [np.empty((H, W), dtype=bool) for _ in range(3)]
+        _k.scatter_maps(idx, lit, on_pipe, in_groove, Up, Vp, t, z, shade,
+                        np.broadcast_to(amb, idx.shape), *(m.reshape(-1) for m in maps),
+                        *(m.reshape(-1) for m in masks))
         lit_index = idx[lit]
         g = Geometry(
-            c_T_pipe=T.copy(),
-            U_p=full(Up, lit, np.nan), V_p=full(Vp, lit, np.nan),
-            depth=full(t, on_pipe, np.nan), z_pipe=full(z, on_pipe, np.nan),
-            shading=full(shade, lit, 0.0), ambient=full(amb, on_pipe, 0.0),
-            pipe_mask=flag(on_pipe), lit_mask=flag(lit), groove_mask=flag(in_groove),
-            lit_index=lit_index, _U_lit=Up[lit].copy(),
+            c_T_pipe=T.copy(), U_p=maps[0], V_p=maps[1], depth=maps[2], z_pipe=maps[3],
+            shading=maps[4], ambient=maps[5], pipe_mask=masks[0], lit_mask=masks[1],
+            groove_mask=masks[2], lit_index=lit_index, _U_lit=Up[lit].copy(),
             _shade_lit=shade[lit].astype(np.float32))
         if self.optics.supersampling > 1:
             self._supersample(g, pipe_T_c)

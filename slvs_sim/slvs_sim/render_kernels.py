@@ -527,6 +527,38 @@ def shade_hits(x, y, z, nx, ny, nz, on_pipe, o, cp, Pr, Pt, proj, kdist, has_dis
         amb[i] = am
 
 
+@nb.njit(**_NB)
+def scatter_maps(idx, lit, on_pipe, in_groove, Up, Vp, t, z, shade, amb, U_map, V_map,
+                 depth, z_map, shading, ambient, pipe_mask, lit_mask, groove_mask):
+    """The geometry's per-pixel maps from the per-hit values (flat outputs, H * W).
+
+    U_map, V_map, shading: the hit's value where lit (else NaN, NaN, 0); depth, z_map,
+    ambient: where on the pipe (else NaN, NaN, 0); the three masks. idx (n,) int64: the hit
+    pixels; the rest (n,). amb may be a broadcast scalar (stride 0).
+    """
+    nan = np.nan
+    for p in range(U_map.size):
+        U_map[p] = nan
+        V_map[p] = nan
+        depth[p] = nan
+        z_map[p] = nan
+        shading[p] = 0.0
+        ambient[p] = 0.0
+        pipe_mask[p] = False
+        lit_mask[p] = False
+        groove_mask[p] = False
+    for k in range(idx.size):
+        p = idx[k]
+        if lit[k]:
+            U_map[p], V_map[p], shading[p] = Up[k], Vp[k], shade[k]
+            lit_mask[p] = True
+        if on_pipe[k]:
+            depth[p], z_map[p], ambient[p] = t[k], z[k], amb[k]
+            pipe_mask[p] = True
+        if in_groove[k]:
+            groove_mask[p] = True
+
+
 def warm_up():
     """Compile (or load from numba's cache) every kernel for the renderer's types."""
     f32 = np.float32
@@ -576,3 +608,7 @@ def warm_up():
                    np.zeros(3), np.array([1.0, 1.0, 0.0, 0.0, 10.0, 10.0]), np.zeros(5), True,
                    1.0, 120.0, 15.0, 0.45, alb_on, np.ones((4, 4)), 3, 0.001, 0.0005,
                    np.zeros((1, 2)), 0.05, 0.004, 0.4, 0.35, 0.3, 0.56, *out)
+    b = np.ones(N, np.bool_)
+    for amb in (f, np.broadcast_to(1.0, (N,))):
+        scatter_maps(np.arange(N, dtype=np.int64), b, b, b, f, f, f, f, f, amb,
+                     *(np.zeros(4) for _ in range(6)), *(np.zeros(4, np.bool_) for _ in range(3)))
