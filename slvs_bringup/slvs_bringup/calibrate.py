@@ -3,12 +3,19 @@
     calibrate rig --capture DIR [--nominal RIG.yaml] --out RIG.yaml [--report DIR]
     calibrate hand_eye --capture DIR --rig RIG.yaml --out RIG.yaml [--report DIR]
                        [--method tsai|park|daniilidis]
+    calibrate tcp --touches TOUCHES.yaml --rig RIG.yaml --out RIG.yaml [--report DIR]
+                  [--position-only]
     calibrate simulate rig|hand_eye --out DIR [--views N] [--truth RIG.yaml] [--seed S]
+    calibrate simulate tcp --out TOUCHES.yaml [--truth RIG.yaml] [--world W] [--seed S]
 
 `rig` and `hand_eye` calibrate offline from a saved capture folder
-(slvs_phase.calibrate.capture); `simulate` writes such a folder from the simulator (the
-board rendered with the rig's optics and noise), so the whole workflow runs without a
-cell. A line is printed per view, then the coverage message and the report paths.
+(slvs_phase.calibrate.capture); `tcp` the torch's TCP e_T_t from touch-up flange poses
+(slvs_phase.calibrate.tcp: >= 4 touches of a fixed tip, optionally the 'z' and 'x'
+elongator poses; a YAML list of {name, kind, b_T_e: {translation, rotation}}, the poses
+the controller shows while the TCP touches the tip). `simulate` writes such a folder or
+touch file from the simulator (the board rendered with the rig's optics and noise; the
+touches with the world's robot errors), so the whole workflow runs without a cell. A
+line is printed per view, then the coverage message and the report paths.
 Live capture through the running graph is not implemented yet: the trigger_driver
 projects fringe sets in one direction only and FringeFrame carries no direction.
 Exit code 0 on success, 2 on bad input or a degenerate set (the message says what to add).
@@ -19,7 +26,7 @@ import os
 import sys
 
 from slvs_phase.calibrate.checks import DegenerateSetError
-from slvs_phase.calibrate.workflow import run_hand_eye, run_rig
+from slvs_phase.calibrate.workflow import run_hand_eye, run_rig, run_tcp, save_touches
 from slvs_phase.calibration import default_rig, load_rig
 
 
@@ -90,8 +97,32 @@ def calibrate_simulated_cell(truth, nominal, folder, rig_views=0, hand_eye_views
     return load_rig(out), rig_res, he_res
 
 
+#: the reference tip of the simulated touch-ups in the robot base (m), beside the pipe
+SIM_TCP_TIP = (0.75, -0.25, 0.15)
+
+
+def simulate_tcp_touches(truth, robot, out_file=None, n_points=8, seed=0):
+    """Touch-up poses of the true tool `truth.e_T_t` on a robot `RobotModel`.
+
+    slvs_sim.tcp_touch with the tip at `SIM_TCP_TIP`; written to `out_file` (YAML,
+    atomically) when given. Returns the touches.
+    """
+    from slvs_sim.tcp_touch import simulate_touches
+    touches = simulate_touches(truth.e_T_t, robot, SIM_TCP_TIP, n_points=n_points, seed=seed)
+    if out_file:
+        save_touches(out_file, touches)
+    return touches
+
+
 def _simulate(args):
     truth = load_rig(args.truth) if args.truth else default_rig(binning=args.binning)
+    if args.what == 'tcp':
+        from slvs_sim.robot_model import RobotModel
+        from slvs_sim.world import load_world
+        robot = RobotModel(load_world(args.world).robot)
+        simulate_tcp_touches(truth, robot, args.out, seed=args.seed)
+        print(f'touches written to {args.out}', flush=True)
+        return
     simulate_capture(truth, args.what, args.out, args.views, args.seed,
                      lambda line: print(line, flush=True))
 
@@ -111,9 +142,18 @@ def main(argv=None):
     b.add_argument('--out', required=True)
     b.add_argument('--report')
     b.add_argument('--method', default='tsai', choices=('tsai', 'park', 'daniilidis'))
-    s = sub.add_parser('simulate', help='write a simulated capture folder')
-    s.add_argument('what', choices=('rig', 'hand_eye'))
+    t = sub.add_parser('tcp', help='e_T_t (the TCP) from touch-up flange poses')
+    t.add_argument('--touches', required=True)
+    t.add_argument('--rig', required=True)
+    t.add_argument('--out', required=True)
+    t.add_argument('--report')
+    t.add_argument('--position-only', action='store_true',
+                   help='keep the rig tool rotation, calibrate only the TCP position')
+    s = sub.add_parser('simulate', help='write a simulated capture folder or touch file')
+    s.add_argument('what', choices=('rig', 'hand_eye', 'tcp'))
     s.add_argument('--out', required=True)
+    s.add_argument('--world', default='realistic',
+                   help='slvs_sim world whose robot errors the simulated touches carry')
     s.add_argument('--views', type=int, default=0)
     s.add_argument('--truth', help='true rig YAML (default: default_rig)')
     s.add_argument('--binning', type=int, default=2)
@@ -129,6 +169,9 @@ def main(argv=None):
         elif args.cmd == 'hand_eye':
             run_hand_eye(args.capture, load_rig(args.rig), args.out, args.report,
                          args.method, progress=say)
+        elif args.cmd == 'tcp':
+            run_tcp(args.touches, load_rig(args.rig), args.out, args.report,
+                    orientation=not args.position_only, progress=say)
         else:
             _simulate(args)
     except (DegenerateSetError, ValueError, TypeError) as exc:

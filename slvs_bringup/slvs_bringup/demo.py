@@ -40,6 +40,7 @@ from slvs_bringup.path_optimizer import write_corrected_path
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_phase import atomic
+from slvs_phase.calibrate.workflow import run_tcp
 from slvs_phase.calibration import load_rig, save_rig
 from slvs_phase.geometry import invert_pose, rotation_log
 
@@ -109,7 +110,7 @@ def perception_rig_file(folder, out=print):
     return path
 
 
-def calibrate_cell(sim, folder, out=print):
+def calibrate_cell(sim, folder, out=print, tcp=True):
     """Calibrate the simulated cell of `sim` into `folder`; returns the figures (dict).
 
     The board is rendered with the true rig of the run (its injected intrinsics and
@@ -122,7 +123,9 @@ def calibrate_cell(sim, folder, out=print):
     truth, nominal = sim.scenario.rig_true, sim.scenario.rig_nominal
     # what the views and the fit depend on (the true TCP is in no image)
     true_optics = {k: v for k, v in truth.to_dict().items() if k != 'e_T_t'}
-    key = json.dumps({'true': true_optics, 'nominal': nominal.to_dict()}, sort_keys=True)
+    key = json.dumps({'true': true_optics, 'nominal': nominal.to_dict(), 'tcp': bool(tcp),
+                      'true_tool': truth.to_dict()['e_T_t'] if tcp else None},
+                     sort_keys=True)
     rig_file = os.path.join(folder, 'rig.yaml')
     if os.path.exists(figures_file) and os.path.exists(rig_file):
         with open(figures_file) as f:
@@ -137,13 +140,24 @@ def calibrate_cell(sim, folder, out=print):
     out('calibrating the simulated cell (board views in the true world) ...')
     rig, rig_res, he_res = calibrate.calibrate_simulated_cell(
         truth, nominal, folder, seed=sim.seed, progress=lambda line: out('  ' + line))
+    tcp_figures = {}
+    if tcp:
+        # the touches carry the world's robot errors; the elongator axes are no better
+        # than the nominal tool with such a robot (slvs_phase.calibrate.tcp), so the TCP
+        # position only
+        touches = os.path.join(folder, 'tcp_touches.yaml')
+        calibrate.simulate_tcp_touches(truth, sim.robot, touches, seed=sim.seed)
+        tcp_res = run_tcp(touches, rig, rig_file, os.path.join(folder, 'report'),
+                          orientation=False, progress=lambda line: out('  ' + line))
+        rig = load_rig(rig_file)
+        tcp_figures = {'tcp_rms_mm': 1e3 * tcp_res.rms, 'tcp_touches': len(tcp_res.residuals)}
     figures = {'camera_rms_px': float(rig_res.camera_rms),
                'projector_rms_px': float(rig_res.projector_rms),
                'hand_eye_rms_px': float(he_res.rms_px),
                'rig_views': sum(v.used for v in rig_res.views),
                'hand_eye_views': sum(v.used for v in he_res.views),
                'calibrated_vs_true': rig_errors(rig, truth),
-               'nominal_vs_true': rig_errors(nominal, truth), 'key': key}
+               'nominal_vs_true': rig_errors(nominal, truth), 'key': key, **tcp_figures}
     atomic.write_text(figures_file, json.dumps(figures, indent=1) + '\n')
     return figures
 
@@ -161,7 +175,10 @@ def format_calibration(figures):
             f" ({figures['rig_views']} rig views, {figures['hand_eye_views']} robot poses)",
             'calibrated vs true: ' + row(figures['calibrated_vs_true']),
             'nominal vs true:    ' + row(figures['nominal_vs_true'])] + \
-        (['e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
+        ([f"e_T_t (the TCP) from {figures['tcp_touches']} simulated touch-ups (the world's "
+          f"robot errors): touches RMS {figures['tcp_rms_mm']:.3f} mm; position only, the "
+          'nominal tool rotation is kept'] if 'tcp_rms_mm' in figures else
+         ['e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
          if figures['calibrated_vs_true']['e_T_t_mm'] > 0 else [])
 
 
@@ -206,7 +223,7 @@ def run_demo(ns, out=print):
         cal_dir = os.path.join(run_dir, 'calibration')
         if restart and os.path.exists(cal_dir):
             shutil.rmtree(cal_dir)
-        calibration = calibrate_cell(sim, cal_dir, out)
+        calibration = calibrate_cell(sim, cal_dir, out, tcp=not tcp_known)
         for line in format_calibration(calibration):
             out(line)
         sim.use_rig_file(perception_rig_file(cal_dir, out))

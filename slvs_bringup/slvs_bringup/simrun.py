@@ -107,7 +107,8 @@ class SimRun:
         evaluated torch: reached = RobotModel.reached(commanded)); None: the ideal world.
     rig_file : str, optional
         Rig YAML the perception and robot side use instead of the nominal rig (the
-        calibrated cell); its e_T_t must be the nominal tool (the offline program's).
+        calibrated cell); its e_T_t (a calibrated TCP) enters the model desired features
+        only, the robot side keeps the nominal tool (the offline program's tooldata).
     """
 
     def __init__(self, variant, run_dir, n_points=8, seed=2, magnitudes=None,

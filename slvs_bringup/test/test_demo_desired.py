@@ -48,8 +48,8 @@ def test_calibrate_needs_the_model_route(capsys):
 def test_model_desired_from_the_true_rig_is_what_the_camera_sees(sim):
     """With the true rig, s* of point k is what the camera sees with the torch at point k.
 
-    The features of the true pipe in the camera when the true torch is exactly at point k
-    (the taught s* without extraction errors).
+    The features of the true pipe in the camera when the true torch is exactly at point k (the
+    taught s* without extraction errors).
     """
     sc = sim.scenario
     for k in range(len(sim.path)):
@@ -86,3 +86,29 @@ def test_rig_errors_of_the_truth_are_zero(sim):
     assert n['camera_pp_px'] == pytest.approx(2.0, rel=1e-9)
     assert n['e_T_c_mm'] == pytest.approx(1.0, rel=1e-9)
     assert n['e_T_c_deg'] == pytest.approx(0.5, rel=1e-6)
+
+
+def test_calibrate_cell_calibrates_the_tcp(sim, tmp_path, monkeypatch):
+    """The TCP step of `--calibrate` (the board views stubbed by the nominal rig).
+
+    The calibrated e_T_t is nearer the true tool than the nominal one's 0.5 mm, the figures
+    name it, and a second call with the same truth reuses the calibration.
+    """
+    class _Res:
+        camera_rms = projector_rms = rms_px = 0.0
+        views = []
+
+    def fake_cell(truth, nominal, folder, seed=0, progress=print):
+        save_rig(nominal, str(tmp_path / 'cal' / 'rig.yaml'))
+        return nominal, _Res(), _Res()
+
+    monkeypatch.setattr(demo.calibrate, 'calibrate_simulated_cell', fake_cell)
+    lines = []
+    figures = demo.calibrate_cell(sim, str(tmp_path / 'cal'), lines.append)
+    assert figures['tcp_touches'] == 8 and figures['tcp_rms_mm'] < 0.15  # operator 0.05 mm/axis
+    assert figures['nominal_vs_true']['e_T_t_mm'] == pytest.approx(0.5, rel=1e-6)
+    assert figures['calibrated_vs_true']['e_T_t_mm'] < 0.1     # exact robot (sim_twist)
+    assert any('touch-ups' in s for s in demo.format_calibration(figures))
+    again = demo.calibrate_cell(sim, str(tmp_path / 'cal'), lines.append)
+    assert any('reusing' in s for s in lines)
+    assert again['calibrated_vs_true']['e_T_t_mm'] == figures['calibrated_vs_true']['e_T_t_mm']

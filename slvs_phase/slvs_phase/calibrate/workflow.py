@@ -3,8 +3,9 @@
 Outputs (all written atomically):
 - the rig YAML (slvs_phase.calibration format: CameraInfo-style camera and projector
   blocks, p_T_c, e_T_c, e_T_t);
-- <report>/rig_report.yaml or hand_eye_report.yaml: the figures (reprojection RMS of
-  camera and projector, per-view residuals, skipped views with reasons, coverage);
+- <report>/rig_report.yaml, hand_eye_report.yaml or tcp_report.yaml: the figures
+  (reprojection RMS of camera and projector, per-view residuals, skipped views with
+  reasons, coverage; the touches' residuals);
 - <report>/rig_residuals.png or hand_eye_residuals.png: per-view residual bars (needs
   matplotlib; skipped with a note in the report when it is missing).
 """
@@ -17,6 +18,7 @@ from slvs_phase.atomic import write_bytes, write_text as atomic_write_text
 from slvs_phase.calibrate import hand_eye as he
 from slvs_phase.calibrate.capture import Capture
 from slvs_phase.calibrate.rig import analyse_view, calibrate_rig, RigOptions
+from slvs_phase.calibrate.tcp import calibrate_tcp, touches_from_dict, touches_to_dict
 from slvs_phase.calibration import pose_to_dict, Rig, save_rig
 import yaml
 
@@ -148,4 +150,65 @@ def run_hand_eye(capture, rig, out_yaml, report_dir=None, method='tsai', w_T_tar
         atomic_write_text(os.path.join(report_dir, 'hand_eye_report.yaml'),
                           yaml.safe_dump(summ, sort_keys=False))
         say(f'report: {os.path.join(report_dir, "hand_eye_report.yaml")}')
+    return res
+
+
+def save_touches(path, touches):
+    """Write touch-up poses (slvs_phase.calibrate.tcp.Touch) as YAML, atomically."""
+    atomic_write_text(path, yaml.safe_dump(touches_to_dict(touches), sort_keys=False))
+
+
+def load_touches(path):
+    """Touch-up poses from a YAML file written by `save_touches` (or by hand)."""
+    try:
+        with open(path) as f:
+            d = yaml.safe_load(f)
+    except OSError as exc:
+        raise ValueError(f'cannot read touch file {path}: {exc}') from exc
+    except yaml.YAMLError as exc:
+        raise ValueError(f'touch file {path} is not valid YAML: {exc}') from exc
+    try:
+        return touches_from_dict(d)
+    except ValueError as exc:
+        raise ValueError(f'{path}: {exc}') from exc
+
+
+def run_tcp(touches, rig, out_yaml, report_dir=None, orientation=True, progress=None):
+    """e_T_t from touch-up poses; writes the rig with it (and the report).
+
+    Parameters
+    ----------
+    touches : path or sequence of Touch
+    rig : Rig
+        Everything but e_T_t is carried over; its e_T_t is the nominal tool.
+    orientation : bool
+        Take the tool axes from the 'z' / 'x' touches (False: keep the nominal rotation,
+        only the TCP position is calibrated).
+
+    Returns
+    -------
+    slvs_phase.calibrate.tcp.TcpResult
+    """
+    say = progress or (lambda s: None)
+    if isinstance(touches, (str, os.PathLike)):
+        touches = load_touches(touches)
+    if not orientation:
+        touches = [t for t in touches if t.kind == 'point']
+    res = calibrate_tcp(touches, rig.e_T_t)
+    for name, r in res.residuals.items():
+        say(f'{name}: {1e3 * r:.3f} mm from the reference tip')
+    for m in res.messages:
+        say(m)
+    out = Rig(rig.camera, rig.projector, rig.p_T_c, rig.e_T_c, res.e_T_t, rig.camera_frame,
+              rig.projector_frame)
+    save_rig(out, out_yaml)
+    say(f'rig with e_T_t written to {out_yaml}: touches RMS {1e3 * res.rms:.3f} mm, '
+        f'orientation from {res.orientation}')
+    if report_dir:
+        os.makedirs(report_dir, exist_ok=True)
+        summ = res.summary()
+        summ.update(e_T_t=pose_to_dict(res.e_T_t), e_T_t_nominal=pose_to_dict(rig.e_T_t))
+        atomic_write_text(os.path.join(report_dir, 'tcp_report.yaml'),
+                          yaml.safe_dump(summ, sort_keys=False))
+        say(f'report: {os.path.join(report_dir, "tcp_report.yaml")}')
     return res
