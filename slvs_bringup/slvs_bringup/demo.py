@@ -182,6 +182,25 @@ def format_calibration(figures):
          if figures['calibrated_vs_true']['e_T_t_mm'] > 0 else [])
 
 
+#: trigger_driver parameters of each `--exposure` choice (slvs_phase README, "Exposure
+#: control and HDR capture": ratio 4 with 2 exposures covers x 2 beyond a single one)
+EXPOSURE_MODES = {
+    'fixed': {},
+    'control': {'exposure.control': True},
+    'hdr': {'exposure.hdr_exposures': 2, 'exposure.hdr_ratio': 4.0},
+    'control+hdr': {'exposure.control': True, 'exposure.hdr_exposures': 2,
+                    'exposure.hdr_ratio': 4.0},
+}
+
+
+def exposure_overrides(mode):
+    """SimRun overrides for an `--exposure` mode ({} for 'fixed')."""
+    if mode not in EXPOSURE_MODES:
+        raise ValueError(f'exposure must be one of {sorted(EXPOSURE_MODES)}, not {mode!r}')
+    params = EXPOSURE_MODES[mode]
+    return {'trigger_driver': dict(params)} if params else {}
+
+
 def run_demo(ns, out=print):
     report_dir = os.path.abspath(ns.out or os.path.join(repo_root(), 'reports', 'demo'))
     run_dir = os.path.join(report_dir, 'run')
@@ -190,15 +209,18 @@ def run_demo(ns, out=print):
     calibrated = bool(getattr(ns, 'calibrate', False))
     model = desired == 'model'
     # another route's results never mix with these: a folder per route
-    points_dir = os.path.join(run_dir, 'points' if not model else
-                              'points_model_calibrated' if calibrated else 'points_model')
+    exposure = getattr(ns, 'exposure', 'fixed')
+    points_dir = os.path.join(run_dir, ('points' if not model else 'points_model_calibrated'
+                                        if calibrated else 'points_model')
+                              + ('' if exposure == 'fixed' else '_' + exposure))
     taught_file = os.path.join(run_dir, 'taught.txt')
     tcp_known = bool(getattr(ns, 'tcp_calibrated', False))
     # the same draws of the other errors (inject_errors draws the tool last, length 0)
     magnitudes = replace(ErrorMagnitudes(), tool_position=0.0, tool_angle=0.0) \
         if tcp_known else None
     sim = SimRun(ns.variant, run_dir, n_points, ns.seed, magnitudes=magnitudes,
-                 composed=ns.composed, echo=ns.verbose, log=out, world=ns.world)
+                 composed=ns.composed, echo=ns.verbose, log=out, world=ns.world,
+                 overrides=exposure_overrides(exposure))
     restart = ns.restart
     try:
         store = PointResultStore(points_dir, sim.path.fingerprint(), n_points, restart)
@@ -215,7 +237,8 @@ def run_demo(ns, out=print):
         resume = os.path.exists(taught_file) and bool(store.done_indices())
         sim.start_at = 'olp' if resume else 'teach'
     path_io.save_path(os.path.join(run_dir, 'path.yaml'), sim.path)
-    out(f'world {ns.world}: effects ' + (', '.join(sim.world.effects()) or 'none'))
+    out(f'world {ns.world}: effects ' + (', '.join(sim.world.effects()) or 'none')
+        + f'; exposure {exposure}')
     out(f'SLVS demo: variant {ns.variant}, {n_points} path points, seed {ns.seed}, '
         f'{"composed" if ns.composed else "one process per node"}; report in {report_dir}')
     calibration = None
@@ -273,7 +296,7 @@ def run_demo(ns, out=print):
             if results else 0.0,
             'scenario': sim.scenario.to_dict(),
             'world': ns.world, 'world_effects': sim.world.effects()}
-    meta.update(desired=desired, calibrated=calibrated)
+    meta.update(desired=desired, calibrated=calibrated, exposure=exposure)
     if tcp_known:
         meta['tcp'] = 'known (no tool error injected)'
 
@@ -307,6 +330,10 @@ def build_parser():
     p.add_argument('--world', choices=('ideal', 'realistic'), default='realistic',
                    help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
                    'has the effects of a real cell, ideal the perfect pipes and light')
+    p.add_argument('--exposure', choices=tuple(EXPOSURE_MODES), default='fixed',
+                   help='capture: fixed exposure (default), exposure control from the last '
+                   'capture, an HDR bracket of 2 exposures (ratio 4) fused per pixel, or '
+                   'both (trigger_driver exposure.*)')
     p.add_argument('--desired', choices=('taught', 'model'), default='taught',
                    help='s* taught once at the first point (default) or computed per point '
                    'from the model and the rig (slvs_servo.desired)')

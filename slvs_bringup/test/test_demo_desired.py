@@ -112,3 +112,21 @@ def test_calibrate_cell_calibrates_the_tcp(sim, tmp_path, monkeypatch):
     again = demo.calibrate_cell(sim, str(tmp_path / 'cal'), lines.append)
     assert any('reusing' in s for s in lines)
     assert again['calibrated_vs_true']['e_T_t_mm'] == figures['calibrated_vs_true']['e_T_t_mm']
+
+
+def test_exposure_modes_set_real_trigger_driver_parameters():
+    """Each `--exposure` choice overrides only parameters trigger_driver declares."""
+    import os
+    import yaml
+    cfg = os.path.join(os.path.dirname(demo.__file__), '..', '..', 'slvs_phase', 'config',
+                       'trigger_driver.yaml')
+    with open(cfg) as f:
+        declared = yaml.safe_load(f)['/**']['ros__parameters']
+    assert demo.exposure_overrides('fixed') == {}
+    for mode in demo.EXPOSURE_MODES:
+        for name, value in demo.exposure_overrides(mode).get('trigger_driver', {}).items():
+            assert name in declared, name
+            assert type(value) is type(declared[name]), (name, value)
+    assert demo.build_parser().parse_args(['--exposure', 'hdr']).exposure == 'hdr'
+    with pytest.raises(ValueError, match='exposure must be one of'):
+        demo.exposure_overrides('auto')
