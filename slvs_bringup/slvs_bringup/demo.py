@@ -194,7 +194,7 @@ EXPOSURE_MODES = {
 
 
 def exposure_overrides(mode):
-    """SimRun overrides for an `--exposure` mode ({} for 'fixed')."""
+    """The SimRun overrides of an `--exposure` mode ({} for 'fixed')."""
     if mode not in EXPOSURE_MODES:
         raise ValueError(f'exposure must be one of {sorted(EXPOSURE_MODES)}, not {mode!r}')
     params = EXPOSURE_MODES[mode]
