@@ -40,6 +40,7 @@ from slvs_bringup.path_optimizer import write_corrected_path
 from slvs_bringup.result_store import PointResultStore
 from slvs_bringup.simrun import SimRun
 from slvs_phase import atomic
+from slvs_phase.calibrate.workflow import run_tcp
 from slvs_phase.calibration import load_rig, save_rig
 from slvs_phase.geometry import invert_pose, rotation_log
 
@@ -109,7 +110,7 @@ def perception_rig_file(folder, out=print):
     return path
 
 
-def calibrate_cell(sim, folder, out=print):
+def calibrate_cell(sim, folder, out=print, tcp=True):
     """Calibrate the simulated cell of `sim` into `folder`; returns the figures (dict).
 
     The board is rendered with the true rig of the run (its injected intrinsics and
@@ -122,7 +123,9 @@ def calibrate_cell(sim, folder, out=print):
     truth, nominal = sim.scenario.rig_true, sim.scenario.rig_nominal
     # what the views and the fit depend on (the true TCP is in no image)
     true_optics = {k: v for k, v in truth.to_dict().items() if k != 'e_T_t'}
-    key = json.dumps({'true': true_optics, 'nominal': nominal.to_dict()}, sort_keys=True)
+    key = json.dumps({'true': true_optics, 'nominal': nominal.to_dict(), 'tcp': bool(tcp),
+                      'true_tool': truth.to_dict()['e_T_t'] if tcp else None},
+                     sort_keys=True)
     rig_file = os.path.join(folder, 'rig.yaml')
     if os.path.exists(figures_file) and os.path.exists(rig_file):
         with open(figures_file) as f:
@@ -137,13 +140,24 @@ def calibrate_cell(sim, folder, out=print):
     out('calibrating the simulated cell (board views in the true world) ...')
     rig, rig_res, he_res = calibrate.calibrate_simulated_cell(
         truth, nominal, folder, seed=sim.seed, progress=lambda line: out('  ' + line))
+    tcp_figures = {}
+    if tcp:
+        # the touches carry the world's robot errors; the elongator axes are no better
+        # than the nominal tool with such a robot (slvs_phase.calibrate.tcp), so the TCP
+        # position only
+        touches = os.path.join(folder, 'tcp_touches.yaml')
+        calibrate.simulate_tcp_touches(truth, sim.robot, touches, seed=sim.seed)
+        tcp_res = run_tcp(touches, rig, rig_file, os.path.join(folder, 'report'),
+                          orientation=False, progress=lambda line: out('  ' + line))
+        rig = load_rig(rig_file)
+        tcp_figures = {'tcp_rms_mm': 1e3 * tcp_res.rms, 'tcp_touches': len(tcp_res.residuals)}
     figures = {'camera_rms_px': float(rig_res.camera_rms),
                'projector_rms_px': float(rig_res.projector_rms),
                'hand_eye_rms_px': float(he_res.rms_px),
                'rig_views': sum(v.used for v in rig_res.views),
                'hand_eye_views': sum(v.used for v in he_res.views),
                'calibrated_vs_true': rig_errors(rig, truth),
-               'nominal_vs_true': rig_errors(nominal, truth), 'key': key}
+               'nominal_vs_true': rig_errors(nominal, truth), 'key': key, **tcp_figures}
     atomic.write_text(figures_file, json.dumps(figures, indent=1) + '\n')
     return figures
 
@@ -161,8 +175,30 @@ def format_calibration(figures):
             f" ({figures['rig_views']} rig views, {figures['hand_eye_views']} robot poses)",
             'calibrated vs true: ' + row(figures['calibrated_vs_true']),
             'nominal vs true:    ' + row(figures['nominal_vs_true'])] + \
-        (['e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
+        ([f"e_T_t (the TCP) from {figures['tcp_touches']} simulated touch-ups (the world's "
+          f"robot errors): touches RMS {figures['tcp_rms_mm']:.3f} mm; position only, the "
+          'nominal tool rotation is kept'] if 'tcp_rms_mm' in figures else
+         ['e_T_t (the TCP) is not calibrated: the nominal tool is carried over']
          if figures['calibrated_vs_true']['e_T_t_mm'] > 0 else [])
+
+
+#: trigger_driver parameters of each `--exposure` choice (slvs_phase README, "Exposure
+#: control and HDR capture": ratio 4 with 2 exposures covers x 2 beyond a single one)
+EXPOSURE_MODES = {
+    'fixed': {},
+    'control': {'exposure.control': True},
+    'hdr': {'exposure.hdr_exposures': 2, 'exposure.hdr_ratio': 4.0},
+    'control+hdr': {'exposure.control': True, 'exposure.hdr_exposures': 2,
+                    'exposure.hdr_ratio': 4.0},
+}
+
+
+def exposure_overrides(mode):
+    """The SimRun overrides of an `--exposure` mode ({} for 'fixed')."""
+    if mode not in EXPOSURE_MODES:
+        raise ValueError(f'exposure must be one of {sorted(EXPOSURE_MODES)}, not {mode!r}')
+    params = EXPOSURE_MODES[mode]
+    return {'trigger_driver': dict(params)} if params else {}
 
 
 def run_demo(ns, out=print):
@@ -173,15 +209,18 @@ def run_demo(ns, out=print):
     calibrated = bool(getattr(ns, 'calibrate', False))
     model = desired == 'model'
     # another route's results never mix with these: a folder per route
-    points_dir = os.path.join(run_dir, 'points' if not model else
-                              'points_model_calibrated' if calibrated else 'points_model')
+    exposure = getattr(ns, 'exposure', 'fixed')
+    points_dir = os.path.join(run_dir, ('points' if not model else 'points_model_calibrated'
+                                        if calibrated else 'points_model')
+                              + ('' if exposure == 'fixed' else '_' + exposure))
     taught_file = os.path.join(run_dir, 'taught.txt')
     tcp_known = bool(getattr(ns, 'tcp_calibrated', False))
     # the same draws of the other errors (inject_errors draws the tool last, length 0)
     magnitudes = replace(ErrorMagnitudes(), tool_position=0.0, tool_angle=0.0) \
         if tcp_known else None
     sim = SimRun(ns.variant, run_dir, n_points, ns.seed, magnitudes=magnitudes,
-                 composed=ns.composed, echo=ns.verbose, log=out, world=ns.world)
+                 composed=ns.composed, echo=ns.verbose, log=out, world=ns.world,
+                 overrides=exposure_overrides(exposure))
     restart = ns.restart
     try:
         store = PointResultStore(points_dir, sim.path.fingerprint(), n_points, restart)
@@ -198,7 +237,8 @@ def run_demo(ns, out=print):
         resume = os.path.exists(taught_file) and bool(store.done_indices())
         sim.start_at = 'olp' if resume else 'teach'
     path_io.save_path(os.path.join(run_dir, 'path.yaml'), sim.path)
-    out(f'world {ns.world}: effects ' + (', '.join(sim.world.effects()) or 'none'))
+    out(f'world {ns.world}: effects ' + (', '.join(sim.world.effects()) or 'none')
+        + f'; exposure {exposure}')
     out(f'SLVS demo: variant {ns.variant}, {n_points} path points, seed {ns.seed}, '
         f'{"composed" if ns.composed else "one process per node"}; report in {report_dir}')
     calibration = None
@@ -206,7 +246,7 @@ def run_demo(ns, out=print):
         cal_dir = os.path.join(run_dir, 'calibration')
         if restart and os.path.exists(cal_dir):
             shutil.rmtree(cal_dir)
-        calibration = calibrate_cell(sim, cal_dir, out)
+        calibration = calibrate_cell(sim, cal_dir, out, tcp=not tcp_known)
         for line in format_calibration(calibration):
             out(line)
         sim.use_rig_file(perception_rig_file(cal_dir, out))
@@ -256,7 +296,7 @@ def run_demo(ns, out=print):
             if results else 0.0,
             'scenario': sim.scenario.to_dict(),
             'world': ns.world, 'world_effects': sim.world.effects()}
-    meta.update(desired=desired, calibrated=calibrated)
+    meta.update(desired=desired, calibrated=calibrated, exposure=exposure)
     if tcp_known:
         meta['tcp'] = 'known (no tool error injected)'
 
@@ -290,6 +330,10 @@ def build_parser():
     p.add_argument('--world', choices=('ideal', 'realistic'), default='realistic',
                    help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
                    'has the effects of a real cell, ideal the perfect pipes and light')
+    p.add_argument('--exposure', choices=tuple(EXPOSURE_MODES), default='fixed',
+                   help='capture: fixed exposure (default), exposure control from the last '
+                   'capture, an HDR bracket of 2 exposures (ratio 4) fused per pixel, or '
+                   'both (trigger_driver exposure.*)')
     p.add_argument('--desired', choices=('taught', 'model'), default='taught',
                    help='s* taught once at the first point (default) or computed per point '
                    'from the model and the rig (slvs_servo.desired)')
