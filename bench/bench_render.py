@@ -26,6 +26,7 @@ import os
 import sys
 import time
 
+import cv2
 import numpy as np
 from slvs_phase.calibration import default_rig
 from slvs_phase.features import pose_from_features
@@ -148,6 +149,8 @@ def naive_frames(ps, up, shading, ambient, rng, read=2.0, e_per_dn=40.0):
 
 def main():
     print_machine()
+    # one core, as sim_camera runs it (its main sets the same)
+    cv2.setNumThreads(1)
     ap = argparse.ArgumentParser(description='slvs_sim renderer benchmark')
     ap.add_argument('--quick', action='store_true', help='one run each, 1280 x 1024 only')
     ap.add_argument('--ideal-only', action='store_true', help='leave out the realistic world')

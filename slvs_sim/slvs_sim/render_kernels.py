@@ -203,7 +203,7 @@ def mix_expose(sig, W, lo, wl, wh, buf, off, i0, j0, cw, light, scale_light, noi
             v = v + offset
             v = v * scale
             v = min(max(v, zero), full)
-            out[p] = math.floor(v)
+            out[p] = np.int32(v)        # v >= 0: truncation is the floor
 
 
 @nb.njit(**_NB)
@@ -232,7 +232,8 @@ def expose(sig, light, scale_light, noise_on, raw16, normal, shot_k, read2, offs
         v = v + offset
         v = v * scale
         v = min(max(v, zero), full)
-        out[i] = math.floor(v)
+        out[i] = np.int32(v)            # v >= 0: truncation is the floor (and 3 x
+        # faster than math.floor's int64)
 
 
 @nb.njit(inline='always', **_NB)

@@ -30,6 +30,7 @@ import math
 import threading
 import time
 
+import cv2
 from geometry_msgs.msg import PoseStamped, Twist
 import numpy as np
 from rclpy.node import Node
@@ -454,6 +455,10 @@ class SimCamera(Node):
 
 def main(args=None):
     """Run the sim_camera (exit status: 0, or 2 for a refused start-up parameter)."""
+    # its own process: OpenCV's defocus blurs on the render thread alone (two cv2 threads
+    # cost 2 x the CPU and 2.5 x the wall time per blur on a loaded 2-core machine); a
+    # composed process keeps OpenCV's setting
+    cv2.setNumThreads(1)
     return run_node(SimCamera, args, name='sim_camera')
 
 
