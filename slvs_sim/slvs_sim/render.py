@@ -23,10 +23,17 @@ coefficients):
 
 All DN figures are on the 8-bit scale (full scale 255); a 12-bit image is the same exposure
 on a 4095 scale. Images are (H, W) arrays, row = camera V, column = camera U.
+
+The per-ray and per-pixel loops are numba kernels (`slvs_sim.render_kernels`: the imperfect
+joint's hits, the projector and shading of the hits, the maps; per frame the pattern light,
+the supersampled edges, the defocus mix fused with noise and quantisation), the same
+arithmetic in the same order as the numpy forms they replaced (bit for bit in the ideal
+world); the defocus blurs are OpenCV's.
 """
 
 from dataclasses import dataclass, field
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -690,19 +697,23 @@ class Renderer:
                              f'renderer ({self.shape})')
         return self._signal(geom, pattern, time_s)
 
-    def _signal(self, geom, pattern, time_s, defocus=True):
-        """`signal`, the defocus left out when `defocus` is False (frame fuses it)."""
+    def _signal(self, geom, pattern, time_s, defocus=True, out=None):
+        """`signal`, the defocus left out when `defocus` is False (frame fuses it).
+
+        out: a float32 (H, W) array to build the image in (default: a new one).
+        """
         rad = self.radiometry
         base = geom._cache.get('ambient32')
         if base is None:
             base = geom.ambient.astype(np.float32)
             geom._cache['ambient32'] = base
+        sig = np.empty_like(base) if out is None else out
         amb_k = 1.0
         if rad.flicker_depth > 0.0:
             amb_k = rad.ambient_factor(self.frame_time(pattern) if time_s is None else time_s)
-            sig = base * np.float32(amb_k)
+            np.multiply(base, np.float32(amb_k), out=sig)
         else:
-            sig = base.copy()
+            np.copyto(sig, base)
         flat = sig.reshape(-1)
         emit = self._emit_args(pattern.phase_shift)
         c, s = self._kernel_cos_sin(geom, 'cs', geom._U_lit, pattern, emit)
@@ -910,7 +921,13 @@ class Renderer:
         if geom.shape != self.shape:
             raise ValueError(f'geometry of shape {geom.shape} does not belong to this '
                              f'renderer ({self.shape})')
-        sig = self._signal(geom, pattern, time_s, defocus=False)
+        # the noise-free image in a scratch array of this geometry and thread (frames of
+        # one geometry rendered one after the other reuse it: no 4 MB allocation each)
+        key = ('frame_scratch', threading.get_ident())
+        scratch = geom._cache.get(key)
+        if scratch is None:
+            scratch = geom._cache[key] = np.empty(self.shape, np.float32)
+        sig = self._signal(geom, pattern, time_s, defocus=False, out=scratch)
         rad, noise = self.radiometry, self.noise
         scale = np.float32(rad.full_scale / 255.0)
         noise_on = noise is not None and (noise.read_noise_dn > 0 or noise.shot_factor > 0)
