@@ -254,3 +254,39 @@ def test_free_running_publishes_until_stopped_and_stop_fails_waiters():
     assert len(ids) >= 3 and ids == sorted(set(ids))
     r = w.capture(wait_s=1)
     assert r.reason is AbortReason.CANCELLED
+
+
+def test_stop_fails_the_request_in_flight_when_the_thread_does_not_end():
+    """A grab that outlasts stop's join: the waiting caller is failed at once.
+
+    (In the node, the capture service thread waited out the sequence bound, and the
+    interpreter joined it at exit: trigger_driver did not exit on SIGINT.)
+    """
+    release = threading.Event()
+    grabbing = threading.Event()
+
+    class StuckRig(FakeRig):
+        def grab(self, timeout):
+            grabbing.set()
+            release.wait(30.0)
+            raise FrameTimeout('released')
+
+    def factory(ps):
+        rig = StuckRig()
+        return rig, rig
+
+    settings = Settings(PSET, SequencerConfig(frame_timeout_s=30.0, max_retries=0))
+    w = CaptureWorker(factory, lambda: settings, lambda res, ps: None)
+    w.start()
+    out = []
+    caller = threading.Thread(target=lambda: out.append(w.capture(wait_s=60.0)))
+    caller.start()
+    try:
+        assert grabbing.wait(10.0)
+        assert not w.stop(timeout_s=0.2)        # the thread is still in grab
+        caller.join(5.0)
+        assert not caller.is_alive(), 'the caller still waits for the request in flight'
+        assert out[0].reason is AbortReason.CANCELLED and 'shutting down' in out[0].message
+    finally:
+        release.set()
+        caller.join(5.0)

@@ -99,6 +99,7 @@ class CaptureWorker:
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self._thread = None
+        self._current = None
         self._backends = None
         self._backend_pattern_set = None
         self.sequencer = None
@@ -127,9 +128,16 @@ class CaptureWorker:
         else:
             self._close_backends()
         with self._cv:
-            while self._requests:
-                self._finish(self._requests.popleft(), self._failed(
-                    AbortReason.CANCELLED, 'the trigger driver is shutting down'))
+            pending = list(self._requests)
+            self._requests.clear()
+            # a request the thread is still serving (it did not end in time): its caller
+            # must not wait out the sequence's bound (a service thread the interpreter
+            # joins at exit)
+            if self._current is not None:
+                pending.append(self._current)
+        for req in pending:
+            self._finish(req, self._failed(AbortReason.CANCELLED,
+                                           'the trigger driver is shutting down'))
         return ended
 
     def capture(self, timeout_s=0.0, wait_s=None):
@@ -175,7 +183,7 @@ class CaptureWorker:
                         self._cv.wait(wait)
                         continue
                 else:
-                    req = self._requests.popleft()
+                    req = self._current = self._requests.popleft()
             last_start = time.monotonic()
             result = self._run_one(req.timeout_s if req is not None else 0.0)
             if self._on_result is not None:
@@ -184,6 +192,8 @@ class CaptureWorker:
                 except Exception as exc:
                     self._warn(f'result callback failed: {type(exc).__name__}: {exc}')
             if req is not None:
+                with self._cv:
+                    self._current = None
                 self._finish(req, result)
             elif not result.success and not self._stop.is_set():
                 # a broken device must not spin the free-running loop
@@ -191,8 +201,11 @@ class CaptureWorker:
         self._close_backends()
 
     def _finish(self, req, result):
-        req.result = result
-        req.done.set()
+        with self._cv:
+            if req.done.is_set():       # failed by `stop` already
+                return
+            req.result = result
+            req.done.set()
 
     def _failed(self, reason, message):
         return SequenceResult(self._next_id, 0, reason=reason, message=message)
