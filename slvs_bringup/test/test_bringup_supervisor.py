@@ -70,8 +70,13 @@ def test_dead_node_is_reported_and_the_robot_stopped(tmp_path):
             msg = probe.wait_for(timeout=10.0)
             assert msg == Twist()
         finally:
+            paths = {n: ch.log_path for n, ch in sup.children.items()}
             codes = sup.shutdown()
-    assert codes['egm_bridge'] == 0 and codes['sim_egm_robot'] == 0
+    stuck = {n: open(paths[n], errors='replace').read()[-6000:]
+             for n in ('egm_bridge', 'sim_egm_robot') if codes[n] != 0}
+    # a node that does not exit: its log holds every thread's stack (the supervisor's
+    # SIGUSR1 before SIGTERM), so the failure says where it hung
+    assert not stuck, (codes, [m for m in logs if 'supervisor' in m], stuck)
     assert codes['phase_decoder'] == -signal.SIGKILL
 
 

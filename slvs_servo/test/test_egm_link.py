@@ -87,22 +87,29 @@ class Rig:
                     and np.allclose(self.ctl.base_T_tool, ref, atol=2e-6))
         wait_until(rested, timeout, what='the robot at rest on the held reference')
 
-    def active_time(self, since=0):
-        """Return the seconds of twist the bridge integrated, less half its ramps.
+    def active_time(self, xi, since=0):
+        """Return the seconds of twist `xi` the bridge integrated: sum of dt x speed fraction.
 
-        Controller time, per newest packet, each step capped at the core's max_dt.
+        Controller time, per newest packet, each step capped at the core's max_dt; the
+        fraction of the twist commanded in a cycle is |angular velocity| / |xi angular|
+        (|linear| / |xi linear| for a pure translation, the same in any frame then), as ramps
+        and speed limits scale the whole twist: ramps of any shape count exactly (a loaded
+        machine breaks a ramp into uneven steps and restarts).
         """
-        total, ramp, last_tm = 0.0, 0.0, None
+        xi = np.asarray(xi, float)
+        angular = bool(np.any(xi[3:]))
+        ref = float(np.linalg.norm(xi[3:] if angular else xi[:3]))
+        assert ref > 0, 'active_time needs a non-zero twist'
+        total, last_tm = 0.0, None
         for _, sample, command in self.log[max(since - 1, 0):]:   # (the step into `since`)
             if sample.tm is None or (last_tm is not None and sample.tm <= last_tm):
                 continue
             if last_tm is not None and command is not None and not command.stale:
                 dt = min((sample.tm - last_tm) / 1000.0, self.core.max_dt)
-                total += dt
-                # a linear ramp (up: acceleration; down: the stop ramp) gives half its time
-                ramp += dt if {'acceleration', 'stopping'} & set(command.reasons) else 0.0
+                v = command.angular_velocity if angular else command.linear_velocity
+                total += dt * float(np.linalg.norm(v)) / ref
             last_tm = sample.tm
-        return total - 0.5 * ramp
+        return total
 
     def commanded_displacement(self, since=0):
         """The sum of the bridge's commanded linear velocity x integration step, m (base).
@@ -211,7 +218,7 @@ def test_twist_moves_the_emulated_robot(rig_factory):
     rig.settle()
     w_T_c1 = rig.ctl.base_T_flange @ E_T_C
     # the accel ramp costs v / (2 a) = 10 ms; scheduling noise a few cycles
-    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(), tol_mm=0.05, tol_time=0.01,
+    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(xi), tol_mm=0.05, tol_time=0.01,
                          wall=duration)
     st = rig.link.stats()
     assert st.packets_sent == st.packets_received > 100 and st.sessions == 1
@@ -271,7 +278,7 @@ def test_loss_and_jitter_keep_the_session_running(rig_factory):
     duration = time.monotonic() - t0 + rig.core.limits.command_timeout
     rig.settle(timeout=5.0)
     w_T_c1 = rig.ctl.base_T_flange @ E_T_C
-    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(), tol_mm=0.1, tol_time=0.02,
+    _check_camera_motion(w_T_c0, w_T_c1, xi, rig.active_time(xi), tol_mm=0.1, tol_time=0.02,
                          wall=duration)
     st = rig.link.stats()
     assert rig.ctl.sessions == 1 and rig.ctl.comm_timeouts == 0 and rig.ctl.running
@@ -296,7 +303,7 @@ def test_controller_restart_is_survived(rig_factory):
     rig.send_twist(xi, 0.4)
     duration = time.monotonic() - t0 + rig.core.limits.command_timeout
     rig.settle()
-    _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(since),
+    _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(xi, since),
                          tol_mm=0.05, tol_time=0.01, wall=duration)
 
 
@@ -363,7 +370,7 @@ def test_a_second_valid_controller_on_loopback_is_ignored(rig_factory):
         err = np.linalg.norm(moved - commanded)
         assert err <= 0.01 * np.linalg.norm(commanded), (err, commanded)
         # ... and that is the twist's motion (the same bounds as the single-controller test)
-        _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(since),
+        _check_camera_motion(w_T_c0, rig.ctl.base_T_flange @ E_T_C, xi, rig.active_time(xi, since),
                              tol_mm=0.05, tol_time=0.01)
         foreign = rig.link.stats().packets_foreign
     finally:
