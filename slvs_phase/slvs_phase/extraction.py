@@ -4,10 +4,15 @@
 
 1. the pipe's lit run in every row (`generatrix.pipe_runs`);
 2. the axis, by the generatrix route (`generatrix`, default) or by the full-surface
-   cylinder fit started from it (`cylinder_fit`);
+   cylinder fit started from it (`cylinder_fit`): one line through both pipes;
 3. the seam centre along that axis (`seam`): the binary gap detector, refined to the gap's
    sub-pixel edges when the decoder's modulation map is given;
-4. the servo features s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md).
+4. generatrix route, axis model 'two_pipe' (default, `generatrix.AxisModelParams`): each
+   pipe fitted on its own side of the seam, the axis replaced by the joint's reference
+   axis (the bisector of the two pipe axes through the midpoint of their seam-plane
+   points) and the seam located again on it; the single line stands, with the reason in
+   `axis_model_reason`, when a pipe shows too few rows;
+5. the servo features s = [x_o, y_s, z_o, u, w] (docs/CONVENTIONS.md).
 
 It never raises on the map's content: a map of the wrong dtype, shape or size, no pipe,
 too few usable rows, a pipe cut by the image border or no seam give an invalid result
@@ -23,7 +28,8 @@ import numpy as np
 
 from slvs_phase.cylinder_fit import CylinderFitParams, fit_cylinder, surface_points
 from slvs_phase.extraction_backend import backend as get_backend, BACKENDS
-from slvs_phase.generatrix import generatrix_axis, GeneratrixParams, pipe_runs
+from slvs_phase.generatrix import (AxisModelParams, generatrix_axis, GeneratrixParams,
+                                   pipe_runs, two_pipe_axis)
 from slvs_phase.parameters import check_fields, param
 from slvs_phase.seam import find_seam, SeamParams
 from slvs_phase.triangulation import RigGeometry, undistort_phase_map
@@ -43,6 +49,8 @@ class ExtractionParams:
         'generatrix' (default) or 'cylinder_fit'.
     generatrix, cylinder, seam
         The parameters of each stage.
+    axis_model : generatrix.AxisModelParams
+        One line through both pipes or the two-pipe reference axis (generatrix route).
     backend : str
         'auto' (numba kernels when numba imports, default), 'numba' or 'numpy' (the
         reference implementation; same results to rounding, several times slower).
@@ -60,6 +68,7 @@ class ExtractionParams:
     generatrix: GeneratrixParams = field(default_factory=GeneratrixParams)
     cylinder: CylinderFitParams = field(default_factory=CylinderFitParams)
     seam: SeamParams = field(default_factory=SeamParams)
+    axis_model: AxisModelParams = field(default_factory=AxisModelParams)
     backend: str = 'auto'
     threads: int = param(1, 'kernel threads: 1 serial (default: steady on a loaded machine), '
                          '0 all cores, n (parallel kernels share a lock with the decoder)',
@@ -107,6 +116,15 @@ class ExtractionResult:
         The binary detector's seam centre, m (the same as `seam_point` for 'binary').
     timings : dict
         Stage durations, s.
+    axis_model : str
+        'two_pipe' (the reference axis of the two pipe fits) or 'single_line'.
+    axis_model_reason : str
+        Why 'single_line' although 'two_pipe' was asked for ('' otherwise).
+    pipe_axes : tuple
+        The two pipes' own axes (below, above the seam along the axis), or ().
+    kink, high_low : float
+        Angle between the two pipe axes, rad, and their offset at the seam plane, m
+        (NaN for 'single_line').
     """
 
     s: np.ndarray
@@ -129,6 +147,11 @@ class ExtractionResult:
     seam_method: str = ''
     seam_fallback_reason: str = ''
     seam_binary_point: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    axis_model: str = ''
+    axis_model_reason: str = ''
+    pipe_axes: tuple = ()
+    kink: float = math.nan
+    high_low: float = math.nan
 
 
 def _invalid(reason, method, radius, **kw):
@@ -260,12 +283,42 @@ def _extract(up_map, rig, params, backend, modulation=None):
     t3 = time.perf_counter()
     seam = find_seam(up, geom, axis, r_used, half, params.seam, backend, modulation=mod)
     timings['seam'] = time.perf_counter() - t3
+    points = gen.points
+    model = 'single_line'
+    model_reason = ('' if params.axis_model.model == 'single_line'
+                    else 'the cylinder_fit route fits one cylinder' if method == 'cylinder_fit'
+                    else f'no seam to split the pipes at: {seam.reason}')
+    tp = None
+    if seam.valid and method == 'generatrix' and params.axis_model.model == 'two_pipe':
+        t4 = time.perf_counter()
+        tp = two_pipe_axis(geom, gen, radius, seam.axial, seam.width, gp, params.axis_model,
+                           backend)
+        model_reason = tp.reason
+        if tp.model == 'two_pipe' and params.axis_model.reseam:
+            seam2 = find_seam(up, geom, tp.axis, radius, half, params.seam, backend,
+                              modulation=mod)
+            if seam2.valid:
+                seam = seam2
+            else:
+                model_reason = f'no seam on the two-pipe reference axis: {seam2.reason}'
+                tp.model = 'single_line'
+        if tp.model == 'two_pipe':
+            model, axis, rms, points = 'two_pipe', tp.axis, tp.rms, tp.points
+            used = int(points.shape[0])
+            if not params.axis_model.reseam:
+                # the seam plane's point on the reference axis
+                seam.point = axis.point + float((seam.point - axis.point)
+                                                @ axis.direction) * axis.direction
+        timings['two_pipe'] = time.perf_counter() - t4
     timings['total'] = time.perf_counter() - t0
     res = ExtractionResult(np.full(5, np.nan), False, '', axis, True, '', r_used, rms, used,
-                           method, gen.points, seam.point, seam.width, seam.valid,
+                           method, points, seam.point, seam.width, seam.valid,
                            seam.reason, seam.points_used, timings,
                            seam.method if seam.valid else '',
                            (seam.fallback_reason or mod_reason) if seam.valid else '')
+    res.axis_model, res.axis_model_reason = model, model_reason
+    if model == 'two_pipe':
+        res.pipe_axes, res.kink, res.high_low = tp.pipe_axes, tp.kink, tp.high_low
     if seam.valid:
         res.seam_binary_point = axis.point + seam.binary_axial * axis.direction
     if seam.valid:

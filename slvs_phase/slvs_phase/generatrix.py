@@ -20,14 +20,15 @@ Arrays: phase maps are (H, W) projector columns (px), NaN invalid; rows and colu
 integer pixel indices; points are camera-frame metres.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import functools
 import math
 
 import numpy as np
 
-from slvs_phase.cylinder import Axis, generatrix_offsets
+from slvs_phase.cylinder import Axis, generatrix_offsets, ray_cylinder_depth
 from slvs_phase.extraction_backend import backend as get_backend, gather_windows
+from slvs_phase.parameters import check_fields, param
 
 CENTRINGS = ('line', 'iterate')
 _LINE_ROWS = 64   # rows sampled for the vertex line of the 'line' centring
@@ -302,8 +303,35 @@ class GeneratrixResult:
     vertices: RowVertices
 
 
+def _fit_debiased(geom, rv, radius, params, backend):
+    """Line fit of the rows `rv`, debiased on the model cylinder: (axis, line, D).
+
+    D (n, 3) are the (debiased) generatrix points of every row of `rv`; `line.inliers`
+    (n,) marks those the robust fit kept.
+    """
+    D = vertex_points(geom, rv)
+    line = fit_line(D, params.robust, params.outlier_sigma, backend=backend)
+    axis = axis_from_line(line, radius)
+    if params.subpixel:
+        for _ in range(params.debias_iterations):
+            dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree, backend)
+            D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
+            line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend,
+                            inliers=line.inliers[good])
+            full = np.zeros(good.size, dtype=bool)
+            full[np.flatnonzero(good)[line.inliers]] = True
+            line.inliers = full
+            previous, axis = axis, axis_from_line(line, radius)
+            if np.max(np.abs(axis.as_array() - previous.as_array())) < params.debias_tolerance:
+                break
+    return axis, line, D
+
+
 def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, backend='auto'):
     """The axis of a cylinder of `radius` (m) from the phase map `up` by the generatrix route.
+
+    One line through all rows (both pipes of the joint): `two_pipe_axis` refines it into
+    the joint's reference axis once the seam is known.
 
     Returns a `GeneratrixResult`; `valid` False with a `reason` (never raises on the map's
     content). `backend`: a name or object of `extraction_backend.backend`.
@@ -324,21 +352,7 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, back
     if rv.rows.size < params.min_rows:
         return _invalid(f'too few valid rows: {rv.rows.size} rows gave a vertex inside the '
                         f'pipe (need {params.min_rows})', rv)
-    D = vertex_points(geom, rv)
-    line = fit_line(D, params.robust, params.outlier_sigma, backend=backend)
-    axis = axis_from_line(line, radius)
-    if params.subpixel:
-        for _ in range(params.debias_iterations):
-            dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree, backend)
-            D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
-            line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend,
-                            inliers=line.inliers[good])
-            full = np.zeros(good.size, dtype=bool)
-            full[np.flatnonzero(good)[line.inliers]] = True
-            line.inliers = full
-            previous, axis = axis, axis_from_line(line, radius)
-            if np.max(np.abs(axis.as_array() - previous.as_array())) < params.debias_tolerance:
-                break
+    axis, line, D = _fit_debiased(geom, rv, radius, params, backend)
     inl = line.inliers
     if inl.sum() < params.min_rows:
         return _invalid(f'too few valid rows: {int(inl.sum())} generatrix points survived '
@@ -351,3 +365,197 @@ def generatrix_axis(up, geom, radius, params=GeneratrixParams(), runs=None, back
 
 def _invalid(reason, rv=None):
     return GeneratrixResult(None, False, reason, np.zeros((0, 3)), math.nan, rv)
+
+
+# -- the joint's reference axis from the two pipes -------------------------------------------
+
+AXIS_MODELS = ('two_pipe', 'single_line')
+
+
+@dataclass(frozen=True)
+class AxisModelParams:
+    """How the axis of a butt joint is modelled (`two_pipe_axis`).
+
+    A real joint is two pipes whose axes are offset at the seam (high-low) and meet at an
+    angle (kink). One line through the generatrix points of both sees the kink's V
+    (offset L / 2 sin(kink / 2) over +-L) and the high-low's tilt (3 high_low / (4 L)),
+    and how much of each it sees depends on where along the path the camera looks. The
+    'two_pipe' model fits each pipe on its own side of the seam and returns the joint's
+    reference axis (slvs_sim.scene's pipe frame): the bisector of the two pipe axes
+    through the midpoint of their points in the seam plane.
+    """
+
+    model: str = param('two_pipe', 'two_pipe (each pipe fitted on its side of the seam, '
+                       'the reference axis their bisector) or single_line (one line '
+                       'through both pipes)', choices=AXIS_MODELS)
+    seam_margin: float = param(0.002, 'a row belongs to a pipe when its whole vertex '
+                               'window is this far beyond the gap edge (tacks, edge '
+                               'breakout)', 'm', lo=0.0, hi=0.05)
+    min_rows: int = param(30, 'least generatrix rows of each pipe for the two-pipe fit '
+                          '(fewer: the single line, with the reason)', lo=3, hi=1000000)
+    min_span: float = param(0.01, 'least axial extent of the generatrix rows of each pipe',
+                            'm', lo=0.0, hi=1.0)
+    max_kink: float = param(0.05, 'largest angle between the two fitted pipe axes '
+                            'believed (more: the single line, with the reason)', 'rad',
+                            lo=0.0, hi=0.5)
+    max_high_low: float = param(0.005, 'largest offset of the two fitted axes at the '
+                                'seam plane believed', 'm', lo=0.0, hi=0.1)
+    reseam: bool = param(True, 'locate the seam again on the reference axis (the seam '
+                         'pixels are intersected with the axis model cylinder)')
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@dataclass
+class TwoPipeResult:
+    """The joint's axis from `two_pipe_axis`.
+
+    Attributes
+    ----------
+    axis : Axis
+        The reference axis ('two_pipe') or the single line's axis ('single_line').
+    model : str
+        'two_pipe' or 'single_line'.
+    reason : str
+        Why the single line stands although 'two_pipe' was asked for ('' otherwise).
+    pipe_axes : tuple
+        (axis of the pipe at axial coordinates below the seam, axis of the other), or ()
+        for the single line.
+    rows_used : tuple
+        (rows, rows) in each pipe's fit (inliers), or ().
+    points : ndarray (n, 3)
+        Generatrix points of both fits (inliers), m.
+    rms : float
+        RMS line-fit residual over both pipes, m.
+    kink : float
+        Angle between the two fitted pipe axes, rad (NaN for the single line).
+    high_low : float
+        Distance between the two axes' points in the seam plane, m (NaN likewise).
+    """
+
+    axis: Axis
+    model: str
+    reason: str = ''
+    pipe_axes: tuple = ()
+    rows_used: tuple = ()
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    rms: float = math.nan
+    kink: float = math.nan
+    high_low: float = math.nan
+
+
+def _take(rv, idx):
+    """The rows `idx` of a RowVertices."""
+    return RowVertices(rv.rows[idx], rv.centre[idx], rv.t[idx], rv.q[idx], rv.mask[idx],
+                       rv.k, rv.step)
+
+
+def window_axial_extent(geom, rv, axis, radius):
+    """Axial coordinates (m along `axis` from its y = 0 point) spanned by each row's window.
+
+    The window's two end samples and the vertex are intersected with the model cylinder
+    of `axis`; returns (a_min, a_max), each (n,), NaN where a ray misses it.
+    """
+    vc = geom.v_row[rv.rows][:, None]
+    half = rv.k * rv.step
+    n = rv.rows.size
+    cols = rv.centre[:, None] + np.column_stack([np.full(n, -half), rv.t, np.full(n, half)])
+    uc = (cols - geom.cx) / geom.fx
+    Z = ray_cylinder_depth(uc, vc, axis, radius)
+    P = np.stack(np.broadcast_arrays(uc * Z, vc * Z, Z), axis=-1)
+    a = (P - axis.point) @ axis.direction
+    return np.min(a, axis=1), np.max(a, axis=1)
+
+
+def bisector_axis(axis_a, axis_b, seam_point):
+    """The reference axis of two pipe axes: their bisector through the seam-plane midpoint.
+
+    The seam plane passes through `seam_point` (3,), m, normal to the bisector of the two
+    directions. Returns (Axis, kink rad, high_low m): the reference axis, the angle between
+    the two axes and the distance between their points in the seam plane.
+    """
+    da, db = axis_a.direction, axis_b.direction
+    d = da + db
+    d /= np.linalg.norm(d)
+    S = np.asarray(seam_point, dtype=np.float64)
+    X = []
+    for ax, dj in ((axis_a, da), (axis_b, db)):
+        P = ax.point
+        X.append(P + ((S - P) @ d) / (dj @ d) * dj)
+    M = 0.5 * (X[0] + X[1])
+    kink = math.acos(min(1.0, float(da @ db)))
+    return Axis.from_point_direction(M, d), kink, float(np.linalg.norm(X[1] - X[0]))
+
+
+def two_pipe_axis(geom, gen, radius, seam_axial, seam_width, params=GeneratrixParams(),
+                  model=AxisModelParams(), backend='auto'):
+    """The joint's reference axis from each pipe's own generatrix fit.
+
+    Parameters
+    ----------
+    geom : triangulation.RigGeometry
+    gen : GeneratrixResult
+        The valid single-line result (its axis locates the rows, its row vertices are
+        split between the pipes).
+    radius : float
+        Pipe outer radius, m.
+    seam_axial, seam_width : float
+        The seam centre's axial coordinate along `gen.axis` (m from its y = 0 point) and
+        the gap width, m (`seam.find_seam`).
+    params : GeneratrixParams
+        The line fit and debiasing, as for the single line.
+    model : AxisModelParams
+
+    Returns
+    -------
+    TwoPipeResult
+        'single_line' with the reason when a pipe shows too few rows, too short a run
+        or an implausible kink / high-low.
+    """
+    backend = get_backend(backend)
+    single = TwoPipeResult(gen.axis, 'single_line', '', points=gen.points, rms=gen.rms)
+    if model.model == 'single_line':
+        return single
+    if not (np.isfinite(seam_axial) and np.isfinite(seam_width)):
+        single.reason = 'no seam position to split the pipes at'
+        return single
+    rv = gen.vertices
+    a_lo, a_hi = window_axial_extent(geom, rv, gen.axis, radius)
+    reach = 0.5 * seam_width + model.seam_margin
+    sides = (np.flatnonzero(a_hi < seam_axial - reach),
+             np.flatnonzero(a_lo > seam_axial + reach))
+    fits = []
+    for name, idx in zip(('below', 'above'), sides):
+        if idx.size < model.min_rows:
+            single.reason = (f'the pipe {name} the seam shows {idx.size} generatrix rows '
+                             f'(need {model.min_rows})')
+            return single
+        span = float(np.ptp(0.5 * (a_lo[idx] + a_hi[idx])))
+        if span < model.min_span:
+            single.reason = (f'the pipe {name} the seam shows {span * 1e3:.1f} mm of its '
+                             f'length (need {model.min_span * 1e3:.1f} mm)')
+            return single
+        axis, line, D = _fit_debiased(geom, _take(rv, idx), radius, params, backend)
+        inl = line.inliers
+        if inl.sum() < model.min_rows or not np.all(np.isfinite(axis.as_array())):
+            single.reason = (f'the fit of the pipe {name} the seam kept {int(inl.sum())} '
+                             f'rows (need {model.min_rows})')
+            return single
+        fits.append((axis, line, D[inl], rv.rows[idx][inl]))
+    seam_point = gen.axis.point + seam_axial * gen.axis.direction
+    ref, kink, high_low = bisector_axis(fits[0][0], fits[1][0], seam_point)
+    if kink > model.max_kink or high_low > model.max_high_low:
+        single.reason = (f'the two pipe fits disagree beyond belief: kink '
+                         f'{math.degrees(kink):.2f} deg (max '
+                         f'{math.degrees(model.max_kink):.2f}), high-low '
+                         f'{high_low * 1e3:.2f} mm (max {model.max_high_low * 1e3:.2f})')
+        return single
+    if not np.all(np.isfinite(ref.as_array())) or ref.z_o <= 0:
+        single.reason = 'the reference axis is not in front of the camera'
+        return single
+    n = [f[2].shape[0] for f in fits]
+    rms = math.sqrt((n[0] * fits[0][1].rms ** 2 + n[1] * fits[1][1].rms ** 2) / sum(n))
+    return TwoPipeResult(ref, 'two_pipe', '', (fits[0][0], fits[1][0]),
+                         (fits[0][3], fits[1][3]), np.vstack([fits[0][2], fits[1][2]]),
+                         rms, kink, high_low)
