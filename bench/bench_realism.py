@@ -1,12 +1,14 @@
 """What limits the feature accuracy in a real cell: one world effect at a time, then all.
 
     python bench/bench_realism.py [--renders 4] [--binning 2] [--skip-margin] [--skip-table]
+                                  [--only NAME] [--axis-model two_pipe | single_line]
 
 For the ideal world, each effect of the realistic world (slvs_sim/config/world_realistic
 .yaml) turned on alone, and the whole realistic world, at the paper's desired and initial
 poses and at u = w = 0 (s = [0.05, 0, 0.45, 0, 0], the demo's geometry): renders noisy
 8-bit frames at 1280 x 1024 (10 + 10 steps), decodes them (slvs_phase.decode), extracts
-the features (slvs_phase.extraction.extract, default generatrix route) and prints, against
+the features (slvs_phase.extraction.extract, default generatrix route; axis model
+--axis-model, default the extraction's: two_pipe) and prints, against
 the ground truth of the reference axis (slvs_sim.scene: the pipe frame), the bias (mean)
 and spread (sd) of x_o, z_o and y_s (um) and the mean axis-direction error (mdeg), and
 how many renders gave no valid features (with the first reason). The robot errors change
@@ -72,17 +74,18 @@ def world_with(realistic, sections):
     return World.from_dict(d)
 
 
-def run_case(world, rig, n, seed, scale=1.0):
+def run_case(world, rig, n, seed, scale=1.0, params=None):
     """Feature errors at each pose: {pose: (errors (m, 5 cols), invalid, reason)}."""
     from dataclasses import replace
     from slvs_phase.decode import decode
-    from slvs_phase.extraction import extract
+    from slvs_phase.extraction import extract, ExtractionParams
     from slvs_phase.patterns import default_pattern_set
     from slvs_phase.features import pose_from_features
     from slvs_sim import ground_truth as gt
     from slvs_sim.render import Renderer
     from slvs_sim.scene import PipeScene
     ps = default_pattern_set()
+    params = ExtractionParams() if params is None else params
     rad = replace(world.radiometry, projector_dn=world.radiometry.projector_dn * scale,
                   ambient_dn=world.radiometry.ambient_dn * scale)
     ren = Renderer(rig, world.apply_to_scene(PipeScene()), ps, noise=world.noise,
@@ -102,7 +105,7 @@ def run_case(world, rig, n, seed, scale=1.0):
             t1 = time.perf_counter()
             frames = ren.frames(geom, rng, start_time=0.37 * k)
             timing.append((time.perf_counter() - t1) / ps.count)
-            res = extract(decode(frames, ps).up, rig)
+            res = extract(decode(frames, ps).up, rig, params)
             if not (res.axis_valid and res.seam_valid):
                 invalid += 1
                 reason = reason or res.reason
@@ -165,19 +168,24 @@ def main():
     ap.add_argument('--skip-table', action='store_true')
     ap.add_argument('--only', default='', help='run only the effects whose name has this')
     ap.add_argument('--seed', type=int, default=2024)
+    ap.add_argument('--axis-model', default='two_pipe', choices=('two_pipe', 'single_line'),
+                    help='the extraction\'s axis model (slvs_phase.generatrix.AxisModelParams)')
     a = ap.parse_args()
+    from slvs_phase.extraction import ExtractionParams
+    from slvs_phase.generatrix import AxisModelParams
+    params = ExtractionParams(axis_model=AxisModelParams(model=a.axis_model))
     from slvs_phase.calibration import default_rig
-    from slvs_phase.generatrix import kernels
+    from slvs_phase.extraction_backend import backend
     from slvs_sim.world import load_world, World
-    if kernels('auto') is not None:
-        kernels('auto').warm_up(parallel=False)
+    backend('auto').warm_up(parallel=False)
     rig = default_rig(1)
     if a.binning != 1:
         rig.camera = rig.camera.scaled(a.binning)
     realistic = load_world('realistic')
     print(f'world: realistic = {os.path.relpath(os.path.join(os.path.dirname(__file__), ".."))}'
           f'/slvs_sim/config/world_realistic.yaml; {rig.camera.width} x {rig.camera.height}, '
-          f'{a.renders} renders per case and pose, roll {ROLL}, seed {a.seed}; load '
+          f'{a.renders} renders per case and pose, roll {ROLL}, seed {a.seed}, axis model '
+          f'{a.axis_model}; load '
           + ' '.join(f'{x:.2f}' for x in os.getloadavg()))
     if not a.skip_table:
         print('## feature bias (mean) and spread (sd) against the reference axis: x_o, z_o, y_s '
@@ -188,7 +196,7 @@ def main():
     for label, w in cases:
         if a.skip_table or (a.only and a.only not in label):
             continue
-        res, per_frame = run_case(w, rig, a.renders, a.seed)
+        res, per_frame = run_case(w, rig, a.renders, a.seed, params=params)
         geo = max(r[3] for r in res.values())
         print_case(label, res, a.renders)
         print(f'  {"":26s} render {per_frame * 1e3:.0f} ms per frame; '

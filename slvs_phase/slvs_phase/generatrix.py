@@ -14,7 +14,11 @@ Refinements over the paper, each switchable (`GeneratrixParams`):
 - model debiasing: the polynomial is not the exact row profile, so its vertex is biased
   by the profile's asymmetry; the bias is computed on the current cylinder estimate
   (same window, same mask) and removed, one or more times;
-- robust line fit: least squares with iterative rejection of rows beyond k robust sigmas.
+- robust line fit: least squares with iterative rejection of rows beyond k robust sigmas;
+- two-pipe axis model (`two_pipe_axis`, `AxisModelParams`): a butt joint is two pipes
+  whose axes are offset (high-low) and meet at an angle (kink); each pipe's rows are
+  fitted on their own and the joint's reference axis is the bisector of the two axes
+  through the midpoint of their seam-plane points.
 
 Arrays: phase maps are (H, W) projector columns (px), NaN invalid; rows and columns are
 integer pixel indices; points are camera-frame metres.
@@ -383,6 +387,24 @@ class AxisModelParams:
     'two_pipe' model fits each pipe on its own side of the seam and returns the joint's
     reference axis (slvs_sim.scene's pipe frame): the bisector of the two pipe axes
     through the midpoint of their points in the seam plane.
+
+    A row belongs to a pipe when its whole vertex window (two ends and vertex, on the
+    single line's model cylinder) lies more than seam_margin beyond the gap's edge on
+    that pipe's side: the gap, tack welds and the rows whose window straddles the gap
+    (tilted views) enter neither fit. Each pipe is fitted and debiased as the single
+    line is (`GeneratrixParams`).
+
+    Not modelled: ovality. A pipe of radius R (1 + e cos 2 (theta - a)), e = ovality / 2,
+    touches the rows' least-depth plane (outward normal n at angle phi in its
+    cross-section, t = dn/dphi) at h n + h' t with h = R (1 + e cos 2 (phi - a)), so each
+    pipe's axis lands R e (cos 2 (phi - a) n - 2 sin 2 (phi - a) t) from its own (first
+    order; test_generatrix_two_pipe.py) and the reference axis by the mean of the two:
+    up to 0.15 mm along n and 0.31 mm along t for 0.6 % ovality with both major axes
+    alike, 11 / 22 um in the realistic world (major axes 86 deg apart nearly cancel).
+    The lit run's width does not give it: its edges are the camera's silhouette on one
+    side and the projector's terminator on the other, where the phase is valid up to a
+    pixel or two short of tangency (0.28 mm per pixel at 0.45 m, 1280 px), ten times the
+    offset sought.
     """
 
     model: str = param('two_pipe', 'two_pipe (each pipe fitted on its side of the seam, '
