@@ -297,11 +297,19 @@ def _extract(up_map, rig, params, backend, modulation=None):
         if tp.model == 'two_pipe' and params.axis_model.reseam:
             seam2 = find_seam(up, geom, tp.axis, radius, half, params.seam, backend,
                               modulation=mod)
-            if seam2.valid:
-                seam = seam2
-            else:
+            moved = (float((seam2.point - seam.point) @ tp.axis.direction) if seam2.valid
+                     else math.nan)
+            if not seam2.valid:
                 model_reason = f'no seam on the two-pipe reference axis: {seam2.reason}'
                 tp.model = 'single_line'
+            elif not abs(moved) <= 0.5 * seam.width:
+                # another band than the one the pipes were split at
+                model_reason = (f'the seam on the two-pipe reference axis is '
+                                f'{moved * 1e3:+.2f} mm from the one the pipes were split '
+                                f'at (more than half the {seam.width * 1e3:.2f} mm gap)')
+                tp.model = 'single_line'
+            else:
+                seam = seam2
         if tp.model == 'two_pipe':
             model, axis, rms, points = 'two_pipe', tp.axis, tp.rms, tp.points
             used = int(points.shape[0])
