@@ -294,7 +294,11 @@ def _extract(up_map, rig, params, backend, modulation=None):
         tp = two_pipe_axis(geom, gen, radius, seam.axial, seam.width, gp, params.axis_model,
                            backend)
         model_reason = tp.reason
-        if tp.model == 'two_pipe' and params.axis_model.reseam:
+        timings['two_pipe'] = time.perf_counter() - t4
+        if tp.model == 'two_pipe':
+            # again on the reference axis: the seam pixels' axial coordinates are taken on
+            # the axis's model cylinder (a seam point from the single line is off by its
+            # tilt: 30 .. 160 um on exact maps of a 0.3 deg kink / 0.3 mm high-low joint)
             seam2 = find_seam(up, geom, tp.axis, radius, half, params.seam, backend,
                               modulation=mod)
             moved = (float((seam2.point - seam.point) @ tp.axis.direction) if seam2.valid
@@ -313,11 +317,7 @@ def _extract(up_map, rig, params, backend, modulation=None):
         if tp.model == 'two_pipe':
             model, axis, rms, points = 'two_pipe', tp.axis, tp.rms, tp.points
             used = int(points.shape[0])
-            if not params.axis_model.reseam:
-                # the seam plane's point on the reference axis
-                seam.point = axis.point + float((seam.point - axis.point)
-                                                @ axis.direction) * axis.direction
-        timings['two_pipe'] = time.perf_counter() - t4
+        timings['reseam'] = time.perf_counter() - t4 - timings['two_pipe']
     timings['total'] = time.perf_counter() - t0
     res = ExtractionResult(np.full(5, np.nan), False, '', axis, True, '', r_used, rms, used,
                            method, points, seam.point, seam.width, seam.valid,

@@ -307,24 +307,30 @@ class GeneratrixResult:
     vertices: RowVertices
 
 
-def _fit_debiased(geom, rv, radius, params, backend):
+def _fit_debiased(geom, rv, radius, params, backend, start=None):
     """Line fit of the rows `rv`, debiased on the model cylinder: (axis, line, D).
 
     D (n, 3) are the (debiased) generatrix points of every row of `rv`; `line.inliers`
-    (n,) marks those the robust fit kept.
+    (n,) marks those the robust fit kept. `start`: an axis near the answer (the single
+    line's, for one pipe of the joint) on which the first debiasing pass is computed,
+    instead of the plain fit of the raw vertices (fewer passes to the same tolerance).
     """
-    D = vertex_points(geom, rv)
-    line = fit_line(D, params.robust, params.outlier_sigma, backend=backend)
-    axis = axis_from_line(line, radius)
+    if start is None or not params.subpixel or params.debias_iterations == 0:
+        D = vertex_points(geom, rv)
+        line = fit_line(D, params.robust, params.outlier_sigma, backend=backend)
+        axis = axis_from_line(line, radius)
+        inliers = line.inliers
+    else:
+        axis, inliers = start, None
     if params.subpixel:
         for _ in range(params.debias_iterations):
             dt, dq, good = model_vertex_bias(geom, rv, axis, radius, params.degree, backend)
             D = vertex_points(geom, rv, rv.t - dt, rv.q - dq)
             line = fit_line(D[good], params.robust, params.outlier_sigma, backend=backend,
-                            inliers=line.inliers[good])
+                            inliers=None if inliers is None else inliers[good])
             full = np.zeros(good.size, dtype=bool)
             full[np.flatnonzero(good)[line.inliers]] = True
-            line.inliers = full
+            line.inliers = inliers = full
             previous, axis = axis, axis_from_line(line, radius)
             if np.max(np.abs(axis.as_array() - previous.as_array())) < params.debias_tolerance:
                 break
@@ -422,8 +428,6 @@ class AxisModelParams:
                             lo=0.0, hi=0.5)
     max_high_low: float = param(0.005, 'largest offset of the two fitted axes at the '
                                 'seam plane believed', 'm', lo=0.0, hi=0.1)
-    reseam: bool = param(True, 'locate the seam again on the reference axis (the seam '
-                         'pixels are intersected with the axis model cylinder)')
 
     def __post_init__(self):
         check_fields(self)
@@ -558,7 +562,8 @@ def two_pipe_axis(geom, gen, radius, seam_axial, seam_width, params=GeneratrixPa
             single.reason = (f'the pipe {name} the seam shows {span * 1e3:.1f} mm of its '
                              f'length (need {model.min_span * 1e3:.1f} mm)')
             return single
-        axis, line, D = _fit_debiased(geom, _take(rv, idx), radius, params, backend)
+        axis, line, D = _fit_debiased(geom, _take(rv, idx), radius, params, backend,
+                                      start=gen.axis)
         inl = line.inliers
         if inl.sum() < model.min_rows or not np.all(np.isfinite(axis.as_array())):
             single.reason = (f'the fit of the pipe {name} the seam kept {int(inl.sum())} '
