@@ -407,10 +407,15 @@ class AxisModelParams:
     order; test_generatrix_two_pipe.py) and the reference axis by the mean of the two:
     up to 0.15 mm along n and 0.31 mm along t for 0.6 % ovality with both major axes
     alike, 11 / 22 um in the realistic world (major axes 86 deg apart nearly cancel).
-    The lit run's width does not give it: its edges are the camera's silhouette on one
-    side and the projector's terminator on the other, where the phase is valid up to a
-    pixel or two short of tangency (0.28 mm per pixel at 0.45 m, 1280 px), ten times the
-    offset sought.
+    The lit run's width does not give it. Its edges are tangent points (the camera's
+    silhouette on one side, the projector's terminator on the other), near phi +- 90 deg
+    where h = R (1 - e cos 2 (phi - a)): the width sees the cos 2 part (the offset along
+    n) but not the sin 2 part, which makes the twice larger offset along t. On exact maps
+    at the paper's desired pose (1280 px, both pipes 0.6 % oval alike, a swept over
+    0 .. 2.8 rad) the mean width changes by +-1.4 px while the two-pipe axis is off by up
+    to 0.22 mm in z_o (in phase with the width) and 0.31 mm in x_o (in quadrature with
+    it); in rendered images the phase stays valid up to a pixel or two short of
+    tangency (modulation at grazing light), as much as the whole signal.
     """
 
     model: str = param('two_pipe', 'two_pipe (each pipe fitted on its side of the seam, '
