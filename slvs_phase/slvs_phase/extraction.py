@@ -306,11 +306,12 @@ def _extract(up_map, rig, params, backend, modulation=None):
             if not seam2.valid:
                 model_reason = f'no seam on the two-pipe reference axis: {seam2.reason}'
                 tp.model = 'single_line'
-            elif not abs(moved) <= 0.5 * seam.width:
+            elif not abs(moved) <= max(0.5 * seam.width, 0.001):
                 # another band than the one the pipes were split at
                 model_reason = (f'the seam on the two-pipe reference axis is '
                                 f'{moved * 1e3:+.2f} mm from the one the pipes were split '
-                                f'at (more than half the {seam.width * 1e3:.2f} mm gap)')
+                                f'at (more than half the {seam.width * 1e3:.2f} mm gap '
+                                f'or 1 mm)')
                 tp.model = 'single_line'
             else:
                 seam = seam2
