@@ -159,3 +159,29 @@ def test_axis_model_params_refused_with_a_sentence():
     with pytest.raises(ValueError, match='seam_margin'):
         AxisModelParams(seam_margin=-1.0)
     assert TwoPipeResult(Axis(0, 0.4, 0, 0), 'single_line').reason == ''
+
+
+@pytest.mark.parametrize('second', ['elsewhere', 'invalid'])
+def test_seam_not_found_again_on_the_reference_axis_falls_back(rig, monkeypatch, second):
+    """The seam on the reference axis must be the band the pipes were split at."""
+    import slvs_phase.extraction as ex
+    from slvs_phase.seam import SeamResult
+    up, T = exact_map(rig, JOINTS['kink'], POSES['initial'])
+    real, calls = ex.find_seam, []
+
+    def find_seam(up, geom, axis, *args, **kw):
+        res = real(up, geom, axis, *args, **kw)
+        calls.append(axis)
+        if len(calls) == 2 and second == 'elsewhere':
+            res.point = res.point + 0.005 * axis.direction
+        elif len(calls) == 2:
+            res = SeamResult(np.full(3, np.nan), math.nan, False, 'no gap found', 0)
+        return res
+
+    monkeypatch.setattr(ex, 'find_seam', find_seam)
+    res = extract(up, rig)
+    assert len(calls) == 2 and res.valid and res.axis_model == 'single_line'
+    assert ('mm from the one the pipes were split at' if second == 'elsewhere'
+            else 'no seam on the two-pipe reference axis') in res.axis_model_reason
+    monkeypatch.setattr(ex, 'find_seam', real)
+    np.testing.assert_allclose(res.s, extract(up, rig, SINGLE).s, atol=1e-12)
