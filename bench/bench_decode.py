@@ -10,7 +10,13 @@ For each image size, prints (best of several runs, ms):
 - naive: a per-frame numpy loop (float64 running sums, np.arctan2, Eq. 5), same process;
 - reference: `decode()` with the numpy backend (float64).
 and the ratios naive / decode and decode / floor. Run: python bench/bench_decode.py [--quick]
-(or ./slvs bench decode).
+[--threads N] [--passes] (or ./slvs bench decode).
+
+--passes adds, per width, the arithmetic of the batch kernel alone: each pass over a row
+(sums of all frames, group 0, group 1, last group with the outputs) timed on one thread
+with its rows in L1/L2, ns a pixel, and what it adds up to on the threads of the run beside
+the same-run floor: the bound below which no memory layout brings the batch decode on
+this CPU (issue 15).
 
 Issue 3 goals at 2560 x 2048 on 2 cores: decode <= 15 ms, >= 40 x naive, <= 2.5 x floor;
 streaming <= 1.5 ms per frame. Measured 2026-12-13 (load average 1.3, 2 cores, best wall):
@@ -27,6 +33,7 @@ import numpy as np
 
 from slvs_phase import decode as dec
 from slvs_phase import decode_kernels
+from slvs_phase.decode_layout import layout_of
 from slvs_phase.patterns import default_pattern_set, render_frames
 
 from machine import print_machine  # bench/machine.py (beside this script)
@@ -44,6 +51,67 @@ def _read_all(frames, out):
         for x in range(w):
             m = max(m, acc[x])
         out[y] = m
+
+
+@nb.njit(cache=True)
+def _passes(which, n, frames, sins, coss, group_start, periods, thr2, tol, wrap, top, sa, ca,
+            u, r, mx, up, mod, reason, counts):
+    """Run one pass of the batch kernel n times over row 0 of `frames` (rows stay cached)."""
+    k = decode_kernels
+    lo = np.float32(-0.5)
+    g_last = periods.shape[0] - 1
+    for _ in range(n):
+        if which == 0:
+            mx[:] = 0
+            for g in range(periods.shape[0]):
+                k._row_group(frames, sins, coss, group_start[g], group_start[g + 1], 0, sa,
+                             ca, mx)
+        elif which == 1:
+            k._row_unit(sa, ca, periods[0], lo, thr2, u, r)
+        elif which == 2:
+            k._row_step(sa, ca, periods[1], thr2, tol, u, r)
+        else:
+            k._row_final(sa, ca, False, np.float32(0.25), periods[g_last], lo, thr2, tol,
+                         wrap, top, u, r, mx, up, mod, reason, counts)
+
+
+def bench_passes(w, ps, floor_ms, h):
+    """Print the hot-cache time of each pass of the batch kernel at width w, ns a pixel."""
+    lay = layout_of(ps)
+    rng = np.random.default_rng(1)
+    frames = rng.integers(20, 200, (ps.count, 1, w)).astype(np.uint8)
+    sa = rng.normal(0.0, 100.0, w).astype(np.float32)
+    ca = rng.normal(0.0, 100.0, w).astype(np.float32)
+    u = rng.uniform(0.0, 900.0, w).astype(np.float32)
+    r = np.zeros(w, np.uint8)
+    mx = np.zeros(w, np.uint8)
+    up, mod = np.empty(w, np.float32), np.empty(w, np.float32)
+    reason, counts = np.empty(w, np.uint8), np.zeros(4, np.int64)
+    periods = lay.periods.astype(np.float32)
+    args = (frames, lay.sin, lay.cos, lay.group_start, periods, np.float32(1.0),
+            np.float32(0.25), np.float32(lay.wrap), np.uint8(254), sa, ca, u, r, mx, up, mod,
+            reason, counts)
+    names = ('sums of all frames', 'group 0 (unit)', 'group 1 (Eq. 5)',
+             'last group + outputs')
+    n = max(1, 4_000_000 // w)
+    total = 0.0
+    print(f'  passes at {w} px, one thread, rows in cache (ns a pixel):', end='')
+    for which, name in enumerate(names):
+        _passes(which, 2, *args)
+        best = min(_timed(lambda: _passes(which, n, *args)) for _ in range(5))
+        ns = 1e9 * best / (n * w)
+        total += ns
+        print(f'  {name} {ns:.2f}', end='')
+    threads = nb.get_num_threads()
+    ms = 1e-6 * total * w * h / threads
+    print(f'\n  arithmetic alone: {total:.2f} ns a pixel = {ms:.2f} ms at {w} x {h} on '
+          f'{threads} threads = {ms / floor_ms:.2f} x this run\'s floor')
+
+
+def _timed(fn):
+    c0 = time.process_time()
+    fn()
+    return time.process_time() - c0
 
 
 def naive_decode(frames, ps, min_mod=4.0):
@@ -91,7 +159,7 @@ def interleaved(fns, repeat):
             for k, v in times.items()}
 
 
-def bench_size(h, w, repeat, ps):
+def bench_size(h, w, repeat, ps, passes=False):
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     up = 20.0 + 870.0 * xx / w + 5.0 * np.sin(yy / 50.0)
@@ -143,6 +211,8 @@ def bench_size(h, w, repeat, ps):
           f'decode / floor = {d / rows["floor (read all frames once)"][0]:5.2f} x   (best wall)')
     print(f'  naive / decode = {rows["naive numpy per-frame loop"][2] / c:6.1f} x   '
           f'decode / floor = {c / rows["floor (read all frames once)"][2]:5.2f} x   (cpu)')
+    if passes:
+        bench_passes(w, ps, rows['floor (read all frames once)'][0], h)
 
 
 def main():
@@ -150,6 +220,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='fewer repetitions')
     ap.add_argument('--threads', type=int, default=0, help='numba threads (default: all)')
+    ap.add_argument('--passes', action='store_true',
+                    help='also time each pass of the batch kernel with its rows in cache')
     a = ap.parse_args()
     if a.threads:
         nb.set_num_threads(a.threads)
@@ -157,7 +229,7 @@ def main():
     ps = default_pattern_set()
     repeat = 5 if a.quick else 25
     for h, w in ((2048, 2560), (1024, 1280)):
-        bench_size(h, w, repeat, ps)
+        bench_size(h, w, repeat, ps, a.passes)
 
 
 if __name__ == '__main__':
