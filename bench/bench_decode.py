@@ -75,8 +75,11 @@ def _passes(which, n, frames, sins, coss, group_start, periods, thr2, tol, wrap,
                          wrap, top, u, r, mx, up, mod, reason, counts)
 
 
-def bench_passes(w, ps, floor_ms, h):
-    """Print the hot-cache time of each pass of the batch kernel at width w, ns a pixel."""
+def bench_passes(w, ps, floor, h):
+    """Print the hot-cache time of each pass of the batch kernel at width w, ns a pixel.
+
+    floor: (best wall, median wall, best cpu) ms of the same run's floor at w x h.
+    """
     lay = layout_of(ps)
     rng = np.random.default_rng(1)
     frames = rng.integers(20, 200, (ps.count, 1, w)).astype(np.uint8)
@@ -103,9 +106,10 @@ def bench_passes(w, ps, floor_ms, h):
         total += ns
         print(f'  {name} {ns:.2f}', end='')
     threads = nb.get_num_threads()
-    ms = 1e-6 * total * w * h / threads
-    print(f'\n  arithmetic alone: {total:.2f} ns a pixel = {ms:.2f} ms at {w} x {h} on '
-          f'{threads} threads = {ms / floor_ms:.2f} x this run\'s floor')
+    cpu_ms = 1e-6 * total * w * h
+    print(f'\n  arithmetic alone: {total:.2f} ns a pixel = {cpu_ms / threads:.2f} ms at {w} x {h} '
+          f'on {threads} threads = {cpu_ms / threads / floor[0]:.2f} x the floor (best wall); '
+          f'cpu {cpu_ms:.2f} ms = {cpu_ms / floor[2]:.2f} x the floor cpu')
 
 
 def _timed(fn):
@@ -212,7 +216,7 @@ def bench_size(h, w, repeat, ps, passes=False):
     print(f'  naive / decode = {rows["naive numpy per-frame loop"][2] / c:6.1f} x   '
           f'decode / floor = {c / rows["floor (read all frames once)"][2]:5.2f} x   (cpu)')
     if passes:
-        bench_passes(w, ps, rows['floor (read all frames once)'][0], h)
+        bench_passes(w, ps, rows['floor (read all frames once)'], h)
 
 
 def main():

@@ -8,24 +8,29 @@ The batch kernel reads every frame once, row by row: each thread takes chunks of
 finishes a row (all groups, then the outputs) before the next one, so its working set is
 one row's sums, column, reason and maximum (9 to 13 bytes a pixel of a row, 23 to 33 KiB
 at 2560 px) whatever the image height and whatever the cache sizes of the CPU; frames are
-read in order, at most eight frame rows at a time, with no buffer placed at a chosen offset.
+read in order, at most six frame rows at a time, with no buffer placed at a chosen offset.
 A group's frames are added in as few passes as the row helpers allow (frames n and n + N/2
-of an even-N group carry opposite weights, so their difference, taken in int32, is added;
-6 and 8 steps take 1 pass, 10 steps 2), the first pass assigning the sums rather than
-adding to zeroed ones; the last group is unwrapped, classified, counted (int32 lanes) and
-written out in one loop. Saturation is tested in the frames' own dtype (v > top) on their
-maximum, taken by loops of its own (32 uint8 lanes a 256-bit vector).
-
-Where the time goes (issue 15; one thread, data in L1/L2, 2560 px rows of the default
-6 + 6 + 8 set, Intel Xeon of bench/machine.py's line, ns a pixel): sums of the 20 frames
-1.3, group 0 (atan2, column) 0.55, group 1 (atan2, Eq. 5, order check) 0.75, last group
-with the outputs 1.36; about 4 ns a pixel of arithmetic where reading the frames once
-takes 1.5 ns a pixel and thread. The loops are vectorised (8 float32 lanes); their limit
-is the floating-point ports (2 FMA/convert ports: two products a pair of frames, 8 for
-a polynomial atan2), not the caches: `python bench/bench_decode.py --passes` measures it
-on the machine at hand. The streaming kernels add one
+of an even-N group carry opposite weights, so their difference is added; 10 steps take 2
+passes), the first pass assigning the sums rather than adding to zeroed ones; the last
+group is unwrapped, classified, counted (int32 lanes) and written out in one loop.
+Saturation is tested in the frames' own dtype (v > top). The streaming kernels add one
 frame into full-size float32 sums and mark saturation by poisoning the sine sum with NaN,
 so no extra per-pixel state is written.
+
+Where the time goes (issue 15; `python bench/bench_decode.py --passes` measures it on the
+machine at hand): on the Intel Xeon of the package README, one thread, rows in L1/L2,
+2560 px rows of the default 6 + 6 + 8 set, ns a pixel: sums of the 20 frames 1.4, group 0
+(atan2, column) 0.6, group 1 (atan2, Eq. 5, order check) 0.8, last group with the outputs
+1.5; about 4.3 ns a pixel of arithmetic where reading the frames once takes 1.5 to 1.6 ns
+a pixel and thread. The loops are vectorised (8 float32 lanes, ymm); they are bound by
+the floating-point ports (two products per frame pair, 8 FMAs per polynomial atan2), not
+by the caches. Tried and measured in interleaved A/B runs, each bit-identical and none
+faster here: the frame differences taken in int32 with the saturation maximum in loops of
+its own (20 instead of 45 instructions per 3 pairs and 8 pixels, same time: 1.37 vs 1.41
+ns/px hot; whole decode 5-15 % slower, the frames are then read by two loops), 8-step
+groups in one pass, strips of two 1280 px rows per helper call, prefetch hints for the
+next row during the atan2 passes (llvm.prefetch); 512-bit vectors (NUMBA_CPU_FEATURES
+with -prefer-256-bit, all numba code of the process) made the whole decode 22 % faster.
 
 The blocks of 16 rows the batch kernel used before kept 16 rows of sums in L2 and read six
 frames' blocks at the same offset modulo the frame size: on an AMD EPYC (1 MiB 8-way L2)
@@ -147,10 +152,6 @@ def _wrap(uu, wrap, inv_wrap, lo):
 
 # -- row helpers: small loops LLVM vectorises (runtime alias checks), called per row ----------
 # `first`: the pass assigns the sums (first pass of a group) instead of adding to them.
-# The sums' loops do float32 arithmetic only (8 lanes a 256-bit vector): each frame value is
-# loaded straight into its conversion. The frames' maximum (saturation) has loops of its own
-# in the frames' dtype (32 lanes of uint8 a vector): in the sums' loops it took two
-# instructions per frame and 8 pixels (a load and a maximum at 8 lanes).
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
 def _put(first, acc, v):
@@ -159,99 +160,90 @@ def _put(first, acc, v):
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_max1(f0, mx):
+def _row_acc1(f0, s0, c0, first, sa, ca, mx):
     for x in range(f0.shape[0]):
-        mx[x] = max(mx[x], f0[x])
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_max2(f0, f1, mx):
-    for x in range(f0.shape[0]):
-        mx[x] = max(mx[x], max(f0[x], f1[x]))
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_max4(f0, f1, f2, f3, mx):
-    for x in range(f0.shape[0]):
-        mx[x] = max(mx[x], max(max(f0[x], f1[x]), max(f2[x], f3[x])))
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_acc1(f0, s0, c0, first, sa, ca):
-    for x in range(f0.shape[0]):
-        a = np.float32(f0[x])
+        v0 = f0[x]
+        mx[x] = max(mx[x], v0)
+        a = np.float32(v0)
         sa[x] = _put(first, sa[x], a * s0)
         ca[x] = _put(first, ca[x], a * c0)
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_acc2(f0, f1, s0, c0, s1, c1, first, sa, ca):
+def _row_acc2(f0, f1, s0, c0, s1, c1, first, sa, ca, mx):
     for x in range(f0.shape[0]):
-        a = np.float32(f0[x])
-        b = np.float32(f1[x])
+        v0 = f0[x]
+        v1 = f1[x]
+        mx[x] = max(mx[x], max(v0, v1))
+        a = np.float32(v0)
+        b = np.float32(v1)
         sa[x] = _put(first, sa[x], a * s0 + b * s1)
         ca[x] = _put(first, ca[x], a * c0 + b * c1)
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, first, sa, ca):
+def _row_acc4(f0, f1, f2, f3, s0, c0, s1, c1, s2, c2, s3, c3, first, sa, ca, mx):
     for x in range(f0.shape[0]):
-        a = np.float32(f0[x])
-        b = np.float32(f1[x])
-        d = np.float32(f2[x])
-        e = np.float32(f3[x])
+        v0 = f0[x]
+        v1 = f1[x]
+        v2 = f2[x]
+        v3 = f3[x]
+        mx[x] = max(mx[x], max(max(v0, v1), max(v2, v3)))
+        a = np.float32(v0)
+        b = np.float32(v1)
+        d = np.float32(v2)
+        e = np.float32(v3)
         sa[x] = _put(first, sa[x], (a * s0 + b * s1) + (d * s2 + e * s3))
         ca[x] = _put(first, ca[x], (a * c0 + b * c1) + (d * c2 + e * c3))
 
 
 @nb.njit(inline='always', fastmath=_FM, cache=True)
 def _dif(va, vb):
-    """Difference of two frame values as float32, subtracted in int32 (exact either way).
-
-    The outer int32 truncates numba's int64 difference: LLVM then subtracts in 32 bits.
-    """
-    return np.float32(np.int32(np.int32(va) - np.int32(vb)))
+    """Difference of two frame values as float32 (exact: integers below 2^24)."""
+    return np.float32(va) - np.float32(vb)
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_dif1(fa, fb, s0, c0, first, sa, ca):
+def _row_dif1(fa, fb, s0, c0, first, sa, ca, mx):
     """Frames n and n + N/2 of an even-N group carry opposite weights: add their difference."""
     for x in range(fa.shape[0]):
-        d = _dif(fa[x], fb[x])
+        va = fa[x]
+        vb = fb[x]
+        mx[x] = max(mx[x], max(va, vb))
+        d = _dif(va, vb)
         sa[x] = _put(first, sa[x], d * s0)
         ca[x] = _put(first, ca[x], d * c0)
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, first, sa, ca):
+def _row_dif2(fa0, fb0, fa1, fb1, s0, c0, s1, c1, first, sa, ca, mx):
     for x in range(fa0.shape[0]):
-        d0 = _dif(fa0[x], fb0[x])
-        d1 = _dif(fa1[x], fb1[x])
+        va0 = fa0[x]
+        vb0 = fb0[x]
+        va1 = fa1[x]
+        vb1 = fb1[x]
+        mx[x] = max(mx[x], max(max(va0, vb0), max(va1, vb1)))
+        d0 = _dif(va0, vb0)
+        d1 = _dif(va1, vb1)
         sa[x] = _put(first, sa[x], d0 * s0 + d1 * s1)
         ca[x] = _put(first, ca[x], d0 * c0 + d1 * c1)
 
 
 @nb.njit(fastmath=_FM, cache=True)
-def _row_dif3(fa0, fb0, fa1, fb1, fa2, fb2, s0, c0, s1, c1, s2, c2, first, sa, ca):
+def _row_dif3(fa0, fb0, fa1, fb1, fa2, fb2, s0, c0, s1, c1, s2, c2, first, sa, ca, mx):
     for x in range(fa0.shape[0]):
-        d0 = _dif(fa0[x], fb0[x])
-        d1 = _dif(fa1[x], fb1[x])
-        d2 = _dif(fa2[x], fb2[x])
+        va0 = fa0[x]
+        vb0 = fb0[x]
+        va1 = fa1[x]
+        vb1 = fb1[x]
+        va2 = fa2[x]
+        vb2 = fb2[x]
+        mx[x] = max(mx[x], max(max(max(va0, vb0), max(va1, vb1)), max(va2, vb2)))
+        d0 = _dif(va0, vb0)
+        d1 = _dif(va1, vb1)
+        d2 = _dif(va2, vb2)
         sa[x] = _put(first, sa[x], (d0 * s0 + d1 * s1) + d2 * s2)
         ca[x] = _put(first, ca[x], (d0 * c0 + d1 * c1) + d2 * c2)
-
-
-@nb.njit(fastmath=_FM, cache=True)
-def _row_dif4(fa0, fb0, fa1, fb1, fa2, fb2, fa3, fb3, s0, c0, s1, c1, s2, c2, s3, c3, first,
-              sa, ca):
-    """Four pairs; summed as dif3 then dif1 would (the same float32 result, one pass)."""
-    for x in range(fa0.shape[0]):
-        d0 = _dif(fa0[x], fb0[x])
-        d1 = _dif(fa1[x], fb1[x])
-        d2 = _dif(fa2[x], fb2[x])
-        d3 = _dif(fa3[x], fb3[x])
-        sa[x] = _put(first, sa[x], ((d0 * s0 + d1 * s1) + d2 * s2) + d3 * s3)
-        ca[x] = _put(first, ca[x], ((d0 * c0 + d1 * c1) + d2 * c2) + d3 * c3)
 
 
 @nb.njit(fastmath=_FM, cache=True)
@@ -350,19 +342,8 @@ def _row_final(sa, ca, unit, norm, period, lo, thr2, tol, wrap, top, u, r, mx, u
 def _row_group(frames, sins, coss, k0, k1, y, sa, ca, mx):
     """Add row y of the frames k0 .. k1 - 1 of one group into sa, ca; their maximum into mx.
 
-    The first pass assigns the sums. At most eight frame rows are read at once (dif4).
+    The first pass assigns the sums. At most six frame rows are read at once (dif3).
     """
-    k = k0
-    while k < k1:
-        if k1 - k >= 4:
-            _row_max4(frames[k, y], frames[k + 1, y], frames[k + 2, y], frames[k + 3, y], mx)
-            k += 4
-        elif k1 - k >= 2:
-            _row_max2(frames[k, y], frames[k + 1, y], mx)
-            k += 2
-        else:
-            _row_max1(frames[k, y], mx)
-            k += 1
     n = k1 - k0
     first = True
     if n % 2 == 0:
@@ -372,23 +353,17 @@ def _row_group(frames, sins, coss, k0, k1, y, sa, ca, mx):
         while i < half:
             a = k0 + i
             b = a + half
-            if half - i >= 4:
-                _row_dif4(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
-                          frames[a + 2, y], frames[b + 2, y], frames[a + 3, y],
-                          frames[b + 3, y], sins[a], coss[a], sins[a + 1], coss[a + 1],
-                          sins[a + 2], coss[a + 2], sins[a + 3], coss[a + 3], first, sa, ca)
-                i += 4
-            elif half - i == 3:
+            if half - i >= 3:
                 _row_dif3(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
                           frames[a + 2, y], frames[b + 2, y], sins[a], coss[a], sins[a + 1],
-                          coss[a + 1], sins[a + 2], coss[a + 2], first, sa, ca)
+                          coss[a + 1], sins[a + 2], coss[a + 2], first, sa, ca, mx)
                 i += 3
             elif half - i == 2:
                 _row_dif2(frames[a, y], frames[b, y], frames[a + 1, y], frames[b + 1, y],
-                          sins[a], coss[a], sins[a + 1], coss[a + 1], first, sa, ca)
+                          sins[a], coss[a], sins[a + 1], coss[a + 1], first, sa, ca, mx)
                 i += 2
             else:
-                _row_dif1(frames[a, y], frames[b, y], sins[a], coss[a], first, sa, ca)
+                _row_dif1(frames[a, y], frames[b, y], sins[a], coss[a], first, sa, ca, mx)
                 i += 1
             first = False
     else:
@@ -398,14 +373,14 @@ def _row_group(frames, sins, coss, k0, k1, y, sa, ca, mx):
             if k1 - k >= 4:
                 _row_acc4(frames[k, y], frames[k + 1, y], frames[k + 2, y], frames[k + 3, y],
                           sins[k], coss[k], sins[k + 1], coss[k + 1], sins[k + 2],
-                          coss[k + 2], sins[k + 3], coss[k + 3], first, sa, ca)
+                          coss[k + 2], sins[k + 3], coss[k + 3], first, sa, ca, mx)
                 k += 4
             elif k1 - k >= 2:
                 _row_acc2(frames[k, y], frames[k + 1, y], sins[k], coss[k], sins[k + 1],
-                          coss[k + 1], first, sa, ca)
+                          coss[k + 1], first, sa, ca, mx)
                 k += 2
             else:
-                _row_acc1(frames[k, y], sins[k], coss[k], first, sa, ca)
+                _row_acc1(frames[k, y], sins[k], coss[k], first, sa, ca, mx)
                 k += 1
             first = False
 
