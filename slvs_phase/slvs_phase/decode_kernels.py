@@ -17,20 +17,17 @@ Saturation is tested in the frames' own dtype (v > top). The streaming kernels a
 frame into full-size float32 sums and mark saturation by poisoning the sine sum with NaN,
 so no extra per-pixel state is written.
 
-Where the time goes (issue 15; `python bench/bench_decode.py --passes` measures it on the
-machine at hand): on the Intel Xeon of the package README, one thread, rows in L1/L2,
-2560 px rows of the default 6 + 6 + 8 set, ns a pixel: sums of the 20 frames 1.4, group 0
-(atan2, column) 0.6, group 1 (atan2, Eq. 5, order check) 0.8, last group with the outputs
-1.5; about 4.3 ns a pixel of arithmetic where reading the frames once takes 1.5 to 1.6 ns
-a pixel and thread. The loops are vectorised (8 float32 lanes, ymm); they are bound by
-the floating-point ports (two products per frame pair, 8 FMAs per polynomial atan2), not
-by the caches. Tried and measured in interleaved A/B runs, each bit-identical and none
-faster here: the frame differences taken in int32 with the saturation maximum in loops of
-its own (20 instead of 45 instructions per 3 pairs and 8 pixels, same time: 1.37 vs 1.41
-ns/px hot; whole decode 5-15 % slower, the frames are then read by two loops), 8-step
-groups in one pass, strips of two 1280 px rows per helper call, prefetch hints for the
-next row during the atan2 passes (llvm.prefetch); 512-bit vectors (NUMBA_CPU_FEATURES
-with -prefer-256-bit, all numba code of the process) made the whole decode 22 % faster.
+Where the time goes (issue 15): `python bench/bench_decode.py --passes` times each pass
+with its rows in cache on the machine at hand (figures: the package README). The loops are
+vectorised (8 float32 lanes, ymm) and bound by the floating-point ports (two products per
+frame pair, 8 FMAs per polynomial atan2), not by the caches. Tried in interleaved A/B runs
+on that machine, each bit-identical and none faster: frame differences taken in int32 with
+the saturation maximum in loops of its own (20 instead of 45 instructions per 3 pairs and
+8 pixels, hot 1.37 vs 1.41 ns a pixel, whole decodes 5-15 % slower: the frames are then
+read by two loops), 8-step groups in one pass, strips of two 1280 px rows per helper call,
+prefetch hints (llvm.prefetch) for the next row during the atan2 passes. 512-bit vectors
+(NUMBA_CPU_FEATURES with -prefer-256-bit, for all numba code of a process) made the whole
+decode 22 % faster (4.76 -> 3.73 ns a pixel of cpu at 2560 x 2048, one thread).
 
 The blocks of 16 rows the batch kernel used before kept 16 rows of sums in L2 and read six
 frames' blocks at the same offset modulo the frame size: on an AMD EPYC (1 MiB 8-way L2)
