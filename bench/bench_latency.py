@@ -16,8 +16,13 @@ image) in both set-ups; the Twist's way back is a few hundred bytes.
 Beside each figure, measured in the same run: the pure compute of the same work
 (slvs_phase.decode + slvs_phase.extraction.extract on the same frames, in-process,
 warm), and the transport of one phase map (a 32FC1 Image of that size) between two
-processes, the copy the composed set-up saves. Goals (brief): 1280 x 1024 <= 45 ms
-separate, <= 20 ms composed; 2560 x 2048 <= 120 ms separate, <= 60 ms composed.
+processes, the copy the composed set-up saves. Goals (issue 15): 1280 x 1024 <= 35 ms
+separate, <= 15 ms composed; 2560 x 2048 <= 100 ms separate, <= 40 ms composed.
+
+The graph runs with its defaults: the decoder hands the extractor the region of interest
+around the pipe (phase/roi/*, predicted from the previous map's features; the first maps
+go in full). `--full-frame` turns the route off (decoder roi_margin 0) for a comparison;
+the crop each set-up ended with is printed (the decoder's diagnostics).
 """
 
 import argparse
@@ -117,7 +122,7 @@ def map_transport_ms(width, height, n=8):
         proc.wait(10)
 
 
-def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
+def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir, roi_margin=None):
     from geometry_msgs.msg import Twist
     from slvs_bringup.bringup import NODES
     from slvs_bringup.servo_client import ServoClient
@@ -128,7 +133,7 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
     rig_file = os.path.join(run_dir, 'rig.yaml')
     save_rig(rig, rig_file)
     params = {
-        'phase_decoder': {},
+        'phase_decoder': {} if roi_margin is None else {'roi_margin': int(roi_margin)},
         'feature_extractor': {'calibration_file': rig_file},
         'servo_controller': {'mode': 'continuous', 'gain': 0.5, 'max_linear_acceleration': 0.0,
                              'max_angular_acceleration': 0.0, 'max_linear_speed': 1.0,
@@ -139,7 +144,7 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
     sup = Supervisor(specs, os.path.join(run_dir, 'composed' if composed else 'separate'),
                      composed=composed, echo=False, log=lambda *a: None)
     sup.start()
-    peer = None
+    peer = servo = None
     try:
         sup.wait_for_nodes(60)
         peer = GraphPeer('bench_latency')
@@ -154,6 +159,12 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
                                                      m.angular.x, m.angular.y, m.angular.z)))
                 cond.notify_all()
         node.create_subscription(Twist, 'cmd_vel', on_twist, 100)
+        from diagnostic_msgs.msg import DiagnosticArray
+        rois = []
+        node.create_subscription(
+            DiagnosticArray, 'phase/diagnostics',
+            lambda m: rois.extend(kv.value for st in m.status for kv in st.values
+                                  if kv.key == 'roi'), 10)
         servo = ServoClient(node, peer.executor)
         servo.wait_ready(60)
         target = s_ref + [0.003, 0.002, 0.004, 0.02, 0.02]
@@ -164,9 +175,13 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
             if time.monotonic() > deadline:
                 raise RuntimeError('phase_decoder does not subscribe to fringe/frames')
             time.sleep(0.05)
+        # the goal ends by itself (max_iterations) after one more sequence than timed, so
+        # that no action future is left pending when the graph peer shuts down (a pending
+        # one died there with "'NoneType' object has no attribute 'trigger'")
+        n_total = n_seq + 2
         goal_thread = threading.Thread(target=lambda: servo.servo(
-            position_tolerance=1e-9, angle_tolerance=1e-9, timeout=600, accept_timeout=10),
-            daemon=True)
+            position_tolerance=1e-9, angle_tolerance=1e-9, max_iterations=n_total,
+            timeout=600, accept_timeout=10), daemon=True)
         goal_thread.start()
         msgs = []
         for k, frames in enumerate(seqs):
@@ -189,7 +204,7 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
             msgs.append(seq)
         lat = []
         last_value = None
-        for i in range(n_seq + 2):
+        for i in range(n_total + 1):
             seq = msgs[i % 2]
             stamp = node.get_clock().now().to_msg()
             for m in seq:
@@ -203,6 +218,8 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
                 n0 = len(twists)
             t0 = time.perf_counter()
             pub.publish(seq[-1])
+            if i == n_total:        # ends the goal: no Twist comes for it
+                break
             with cond:
                 # the first sequences may wait for numba to compile (a fresh cache: ~30 s CPU)
                 ok = cond.wait_for(lambda: any(v != last_value for _, v in twists[n0:]),
@@ -213,8 +230,13 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir):
             if i >= 2:           # the first sequences warm the kernels up
                 lat.append(1e3 * (t1 - t0))
             time.sleep(0.2)
-        return statistics.median(lat), min(lat), max(lat)
+        goal_thread.join(30)
+        if goal_thread.is_alive():
+            print('warning: the servo goal did not end after its last iteration')
+        return statistics.median(lat), min(lat), max(lat), (rois[-1] if rois else 'none')
     finally:
+        if servo is not None:
+            servo.close()
         if peer is not None:
             peer.close()
         sup.shutdown()
@@ -226,8 +248,10 @@ def main():
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--sizes', type=int, nargs='*', default=[1280, 2560])
     ap.add_argument('--sequences', type=int, default=8)
+    ap.add_argument('--full-frame', action='store_true',
+                    help='the decoder sends the full map (roi_margin 0), no ROI route')
     ns = ap.parse_args()
-    goals = {1280: (45, 20), 2560: (120, 60)}
+    goals = {1280: (35, 15), 2560: (100, 40)}
     run_dir = tempfile.mkdtemp(prefix='slvs-bench-latency-')
     print(f'{"size":>11} {"set-up":>9} {"median":>8} {"min":>7} {"max":>7} {"goal":>6}  '
           f'baselines (same run)')
@@ -240,13 +264,14 @@ def main():
         if not res.valid:
             print(f'warning: the rendered frames give no valid features: {res.reason}')
         for composed in (False, True):
-            med, lo, hi = graph_latency_ms(rig, ps, seqs, s_ref, composed, ns.sequences,
-                                           run_dir)
+            med, lo, hi, roi = graph_latency_ms(rig, ps, seqs, s_ref, composed,
+                                                ns.sequences, run_dir,
+                                                0 if ns.full_frame else None)
             goal = goals.get(width, (0, 0))[1 if composed else 0]
             name = 'composed' if composed else 'separate'
             print(f'{width:>5} x {h:<4} {name:>9} {med:7.1f}  {lo:6.1f}  {hi:6.1f}  '
                   f'{goal:5d}  compute {compute:.1f} ms, one phase map between processes '
-                  f'{transport:.1f} ms', flush=True)
+                  f'{transport:.1f} ms; crop (x y w h) {roi}', flush=True)
 
 
 if __name__ == '__main__':

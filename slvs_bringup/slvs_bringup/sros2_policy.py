@@ -28,12 +28,15 @@ GRAPH_INTERFACES = {
         'reply': ['capture'],
     },
     'phase_decoder': {
-        'publish': ['phase/diagnostics', 'phase/map', 'phase/modulation'],
-        'subscribe': ['fringe/frames'],
+        'publish': ['phase/diagnostics', 'phase/map', 'phase/modulation',
+                    'phase/roi/camera_info', 'phase/roi/map', 'phase/roi/modulation'],
+        'subscribe': ['features/footprint', 'fringe/frames', 'phase/roi/request'],
     },
     'feature_extractor': {
-        'publish': ['features', 'features/axis', 'features/markers', 'features/seam'],
+        'publish': ['features', 'features/axis', 'features/footprint', 'features/markers',
+                    'features/seam', 'phase/roi/request'],
         'subscribe': ['camera/camera_info', 'phase/map', 'phase/modulation',
+                      'phase/roi/camera_info', 'phase/roi/map', 'phase/roi/modulation',
                       'projector/camera_info'],
     },
     'servo_controller': {

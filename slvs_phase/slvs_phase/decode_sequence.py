@@ -168,6 +168,9 @@ class SequenceEvent:
     exposure_count: int = 1
     #: pixels of the fused map taken from each exposure (HDR maps only)
     exposure_pixels: tuple = ()
+    #: the region of interest the map was published with (slvs_phase.roi.Crop; the node
+    #: sets it when it publishes the map)
+    crop: object = None
 
 
 def newer(a, b):

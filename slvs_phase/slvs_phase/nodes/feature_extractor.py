@@ -18,6 +18,21 @@ Publishes (stamps carried from the phase map):
     features/axis (slvs_msgs/CylinderAxis), features/seam (slvs_msgs/SeamCenter),
     features (slvs_msgs/ServoFeatures), features/markers (visualization_msgs/MarkerArray).
 
+The region of interest route (`use_roi`, issue 15): the phase_decoder's crop around the pipe
+comes on phase/roi/map and phase/roi/modulation (sensor_msgs/Image 32FC1; reliable), with
+phase/roi/camera_info (sensor_msgs/CameraInfo: the full image size and the crop in `roi`,
+REP 104; paired by stamp and frame_id), or in-process from a composed decoder. The
+extraction runs on the crop with the camera's principal point shifted by the crop's
+offsets and the full image's sampling strides (`slvs_phase.roi`), so it gives the features
+of the full map. A crop whose inner edge (one that is not the image border) shows the lit
+pipe is not used: the node asks for the full map on phase/roi/request (std_msgs/Header:
+the map's stamp and frame_id) and extracts on it when it comes (at most
+`roi_fallback_wait`; else invalid features). After each map of the route it publishes
+features/footprint (sensor_msgs/CameraInfo, roi = the pipe's lit extent in full-frame px,
+all zero when the features are invalid: the decoder sends the next map in full). Maps on
+phase/map are still taken (other sources, bags), as full images; a map taken on one route
+is not taken again from the other.
+
 ROS parameters: `PARAMETER_CLASSES` (ExtractionParams: radius, method, threads;
 FeatureExtractorNodeParams: calibration_file, seam_modulation, seam_modulation_wait); the
 package README's table is generated from them.
@@ -52,10 +67,14 @@ from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 from slvs_phase.calibration import load_rig, rig_from_camera_info_fields
 from slvs_phase.extraction import extract, ExtractionParams, rig_geometry
 from slvs_phase.extraction_backend import backend as extraction_backend
+from slvs_phase.generatrix import pipe_runs
 from slvs_phase.nodes import intra_process
 from slvs_phase.parameters import param
+from slvs_phase.roi import (
+    Crop, crop_rig, footprint_of_runs, full_frame_sampling, pipe_at_crop_edge)
 from slvs_phase.ros.conversions import (
-    array_to_features, cylinder_axis_msg, image_to_array, ns_to_stamp, seam_center_msg)
+    array_to_features, camera_info_to_crop, crop_to_camera_info, cylinder_axis_msg,
+    image_to_array, ns_to_stamp, seam_center_msg)
 from slvs_phase.ros.entry import run_node
 from slvs_phase.ros.params import NodeParameters
 from std_msgs.msg import Header
@@ -76,6 +95,12 @@ class FeatureExtractorNodeParams:
     seam_modulation_wait: float = param(
         0.1, 'longest wait for the phase/modulation of a map after its axis is extracted; '
         'then the binary seam', 's', lo=0.0, hi=1.0)
+    use_roi: bool = param(
+        True, "take the decoder's crop around the pipe (phase/roi/*) and publish "
+        'features/footprint; false: phase/map only', read_only=True)
+    roi_fallback_wait: float = param(
+        0.5, 'longest wait for the full map after a crop that cuts the pipe (then invalid '
+        'features); also for the phase/roi/camera_info of a map', 's', lo=0.0, hi=5.0)
 
 
 #: the parameter classes of this node, in declaration order (README table, YAML tests)
@@ -121,12 +146,14 @@ class FeatureExtractor(Node):
         self._queue = collections.deque(maxlen=1)
         self._cond = threading.Condition()
         self._stop = False
+        self._awaiting = None       # (stamp_ns, frame_id, header, deadline, why): see _cut
         self._worker = threading.Thread(target=self._work, name='feature_extractor',
                                         daemon=True)
         self._worker.start()
         self._map_sub = self.create_subscription(
             Image, 'phase/map', self._on_map,
             QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        use_roi = self._node_params.use_roi
         self._modulation = ModulationPairing()
         self._mod_sub = self._mod_local = None
         if self._node_params.seam_modulation:
@@ -135,13 +162,38 @@ class FeatureExtractor(Node):
             # the map's LocalImage carries the modulation: registered only to be counted
             self._mod_local = intra_process.subscribe(
                 self.context, self._mod_sub.topic_name, lambda item: None,
-                also_middleware=True)
+                also_middleware=True, tag='roi' if use_roi else '')
         self.seam_fallback = ''     # the last reason the binary seam stood (for tests, logs)
         self._fallbacks_logged = set()
         self._edges_logged = False
-        self._local_seen = intra_process.SeenStamps()
-        self._local_sub = intra_process.subscribe(self.context, self._map_sub.topic_name,
-                                                  self._on_local_map, also_middleware=True)
+        self._local_seen = intra_process.SeenStamps()   # taken on the ROI route / locally
+        self._full_seen = intra_process.SeenStamps()    # taken from phase/map (middleware)
+        self._roi_keys = collections.deque(maxlen=8)   # (stamp_ns, frame_id) of ROI maps
+        self._local_sub = intra_process.subscribe(
+            self.context, self._map_sub.topic_name, self._on_local_map,
+            also_middleware=True, tag='roi' if use_roi else '')
+        self.roi_stats = collections.Counter()  # maps per route: 'crop', 'full', 'fallback'
+        self._roi_local = self._roi_mod_local = None
+        if use_roi:
+            reliable2 = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+            reliable4 = QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE)
+            self._pub_footprint = self.create_publisher(CameraInfo, 'features/footprint',
+                                                        reliable2)
+            self._pub_request = self.create_publisher(Header, 'phase/roi/request', reliable4)
+            self._crops = CropPairing()
+            self._roi_modulation = ModulationPairing(topic='phase/roi/modulation')
+            self.create_subscription(CameraInfo, 'phase/roi/camera_info', self._on_roi_info,
+                                     reliable4)
+            roi_sub = self.create_subscription(Image, 'phase/roi/map', self._on_roi_map,
+                                               reliable2)
+            self._roi_local = intra_process.subscribe(
+                self.context, roi_sub.topic_name, self._on_local_roi_map, also_middleware=True)
+            if self._node_params.seam_modulation:
+                mod_sub = self.create_subscription(
+                    Image, 'phase/roi/modulation', self._on_roi_modulation, reliable2)
+                self._roi_mod_local = intra_process.subscribe(
+                    self.context, mod_sub.topic_name, lambda item: None,
+                    also_middleware=True)
         self.get_logger().info(
             f'feature_extractor ready: phase/map -> features ({self._params.method}, '
             f'radius {self._params.radius} m, rig from '
@@ -177,16 +229,46 @@ class FeatureExtractor(Node):
     def _on_map(self, msg):
         stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         if self._local_seen.take(stamp_ns, msg.header.frame_id):
-            return              # the in-process twin of a map already taken
-        self._enqueue(msg)
+            return              # the twin of a map already taken in-process or as a crop
+        self._full_seen.add(stamp_ns, msg.header.frame_id)
+        self._enqueue(('full', msg))
+
+    def _on_roi_info(self, msg):
+        stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        self._crops.add(stamp_ns, msg.header.frame_id, msg)
+
+    def _on_roi_map(self, msg):
+        stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if not self._is_awaited(stamp_ns, msg.header.frame_id) and \
+                self._full_seen.take(stamp_ns, msg.header.frame_id):
+            return              # taken from phase/map already
+        self._local_seen.add(stamp_ns, msg.header.frame_id)
+        self._roi_keys.append((stamp_ns, msg.header.frame_id))
+        self._enqueue(('roi', msg))
+
+    def _on_roi_modulation(self, msg):
+        stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        self._roi_modulation.add(stamp_ns, msg.header.frame_id, msg)
+
+    def _on_local_roi_map(self, item):
+        self._local_seen.add(item.stamp_ns, item.frame_id)
+        self._roi_keys.append((int(item.stamp_ns), str(item.frame_id)))
+        self._enqueue(('roi', item))
+
+    def _is_awaited(self, stamp_ns, frame_id):
+        with self._cond:
+            a = self._awaiting
+            return a is not None and (a[0], a[1]) == (int(stamp_ns), str(frame_id))
 
     def _on_modulation(self, msg):
         stamp_ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
         self._modulation.add(stamp_ns, msg.header.frame_id, msg)
 
     def _on_local_map(self, item):
+        if (int(item.stamp_ns), str(item.frame_id)) in self._roi_keys:
+            return              # the full map of a crop already taken (a composed decoder)
         self._local_seen.add(item.stamp_ns, item.frame_id)
-        self._enqueue(item)
+        self._enqueue(('full', item))
 
     def _enqueue(self, item):
         with self._cond:
@@ -197,16 +279,68 @@ class FeatureExtractor(Node):
         while True:
             with self._cond:
                 while not self._queue and not self._stop:
-                    self._cond.wait()
+                    if self._awaiting is None:
+                        self._cond.wait()
+                        continue
+                    left = self._awaiting[3] - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
                 if self._stop:
                     return
-                msg = self._queue.popleft()
+                item = self._queue.popleft() if self._queue else None
+                expired = None
+                if item is None:        # the full map asked for did not come in time
+                    expired, self._awaiting = self._awaiting, None
             try:
-                self._process(msg)
+                if expired is not None:
+                    self._answer_awaited(expired, 'no full map came within roi_fallback_wait')
+                else:
+                    self._process(*item)
             except Exception as exc:  # a bad frame must never kill the node
                 self.get_logger().error(f'feature extraction failed: {exc!r}')
 
-    def _process(self, msg):
+    def _answer_awaited(self, awaited, why):
+        """Invalid features for a map whose crop cut the pipe and whose full map never came."""
+        with self._lock:
+            rig, params = self._rig, self._params
+        _, frame_id, header, _, cut = awaited
+        self.roi_stats['fallback_lost'] += 1
+        self._publish_invalid(header, frame_id or (rig.camera_frame if rig else ''),
+                              f'{cut}; {why}', params)
+
+    def _cut(self, header, stamp_ns, reason, wait):
+        """The crop of this map cuts the pipe: ask for the full map and wait for it."""
+        self.roi_stats['fallback'] += 1
+        self.get_logger().info(f'ROI fallback to the full map: {reason}',
+                               throttle_duration_sec=5.0)
+        with self._cond:
+            self._awaiting = (int(stamp_ns), header.frame_id, header,
+                              time.monotonic() + wait, f'ROI crop refused ({reason})')
+        self._pub_request.publish(Header(stamp=header.stamp, frame_id=header.frame_id))
+
+    def _roi_input(self, route, msg, header, stamp_ns, up, rig, node_params):
+        """(crop or None, refusal reason): the crop a map of `route` is, '' when usable."""
+        full = Crop.full(rig.camera.width, rig.camera.height)
+        if route != 'roi':
+            return full, ''
+        if isinstance(msg, intra_process.LocalImage):
+            crop = msg.crop or full
+        else:
+            crop, why = self._crops.take(stamp_ns, header.frame_id,
+                                         node_params.roi_fallback_wait)
+            if crop is None:
+                if up.shape != (full.height, full.width):
+                    return None, f'a phase/roi/map without its crop description ({why})'
+                crop = full
+        if up.shape != (crop.height, crop.width):
+            return None, (f'the cropped map is {up.shape[1]} x {up.shape[0]} but its crop '
+                          f'{crop.width} x {crop.height}')
+        if crop.is_full:
+            return crop, ''
+        return crop, pipe_at_crop_edge(up, crop)
+
+    def _process(self, route, msg):
         with self._lock:
             rig, params, node_params = self._rig, self._params, self._node_params
         if isinstance(msg, intra_process.LocalImage):
@@ -214,6 +348,11 @@ class FeatureExtractor(Node):
             ns_to_stamp(msg.stamp_ns, header.stamp)
         else:
             header = msg.header
+        stamp_ns = header.stamp.sec * 10**9 + header.stamp.nanosec
+        with self._cond:
+            awaited, self._awaiting = self._awaiting, None
+        if awaited is not None and (awaited[0], awaited[1]) != (stamp_ns, header.frame_id):
+            self._answer_awaited(awaited, 'a newer map came first')
         frame_id = header.frame_id or (rig.camera_frame if rig else 'camera_optical_frame')
         if rig is None:
             self._publish_invalid(header, frame_id, 'no rig calibration yet (waiting for '
@@ -229,6 +368,20 @@ class FeatureExtractor(Node):
                                           throttle_duration_sec=5.0)
                 self._publish_invalid(header, frame_id, f'phase map refused: {exc}', params)
                 return
+        crop, refused = self._roi_input(route, msg, header, stamp_ns, up, rig, node_params)
+        if refused:
+            if awaited is None or (awaited[0], awaited[1]) != (stamp_ns, header.frame_id):
+                self._cut(header, stamp_ns, refused, node_params.roi_fallback_wait)
+            else:           # the re-sent map is refused too: answer it
+                self._publish_invalid(header, frame_id, f'ROI crop refused ({refused})',
+                                      params)
+            return
+        rig_e, params_e = rig, params
+        if not crop.is_full:
+            rig_e, params_e = crop_rig(rig, crop), full_frame_sampling(params,
+                                                                       crop.full_width)
+        if route == 'roi':
+            self.roi_stats['crop' if not crop.is_full else 'full'] += 1
         modulation, why = None, ['']
         if node_params.seam_modulation:
             if isinstance(msg, intra_process.LocalImage):
@@ -236,13 +389,13 @@ class FeatureExtractor(Node):
                 why[0] = '' if modulation is not None else \
                     'the in-process phase map came without its modulation'
             else:
-                stamp_ns = header.stamp.sec * 10**9 + header.stamp.nanosec
+                pairing = self._roi_modulation if route == 'roi' else self._modulation
 
                 def modulation():
-                    mod, why[0] = self._modulation.take(
+                    mod, why[0] = pairing.take(
                         stamp_ns, header.frame_id, node_params.seam_modulation_wait)
                     return mod
-        res = extract(up, rig, params, modulation=modulation)
+        res = extract(up, rig_e, params_e, modulation=modulation)
         if res.seam_valid and node_params.seam_modulation:
             reason = '' if res.seam_method == 'edges' else \
                 (why[0] or res.seam_fallback_reason)
@@ -262,6 +415,21 @@ class FeatureExtractor(Node):
             self.get_logger().warning(f'invalid features: {res.reason}',
                                       throttle_duration_sec=5.0)
         self._publish(header, frame_id, res, params)
+        if route == 'roi':
+            self._publish_footprint(header, stamp_ns, up, crop, res, params_e)
+
+    def _publish_footprint(self, header, stamp_ns, up, crop, res, params):
+        """features/footprint: the pipe's lit extent in this map (none if invalid features)."""
+        fp = None
+        if res.valid:
+            step = 4
+            runs = pipe_runs(np.ascontiguousarray(up), step, params.generatrix.close_px,
+                             min_run_px=max(3, crop.full_width // 50),
+                             backend=params.backend)
+            fp = footprint_of_runs(runs, crop, step)
+        msg = crop_to_camera_info(fp or Crop.full(crop.full_width, crop.full_height),
+                                  stamp_ns, header.frame_id)
+        self._pub_footprint.publish(msg)
 
     def _publish_invalid(self, header, frame_id, reason, params):
         from slvs_phase.extraction import ExtractionResult
@@ -324,9 +492,9 @@ class FeatureExtractor(Node):
         return out
 
     def destroy_node(self):
-        self._local_sub.close()
-        if self._mod_local is not None:
-            self._mod_local.close()
+        for sub in (self._local_sub, self._mod_local, self._roi_local, self._roi_mod_local):
+            if sub is not None:
+                sub.close()
         with self._cond:
             self._stop = True
             self._cond.notify_all()
@@ -345,9 +513,10 @@ class ModulationPairing:
     #: after this many maps in a row without any modulation message, `take` does not wait
     MAX_MISSES = 3
 
-    def __init__(self, size=4):
+    def __init__(self, size=4, topic='phase/modulation'):
         self._msgs = collections.OrderedDict()
         self._size = size
+        self._topic = topic
         self._cond = threading.Condition()
         self._misses = 0            # takes in a row that timed out with no message since
         self._last_key = None
@@ -379,17 +548,33 @@ class ModulationPairing:
             last_key = self._last_key
         if msg is None:
             if not live:
-                return None, (f'no phase/modulation message since {self.MAX_MISSES} maps '
+                return None, (f'no {self._topic} message since {self.MAX_MISSES} maps '
                               f'(not waiting for it until one comes)')
             if last_key is None:
-                return None, 'no phase/modulation message received'
-            return None, (f"no phase/modulation with the map's stamp and frame within "
+                return None, f'no {self._topic} message received'
+            return None, (f"no {self._topic} with the map's stamp and frame within "
                           f'{timeout:.3f} s (the last: stamp {last_key[0]} ns, '
                           f'frame {last_key[1]!r})')
+        return self._convert(msg)
+
+    def _convert(self, msg):
         try:
             return image_to_array(msg, accept=('32FC1',)), ''
         except ValueError as exc:
-            return None, f'phase/modulation refused: {exc}'
+            return None, f'{self._topic} refused: {exc}'
+
+
+class CropPairing(ModulationPairing):
+    """The last few phase/roi/camera_info messages by (stamp_ns, frame_id), as Crops."""
+
+    def __init__(self, size=4):
+        super().__init__(size, topic='phase/roi/camera_info')
+
+    def _convert(self, msg):
+        try:
+            return camera_info_to_crop(msg), ''
+        except (TypeError, ValueError) as exc:
+            return None, f'{self._topic} refused: {exc}'
 
 
 def main(args=None):

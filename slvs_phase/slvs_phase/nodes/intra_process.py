@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 
 _lock = threading.Lock()
-_subscribers = {}          # (id(context), topic) -> {token: (callback, also_middleware)}
+_subscribers = {}          # (id(context), topic) -> {token: (callback, also_middleware, tag)}
 _tokens = itertools.count(1)
 
 
@@ -46,12 +46,16 @@ class LocalImage:
     modulation : ndarray (H, W) or None
         A companion image of the same pixels (the phase_decoder's modulation B', DN, beside
         its phase map), so that a local receiver needs no second topic; read-only too.
+    crop : slvs_phase.roi.Crop or None
+        The part of the full image `data` is (the phase_decoder's region of interest on
+        phase/roi/map); None: the full image.
     """
 
     stamp_ns: int
     frame_id: str
     data: np.ndarray
     modulation: Optional[np.ndarray] = None
+    crop: Optional[object] = None
 
 
 class Subscription:
@@ -70,25 +74,31 @@ class Subscription:
                     del _subscribers[self._key]
 
 
-def subscribe(context, topic, callback, also_middleware=True):
+def subscribe(context, topic, callback, also_middleware=True, tag=''):
     """Receive what publishers of the same `context` deliver on `topic` (fully resolved).
 
-    `callback(item)` runs on the publisher's thread: keep it short (e.g. enqueue).
+    `callback(item)` runs on the publisher's thread: keep it short (e.g. enqueue). `tag`
+    marks a kind of subscriber a publisher may count apart (`local_count`; the
+    feature_extractor tags 'roi' when it takes its maps from the ROI route).
     """
     if not callable(callback):
         raise TypeError('callback must be callable')
     key = (id(context), str(topic))
     token = next(_tokens)
     with _lock:
-        _subscribers.setdefault(key, {})[token] = (callback, bool(also_middleware))
+        _subscribers.setdefault(key, {})[token] = (callback, bool(also_middleware), str(tag))
     return Subscription(key, token)
 
 
-def local_count(context, topic):
-    """(local subscribers, of which also on the middleware) of `topic` in `context`."""
+def local_count(context, topic, tag=None):
+    """(local subscribers, of which also on the middleware) of `topic` in `context`.
+
+    With `tag`, only the subscribers registered with that tag are counted.
+    """
     with _lock:
-        subs = _subscribers.get((id(context), str(topic)), {})
-        return len(subs), sum(1 for _, mw in subs.values() if mw)
+        subs = [v for v in _subscribers.get((id(context), str(topic)), {}).values()
+                if tag is None or v[2] == tag]
+        return len(subs), sum(1 for _, mw, _ in subs if mw)
 
 
 def deliver(context, topic, item):
@@ -98,7 +108,7 @@ def deliver(context, topic, item):
     the second element: a list of exceptions).
     """
     with _lock:
-        callbacks = [cb for cb, _ in _subscribers.get((id(context), str(topic)), {}).values()]
+        callbacks = [cb for cb, _, _ in _subscribers.get((id(context), str(topic)), {}).values()]
     errors = []
     for cb in callbacks:
         try:

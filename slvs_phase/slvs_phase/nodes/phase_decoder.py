@@ -13,7 +13,27 @@ Interfaces (relative to the node's namespace, /slvs by default):
   group, DN; same header. Converted and published only while someone subscribes (a
   composed feature_extractor gets it with the map, in-process, and is not counted).
 - 'phase/diagnostics' (diagnostic_msgs/DiagnosticArray, out; reliable): after every map
-  (OK: valid fraction, decode time, ...) and every dropped sequence (ERROR with the reason).
+  (OK: valid fraction, decode time, region of interest, ...) and every dropped sequence
+  (ERROR with the reason).
+
+The region of interest route (issue 15), the critical path to a feature_extractor:
+- 'phase/roi/camera_info' (sensor_msgs/CameraInfo, out; reliable, depth 4), then
+  'phase/roi/map' and 'phase/roi/modulation' (sensor_msgs/Image 32FC1, out; reliable,
+  depth 2): the map and modulation cropped to the pipe's footprint in the last map with
+  valid features plus `roi_margin` px, published before the full map. The camera_info
+  (same header) describes the crop the REP 104 way: width / height of the full image, `roi`
+  the crop (all zero: the full image), no calibration (the extractor shifts its own
+  intrinsics by the offsets). Without a valid footprint (at start, after invalid
+  features) the route carries the full image. A composed extractor gets the crop
+  in-process (`intra_process.LocalImage.crop`). Published only while someone subscribes.
+- 'features/footprint' (sensor_msgs/CameraInfo, in; reliable): the extractor's pipe
+  footprint (`roi`, full-frame px; all zero: none, the full image next) after each map.
+- 'phase/roi/request' (std_msgs/Header, in; reliable): a map (by stamp and frame_id) the
+  extractor wants again in full, because its crop cut the pipe: the decoder re-sends it,
+  uncropped, on phase/roi/* (the last few maps are kept).
+- phase/map and phase/modulation stay the full images for users, published after the crop,
+  and only to subscribers other than extractors fed by the ROI route (the nodes that
+  publish features/footprint keep phase/map only for maps of other sources).
 
 Each frame is folded into running sums as it arrives (slvs_phase.decode_sequence and
 slvs_phase.decode), on a worker thread fed by a bounded drop-oldest queue; the map is ready
@@ -41,16 +61,19 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import FringeFrame
 
 from slvs_phase.decode import DecoderParams, kernels_available
 from slvs_phase.decode_sequence import CaptureAssembler, FrameMeta, SequenceAssembler
 from slvs_phase.nodes import intra_process
 from slvs_phase.parameters import param
-from slvs_phase.ros.conversions import array_to_image, image_to_array
+from slvs_phase.roi import predict_crop
+from slvs_phase.ros.conversions import (
+    array_to_image, camera_info_to_crop, crop_to_camera_info, image_to_array, stamp_to_ns)
 from slvs_phase.ros.entry import run_node
 from slvs_phase.ros.params import NodeParameters
+from std_msgs.msg import Header
 
 
 @dataclass(frozen=True)
@@ -64,6 +87,9 @@ class PhaseDecoderNodeParams:
     queue_depth: int = param(
         64, 'frames buffered between the subscription and the decoder (drop oldest); also '
         'the subscription depth', lo=1, hi=4096, read_only=True)
+    roi_margin: int = param(
+        32, "pixels added on every side of the pipe's footprint (features/footprint) for the "
+        'crop on phase/roi/*; 0: phase/roi/* carry the full image', 'px', lo=0, hi=16384)
 
 
 #: the parameter classes of this node, in declaration order (README table, YAML tests)
@@ -118,6 +144,20 @@ class PhaseDecoder(Node):
         self._diag_pub = self.create_publisher(
             DiagnosticArray, 'phase/diagnostics',
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        roi_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self._roi_info_pub = self.create_publisher(
+            CameraInfo, 'phase/roi/camera_info',
+            QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE))
+        self._roi_map_pub = self.create_publisher(Image, 'phase/roi/map', roi_qos)
+        self._roi_mod_pub = self.create_publisher(Image, 'phase/roi/modulation', roi_qos)
+        self._footprint = None          # the extractor's last footprint (Crop) or None
+        self._recent = deque(maxlen=3)  # (stamp_ns, frame_id, result) for full re-sends
+        self.create_subscription(CameraInfo, 'features/footprint', self._on_footprint,
+                                 QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
+        self.create_subscription(Header, 'phase/roi/request', self._on_roi_request,
+                                 QoSProfile(depth=4, reliability=ReliabilityPolicy.RELIABLE))
+        self._footprint_topic = self.resolve_topic_name('features/footprint')
 
         self._queue = deque(maxlen=depth)
         self._stop = False
@@ -144,6 +184,66 @@ class PhaseDecoder(Node):
         with self._cond:
             self._values = self.parameters.values
             self._assembler.set_params(self.parameters.build(DecoderParams))
+
+    # -- region of interest ---------------------------------------------------------------
+
+    def _on_footprint(self, msg):
+        try:
+            crop = camera_info_to_crop(msg)
+        except (TypeError, ValueError) as exc:
+            self.get_logger().warning(f'features/footprint refused: {exc}',
+                                      throttle_duration_sec=5.0)
+            crop = None
+        with self._cond:
+            self._footprint = None if crop is None or crop.is_full else crop
+
+    def _on_roi_request(self, msg):
+        try:
+            key = (stamp_to_ns(msg.stamp), str(msg.frame_id))
+        except ValueError:
+            return
+        with self._cond:
+            hit = next((r for s, f, r in self._recent if (s, f) == key), None)
+        if hit is None:
+            self.get_logger().warning(
+                f'phase/roi/request for a map no longer kept (stamp {key[0]} ns)',
+                throttle_duration_sec=5.0)
+            return
+        h, w = hit.up.shape
+        self._publish_roi(key[0], key[1], hit, predict_crop(None, 0, w, h))
+
+    def _publish_roi(self, stamp_ns, frame_id, r, crop):
+        """The crop of map `r` on phase/roi/* (in-process first, then the middleware)."""
+        rows, cols = crop.slices
+        up, mod = r.up[rows, cols], r.modulation[rows, cols]
+        _, errors = intra_process.deliver(
+            self.context, self._roi_map_pub.topic_name,
+            intra_process.LocalImage(stamp_ns, frame_id, up, mod, crop))
+        for exc in errors:
+            self.get_logger().error(f'in-process phase/roi/map subscriber failed: {exc!r}')
+        if intra_process.middleware_subscribers(self._roi_map_pub, self.context) > 0:
+            self._roi_info_pub.publish(crop_to_camera_info(crop, stamp_ns, frame_id))
+            self._roi_map_pub.publish(array_to_image(np.asarray(up, np.float32), stamp_ns,
+                                                     frame_id, encoding='32FC1'))
+            if intra_process.middleware_subscribers(self._roi_mod_pub, self.context) > 0:
+                self._roi_mod_pub.publish(array_to_image(
+                    np.asarray(mod, np.float32), stamp_ns, frame_id, encoding='32FC1'))
+
+    def _user_subscribers(self, pub):
+        """Middleware subscribers of `pub`'s full image other than ROI-fed extractors."""
+        n = intra_process.middleware_subscribers(pub, self.context)
+        if n == 0:
+            return 0
+        roi_nodes = {(i.node_namespace, i.node_name)
+                     for i in self.get_publishers_info_by_topic(self._footprint_topic)}
+        if not roi_nodes:
+            return n
+        # local twins of subscribers that are not ROI-fed (those are left out by name)
+        _, local_mw = intra_process.local_count(self.context, pub.topic_name)
+        _, local_roi = intra_process.local_count(self.context, pub.topic_name, tag='roi')
+        others = sum(1 for i in self.get_subscriptions_info_by_topic(pub.topic_name)
+                     if (i.node_namespace, i.node_name) not in roi_nodes)
+        return max(0, others - (local_mw - local_roi))
 
     # -- executor side: enqueue only ---------------------------------------------------
 
@@ -207,16 +307,26 @@ class PhaseDecoder(Node):
 
     def _publish_map(self, ev):
         r = ev.result
-        # local subscribers first (latency), then the middleware only if someone else listens
+        stamp_ns = int(ev.stamp_ns)
+        h, w = r.up.shape
+        with self._cond:
+            footprint, margin = self._footprint, int(self._values['roi_margin'])
+            self._recent.append((stamp_ns, ev.frame_id, r))
+        crop = predict_crop(footprint, margin, w, h)
+        ev.crop = crop
+        # the critical path first: the crop for the extractor, in-process, then middleware
+        if intra_process.local_count(self.context, self._roi_map_pub.topic_name)[0] > 0 or \
+                self._roi_map_pub.get_subscription_count() > 0:
+            self._publish_roi(stamp_ns, ev.frame_id, r, crop)
+        # then the full images for users (local subscribers first, then the middleware)
         _, errors = intra_process.deliver(
             self.context, self._map_pub.topic_name,
-            intra_process.LocalImage(int(ev.stamp_ns), ev.frame_id, r.up, r.modulation))
+            intra_process.LocalImage(stamp_ns, ev.frame_id, r.up, r.modulation))
         for exc in errors:
             self.get_logger().error(f'in-process phase/map subscriber failed: {exc!r}')
-        if intra_process.middleware_subscribers(self._map_pub, self.context) > 0:
+        if self._user_subscribers(self._map_pub) > 0:
             self._map_pub.publish(self._image_msg(ev, r.up))
-        if self._values['publish_modulation'] and \
-                intra_process.middleware_subscribers(self._mod_pub, self.context) > 0:
+        if self._values['publish_modulation'] and self._user_subscribers(self._mod_pub) > 0:
             self._mod_pub.publish(self._image_msg(ev, r.modulation))
         self._counts['published'] += 1
         self._publish_diagnostics(ev)
@@ -241,6 +351,11 @@ class PhaseDecoder(Node):
                           exposure_count=ev.exposure_count)
             if ev.exposure_pixels:
                 values['exposure_pixels'] = ' '.join(str(c) for c in ev.exposure_pixels)
+            crop = ev.crop
+            if crop is not None:
+                # x_offset y_offset width height of the phase/roi/* crop, px
+                values['roi'] = (f'{crop.x_offset} {crop.y_offset} {crop.width} '
+                                 f'{crop.height}')
         else:
             st.level = DiagnosticStatus.ERROR
             st.message = ev.reason

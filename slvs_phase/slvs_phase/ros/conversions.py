@@ -16,9 +16,10 @@ import array
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, Transform, Twist
 import numpy as np
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 from slvs_phase import geometry
+from slvs_phase.roi import Crop
 
 NAN = float('nan')
 NS_PER_S = 10**9
@@ -138,6 +139,43 @@ def array_to_image(image, stamp_ns=None, frame_id='', encoding=None, header=None
     m.height, m.width, m.encoding = f['height'], f['width'], f['encoding']
     m.is_bigendian, m.step, m.data = f['is_bigendian'], f['step'], f['data']
     return m
+
+
+# -- crops (regions of interest) -------------------------------------------------------------
+
+def crop_to_camera_info(crop, stamp_ns=None, frame_id='', msg=None):
+    """A sensor_msgs/CameraInfo describing `crop` (slvs_phase.roi.Crop), REP 104 style.
+
+    width / height are the full image's, `roi` the crop (x_offset, y_offset, width,
+    height; all zero when the crop is the whole image, as REP 104 has it), binning 0;
+    the calibration fields stay empty (K all zero: the sender holds no calibration, the
+    receiver applies the roi to its own full-frame intrinsics).
+    """
+    m = CameraInfo() if msg is None else msg
+    if stamp_ns is not None:
+        ns_to_stamp(stamp_ns, m.header.stamp)
+    m.header.frame_id = frame_id
+    m.width, m.height = int(crop.full_width), int(crop.full_height)
+    r = m.roi
+    if crop.is_full:
+        r.x_offset = r.y_offset = r.width = r.height = 0
+    else:
+        r.x_offset, r.y_offset = int(crop.x_offset), int(crop.y_offset)
+        r.width, r.height = int(crop.width), int(crop.height)
+    r.do_rectify = False
+    return m
+
+
+def camera_info_to_crop(msg):
+    """The slvs_phase.roi.Crop a CameraInfo's width, height and roi describe.
+
+    An all-zero roi is the full image. Raises ValueError (TypeError) when the roi does not
+    lie inside the image or the image is empty.
+    """
+    W, H, r = int(msg.width), int(msg.height), msg.roi
+    if r.width == 0 and r.height == 0 and r.x_offset == 0 and r.y_offset == 0:
+        return Crop.full(W, H)
+    return Crop(int(r.x_offset), int(r.y_offset), int(r.width), int(r.height), W, H)
 
 
 # -- stamps ----------------------------------------------------------------------------------
