@@ -280,6 +280,16 @@ def test_composed_roi_route_equals_full_and_falls_back(tmp_path):
         assert g.decoder._footprint is None
         f7 = g.send(frames, ps, 7)
         assert f7.valid and g.roi_of(7) == (0, 0, W, H)
+        # a crop that lost the pipe altogether (invalid features on it): the full map too
+        g.until(lambda: g.footprints >= 5, 30, 'the footprint of map 7')
+        with g.decoder._cond:
+            g.decoder._footprint = Crop(0, 0, 8, 8, W, H)
+        f8 = g.send(frames, ps, 8)
+        assert g.roi_of(8)[2] < W
+        assert f8.valid, f8.reason
+        assert g.extractor.roi_stats['fallback'] == 2
+        d = np.abs(_s(f8) - _s(f3))
+        assert d[:3].max() < POS_TOL and d[3:].max() < ANG_TOL
     finally:
         g.close()
 

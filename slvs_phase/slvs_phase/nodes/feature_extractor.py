@@ -25,7 +25,8 @@ REP 104; paired by stamp and frame_id), or in-process from a composed decoder. T
 extraction runs on the crop with the camera's principal point shifted by the crop's
 offsets and the full image's sampling strides (`slvs_phase.roi`), so it gives the features
 of the full map. A crop whose inner edge (one that is not the image border) shows the lit
-pipe is not used: the node asks for the full map on phase/roi/request (std_msgs/Header:
+pipe is not used, nor one on which the features come out invalid (the ROI may have lost
+the pipe): the node asks for the full map on phase/roi/request (std_msgs/Header:
 the map's stamp and frame_id) and extracts on it when it comes (at most
 `roi_fallback_wait`; else invalid features). After each map of the route it publishes
 features/footprint (sensor_msgs/CameraInfo, roi = the pipe's lit extent in full-frame px,
@@ -396,6 +397,11 @@ class FeatureExtractor(Node):
                         stamp_ns, header.frame_id, node_params.seam_modulation_wait)
                     return mod
         res = extract(up, rig_e, params_e, modulation=modulation)
+        if not res.valid and not crop.is_full:
+            # the ROI may have lost the pipe: the full map decides (its answer is the one)
+            self._cut(header, stamp_ns, f'invalid features on the crop: {res.reason}',
+                      node_params.roi_fallback_wait)
+            return
         if res.seam_valid and node_params.seam_modulation:
             reason = '' if res.seam_method == 'edges' else \
                 (why[0] or res.seam_fallback_reason)
