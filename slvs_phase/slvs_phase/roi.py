@@ -18,6 +18,7 @@ rows; a pipe there continues beyond the crop, and the full map is used instead.
 """
 
 from dataclasses import dataclass, replace
+import math
 
 import numpy as np
 
@@ -182,6 +183,30 @@ def pipe_at_crop_edge(up, crop, min_valid=0.02):
             return (f"the lit region reaches the ROI's {edge} edge ({100 * frac:.1f} % of "
                     f'it valid): the pipe may continue beyond the crop')
     return ''
+
+
+def around_principal_point(footprint, cx, cy):
+    """`footprint` grown towards the principal point so that crops holding it are calibrated.
+
+    The calibration checks accept a principal point at most one image size outside the
+    image (`triangulation.check_intrinsics`); a narrow crop far from the image centre would
+    break that. The footprint is widened towards (cx, cy) (full-frame px) just enough that
+    it, and every crop that contains it, keeps the principal point within those bounds.
+    """
+    if footprint is None:
+        return None
+    x0, x1 = footprint.x_offset, footprint.x_offset + footprint.width
+    y0, y1 = footprint.y_offset, footprint.y_offset + footprint.height
+
+    def grow(a, b, c, size):
+        if a - c > b - a:                  # c before the footprint: needs a - c <= width
+            a = int(math.floor((b + c) / 2.0))
+        elif c - a > 2 * (b - a):          # c after it: needs c - a <= 2 width
+            b = int(math.ceil((c + a) / 2.0)) + 1
+        return max(0, a), min(size, b)
+    x0, x1 = grow(x0, x1, float(cx), footprint.full_width)
+    y0, y1 = grow(y0, y1, float(cy), footprint.full_height)
+    return Crop(x0, y0, x1 - x0, y1 - y0, footprint.full_width, footprint.full_height)
 
 
 def footprint_of_runs(runs, crop, row_step=1):

@@ -95,6 +95,22 @@ def test_extraction_on_the_crop_equals_the_full_map(binning, s):
     _close(roi, full)
 
 
+def test_crops_of_a_grown_footprint_keep_the_principal_point_in_bounds():
+    from slvs_phase.roi import around_principal_point
+    from slvs_phase.triangulation import check_intrinsics
+    rig = default_rig(2)
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        x0, y0 = int(rng.integers(0, 1270)), int(rng.integers(0, 1014))
+        w, h = int(rng.integers(1, 1280 - x0)), int(rng.integers(1, 1024 - y0))
+        fp = around_principal_point(Crop(x0, y0, w, h, 1280, 1024), rig.camera.cx,
+                                    rig.camera.cy)
+        assert fp.x_offset <= x0 and fp.x_offset + fp.width >= x0 + w
+        for margin in (0, 8, 32):
+            crop = predict_crop(fp, margin, 1280, 1024) if margin else fp
+            check_intrinsics(crop_rig(rig, crop).camera, 'crop')
+
+
 def test_pipe_at_a_crop_edge_is_found_and_the_image_border_is_not_an_edge():
     rig = default_rig(4)
     up = render_phase_map(rig, pose_from_features((0.05, 0.0, 0.45, 0.0, 0.0)))
@@ -276,6 +292,9 @@ def test_composed_roi_route_equals_full_and_falls_back(tmp_path):
         dark = [np.zeros_like(f) for f in frames]
         f6 = g.send(dark, ps, 6)
         assert not f6.valid
+        # (map 6 was cropped to map 5's footprint: invalid on the crop, it went full too)
+        assert g.extractor.roi_stats['fallback'] == 2
+        assert sum(f.header.stamp.sec == 6 for f in g.features) == 1
         g.until(lambda: g.footprints >= 4, 30, 'the footprint of map 6')
         assert g.decoder._footprint is None
         f7 = g.send(frames, ps, 7)
@@ -287,7 +306,7 @@ def test_composed_roi_route_equals_full_and_falls_back(tmp_path):
         f8 = g.send(frames, ps, 8)
         assert g.roi_of(8)[2] < W
         assert f8.valid, f8.reason
-        assert g.extractor.roi_stats['fallback'] == 2
+        assert g.extractor.roi_stats['fallback'] == 3
         d = np.abs(_s(f8) - _s(f3))
         assert d[:3].max() < POS_TOL and d[3:].max() < ANG_TOL
     finally:

@@ -72,7 +72,8 @@ from slvs_phase.generatrix import pipe_runs
 from slvs_phase.nodes import intra_process
 from slvs_phase.parameters import param
 from slvs_phase.roi import (
-    Crop, crop_rig, footprint_of_runs, full_frame_sampling, pipe_at_crop_edge)
+    around_principal_point, Crop, crop_rig, footprint_of_runs, full_frame_sampling,
+    pipe_at_crop_edge)
 from slvs_phase.ros.conversions import (
     array_to_features, camera_info_to_crop, crop_to_camera_info, cylinder_axis_msg,
     image_to_array, ns_to_stamp, seam_center_msg)
@@ -379,8 +380,14 @@ class FeatureExtractor(Node):
             return
         rig_e, params_e = rig, params
         if not crop.is_full:
-            rig_e, params_e = crop_rig(rig, crop), full_frame_sampling(params,
-                                                                       crop.full_width)
+            try:
+                rig_e = crop_rig(rig, crop)
+                rig_geometry(rig_e)
+            except ValueError as exc:
+                self._cut(header, stamp_ns, f'no calibration for the crop: {exc}',
+                          node_params.roi_fallback_wait)
+                return
+            params_e = full_frame_sampling(params, crop.full_width)
         if route == 'roi':
             self.roi_stats['crop' if not crop.is_full else 'full'] += 1
         modulation, why = None, ['']
@@ -422,9 +429,9 @@ class FeatureExtractor(Node):
                                       throttle_duration_sec=5.0)
         self._publish(header, frame_id, res, params)
         if route == 'roi':
-            self._publish_footprint(header, stamp_ns, up, crop, res, params_e)
+            self._publish_footprint(header, stamp_ns, up, crop, res, params_e, rig)
 
-    def _publish_footprint(self, header, stamp_ns, up, crop, res, params):
+    def _publish_footprint(self, header, stamp_ns, up, crop, res, params, rig):
         """features/footprint: the pipe's lit extent in this map (none if invalid features)."""
         fp = None
         if res.valid:
@@ -432,7 +439,8 @@ class FeatureExtractor(Node):
             runs = pipe_runs(np.ascontiguousarray(up), step, params.generatrix.close_px,
                              min_run_px=max(3, crop.full_width // 50),
                              backend=params.backend)
-            fp = footprint_of_runs(runs, crop, step)
+            fp = around_principal_point(footprint_of_runs(runs, crop, step),
+                                        rig.camera.cx, rig.camera.cy)
         msg = crop_to_camera_info(fp or Crop.full(crop.full_width, crop.full_height),
                                   stamp_ns, header.frame_id)
         self._pub_footprint.publish(msg)
