@@ -22,7 +22,10 @@ separate, <= 15 ms composed; 2560 x 2048 <= 100 ms separate, <= 40 ms composed.
 The graph runs with its defaults: the decoder hands the extractor the region of interest
 around the pipe (phase/roi/*, predicted from the previous map's features; the first maps
 go in full). `--full-frame` turns the route off (decoder roi_margin 0) for a comparison;
-the crop each set-up ended with is printed (the decoder's diagnostics).
+the crop each set-up ended with is printed (the decoder's diagnostics), and the CPU time
+the graph spent per timed sequence (all node processes, or this process when composed:
+the whole sequence's work, its 20 frames included), which depends less on the machine's
+load than the latency does.
 """
 
 import argparse
@@ -122,6 +125,17 @@ def map_transport_ms(width, height, n=8):
         proc.wait(10)
 
 
+def cpu_seconds(pids):
+    """User + system CPU time of the processes `pids` (and their threads), s."""
+    tick = os.sysconf('SC_CLK_TCK')
+    total = 0
+    for pid in pids:
+        with open(f'/proc/{pid}/stat') as f:
+            fields = f.read().rsplit(')', 1)[1].split()
+        total += int(fields[11]) + int(fields[12])     # utime, stime (clock ticks)
+    return total / tick
+
+
 def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir, roi_margin=None):
     from geometry_msgs.msg import Twist
     from slvs_bringup.bringup import NODES
@@ -204,7 +218,13 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir, roi_margin=
             msgs.append(seq)
         lat = []
         last_value = None
+        # CPU time of the graph per timed sequence (less sensitive to the machine's load
+        # than the latency): the node processes, or this process when composed
+        pids = [os.getpid()] if composed else [ch.proc.pid for ch in sup.children.values()]
+        cpu = []
         for i in range(n_total + 1):
+            if i in (2, n_total):       # around the timed sequences
+                cpu.append(cpu_seconds(pids))
             seq = msgs[i % 2]
             stamp = node.get_clock().now().to_msg()
             for m in seq:
@@ -233,7 +253,9 @@ def graph_latency_ms(rig, ps, seqs, s_ref, composed, n_seq, run_dir, roi_margin=
         goal_thread.join(30)
         if goal_thread.is_alive():
             print('warning: the servo goal did not end after its last iteration')
-        return statistics.median(lat), min(lat), max(lat), (rois[-1] if rois else 'none')
+        cpu_ms = 1e3 * (cpu[1] - cpu[0]) / max(1, len(lat))
+        return (statistics.median(lat), min(lat), max(lat), (rois[-1] if rois else 'none'),
+                cpu_ms)
     finally:
         if servo is not None:
             servo.close()
@@ -264,14 +286,15 @@ def main():
         if not res.valid:
             print(f'warning: the rendered frames give no valid features: {res.reason}')
         for composed in (False, True):
-            med, lo, hi, roi = graph_latency_ms(rig, ps, seqs, s_ref, composed,
-                                                ns.sequences, run_dir,
-                                                0 if ns.full_frame else None)
+            med, lo, hi, roi, cpu_ms = graph_latency_ms(
+                rig, ps, seqs, s_ref, composed, ns.sequences, run_dir,
+                0 if ns.full_frame else None)
             goal = goals.get(width, (0, 0))[1 if composed else 0]
             name = 'composed' if composed else 'separate'
             print(f'{width:>5} x {h:<4} {name:>9} {med:7.1f}  {lo:6.1f}  {hi:6.1f}  '
                   f'{goal:5d}  compute {compute:.1f} ms, one phase map between processes '
-                  f'{transport:.1f} ms; crop (x y w h) {roi}', flush=True)
+                  f'{transport:.1f} ms; graph CPU {cpu_ms:.0f} ms per sequence; crop '
+                  f'(x y w h) {roi}', flush=True)
 
 
 if __name__ == '__main__':
