@@ -84,41 +84,38 @@ def threads(n):
 
 
 @nb.njit(**_NBI)
-def _pipe_run_row(up, r, cs, g, min_run, M, nxt):
-    """Longest bridged lit run of row r on the coarse grid: (start, end, keep, n_valid)."""
-    Wc = M.size
-    far = Wc + g + 10
+def _pipe_run_row(up, r, cs, g, min_run, Wc):
+    """Longest bridged lit run of row r on the coarse grid: (start, end, keep, n_valid).
+
+    One pass over the row's valid samples (the numpy reference's definition): a sample is
+    lit when valid, or invalid with a valid sample at most g before and at most g after
+    it. So valid samples whose gaps are at most g apart form one run (its fill: the valid
+    ones), and a gap of L invalid samples with g < L < 2 g leaves an island of 2 g - L
+    bridged, unlit samples (fill 0) in its middle. Runs compete in column order, the
+    first of equally long ones wins.
+    """
     n_valid = 0
-    for j in range(Wc):
-        x = up[r, j * cs]
-        M[j] = math.isfinite(x)
-        n_valid += M[j]
-    nx = far + Wc
-    for j in range(Wc - 1, -1, -1):
-        nxt[j] = nx
-        if M[j]:
-            nx = j
-    last = -far
     best_s, best_len, best_fill = -1, 0, 0
-    in_run = False
-    s = 0
+    s = -1            # start of the current run of valid samples, -1 before the first
+    last = -1         # the last valid sample
     fill = 0
     for j in range(Wc):
-        m = M[j]
-        if not m and g > 0:
-            m = (j - last <= g) and (nxt[j] - j <= g)
-        if m:
-            if not in_run:
-                in_run, s, fill = True, j, 0
-            fill += M[j]
-        elif in_run:
-            in_run = False
-            if j - s > best_len:
-                best_s, best_len, best_fill = s, j - s, fill
-        if M[j]:
+        if not math.isfinite(up[r, j * cs]):
+            continue
+        n_valid += 1
+        if s >= 0 and j - last - 1 <= g:
+            fill += 1
             last = j
-    if in_run and Wc - s > best_len:
-        best_s, best_len, best_fill = s, Wc - s, fill
+            continue
+        if s >= 0:
+            if last + 1 - s > best_len:
+                best_s, best_len, best_fill = s, last + 1 - s, fill
+            island = 2 * g - (j - last - 1)
+            if island > best_len:
+                best_s, best_len, best_fill = j - g, island, 0
+        s, last, fill = j, j, 1
+    if s >= 0 and last + 1 - s > best_len:
+        best_s, best_len, best_fill = s, last + 1 - s, fill
     if best_s < 0:
         return 0, 0, False, n_valid
     keep = best_len >= min_run and best_fill >= 0.5 * best_len
@@ -135,11 +132,9 @@ def _pipe_runs_rows(up, row_step, cs, g, min_run, n_blocks):
     keep = np.zeros(n, np.bool_)
     n_valid = np.zeros(n, np.int64)
     for blk in nb.prange(n_blocks):
-        M = np.zeros(Wc, np.bool_)
-        nxt = np.zeros(Wc, np.int64)
         for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
             start[i], end[i], keep[i], n_valid[i] = _pipe_run_row(up, i * row_step, cs, g,
-                                                                  min_run, M, nxt)
+                                                                  min_run, Wc)
     return start, end, keep, n_valid.sum()
 
 
