@@ -245,11 +245,10 @@ def _fit_scratch(degree):
 
 
 @nb.njit(**_NBI)
-def _poly_vertex_row(qw, mask, k, degree, scratch):
-    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as NumpyBackend)."""
-    S, G, A, bvec, c, Y = scratch
+def _vertex_from_moments(S, bvec, qmean, k, degree, scratch):
+    """Vertex (t px, q, ok) of the least-squares polynomial with moments S, bvec (`_moments`)."""
+    _, G, A, _, c, _ = scratch
     d = degree + 1
-    qmean = _moments(qw, mask, k, degree, S, bvec, Y)
     for a in range(d):
         for b in range(d):
             G[a, b] = S[a + b]
@@ -278,6 +277,25 @@ def _poly_vertex_row(qw, mask, k, degree, scratch):
 
 
 @nb.njit(**_NBI)
+def _poly_vertex_row(qw, mask, k, degree, scratch):
+    """Vertex (t px, q, ok) of the least-squares polynomial of one window (as NumpyBackend)."""
+    S, _, _, bvec, _, Y = scratch
+    qmean = _moments(qw, mask, k, degree, S, bvec, Y)
+    return _vertex_from_moments(S, bvec, qmean, k, degree, scratch)
+
+
+@nb.njit(**_NBI)
+def _moments2_into(S, bvec, s0, s1, s2, s3, s4, y0, y1, y2, q_ref):
+    """Store degree-2 sums about q_ref as `_moments` does; returns q_mean."""
+    S[0], S[1], S[2], S[3], S[4] = s0, s1, s2, s3, s4
+    ym = y0 / max(s0, 1.0)
+    bvec[0] = y0 - ym * s0
+    bvec[1] = y1 - ym * s1
+    bvec[2] = y2 - ym * s2
+    return q_ref + ym
+
+
+@nb.njit(**_NBI)
 def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_col_cx, fx,
                 vc, parallel, cxp, fxp, R, t, qw, fin, mask, scratch):
     """Row r's vertex (t px, q, ok) around centre[i] (updated in place), n_fits fits at most.
@@ -290,7 +308,8 @@ def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_c
     nw = 2 * k + 1
     c00 = R[0, 1] * vc + R[0, 2]
     c20 = R[2, 1] * vc + R[2, 2]
-    inv_t0 = 1.0 / t[0]
+    R00, R20, t0, t2 = R[0, 0], R[2, 0], t[0], t[2]
+    inv_t0 = 1.0 / t0
     tv, qv, ok = 0.0, np.nan, False
     for it in range(n_fits):
         c = centre[i]
@@ -311,27 +330,61 @@ def _row_vertex(up, i, r, centre, n_fits, k, step, degree, min_window_valid, u_c
         if parallel:
             for j in range(j0, j1):
                 col = c + step * (j - k)
-                qw[j] = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
+                x = ((np.float64(up[r, col]) - cxp) / fxp - (col - u_col_cx) / fx) * inv_t0
+                qw[j] = x
+                fin[j] = abs(x) < np.inf
         else:
             for j in range(j0, j1):
                 col = c + step * (j - k)
                 uc = (col - u_col_cx) / fx
                 up_n = (np.float64(up[r, col]) - cxp) / fxp
-                qw[j] = (up_n * (R[2, 0] * uc + c20) - (R[0, 0] * uc + c00)) / (t[0] - up_n * t[2])
-        for j in range(j0, j1):
-            fin[j] = abs(qw[j]) < np.inf
-        cnt = 0
-        for j in range(nw):
-            m = fin[j]
-            if 0 < j < nw - 1:
-                m = m and fin[j - 1] and fin[j + 1]
-            mask[j] = m
-            cnt += m
-        if cnt / nw >= min_window_valid:
-            tv, qv, ok = _poly_vertex_row(qw, mask, k, degree, scratch)
-            tv *= step
+                x = (up_n * (R20 * uc + c20) - (R00 * uc + c00)) / (t0 - up_n * t2)
+                qw[j] = x
+                fin[j] = abs(x) < np.inf
+        if degree == 2:
+            # the mask (no pixel beside a hole) and the sums of `_moments` in one pass
+            S, _, _, bvec, _, _ = scratch
+            mk = fin[k] and fin[k - 1] and fin[k + 1]
+            q_ref = qw[k] if mk else 0.0
+            inv_k = 1.0 / k
+            s0 = s1 = s2 = s3 = s4 = 0.0
+            y0 = y1 = y2 = 0.0
+            for j in range(nw):
+                m = fin[j]
+                if 0 < j < nw - 1:
+                    m = m and fin[j - 1] and fin[j + 1]
+                mask[j] = m
+                wt = 1.0 if m else 0.0
+                y = qw[j] - q_ref if m else 0.0
+                tt = (j - k) * inv_k
+                t2_ = tt * tt
+                s0 += wt
+                s1 += wt * tt
+                s2 += wt * t2_
+                s3 += wt * t2_ * tt
+                s4 += wt * t2_ * t2_
+                y0 += y
+                y1 += y * tt
+                y2 += y * t2_
+            if s0 / nw >= min_window_valid:
+                qmean = _moments2_into(S, bvec, s0, s1, s2, s3, s4, y0, y1, y2, q_ref)
+                tv, qv, ok = _vertex_from_moments(S, bvec, qmean, k, degree, scratch)
+                tv *= step
+            else:
+                tv, qv, ok = 0.0, np.nan, False
         else:
-            tv, qv, ok = 0.0, np.nan, False
+            cnt = 0
+            for j in range(nw):
+                m = fin[j]
+                if 0 < j < nw - 1:
+                    m = m and fin[j - 1] and fin[j + 1]
+                mask[j] = m
+                cnt += m
+            if cnt / nw >= min_window_valid:
+                tv, qv, ok = _poly_vertex_row(qw, mask, k, degree, scratch)
+                tv *= step
+            else:
+                tv, qv, ok = 0.0, np.nan, False
         shift = 0
         if ok:
             shift = int(min(max(round(tv), -k * step), k * step))
@@ -388,6 +441,8 @@ def _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dve
     cc = Axd0 * Axd0 + Axd1 * Axd1 + Axd2 * Axd2 - radius * radius
     inv_cc = 1.0 / cc
     s = math.sqrt(1.0 + w * w)
+    d0, d1, d2 = dvec[0], dvec[1], dvec[2]
+    inv_k = 1.0 / k
     for blk in nb.prange(n_blocks):
         qm = np.zeros(nw)
         mk = np.zeros(nw, np.bool_)
@@ -395,23 +450,61 @@ def _model_bias_rows(rows, centre, masks, k, step, degree, cx, fx, v_row, A, dve
         for i in range(blk * n // n_blocks, (blk + 1) * n // n_blocks):
             vc = v_row[rows[i]]
             c = centre[i]
-            rxd0 = vc * dvec[2] - dvec[1]
-            for j in range(nw):
-                uc = (c + step * (j - k) - cx) / fx
-                rxd1 = dvec[0] - uc * dvec[2]
-                rxd2 = uc * dvec[1] - vc * dvec[0]
+            rxd0 = vc * d2 - d1
+            mrow = masks[i]
+            if degree == 2:
+                # the model's q, the mask and the sums of `_moments` in one pass
+                S, _, _, bvec, _, _ = scratch
+                uc = (c - cx) / fx
+                rxd1 = d0 - uc * d2
+                rxd2 = uc * d1 - vc * d0
                 a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
                 b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
-                # 1 / Z with Z = c / (b + root); NaN where the ray misses (disc < 0)
-                qm[j] = (b + math.sqrt(b * b - a * cc)) * inv_cc
-            cnt = 0
-            for j in range(nw):
-                m = masks[i, j] and math.isfinite(qm[j])
-                mk[j] = m
-                cnt += m
-            if not cnt / nw >= 0.5:
-                continue
-            tf, qf, okf = _poly_vertex_row(qm, mk, k, degree, scratch)
+                x = (b + math.sqrt(b * b - a * cc)) * inv_cc
+                q_ref = x if (mrow[k] and abs(x) < np.inf) else 0.0
+                s0 = s1 = s2 = s3 = s4 = 0.0
+                y0 = y1 = y2 = 0.0
+                for j in range(nw):
+                    uc = (c + step * (j - k) - cx) / fx
+                    rxd1 = d0 - uc * d2
+                    rxd2 = uc * d1 - vc * d0
+                    a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
+                    b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
+                    # 1 / Z with Z = c / (b + root); NaN where the ray misses (disc < 0)
+                    x = (b + math.sqrt(b * b - a * cc)) * inv_cc
+                    m = mrow[j] and abs(x) < np.inf
+                    wt = 1.0 if m else 0.0
+                    y = x - q_ref if m else 0.0
+                    tt = (j - k) * inv_k
+                    t2_ = tt * tt
+                    s0 += wt
+                    s1 += wt * tt
+                    s2 += wt * t2_
+                    s3 += wt * t2_ * tt
+                    s4 += wt * t2_ * t2_
+                    y0 += y
+                    y1 += y * tt
+                    y2 += y * t2_
+                if not s0 / nw >= 0.5:
+                    continue
+                qmean = _moments2_into(S, bvec, s0, s1, s2, s3, s4, y0, y1, y2, q_ref)
+                tf, qf, okf = _vertex_from_moments(S, bvec, qmean, k, degree, scratch)
+            else:
+                for j in range(nw):
+                    uc = (c + step * (j - k) - cx) / fx
+                    rxd1 = d0 - uc * d2
+                    rxd2 = uc * d1 - vc * d0
+                    a = rxd0 * rxd0 + rxd1 * rxd1 + rxd2 * rxd2
+                    b = rxd0 * Axd0 + rxd1 * Axd1 + rxd2 * Axd2
+                    qm[j] = (b + math.sqrt(b * b - a * cc)) * inv_cc
+                cnt = 0
+                for j in range(nw):
+                    m = mrow[j] and math.isfinite(qm[j])
+                    mk[j] = m
+                    cnt += m
+                if not cnt / nw >= 0.5:
+                    continue
+                tf, qf, okf = _poly_vertex_row(qm, mk, k, degree, scratch)
             tf *= step
             y = (vc * z_o - vc * radius / s - radius * w / s) / (1.0 - vc * w)
             Gx = x_o + u * y
