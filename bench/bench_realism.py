@@ -169,7 +169,7 @@ def main():
     ap.add_argument('--only', default='', help='run only the effects whose name has this')
     ap.add_argument('--seed', type=int, default=2024)
     ap.add_argument('--axis-model', default='two_pipe', choices=('two_pipe', 'single_line'),
-                    help='the extraction\'s axis model (slvs_phase.generatrix.AxisModelParams)')
+                    help='axis model of the extraction (slvs_phase.generatrix.AxisModelParams)')
     a = ap.parse_args()
     from slvs_phase.extraction import ExtractionParams
     from slvs_phase.generatrix import AxisModelParams
