@@ -17,6 +17,18 @@ Saturation is tested in the frames' own dtype (v > top). The streaming kernels a
 frame into full-size float32 sums and mark saturation by poisoning the sine sum with NaN,
 so no extra per-pixel state is written.
 
+Where the time goes (issue 15): `python bench/bench_decode.py --passes` times each pass
+with its rows in cache on the machine at hand (figures: the package README). The loops are
+vectorised (8 float32 lanes, ymm) and bound by the floating-point ports (two products per
+frame pair, 8 FMAs per polynomial atan2), not by the caches. Tried in interleaved A/B runs
+on that machine, each bit-identical and none faster: frame differences taken in int32 with
+the saturation maximum in loops of its own (20 instead of 45 instructions per 3 pairs and
+8 pixels, hot 1.37 vs 1.41 ns a pixel, whole decodes 5-15 % slower: the frames are then
+read by two loops), 8-step groups in one pass, strips of two 1280 px rows per helper call,
+prefetch hints (llvm.prefetch) for the next row during the atan2 passes. 512-bit vectors
+(NUMBA_CPU_FEATURES with -prefer-256-bit, for all numba code of a process) made the whole
+decode 22 % faster (4.76 -> 3.73 ns a pixel of cpu at 2560 x 2048, one thread).
+
 The blocks of 16 rows the batch kernel used before kept 16 rows of sums in L2 and read six
 frames' blocks at the same offset modulo the frame size: on an AMD EPYC (1 MiB 8-way L2)
 that took 39-68 ms at 2560 x 2048 (issue 15). Simulated with callgrind (1 MiB 8-way L2 as
