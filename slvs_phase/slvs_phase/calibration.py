@@ -188,15 +188,20 @@ def default_rig(binning=2):
                e_T_t=make_pose(None, (0.0, 0.0, 0.45)))
 
 
-def load_rig(path):
-    """Load a rig calibration YAML file; raises ValueError naming what is wrong."""
+def read_yaml(path, what):
+    """The content of a YAML file; ValueError naming `what` when unreadable or not YAML."""
     try:
         with open(path) as f:
-            d = yaml.safe_load(f)
+            return yaml.safe_load(f)
     except OSError as exc:
-        raise ValueError(f'cannot read rig calibration {path}: {exc}') from exc
+        raise ValueError(f'cannot read {what} {path}: {exc}') from exc
     except yaml.YAMLError as exc:
-        raise ValueError(f'rig calibration {path} is not valid YAML: {exc}') from exc
+        raise ValueError(f'{what} {path} is not valid YAML: {exc}') from exc
+
+
+def load_rig(path):
+    """Load a rig calibration YAML file; raises ValueError naming what is wrong."""
+    d = read_yaml(path, 'rig calibration')
     try:
         return Rig.from_dict(d)
     except ValueError as exc:

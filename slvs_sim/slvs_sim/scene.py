@@ -46,9 +46,8 @@ from dataclasses import dataclass, field
 import math
 
 import numpy as np
-from slvs_phase.calibration import pose_from_dict, pose_to_dict
+from slvs_phase.calibration import pose_from_dict, pose_to_dict, read_yaml
 from slvs_phase.parameters import param
-import yaml
 
 #: number of plane waves of the roughness field
 _ROUGHNESS_WAVES = 48
@@ -460,13 +459,7 @@ def load_scene(path):
     The keys are those of `PipeScene.to_dict`, at the top level or in a world file's
     `scene` section.
     """
-    try:
-        with open(path) as f:
-            d = yaml.safe_load(f)
-    except OSError as exc:
-        raise ValueError(f'cannot read pipe scene {path}: {exc}') from exc
-    except yaml.YAMLError as exc:
-        raise ValueError(f'pipe scene {path} is not valid YAML: {exc}') from exc
+    d = read_yaml(path, 'pipe scene')
     if isinstance(d, dict) and isinstance(d.get('scene'), dict):
         d = d['scene']          # a world file (slvs_sim.world): its scene section
     try:

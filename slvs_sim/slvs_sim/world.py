@@ -20,10 +20,10 @@ ideal world (`ideal`: today's renderer, bit for bit). The presets: `ideal` and
 from dataclasses import asdict, dataclass, field, fields, replace
 import os
 
+from slvs_phase.calibration import read_yaml
 from slvs_sim.render import Noise, Optics, Radiometry
 from slvs_sim.robot_model import RobotErrors
 from slvs_sim.scene import EFFECT_KEYS, PipeScene
-import yaml
 
 PRESETS = ('ideal', 'realistic')
 SECTIONS = ('scene', 'radiometry', 'noise', 'optics', 'robot')
@@ -167,13 +167,7 @@ def load_world(name_or_path):
                          f'got {name_or_path!r}')
     key = str(name_or_path)
     path = os.path.join(config_dir(), f'world_{key}.yaml') if key in PRESETS else key
-    try:
-        with open(path) as f:
-            d = yaml.safe_load(f)
-    except OSError as exc:
-        raise ValueError(f'cannot read world {key}: {exc}') from exc
-    except yaml.YAMLError as exc:
-        raise ValueError(f'world {path} is not valid YAML: {exc}') from exc
+    d = read_yaml(path, 'world')
     name = key if key in PRESETS else os.path.splitext(os.path.basename(path))[0]
     try:
         return World.from_dict(d or {}, name)

@@ -19,7 +19,7 @@ from slvs_phase.calibrate import hand_eye as he
 from slvs_phase.calibrate.capture import Capture
 from slvs_phase.calibrate.rig import analyse_view, calibrate_rig, RigOptions
 from slvs_phase.calibrate.tcp import calibrate_tcp, touches_from_dict, touches_to_dict
-from slvs_phase.calibration import pose_to_dict, Rig, save_rig
+from slvs_phase.calibration import pose_to_dict, read_yaml, Rig, save_rig
 import yaml
 
 
@@ -160,13 +160,7 @@ def save_touches(path, touches):
 
 def load_touches(path):
     """Touch-up poses from a YAML file written by `save_touches` (or by hand)."""
-    try:
-        with open(path) as f:
-            d = yaml.safe_load(f)
-    except OSError as exc:
-        raise ValueError(f'cannot read touch file {path}: {exc}') from exc
-    except yaml.YAMLError as exc:
-        raise ValueError(f'touch file {path} is not valid YAML: {exc}') from exc
+    d = read_yaml(path, 'touch file')
     try:
         return touches_from_dict(d)
     except ValueError as exc:
