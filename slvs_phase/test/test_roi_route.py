@@ -332,8 +332,11 @@ def test_extractor_over_the_middleware_takes_the_crop_and_asks_for_the_full_map(
     ref = extract(up, rig)
     context = rclpy.Context()
     rclpy.init(context=context)
+    # the answered request must not race the fallback wait on a loaded machine: the
+    # longest wait while the full map is sent, the default once none is coming
     node = FeatureExtractor(context=context,
-                            parameter_overrides=[Parameter('calibration_file', value=path)])
+                            parameter_overrides=[Parameter('calibration_file', value=path),
+                                                 Parameter('roi_fallback_wait', value=5.0)])
     peer = rclpy.create_node('roi_mw_peer', namespace='slvs', context=context)
     cond = threading.Condition()
     feats, requests, footprints = [], [], []
@@ -393,6 +396,7 @@ def test_extractor_over_the_middleware_takes_the_crop_and_asks_for_the_full_map(
         assert f.valid, f.reason
         assert node.roi_stats['fallback'] == 1
         # a request that is never answered: invalid features after roi_fallback_wait
+        assert node.set_parameters([Parameter('roi_fallback_wait', value=0.5)])[0].successful
         send(bad, 13)
         until(lambda: any(f.header.stamp.sec == 13 for f in feats), 'features of 13', 10)
         f = next(f for f in feats if f.header.stamp.sec == 13)
