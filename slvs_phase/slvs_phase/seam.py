@@ -11,6 +11,20 @@ chosen gap's centre is the centroid of its excess off fraction, its width the in
 of that excess. Candidates narrower than `min_width`, wider than `max_width`, or without
 observed surface on both sides are rejected with a reason.
 
+The band-wide profile cannot tell the gap from a false band: a tack weld bridging part of
+the gap lowers its peak below `min_peak`, and a region of invalid phase beside it (a
+highlight, a shadow, an ink mark) covering part of the band's columns is wider and wins,
+or merges with the gap into one run (realistic world, issue 13). What is known of a butt
+joint decides first (`_line_consensus`): the gap crosses every line (column of the band)
+at the same axial position as a run of invalid samples about the nominal gap wide
+(`expected_width`) with surface on both sides. Each line's runs of plausible width vote
+for their centre; the densest vote wins if at least `min_support` of the lines crossing it
+agree. Tack-bridged lines do not vote, nor do lines where a blob makes the run far wider
+than the gap; a blob narrow enough to vote covers only some lines. No position prior is
+used (there is none at the teach point). The centre and width are then the excess off
+samples' centroid and area in the agreeing lines' own runs. Without a consensus the
+band-wide choice above stands.
+
 That binary profile snaps to image rows when the seam runs along them (u = w = 0): every
 row flips on or off as a whole, so a_c moves in steps of a row pitch (issue 13). Given the
 decoder's modulation map B' (DN, same pixels) the binary result is only the detector:
@@ -77,6 +91,12 @@ class SeamParams:
         gap is shallower (a tack weld bridging it) are left out.
     min_lines : int
         Least number of lines (image columns or rows) with both edges found.
+    expected_width : float
+        The nominal gap, m (0 = unknown): the per-line detector accepts a line's invalid
+        run of width within [expected_width / 3, 2 expected_width + 4 axial pixels]
+        (with 0, within [min_width, max_width]).
+    min_support : float
+        Least fraction of the band's lines whose invalid run agrees with the gap (0 .. 1).
     """
 
     band: float = 0.3
@@ -92,6 +112,8 @@ class SeamParams:
     side_px: int = 4
     min_contrast: float = 0.5
     min_lines: int = 8
+    expected_width: float = 0.002
+    min_support: float = 0.25
 
     def __post_init__(self):
         if not (0.01 <= self.band <= 0.95):
@@ -109,6 +131,9 @@ class SeamParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, np.integer)) and lo <= v <= 1000):
                 raise ValueError(f'seam {name} must be an integer in [{lo}, 1000], got {v!r}')
+        if not (self.expected_width >= 0 and 0.0 < self.min_support <= 1.0):
+            raise ValueError('seam expected_width must be >= 0 and min_support in (0, 1], '
+                             f'got {self.expected_width!r}, {self.min_support!r}')
         if not (0.0 < self.min_contrast <= 1.0):
             raise ValueError(f'seam min_contrast must be in (0, 1], got {self.min_contrast!r}')
 
@@ -273,6 +298,31 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
     high = np.where(known, frac > 0.5, False)
     if not np.any(high):
         return _invalid('no seam in view: no band of invalid phase crosses the pipe', profile)
+    best = _line_consensus(a, code, lo, bin_w, nb, params)
+    if best is None:
+        best = _widest_band(offc, tot, tota, offa, frac, known, high, base, bin_w, nb, params,
+                            profile)
+    if isinstance(best, SeamResult):
+        return best
+    _, a_c, width, used = best
+    method, fallback = 'binary', ''
+    a_bin = a_c
+    if modulation is not None and params.subpixel:
+        edges = edge_seam(modulation, up, geom, axis, radius, a_c, width, Ug,
+                          B * st, step, params)
+        if edges.valid:
+            method, a_c, width, used = 'edges', edges.axial, edges.width, edges.lines_used
+        else:
+            fallback = edges.reason
+    S = A + a_c * d
+    return SeamResult(S, width, True, '', used, a_c, profile, method, fallback, a_bin)
+
+
+def _widest_band(offc, tot, tota, offa, frac, known, high, base, bin_w, nb, params, profile):
+    """The band-wide detector: the widest high run of the whole band's off profile.
+
+    Returns (score, a_c m, width m, off samples) or an invalid `SeamResult`.
+    """
     # candidate runs of high bins, bridging single unknown or low bins
     hb = np.flatnonzero(high)
     splits = np.flatnonzero(np.diff(hb) > 2) + 1
@@ -308,18 +358,103 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
     if best is None:
         return _invalid('no seam in view: ' + ('; '.join(reasons) if reasons else
                                                'no gap found'), profile)
-    _, a_c, width, used = best
-    method, fallback = 'binary', ''
-    a_bin = a_c
-    if modulation is not None and params.subpixel:
-        edges = edge_seam(modulation, up, geom, axis, radius, a_c, width, Ug,
-                          B * st, step, params)
-        if edges.valid:
-            method, a_c, width, used = 'edges', edges.axial, edges.width, edges.lines_used
-        else:
-            fallback = edges.reason
-    S = A + a_c * d
-    return SeamResult(S, width, True, '', used, a_c, profile, method, fallback, a_bin)
+    return best
+
+
+def _line_consensus(a, code, lo, bin_w, nb, params):
+    """The per-line detector: the axial position where most lines have a gap-wide run.
+
+    The butt joint's gap crosses every line (column) of the band at the same axial
+    position, as a run of invalid samples about the gap's width wide with surface on both
+    sides. A tack weld bridges some lines: they simply do not vote. A false band (shadow,
+    highlight, ink mark) is a blob: it covers only some lines, or is far wider than the gap
+    in the lines it covers (then it does not vote either, even where it merges with the
+    gap in the band-wide profile). Every line's invalid runs of plausible width vote for
+    their centre bin; the gap is the densest vote (within +- 2 bins), if at least
+    `min_support` of the lines crossing it agree. The centre and width then come from the
+    off profile of the agreeing lines only, as in the band-wide detector.
+
+    Returns (score, a_c m, width m, off samples), or None (no consensus: the band-wide
+    detector decides).
+    """
+    n_col = a.shape[1]
+    sel = (code > 0) & np.isfinite(a)
+    jj = np.broadcast_to(np.arange(n_col)[None, :], a.shape)[sel]
+    idx = np.clip(((a[sel] - lo) / bin_w).astype(np.intp), 0, nb - 1)
+    flat = idx * n_col + jj
+    tot2 = np.bincount(flat, minlength=nb * n_col).reshape(nb, n_col)
+    off2 = np.bincount(flat, weights=(code[sel] == 2).astype(np.float64),
+                       minlength=nb * n_col).reshape(nb, n_col)
+    offa2 = np.bincount(flat, weights=np.where(code[sel] == 2, a[sel], 0.0),
+                        minlength=nb * n_col).reshape(nb, n_col)
+    tota2 = np.bincount(flat, weights=a[sel], minlength=nb * n_col).reshape(nb, n_col)
+    seen = tot2 > 0
+    hi_ = seen & (off2 > 0.5 * tot2)
+    surf = seen & ~hi_
+    # bridge single unseen bins inside a run
+    hi_[1:-1] |= ~seen[1:-1] & hi_[:-2] & hi_[2:]
+    pad = np.zeros((1, n_col), bool)
+    e = np.diff(np.vstack([pad, hi_, pad]).astype(np.int8), axis=0)
+    starts_k, starts_j = np.nonzero(e == 1)
+    ends_k, ends_j = np.nonzero(e == -1)
+    o1, o2 = np.lexsort((starts_k, starts_j)), np.lexsort((ends_k, ends_j))
+    k0, j0 = starts_k[o1], starts_j[o1]
+    k1 = ends_k[o2]                                     # one past the run's last bin
+    if k0.size == 0:
+        return None
+    w_run = (k1 - k0) * bin_w
+    if params.expected_width > 0:
+        w_min = max(params.min_width, params.expected_width / 3.0)
+        w_max = min(params.max_width, 2.0 * params.expected_width + 4.0 * bin_w)
+    else:
+        w_min, w_max = params.min_width, params.max_width
+    # surface within 3 bins on both sides of the run, in the same line
+    cs = np.vstack([np.zeros((1, n_col), np.int64), np.cumsum(surf, axis=0)])
+    below = cs[k0, j0] - cs[np.clip(k0 - 3, 0, nb), j0]
+    above = cs[np.clip(k1 + 3, 0, nb), j0] - cs[k1, j0]
+    ok = (w_run >= w_min - bin_w) & (w_run <= w_max) & (below > 0) & (above > 0)
+    if not np.any(ok):
+        return None
+    kc = (k0[ok] + k1[ok] - 1) // 2
+    jv = j0[ok]
+    votes = np.zeros(nb)
+    # one vote per line and bin
+    np.add.at(votes, np.unique(kc * n_col + jv) // n_col, 1.0)
+    smooth = np.convolve(votes, np.ones(5), mode='same')
+    k_best = int(np.argmax(smooth))
+    agree = np.abs(kc - k_best) <= 2
+    lines = np.unique(jv[agree])
+    crossing = int(np.sum(np.any(seen[max(0, k_best - 2):k_best + 3], axis=0)))
+    if lines.size < max(3, params.min_support * max(crossing, 1)):
+        return None
+    # of those, the runs of the common width (not a gap merged with a blob beside it)
+    wa = w_run[ok][agree]
+    w_med = float(np.median(wa))
+    agree[agree] = np.abs(wa - w_med) <= max(2.0 * bin_w, 0.25 * w_med)
+    lines = np.unique(jv[agree])
+    if lines.size < max(3, params.min_support * max(crossing, 1)):
+        return None
+    # the agreeing runs' own cells and 2 bins beyond each end (the whole transition, so
+    # that the result does not depend on where the bins fall): the excess off samples
+    # there over the background rate give the centre (centroid) and width (excess area)
+    mask = np.zeros((nb, n_col), bool)
+    for r_lo, r_hi, j in zip(k0[ok][agree], k1[ok][agree], jv[agree]):
+        mask[max(0, r_lo - 2):min(nb, r_hi + 2), j] = True
+    # background off rate of the agreeing lines: the median over the pipe's bins
+    t_all = tot2[:, lines].sum(1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        f_all = off2[:, lines].sum(1) / t_all
+    base = float(np.median(f_all[t_all >= max(3.0, 0.25 * np.median(t_all[t_all > 0]))]))
+    base = min(base, 0.5) if np.isfinite(base) else 0.0
+    o_s, t_s = off2[mask].sum(), tot2[mask].sum()
+    exs = float(o_s - base * t_s)
+    if not (exs > 0 and t_s > 0):
+        return None
+    centre = float((offa2[mask].sum() - base * tota2[mask].sum()) / exs)
+    width = float(exs / (t_s / mask.sum()) * bin_w / lines.size)
+    if not (params.min_width <= width <= params.max_width):
+        return None
+    return (float(lines.size), centre, width, int(round(o_s)))
 
 
 def edge_seam(modulation, up, geom, axis, radius, a0, w0, ug, half_band, row_step,
