@@ -17,6 +17,7 @@
     timing.settle: 0.0  # delay between showing a pattern and triggering [s]; 0 .. 10 s
     timing.frame_timeout: 2.0  # longest wait for one frame [s]; 0.001 .. 60 s
     timing.max_retries: 2  # extra attempts per frame; 0 .. 100
+    timing.match_timeout: 5.0  # sim: longest wait for sim_camera to subscribe to projector/pattern before a capture fails [s]; 0 .. 600 s
     timing.sequence_timeout: 0.0  # default deadline of a sequence; 0: none [s]; 0 .. 3600 s
     camera.width: 0  # required frame width; 0: any [px]; 0 .. 65535 px
     camera.height: 0  # required frame height; 0: any [px]; 0 .. 65535 px

@@ -4,6 +4,7 @@ The sim backend runs against a fake sim_camera; each test has a private rclpy Co
 """
 
 import threading
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
@@ -197,14 +198,32 @@ def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
 
 
 def test_no_sim_camera_and_capture_deadline(graph_factory):
-    g = graph_factory(fake_camera=False)
+    g = graph_factory({'timing.match_timeout': 0.5}, fake_camera=False)
     r = g.capture()
     assert not r.success and 'is sim_camera running' in r.message
+    assert 'timing.match_timeout = 0.5 s' in r.message
     g.camera = FakeSimCamera(g.peer)
     wait_subscribed(g)
     g.camera.behaviour = 'silent'
     r = g.capture(timeout=0.3)
     assert not r.success and 'deadline' in r.message
+
+
+def test_a_capture_waits_for_a_sim_camera_that_starts_late(graph_factory):
+    g = graph_factory({'timing.match_timeout': 60.0}, fake_camera=False)
+    fut = g.client.call_async(Capture.Request())
+    done = threading.Event()
+    fut.add_done_callback(lambda _: done.set())
+    # the request is being served (waiting for a subscriber) before the camera exists
+    worker, deadline = g.driver._worker, time.monotonic() + 10
+    while worker._current is None and time.monotonic() < deadline:
+        done.wait(0.01)     # a bounded poll: the worker has no event for 'request taken'
+    assert worker._current is not None and not done.is_set()
+    g.camera = FakeSimCamera(g.peer)
+    assert done.wait(60), 'no capture response'
+    r = fut.result()
+    assert r.success, r.message
+    assert len(g.wait_frames(PSET.count)) == PSET.count
 
 
 def test_files_backend_replays_bit_exact_through_the_node(graph_factory, tmp_path):

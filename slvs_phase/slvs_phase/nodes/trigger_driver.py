@@ -35,9 +35,11 @@ backends") and config/trigger_driver.yaml are generated from it.
 
 from dataclasses import dataclass
 import math
+import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
@@ -128,6 +130,9 @@ class TriggerDriverParams:
                                         hi=60.0, name='timing.frame_timeout')
     timing_max_retries: int = param(2, 'extra attempts per frame', lo=0, hi=100,
                                     name='timing.max_retries')
+    timing_match_timeout: float = param(
+        5.0, 'sim: longest wait for sim_camera to subscribe to projector/pattern before a '
+        'capture fails', 's', lo=0.0, hi=600.0, name='timing.match_timeout')
     timing_sequence_timeout: float = param(
         0.0, 'default deadline of a sequence; 0: none', 's', lo=0.0, hi=3600.0,
         name='timing.sequence_timeout')
@@ -272,8 +277,11 @@ class TriggerDriver(Node):
         self._retries_total = 0
         self._sim = None
         if self._backend == 'sim':
-            self._pattern_pub = self.create_publisher(PatternRequest, 'projector/pattern',
-                                                      reliable)
+            self._matched = threading.Condition()
+            self._closing = False
+            self._pattern_pub = self.create_publisher(
+                PatternRequest, 'projector/pattern', reliable,
+                event_callbacks=PublisherEventCallbacks(matched=self._on_pattern_matched))
             self._sim = SimRig(self._send_pattern_request,
                                lambda: self.get_clock().now().nanoseconds)
             self.create_subscription(Image, 'camera/image_raw', self._on_image, reliable,
@@ -380,9 +388,26 @@ class TriggerDriver(Node):
         msg.count = int(count)
         msg.pattern = self._pattern_msg(pattern, pattern_set)
         msg.exposure_time = float(self._sim.exposure_s)
-        if self._pattern_pub.get_subscription_count() == 0:
-            raise DeviceError('nobody subscribes to projector/pattern: is sim_camera running?')
+        if not self._wait_pattern_subscriber(self._values['timing.match_timeout']):
+            raise DeviceError('nobody subscribes to projector/pattern: is sim_camera running? '
+                              f'(waited timing.match_timeout = '
+                              f'{self._values["timing.match_timeout"]:g} s)')
         self._pattern_pub.publish(msg)
+
+    def _on_pattern_matched(self, _info):
+        with self._matched:
+            self._matched.notify_all()
+
+    def _wait_pattern_subscriber(self, timeout_s):
+        """True once projector/pattern has a subscriber, waiting at most `timeout_s` s.
+
+        Woken by the publisher's matched event (sim_camera started after the driver, or
+        discovery still running); the count is read again on every wake-up.
+        """
+        with self._matched:
+            self._matched.wait_for(lambda: self._closing or
+                                   self._pattern_pub.get_subscription_count() > 0, timeout_s)
+            return not self._closing and self._pattern_pub.get_subscription_count() > 0
 
     def _on_image(self, msg):
         try:
@@ -480,6 +505,10 @@ class TriggerDriver(Node):
         return response
 
     def destroy_node(self):
+        if self._sim is not None:
+            with self._matched:
+                self._closing = True
+                self._matched.notify_all()
         self._worker.stop()
         return super().destroy_node()
 
