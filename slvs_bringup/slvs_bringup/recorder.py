@@ -353,7 +353,9 @@ class BagRecorder:
             if self._closed:
                 return
             self._closed = True
-        self._timer.cancel()
+        # destroyed, not cancelled: a cancel racing the executor's take raises RCLError out
+        # of spin (rclpy 7.1.6, ros2/rclpy#1485); a destroyed timer is skipped
+        self.node.destroy_timer(self._timer)
         for sub, _, _ in self._subs.values():
             self.node.destroy_subscription(sub)
         self._writer.set_custom_data('slvs.stopped_by', str(stopped_by))

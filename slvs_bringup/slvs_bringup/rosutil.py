@@ -47,8 +47,9 @@ def spin_until_shutdown(executor, context):
     """Spin `executor` until its `context` shuts down (a thread target); errors otherwise.
 
     An entity destroyed from another thread while the executor builds its wait set (a
-    probe closing its subscription) raises InvalidHandle in rclpy; the executor then spins
-    on without it.
+    probe closing its subscription) raises InvalidHandle in rclpy, and a timer cancelled
+    between the wait and its take raises RCLError 'timer is canceled' (rclpy 7.1.6,
+    ros2/rclpy#1485); the executor then spins on without it.
     """
     from rclpy._rclpy_pybind11 import InvalidHandle
     from rclpy.executors import ExternalShutdownException
@@ -61,10 +62,16 @@ def spin_until_shutdown(executor, context):
         except InvalidHandle:
             if not context.ok():
                 return
-        except Exception:  # the context was shut down under a waiting executor
-            if context.ok():
+        except Exception as exc:  # the context was shut down under a waiting executor
+            if context.ok() and not _timer_cancel_race(exc):
                 raise
-            return
+            if not context.ok():
+                return
+
+
+def _timer_cancel_race(exc):
+    """True for rclpy's RCLError of a timer cancelled between wait and take (#1485)."""
+    return type(exc).__name__ == 'RCLError' and 'timer is canceled' in str(exc)
 
 
 def wait_future(future, timeout):

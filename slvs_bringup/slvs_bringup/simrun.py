@@ -247,7 +247,9 @@ class SimRun:
         f = self.capture_features(timeout)
         if not f.valid:
             raise CellError(f'the features at the teach pose are invalid: {f.reason}')
-        return self.servo.teach(None)
+        # teach exactly this set (not 'the latest'): under load the pipeline can take longer
+        # than the servo's feature_max_age, and the set is known to belong to this pose
+        return self.servo.teach(f)
 
     def teach_features(self, s):
         """Teach given s* = [x_o, y_s, z_o, u, w] (a resumed run reuses the first teach)."""

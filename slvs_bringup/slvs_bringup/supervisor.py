@@ -112,6 +112,17 @@ def executable_path(pkg, exe):
     return path
 
 
+def _log_tail(path, chars=8000):
+    """The last `chars` characters of the log at `path` ('' if it cannot be read)."""
+    try:
+        with open(path, 'rb') as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - chars))
+            return f.read().decode(errors='replace')
+    except OSError:
+        return ''
+
+
 class _Child:
     def __init__(self, spec, cmd, env, log_path, echo):
         self.spec = spec
@@ -174,6 +185,9 @@ class Supervisor:
         self.children = {}
         self.dead = []
         self._stopping = False
+        #: {name: the end of its log} for every node whose shutdown status was not 0 (one
+        #: that needed SIGTERM / SIGKILL has its SIGUSR1 stacks there)
+        self.forced_stops = {}
         self._executor = None
         self._nodes = []
         self._context = None
@@ -365,6 +379,8 @@ class Supervisor:
                     continue
             codes[name] = ch.proc.returncode
             ch.close()
+            if ch.proc.returncode != 0:
+                self.forced_stops[name] = _log_tail(ch.log_path)
         return codes
 
     def __enter__(self):

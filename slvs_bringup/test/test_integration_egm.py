@@ -27,7 +27,7 @@ def egm_run(tmp_path_factory):
         yield run
     finally:
         codes = run.close()
-        assert all(c == 0 for c in codes.values()), codes
+        assert all(c == 0 for c in codes.values()), (codes, run.supervisor.forced_stops)
 
 
 @pytest.mark.process

@@ -36,7 +36,8 @@ def twist_run(tmp_path):
     finally:
         codes = run.close()
         survivors = {n: c for n, c in codes.items() if n != 'feature_extractor'}
-        assert all(c == 0 for c in survivors.values()), codes
+        assert all(c == 0 for c in survivors.values()), (codes,
+                                                         run.supervisor.forced_stops)
 
 
 RECORDED = {'features': 'slvs_msgs/msg/ServoFeatures', 'cmd_vel': 'geometry_msgs/msg/Twist',
@@ -61,6 +62,7 @@ def test_one_path_point_converges(twist_run, tmp_path):
         wait_until(lambda: len(rec_node.counts) == len(RECORDED), 20.0)
         wait_until(lambda: status.sub.get_publisher_count() > 0, 20.0)
         rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
+        assert rec['converged'], rec['message']     # first: a failed point says why
         # the goal's last status, then stop recording
         status.wait_for(lambda m: m.state == ServoStatus.CONVERGED, 10.0)
         status.wait_for(lambda m: m.state == ServoStatus.IDLE and 'converged' in m.message,

@@ -138,7 +138,9 @@ class FakeRig:
 
 @pytest.fixture
 def peer():
-    p = RosPeer('servo_test_peer')
+    # four threads: two captures waiting for the robot to stop must leave the Twist
+    # subscription a thread (with two, both could wait out their 2 s bound)
+    p = RosPeer('servo_test_peer', threads=4)
     yield p
     p.close()
 
@@ -552,3 +554,27 @@ def test_finished_goals_are_not_kept_for_ever(monkeypatch):
         p.executor.remove_node(node)
         node.destroy_node()
         p.close()
+
+
+def test_the_wake_timer_is_parked_never_cancelled():
+    """cancel() from one thread while another takes the timer raises out of spin (rclpy#1485)."""
+    import slvs_servo.nodes.servo_controller as sc
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--disable-rosout-logs'])
+    try:
+        node = sc.ServoController(context=ctx)
+        try:
+            def no_cancel():
+                raise AssertionError('the wake timer was cancelled')
+            node._wake.cancel = no_cancel
+            node._wake_at = node._now() + 10**9     # armed for a deadline that went away
+            node._arm_wake()                         # idle: no deadline -> parked
+            assert node._wake_at is None
+            assert node._wake.timer_period_ns == sc._WAKE_PARKED_NS
+            assert not node._wake.is_canceled()
+            node._on_wake()
+            assert node._wake.timer_period_ns == sc._WAKE_PARKED_NS
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -50,6 +50,8 @@ from slvs_servo.sequencer import (Command, FeatureSet, Feedback, Finish, Log, ns
 
 #: How long the action server keeps a finished goal's result, s.
 RESULT_TIMEOUT = 30.0
+#: Period of the parked (disarmed) wake timer, ns: an hour.
+_WAKE_PARKED_NS = 3600 * 10**9
 #: ServoParams fields that are node parameters.
 _SERVO_PARAMS = tuple(f for f in ServoParams.__dataclass_fields__
                       if f not in ('max_future_stamp', 'volume'))
@@ -202,9 +204,19 @@ class ServoController(Node):
             return
         self._wake_at = at
         if at is None:
-            self._wake.cancel()
+            self._park_wake()
             return
         self._wake.timer_period_ns = max(at - self._now(), 1_000_000)
+        self._wake.reset()
+
+    def _park_wake(self):
+        """Disarm the wake timer by pushing it an hour out (a new deadline re-arms it).
+
+        Not cancel(): an executor thread that found the timer ready just before another
+        thread cancelled it raises RCLError 'timer is canceled' out of spin (rclpy 7.1.6,
+        ros2/rclpy#1485), which would end the node.
+        """
+        self._wake.timer_period_ns = _WAKE_PARKED_NS
         self._wake.reset()
 
     def _request_capture(self, capture_id):
@@ -280,7 +292,7 @@ class ServoController(Node):
     @_guarded
     def _on_wake(self):
         self._wake_at = None
-        self._wake.cancel()
+        self._park_wake()
         self._do(self._seq.tick(self._now()))
 
     def _on_teach(self, request, response):
