@@ -27,6 +27,7 @@ Console scripts call `sys.exit(main())`, so the returned status is the exit code
 import faulthandler
 import signal
 import sys
+import threading
 
 import rclpy
 from rclpy.executors import (
@@ -34,6 +35,13 @@ from rclpy.executors import (
 
 #: exit status for a refused start-up parameter (as argparse uses for bad arguments)
 EXIT_BAD_PARAMETER = 2
+
+
+def _try_shutdown():
+    try:
+        rclpy.try_shutdown()
+    except Exception:  # noqa: B902 - nothing to report to: the process is ending
+        pass
 
 
 class _Signals:
@@ -49,11 +57,12 @@ class _Signals:
 
     def _handle(self, signum, frame):
         self.received = signum
-        # before rclpy.init (or after its handlers were removed) nobody else shuts down
-        try:
-            rclpy.try_shutdown()
-        except Exception:  # noqa: B902 - a signal handler must not raise
-            pass
+        # Before rclpy.init (or after its handlers were removed) nobody else shuts down.
+        # Not from here: the handler runs in the main thread between two bytecodes, maybe
+        # inside rclpy code that holds the context's non-reentrant lock (Context.ok() in
+        # the executor's spin): shutting down here deadlocked the node (seen in sim_camera:
+        # spin -> Context.ok -> this handler -> try_shutdown). A thread waits its turn.
+        threading.Thread(target=_try_shutdown, name='signal_shutdown', daemon=True).start()
 
     def restore(self):
         for sig, old in self._old.items():
