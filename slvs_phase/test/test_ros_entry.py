@@ -7,7 +7,7 @@ import textwrap
 # A signal lands between two bytecodes of the main thread, possibly inside rclpy code that
 # holds the context's non-reentrant lock (Context.ok() in the executor's spin): the
 # handler must not take that lock itself (it deadlocked sim_camera on Ctrl-C).
-_CHILD = textwrap.dedent('''
+_CHILD = textwrap.dedent("""
     import signal, threading
     import rclpy
     from slvs_phase.ros.entry import _Signals
@@ -30,7 +30,7 @@ _CHILD = textwrap.dedent('''
     assert done.event.wait(10.0), 'the context was not shut down after the signal'
     assert not ctx.ok()
     print('shut down')
-''')
+""")
 
 
 def test_a_signal_inside_rclpy_context_lock_shuts_down_without_deadlock():
