@@ -313,6 +313,9 @@ def run_demo(ns, out=print):
                                 trace_point['name'] if trace_point else '', meta)
     out('')
     out(report.format_table(names, rows, summary))
+    out(f"converged {meta['converged_points']} of {n_points} points "
+        f"({meta['mean_iterations']:.1f} iterations, {meta['mean_point_time_s']:.1f} s a point "
+        'on average)')
     plots = ', '.join(os.path.basename(f) for f in files.values() if f.endswith('.png'))
     out(f'report: {files["markdown"]} (plots {plots}); corrected path and RAPID module in '
         f'{run_dir}')

@@ -223,13 +223,18 @@ def evaluate_points(scenario, olp_world_T_e, corrected_world_T_e):
 
 
 def summarize(rows):
-    """Mean / RMSE / max of both measures for both methods, and the improvements."""
+    """Mean / RMSE / max of both measures (and |seam offset|) per method, the improvements.
+
+    `out[method]` ('olp', 'corrected') holds 'distance' (m), 'angle' (rad) and 'seam' (m,
+    of the absolute seam offsets), each an `error_stats` dict.
+    """
     def col(k):
         return [r[k] for r in rows if math.isfinite(r[k])]
     out = {}
     for method in ('olp', 'corrected'):
         out[method] = {'distance': error_stats(col(f'{method}_distance')),
-                       'angle': error_stats(col(f'{method}_angle'))}
+                       'angle': error_stats(col(f'{method}_angle')),
+                       'seam': error_stats(col(f'{method}_seam'))}
     out['improvement'] = {
         'distance': improvement(out['olp']['distance']['mean'],
                                 out['corrected']['distance']['mean']),

@@ -25,7 +25,10 @@ def _deg(v):
 
 
 def format_table(names, rows, summary, markdown=False):
-    """The per-point table (mm, deg) with mean and RMSE lines, as text or Markdown."""
+    """The per-point table (mm, deg) with mean, RMSE and max lines, as text or Markdown.
+
+    The stat lines of the seam column are those of the absolute corrected seam offsets.
+    """
     head = ['point', 'OLP dist mm', 'OLP angle deg', 'corr dist mm', 'corr angle deg',
             'corr seam mm']
     body = []
@@ -33,10 +36,11 @@ def format_table(names, rows, summary, markdown=False):
         body.append([n, f'{_mm(r["olp_distance"]):.3f}', f'{_deg(r["olp_angle"]):.3f}',
                      f'{_mm(r["corrected_distance"]):.3f}', f'{_deg(r["corrected_angle"]):.3f}',
                      f'{_mm(r["corrected_seam"]):+.3f}'])
-    for stat in ('mean', 'rmse'):
+    for stat in ('mean', 'rmse', 'max'):
         o, c = summary['olp'], summary['corrected']
+        seam = f'{_mm(c["seam"][stat]):.3f}' if 'seam' in c else ''
         body.append([stat, f'{_mm(o["distance"][stat]):.3f}', f'{_deg(o["angle"][stat]):.3f}',
-                     f'{_mm(c["distance"][stat]):.3f}', f'{_deg(c["angle"][stat]):.3f}', ''])
+                     f'{_mm(c["distance"][stat]):.3f}', f'{_deg(c["angle"][stat]):.3f}', seam])
     imp = summary['improvement']
     foot = (f'improvement of the mean: distance {100 * imp["distance"]:.1f} % '
             f'(paper {100 * PAPER_IMPROVEMENT["distance"]:.1f} %), angle '

@@ -116,6 +116,10 @@ def test_report_folder(tmp_path):
     data = json.loads((tmp_path / 'rep' / 'report.json').read_text())
     assert data['summary']['olp']['distance']['mean'] == pytest.approx(1.2e-3)
     md = (tmp_path / 'rep' / 'summary.md').read_text()
-    assert '| mean |' in md and 'yes' in md
+    assert '| mean |' in md and '| max |' in md and 'yes' in md
+    assert summ['corrected']['seam']['max'] == pytest.approx(2e-5)
     text = report.format_table(names, rows, summ)
     assert 'improvement of the mean: distance 83.3 %' in text
+    # the max line: corrected distance 0.3 mm, the seam column |seam| 0.020 mm
+    assert [ln.split() for ln in text.splitlines() if ln.startswith('  max')] == [
+        ['max', '1.200', '1.000', '0.300', '0.050', '0.020']]
