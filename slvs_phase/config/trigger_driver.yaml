@@ -14,6 +14,9 @@
     pattern.fringes: [4.0, 24.0]  # fringes across the projector width of each non-unit group (frequencies - 1 values); 1 .. 10000
     pattern.width: 912  # projector width [px]; 1 .. 16384 px
     pattern.height: 1140  # projector height [px]; 1 .. 16384 px
+    calibration.steps: 10  # calibration captures: phase steps of every group of the column and row sets; 3 .. 100
+    calibration.fringes: 16.0  # calibration captures: fringes across the projector width in the column set's high-frequency group; 1 .. 10000
+    calibration.rows_fringes: 0.0  # calibration captures: fringes across the projector height in the row set; 0: calibration.fringes; 0 .. 10000
     timing.settle: 0.0  # delay between showing a pattern and triggering [s]; 0 .. 10 s
     timing.frame_timeout: 2.0  # longest wait for one frame [s]; 0.001 .. 60 s
     timing.max_retries: 2  # extra attempts per frame; 0 .. 100

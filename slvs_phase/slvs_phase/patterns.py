@@ -22,7 +22,8 @@ extent is the projector height: `slvs_phase.decode.decode` returns V_p for it.
 `FlatPattern` is a uniform frame (the white and black frames of a calibration capture);
 `CalibrationSequence` is the capture of the calibration workflow: white, black, a column
 set and a row set, so that every camera pixel gets (U_p, V_p) and the board is seen
-under full light.
+under full light. Its `patterns()` are `CalibrationFrame`s (index in the whole sequence,
+the FlatPattern or Pattern shown), so the trigger_driver's sequencer runs it like a set.
 """
 
 from dataclasses import dataclass
@@ -356,6 +357,29 @@ class CalibrationSequence:
         return {'white': frames[0], 'black': frames[1], 'columns': frames[2:k],
                 'rows': frames[k:]}
 
+    def patterns(self):
+        """Every frame in projection order as `CalibrationFrame` (index 0 .. count - 1).
+
+        The driver-facing view of the sequence (the interface a `PatternSet` offers the
+        capture sequencer: `patterns()`, `count`, `width`, `height`).
+        """
+        return [CalibrationFrame(k, p) for k, p in enumerate(self.items())]
+
+    def set_of(self, direction):
+        """The PatternSet of 'columns' or 'rows' (ValueError for anything else)."""
+        if direction == 'columns':
+            return self.columns
+        if direction == 'rows':
+            return self.rows
+        raise ValueError(f"a calibration sequence has 'columns' and 'rows' sets, not "
+                         f'{direction!r}')
+
+    def image(self, frame, dtype=np.uint8):
+        """The projector image of one `CalibrationFrame`, shape (height, width)."""
+        if frame.is_flat:
+            return frame.pattern.image(self.width, self.height, dtype)
+        return self.set_of(frame.direction).image(frame.pattern, dtype)
+
     def to_dict(self):
         """A YAML-able description (the manifest of a saved capture)."""
         def ps(s):
@@ -384,6 +408,109 @@ class CalibrationSequence:
         except (KeyError, TypeError) as exc:
             raise ValueError(f'calibration sequence: expected width, height, columns and rows '
                              f'{{periods_px, steps}}: {exc!r}') from exc
+
+
+@dataclass(frozen=True)
+class CalibrationFrame:
+    """One frame of a `CalibrationSequence`: its place in the sequence and what it shows.
+
+    Attributes
+    ----------
+    index : int
+        0-based frame index in the whole sequence (white 0, black 1, then the sets).
+    pattern : FlatPattern or Pattern
+        The frame's content; a Pattern keeps its own index within its set.
+    """
+
+    index: int
+    pattern: object
+
+    @property
+    def is_flat(self) -> bool:
+        """True for the white and black frames."""
+        return isinstance(self.pattern, FlatPattern)
+
+    @property
+    def direction(self) -> str:
+        """'flat', 'columns' or 'rows'."""
+        return 'flat' if self.is_flat else self.pattern.direction
+
+    @property
+    def group(self) -> int:
+        """Frequency group within the frame's set (0 for a flat frame)."""
+        return 0 if self.is_flat else int(self.pattern.group)
+
+    @property
+    def step(self) -> int:
+        """Phase step within the group (0 for a flat frame)."""
+        return 0 if self.is_flat else int(self.pattern.step)
+
+    @property
+    def period_px(self) -> float:
+        """Fringe period, projector px (0 for a flat frame)."""
+        return 0.0 if self.is_flat else float(self.pattern.period_px)
+
+    @property
+    def steps(self) -> int:
+        """Phase steps of the group (0 for a flat frame)."""
+        return 0 if self.is_flat else int(self.pattern.steps)
+
+    @property
+    def phase_shift(self) -> float:
+        """Phase shift, rad (0 for a flat frame)."""
+        return 0.0 if self.is_flat else float(self.pattern.phase_shift)
+
+    @property
+    def level(self) -> float:
+        """Projected value of a flat frame, fraction of full scale (0 for a fringe)."""
+        return float(self.pattern.level) if self.is_flat else 0.0
+
+
+def calibration_sequence_from_frames(frames, width, height):
+    """The CalibrationSequence a list of frame descriptions was captured with.
+
+    A driver publishes the metadata of every frame (FringeFrame); this rebuilds the
+    sequence from it and checks that the frames are exactly its frames, in order.
+
+    Parameters
+    ----------
+    frames : sequence of dict
+        In index order, each with 'direction' ('flat', 'columns' or 'rows'), 'level'
+        (flat), 'group', 'step', 'group_periods_px', 'group_steps' (fringes: the set of
+        that direction).
+    width, height : int
+        Projector resolution, pixels.
+
+    Raises
+    ------
+    ValueError
+        The frames do not form white, black, a column set and a row set.
+    """
+    frames = list(frames)
+    if len(frames) < 2 or any(f['direction'] != 'flat' for f in frames[:2]):
+        raise ValueError('a calibration sequence starts with the white and the black frame '
+                         '(two flat frames)')
+    sets = {}
+    for direction in ('columns', 'rows'):
+        first = next((f for f in frames if f['direction'] == direction), None)
+        if first is None:
+            raise ValueError(f'the frames hold no {direction} fringe set')
+        sets[direction] = from_metadata(first['group_periods_px'], first['group_steps'],
+                                        width, height, direction)
+    seq = CalibrationSequence(sets['columns'], sets['rows'],
+                              FlatPattern('white', float(frames[0]['level'])),
+                              FlatPattern('black', float(frames[1]['level'])))
+    want = seq.patterns()
+    if len(frames) != len(want):
+        raise ValueError(f'a calibration sequence of these sets has {len(want)} frames, '
+                         f'got {len(frames)}')
+    for f, w in zip(frames, want):
+        if (f['direction'], int(f['group']), int(f['step'])) != (w.direction, w.group,
+                                                                  w.step):
+            raise ValueError(f'frame {w.index} is {f["direction"]} group {f["group"]} step '
+                             f'{f["step"]}; the sequence has {w.direction} group {w.group} '
+                             f'step {w.step} there')
+    return seq
 
 
 def calibration_sequence(steps=10, fringes=16, rows_fringes=None, width=PROJECTOR_WIDTH,

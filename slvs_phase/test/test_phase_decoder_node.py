@@ -13,7 +13,7 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
-from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, WaitTimeout
+from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until, WaitTimeout
 from slvs_msgs.msg import FringeFrame
 
 from slvs_phase import patterns as P
@@ -257,6 +257,35 @@ def test_interleaved_and_older_sequences_never_mix(rig):
     check_map(rig.wait_map(22), 22)
     assert sorted(m.header.stamp.sec for m in rig.maps.messages) == [21, 22]
     assert rig.node._counts['frames_ignored'] >= 12 + 6
+
+
+def test_calibration_views_and_row_sets_are_ignored_and_the_next_map_comes(rig):
+    """The guard: a calibration view (kind) or a row set (direction) is not decoded."""
+    calib = sequence(30)
+    for m in calib:
+        m.kind = FringeFrame.KIND_CALIBRATION
+    calib[0].pattern.direction = calib[1].pattern.direction = 2     # flat frames
+    rows = sequence(31)
+    for m in rows:
+        m.pattern.direction = 1                                      # rows
+    flat = sequence(32)
+    flat[0].pattern.direction = 2
+    unknown = sequence(33)
+    for m in unknown:
+        m.kind = 9
+    before = rig.node._counts['frames_ignored']
+    sent = 0
+    # in bursts of one sequence: the subscription's history is bounded (KEEP_LAST)
+    for burst in (calib, rows, flat[:1] + unknown):
+        rig.send(burst)
+        sent += len(burst)
+        wait_until(lambda: rig.node._counts['frames_ignored'] - before >= sent, 10,
+                   what=f'{sent} frames ignored')
+    rig.send(sequence(34))
+    check_map(rig.wait_map(34), 34)
+    assert [m.header.stamp.sec for m in rig.maps.messages] == [34]
+    assert rig.node._counts['frames_ignored'] - before == 3 * PS.count + 1
+    assert rig.node._counts['dropped'] == 0
 
 
 def test_incomplete_sequence_times_out(rig):

@@ -21,7 +21,8 @@ from slvs_msgs.srv import Capture
 from slvs_phase.acquisition.base import Frame
 from slvs_phase.acquisition.files_backend import write_recording
 from slvs_phase.nodes.trigger_driver import build_pattern_set, TriggerDriver
-from slvs_phase.patterns import dual_frequency, Pattern
+from slvs_phase.patterns import (calibration_sequence, calibration_sequence_from_frames,
+                                 dual_frequency, Pattern)
 from slvs_phase.ros.conversions import (
     array_to_image_fields, image_fields_to_array as image_to_array)
 
@@ -167,6 +168,79 @@ def test_sim_capture_publishes_the_sequence_with_metadata(graph_factory):
     r2 = g.capture()
     assert r2.success and r2.sequence_id == r1.sequence_id + 1
     assert len(g.wait_frames(2 * PSET.count)) == 2 * PSET.count
+
+
+CALIBRATION = {'calibration.steps': 3, 'calibration.fringes': 4.0}
+CSEQ = calibration_sequence(3, 4.0, width=64, height=8)
+
+
+def calibration_image(req):
+    """The fake camera for calibration requests: the projector image asked for."""
+    from slvs_phase.patterns import FlatPattern
+    p = req.pattern
+    if p.direction == 2:
+        return FlatPattern('flat', p.level).image(64, 8)
+    d = 'rows' if p.direction == 1 else 'columns'
+    return CSEQ.set_of(d).image(Pattern(0, p.group, p.period_px, p.steps, p.step, d))
+
+
+def test_calibration_capture_projects_both_directions_and_flat_frames(graph_factory):
+    g = graph_factory(CALIBRATION)
+    wait_subscribed(g)
+    g.camera.image = calibration_image
+    fut = g.client.call_async(Capture.Request(kind=Capture.Request.KIND_CALIBRATION))
+    done = threading.Event()
+    fut.add_done_callback(lambda _: done.set())
+    assert done.wait(30)
+    r = fut.result()
+    assert r.success, r.message
+    assert r.frames == CSEQ.count == 14
+    frames = g.wait_frames(CSEQ.count)
+    assert [f.index for f in frames] == list(range(CSEQ.count))
+    desc = []
+    for f, want in zip(frames, CSEQ.patterns()):
+        assert f.kind == FringeFrame.KIND_CALIBRATION and f.count == CSEQ.count
+        assert f.pattern.direction == {'columns': 0, 'rows': 1, 'flat': 2}[want.direction]
+        assert (f.pattern.group, f.pattern.step) == (want.group, want.step)
+        assert f.pattern.level == want.level
+        img = image_to_array(f.image.height, f.image.width, f.image.encoding,
+                             f.image.is_bigendian, f.image.step, f.image.data)
+        np.testing.assert_array_equal(img, CSEQ.image(want))
+        if want.direction == 'flat':
+            assert list(f.group_periods_px) == [] and list(f.group_steps) == []
+        desc.append({'direction': want.direction, 'level': f.pattern.level,
+                     'group': f.pattern.group, 'step': f.pattern.step,
+                     'group_periods_px': list(f.group_periods_px),
+                     'group_steps': list(f.group_steps)})
+    assert calibration_sequence_from_frames(desc, 64, 8) == CSEQ
+    assert [list(f.group_periods_px) for f in frames[2:3] + frames[8:9]] == [[64.0, 16.0],
+                                                                            [8.0, 2.0]]
+    # the fringe capture is unchanged afterwards
+    del g.camera.image
+    r2 = g.capture()
+    assert r2.success and r2.sequence_id == r.sequence_id + 1
+    fr = g.wait_frames(CSEQ.count + PSET.count)[CSEQ.count:]
+    assert {f.kind for f in fr} == {FringeFrame.KIND_FRINGE}
+    assert {f.pattern.direction for f in fr} == {0}
+
+
+def test_unknown_capture_kind_and_files_backend_refuse_calibration(graph_factory, tmp_path):
+    g = graph_factory()
+    fut = g.client.call_async(Capture.Request(kind=7))
+    done = threading.Event()
+    fut.add_done_callback(lambda _: done.set())
+    assert done.wait(30)
+    assert not fut.result().success and 'capture kind must be 0' in fut.result().message
+    frames = [[(p, Frame(PSET.image(p)[:6], 1)) for p in PSET.patterns()]]
+    write_recording(str(tmp_path / 'rec'), PSET, frames)
+    g2 = graph_factory({'backend': 'files', 'files.path': str(tmp_path / 'rec')},
+                       fake_camera=False)
+    fut = g2.client.call_async(Capture.Request(kind=Capture.Request.KIND_CALIBRATION))
+    done = threading.Event()
+    fut.add_done_callback(lambda _: done.set())
+    assert done.wait(30)
+    assert not fut.result().success
+    assert 'calibration captures need the sim backend' in fut.result().message
 
 
 @pytest.mark.parametrize('behaviour, params, match', [

@@ -44,8 +44,9 @@ class Settings:
 
 
 class _Request:
-    def __init__(self, timeout_s):
+    def __init__(self, timeout_s, sequence=None):
         self.timeout_s = timeout_s
+        self.sequence = sequence
         self.done = threading.Event()
         self.result = None
 
@@ -140,7 +141,7 @@ class CaptureWorker:
                                            'the trigger driver is shutting down'))
         return ended
 
-    def capture(self, timeout_s=0.0, wait_s=None):
+    def capture(self, timeout_s=0.0, wait_s=None, sequence=None):
         """Capture one sequence; return its SequenceResult once published (or failed).
 
         Thread-safe; requests are served in order.
@@ -151,10 +152,16 @@ class CaptureWorker:
             Deadline of the sequence, s; 0: the settings' default.
         wait_s : float, optional
             Longest wait for the result (queueing included), s; None: until done.
+        sequence : optional
+            What to project instead of the settings' pattern set, for this request only
+            (a slvs_phase.patterns.CalibrationSequence, or anything with `patterns()` and
+            `count`): one sequence, the exposure left as it is (no HDR bracket, nothing
+            learnt by the exposure planner); `publish` gets it as its second argument.
+            A source that dictates its own set (a recording) refuses it.
         """
         if timeout_s < 0:
             raise ValueError(f'capture timeout must be >= 0 s, got {timeout_s!r}')
-        req = _Request(float(timeout_s))
+        req = _Request(float(timeout_s), sequence)
         with self._cv:
             if self._stop.is_set():
                 return self._failed(AbortReason.CANCELLED,
@@ -185,7 +192,8 @@ class CaptureWorker:
                 else:
                     req = self._current = self._requests.popleft()
             last_start = time.monotonic()
-            result = self._run_one(req.timeout_s if req is not None else 0.0)
+            result = (self._run_one(req.timeout_s, req.sequence) if req is not None
+                      else self._run_one(0.0))
             if self._on_result is not None:
                 try:
                     self._on_result(result)
@@ -210,7 +218,7 @@ class CaptureWorker:
     def _failed(self, reason, message):
         return SequenceResult(self._next_id, 0, reason=reason, message=message)
 
-    def _run_one(self, timeout_s):
+    def _run_one(self, timeout_s, sequence=None):
         settings = self._settings()
         try:
             if self._backends is None:
@@ -227,8 +235,15 @@ class CaptureWorker:
             self.aborted += 1
             return result
         pattern_set = self._backend_pattern_set or settings.pattern_set
+        if sequence is not None:
+            if self._backend_pattern_set is not None:
+                return self._failed(AbortReason.DEVICE,
+                                    'the frame source replays a recording of its own '
+                                    'pattern set; it cannot capture another sequence')
+            pattern_set = sequence
         projector, source = self._backends
-        plan = (None,) if self.exposure is None else tuple(self.exposure.plan())
+        plan = (None,) if self.exposure is None or sequence is not None \
+            else tuple(self.exposure.plan())
         deadline = timeout_s if timeout_s > 0 else (settings.sequence_timeout_s or None)
         members = []
         for k, exposure in enumerate(plan):
@@ -247,7 +262,8 @@ class CaptureWorker:
                 result.message = (f'sequence {result.sequence_id} was captured but publishing '
                                   f'it failed: {type(exc).__name__}: {exc}')
             else:
-                self._observe(members)
+                if sequence is None:
+                    self._observe(members)
                 return result
         self.aborted += 1
         self._warn(f'sequence {result.sequence_id} aborted ({result.reason.value}): '

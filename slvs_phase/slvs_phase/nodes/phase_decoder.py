@@ -3,7 +3,9 @@
 Interfaces (relative to the node's namespace, /slvs by default):
 - 'fringe/frames' (slvs_msgs/FringeFrame, in; reliable, depth >= queue_depth). The pattern
   set comes from the frames' metadata (group_periods_px, group_steps, pattern.width_px /
-  height_px); images mono8 or mono16.
+  height_px); images mono8 or mono16. Only fringe sets of projector columns are decoded:
+  a frame with kind != KIND_FRINGE (a calibration view) or pattern.direction !=
+  DIRECTION_COLUMNS is ignored (counted in frames_ignored, one log line per sequence).
 - 'phase/map' (sensor_msgs/Image 32FC1, out; reliable, depth 2): U_p in projector pixels,
   NaN where invalid; stamp = the last exposure, frame_id = the frames' (camera optical).
   A feature_extractor composed in the same process (same rclpy Context) gets the map
@@ -62,7 +64,7 @@ from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import CameraInfo, Image
-from slvs_msgs.msg import FringeFrame
+from slvs_msgs.msg import FringeFrame, FringePattern
 
 from slvs_phase.decode import DecoderParams, kernels_available
 from slvs_phase.decode_sequence import CaptureAssembler, FrameMeta, SequenceAssembler
@@ -161,6 +163,7 @@ class PhaseDecoder(Node):
 
         self._queue = deque(maxlen=depth)
         self._stop = False
+        self._ignored_sequence = None
         self._counts = {'published': 0, 'dropped': 0, 'frames_ignored': 0, 'queue_overflows': 0}
         self._worker = threading.Thread(target=self._work, name='phase_decoder', daemon=True)
         self._warm = None
@@ -281,7 +284,28 @@ class PhaseDecoder(Node):
             except Exception as e:  # noqa: B902 - the worker must survive any bad frame
                 self.get_logger().error(f'phase decoder worker: {type(e).__name__}: {e}')
 
+    def _not_decoded(self, msg):
+        """Why the decoder ignores this frame ('' when it decodes it)."""
+        kind, direction = int(msg.kind), int(msg.pattern.direction)
+        if kind == FringeFrame.KIND_FRINGE and direction == FringePattern.DIRECTION_COLUMNS:
+            return ''
+        if kind == FringeFrame.KIND_CALIBRATION:
+            return 'it is a calibration view (FringeFrame.kind KIND_CALIBRATION)'
+        if kind != FringeFrame.KIND_FRINGE:
+            return f'FringeFrame.kind {kind} is unknown'
+        names = {FringePattern.DIRECTION_ROWS: 'rows', FringePattern.DIRECTION_FLAT: 'flat'}
+        return (f'its pattern direction is {names.get(direction, direction)}; the decoder '
+                f'decodes column fringe sets only')
+
     def _handle(self, msg):
+        why = self._not_decoded(msg)
+        if why:
+            self._counts['frames_ignored'] += 1
+            sid = int(msg.sequence_id)
+            if sid != self._ignored_sequence:
+                self._ignored_sequence = sid
+                self.get_logger().info(f'sequence {sid} ignored: {why}')
+            return []
         meta = _meta(msg)
         try:
             image = _image(msg)

@@ -9,7 +9,13 @@ declares the parameters, builds the backends, converts messages.
 
 Interfaces (relative to the node's namespace, /slvs by default):
 - service 'capture' (slvs_msgs/Capture): capture one sequence; returns once it is published
-  (success, sequence_id, frames) or failed (message).
+  (success, sequence_id, frames) or failed (message). `kind` KIND_FRINGE (0, default):
+  the fringe set of the pattern.* parameters; KIND_CALIBRATION: one calibration view
+  (slvs_phase.patterns.CalibrationSequence of the calibration.* parameters: white, black,
+  a column set, a row set), published with FringeFrame.kind KIND_CALIBRATION and every
+  frame's FringePattern.direction (the phase_decoder ignores it); one sequence, the
+  exposure left as it is. Calibration captures need the sim backend for now (the window
+  and LightCrafter projectors draw column sets only).
 - 'fringe/frames' (slvs_msgs/FringeFrame, out).
 - 'trigger_driver/diagnostics' (diagnostic_msgs/DiagnosticArray): after every sequence,
   OK or ERROR with the abort message, counts of published / aborted sequences and retries.
@@ -53,7 +59,8 @@ from slvs_phase.acquisition.sim_backend import SimRig
 from slvs_phase.acquisition.worker import CaptureWorker, Settings
 from slvs_phase.parameters import check_fields, param
 from slvs_phase.patterns import (
-    dual_frequency, PROJECTOR_HEIGHT, PROJECTOR_WIDTH, triple_frequency)
+    calibration_sequence, CalibrationFrame, CalibrationSequence, dual_frequency,
+    PROJECTOR_HEIGHT, PROJECTOR_WIDTH, triple_frequency)
 from slvs_phase.ros.conversions import array_to_image, image_to_array, ns_to_stamp, stamp_to_ns
 from slvs_phase.ros.entry import run_node
 from slvs_phase.ros.params import NodeParameters
@@ -124,6 +131,15 @@ class TriggerDriverParams:
                                name='pattern.width')
     pattern_height: int = param(PROJECTOR_HEIGHT, 'projector height', 'px', lo=1,
                                 hi=16384, name='pattern.height')
+    calibration_steps: int = param(
+        10, 'calibration captures: phase steps of every group of the column and row sets',
+        lo=3, hi=100, name='calibration.steps')
+    calibration_fringes: float = param(
+        16.0, 'calibration captures: fringes across the projector width in the column '
+        "set's high-frequency group", lo=1.0, hi=1e4, name='calibration.fringes')
+    calibration_rows_fringes: float = param(
+        0.0, 'calibration captures: fringes across the projector height in the row set; '
+        '0: calibration.fringes', lo=0.0, hi=1e4, name='calibration.rows_fringes')
     timing_settle: float = param(0.0, 'delay between showing a pattern and triggering', 's',
                                  lo=0.0, hi=10.0, name='timing.settle')
     timing_frame_timeout: float = param(2.0, 'longest wait for one frame', 's', lo=0.001,
@@ -218,6 +234,7 @@ class TriggerDriverParams:
     def __post_init__(self):
         check_fields(self)
         self.pattern_set()
+        self.calibration_sequence()
         if (self.camera_height == 0) != (self.camera_width == 0):
             raise ValueError('camera.width and camera.height must both be 0 (any) or both '
                              'set')
@@ -250,6 +267,19 @@ class TriggerDriverParams:
                                  self.pattern_fringes, self.pattern_width, self.pattern_height)
 
 
+    def calibration_sequence(self):
+        """The CalibrationSequence of the calibration.* parameters (ValueError if refused)."""
+        return build_calibration_sequence(self.calibration_steps, self.calibration_fringes,
+                                          self.calibration_rows_fringes, self.pattern_width,
+                                          self.pattern_height)
+
+
+def build_calibration_sequence(steps, fringes, rows_fringes, width, height):
+    """The calibration.* parameters' CalibrationSequence (rows_fringes 0: `fringes`)."""
+    return calibration_sequence(int(steps), float(fringes),
+                                float(rows_fringes) or float(fringes), int(width), int(height))
+
+
 #: the parameter classes of this node (README table, config/trigger_driver.yaml, tests)
 PARAMETER_CLASSES = (TriggerDriverParams,)
 
@@ -266,7 +296,8 @@ class TriggerDriver(Node):
         self._values = self.parameters.values
         p = self._values
         self._backend = p['backend']
-        self._depth = max(MIN_QUEUE_DEPTH, self._pattern_set(p).count)
+        self._depth = max(MIN_QUEUE_DEPTH, self._pattern_set(p).count,
+                          self._calibration_sequence(p).count)
         reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.VOLATILE)
@@ -307,12 +338,19 @@ class TriggerDriver(Node):
         return build_pattern_set(p['pattern.frequencies'], p['pattern.steps'],
                                  p['pattern.fringes'], p['pattern.width'], p['pattern.height'])
 
+    @staticmethod
+    def _calibration_sequence(p):
+        return build_calibration_sequence(p['calibration.steps'], p['calibration.fringes'],
+                                          p['calibration.rows_fringes'], p['pattern.width'],
+                                          p['pattern.height'])
+
     def _check(self, p):
         """Constraints on the node's state (TriggerDriverParams checks the rest)."""
-        count = self._pattern_set(p).count
-        if self._depth is not None and count > self._depth:
-            raise ValueError(f'a sequence of {count} frames exceeds the fringe/frames queue '
-                             f'depth {self._depth} fixed at start-up; restart the node')
+        for what, count in (('a sequence', self._pattern_set(p).count),
+                            ('a calibration sequence', self._calibration_sequence(p).count)):
+            if self._depth is not None and count > self._depth:
+                raise ValueError(f'{what} of {count} frames exceeds the fringe/frames queue '
+                                 f'depth {self._depth} fixed at start-up; restart the node')
 
     def _on_parameters_changed(self, changed):
         self._values = self.parameters.values
@@ -428,6 +466,13 @@ class TriggerDriver(Node):
     @staticmethod
     def _pattern_msg(pattern, pattern_set):
         m = FringePattern()
+        if isinstance(pattern, CalibrationFrame):
+            m.direction = {'flat': FringePattern.DIRECTION_FLAT,
+                           'columns': FringePattern.DIRECTION_COLUMNS,
+                           'rows': FringePattern.DIRECTION_ROWS}[pattern.direction]
+            m.level = float(pattern.level)
+        elif getattr(pattern, 'direction', 'columns') == 'rows':
+            m.direction = FringePattern.DIRECTION_ROWS
         m.group = int(pattern.group)
         m.period_px = float(pattern.period_px)
         m.steps = int(pattern.steps)
@@ -439,10 +484,19 @@ class TriggerDriver(Node):
 
     def _publish_sequence(self, result, pattern_set):
         frame_id = self._values['frame_id']
-        periods = [float(g.period_px) for g in pattern_set.groups]
-        steps = [int(g.steps) for g in pattern_set.groups]
+        calibration = isinstance(pattern_set, CalibrationSequence)
+
+        def groups(s):
+            return ([float(g.period_px) for g in s.groups], [int(g.steps) for g in s.groups])
+        if calibration:
+            meta = {'flat': ([], []), 'columns': groups(pattern_set.columns),
+                    'rows': groups(pattern_set.rows)}
+        else:
+            periods, steps = groups(pattern_set)
         msgs = []
         for cf in result.frames:
+            if calibration:
+                periods, steps = meta[cf.pattern.direction]
             msg = FringeFrame()
             ns_to_stamp(cf.frame.stamp_ns, msg.header.stamp)
             msg.header.frame_id = frame_id
@@ -455,6 +509,7 @@ class TriggerDriver(Node):
             msg.exposure_time = float(result.exposure_time)
             msg.exposure_index = int(result.exposure_index)
             msg.exposure_count = int(result.exposure_count)
+            msg.kind = FringeFrame.KIND_CALIBRATION if calibration else FringeFrame.KIND_FRINGE
             array_to_image(cf.frame.image, header=msg.header, msg=msg.image)
             msgs.append(msg)
         for msg in msgs:
@@ -489,13 +544,32 @@ class TriggerDriver(Node):
             response.message = f'capture timeout must be >= 0 s (0: default), got {timeout}'
             return response
         p = self._values
-        count = self._pattern_set(p).count
+        kind = int(request.kind)
+        sequence = None
+        if kind == Capture.Request.KIND_CALIBRATION:
+            if self._backend != 'sim':
+                response.success = False
+                response.message = (f'calibration captures need the sim backend for now, not '
+                                    f'{self._backend}: the window and LightCrafter projectors '
+                                    f'draw column fringe sets only (capture on disk and run '
+                                    f'calibrate rig --capture)')
+                self.get_logger().warning(f'capture refused: {response.message}')
+                return response
+            sequence = self._calibration_sequence(p)
+        elif kind != Capture.Request.KIND_FRINGE:
+            response.success = False
+            response.message = (f'capture kind must be {Capture.Request.KIND_FRINGE} (fringe) '
+                                f'or {Capture.Request.KIND_CALIBRATION} (calibration), '
+                                f'got {kind}')
+            self.get_logger().warning(f'capture refused: {response.message}')
+            return response
+        count = (sequence or self._pattern_set(p)).count
         worst = count * (p['timing.max_retries'] + 1) * (p['timing.settle'] +
                                                          p['timing.frame_timeout'])
         # every sequence of an HDR bracket has the deadline of its own
-        bound = (timeout or p['timing.sequence_timeout'] or worst) * 2 * \
-            p['exposure.hdr_exposures'] + 10.0
-        result = self._worker.capture(timeout, wait_s=bound)
+        hdr = 1 if sequence is not None else p['exposure.hdr_exposures']
+        bound = (timeout or p['timing.sequence_timeout'] or worst) * 2 * hdr + 10.0
+        result = self._worker.capture(timeout, wait_s=bound, sequence=sequence)
         response.success = result.success
         response.sequence_id = result.sequence_id if result.success else 0
         response.frames = len(result.frames) * result.exposure_count if result.success else 0
