@@ -376,6 +376,36 @@ class TargetRenderer:
 
 # -- simulated calibration sessions ------------------------------------------------------
 
+#: where the simulated cell's board lies: board frame in the robot base / world,
+#: [x, y, z, qx, qy, qz, qw] (m): 0.8 m in front of the base, 0.2 m up, its z axis down
+#: (rotation xyz Euler 180, 0, 10 deg); the hand-eye captures of `calibrate simulate` and
+#: sim_camera's `board_pose` default
+SIM_W_T_BOARD = (0.8, 0.1, 0.2, math.cos(math.radians(5.0)), math.sin(math.radians(5.0)),
+                 0.0, 0.0)
+
+
+def flange_poses_for_views(c_T_targets, w_T_target, e_T_c):
+    """The flange poses w_T_e that put the camera at each board pose c_T_target.
+
+    w_T_e = w_T_target inv(c_T_target) inv(e_T_c) (the board fixed in the world / base).
+
+    Parameters
+    ----------
+    c_T_targets : sequence of (4, 4)
+        Board frame in the camera optical frame, m.
+    w_T_target, e_T_c : (4, 4)
+        Board in world, camera in flange, m.
+
+    Returns
+    -------
+    list of (4, 4) ndarray
+    """
+    w_T_target = _check_pose(w_T_target, 'w_T_target')
+    c_T_e = np.linalg.inv(_check_pose(e_T_c, 'e_T_c'))
+    return [w_T_target @ np.linalg.inv(_check_pose(T, 'c_T_target')) @ c_T_e
+            for T in c_T_targets]
+
+
 def random_board_poses(board, n, seed=0, distance=(0.38, 0.5), tilt_deg=35.0,
                        spread=(0.08, 0.05)):
     """`n` board poses c_T_target spread over the view, tilted about both axes.

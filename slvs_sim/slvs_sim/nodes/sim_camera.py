@@ -1,5 +1,12 @@
 """The sim_camera node: a simulated camera + projector rig looking at the pipe joint.
 
+With `scene: board` it looks at the calibration board instead (slvs_sim.target: the
+board of `board_file`, default slvs_phase.calibrate.board.Board(), fixed at `board_pose`
+in the world, rendered with the rig's optics, the radiometry and the noise), and renders
+every pattern a calibration capture asks for: column and row fringes
+(FringePattern.direction) and flat frames (DIRECTION_FLAT at `level`). The pipe scene
+renders column fringes only and ignores other requests with a warning.
+
 Holds the camera pose in the world, answers every slvs_msgs/PatternRequest on
 `projector/pattern` with a rendered sensor_msgs/Image on `camera/image_raw` whose
 header.stamp equals the request's, and publishes the rig as `camera/camera_info` and
@@ -40,7 +47,7 @@ from slvs_msgs.msg import PatternRequest, ServoFeatures
 from slvs_phase.calibration import default_rig, load_rig, rig_to_camera_info_fields
 from slvs_phase.features import pose_from_features
 from slvs_phase.parameters import param
-from slvs_phase.patterns import Pattern, PatternGroup, PatternSet
+from slvs_phase.patterns import FlatPattern, Pattern, PatternGroup, PatternSet
 from slvs_phase.ros.conversions import (
     array_to_features, array_to_image, matrix_to_pose, pose_to_matrix, twist_to_array,
     vector_to_matrix)
@@ -52,6 +59,7 @@ from slvs_sim.motion import TwistIntegrator
 from slvs_sim.render import Noise, Optics, Radiometry, Renderer
 from slvs_sim.robot_model import RobotModel
 from slvs_sim.scene import load_scene, PipeScene
+from slvs_sim.target import expose, SIM_W_T_BOARD, TargetRenderer
 from slvs_sim.world import load_world
 
 PAPER_INITIAL_FEATURES = (0.03, 0.0, 0.5, 0.5, -0.2)
@@ -78,6 +86,15 @@ class SimCameraNodeParams:
                          read_only=True)
     scene_file: str = param('', 'pipe scene YAML (empty: the scene parameters)',
                             read_only=True)
+    scene: str = param('pipe', "what the camera looks at: 'pipe' (the joint) or 'board' "
+                       '(the calibration board at board_pose)', choices=('pipe', 'board'),
+                       read_only=True)
+    board_file: str = param('', "scene board: board YAML (Board.to_dict, a capture's "
+                            "manifest 'board' block); empty: the default ChArUco Board()",
+                            read_only=True)
+    board_pose: tuple = param(SIM_W_T_BOARD, 'scene board: board frame in world [x, y, z, qx, '
+                              'qy, qz, qw] (origin at the first corner, z into the board)',
+                              'm', length=7, read_only=True)
     world: str = param('', "world preset ('ideal', 'realistic') or world YAML: its effects, "
                        'radiometry, noise, optics and robot errors replace the radiometry and '
                        'noise parameters (empty: those parameters)', read_only=True)
@@ -122,6 +139,7 @@ class SimCameraNodeParams:
 
     def __post_init__(self):
         vector_to_matrix(self.pipe_pose, 'pipe_pose')
+        vector_to_matrix(self.board_pose, 'board_pose')
         vector_to_matrix(self.initial_camera_pose, 'initial_camera_pose')
 
 
@@ -178,8 +196,16 @@ class SimCamera(Node):
         self._pattern_set = PatternSet((PatternGroup(float(pw), 3),), pw,
                                        self._rig.projector.height,
                                        self._p('amplitude_offset'), self._p('amplitude'))
-        self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
-                                  radiometry=self._radiometry, optics=optics)
+        self._board_scene = self._p('scene') == 'board'
+        self._renderer = self._target = None
+        if self._board_scene:
+            self._w_T_board = vector_to_matrix(self._p('board_pose'), 'board_pose')
+            self._noise = noise
+            self._target = TargetRenderer(self._rig, self._load_board(), noise=noise,
+                                          radiometry=self._radiometry)
+        else:
+            self._renderer = Renderer(self._rig, self._scene, self._pattern_set, noise=noise,
+                                      radiometry=self._radiometry, optics=optics)
         self._nominal_exposure = (self._p('nominal_exposure') or self._radiometry.exposure_time
                                   or DEFAULT_NOMINAL_EXPOSURE)
         seed = self._p('seed')
@@ -243,6 +269,18 @@ class SimCamera(Node):
     def _load_rig(self):
         path = self._p('rig_file')
         return load_rig(path) if path else default_rig(self._p('binning'))
+
+    def _load_board(self):
+        from slvs_phase.calibrate.board import Board
+        path = self._p('board_file')
+        if not path:
+            return Board()
+        import yaml
+        with open(path) as f:
+            d = yaml.safe_load(f)
+        if isinstance(d, dict) and 'board' in d:      # a capture manifest
+            d = d['board']
+        return Board.from_dict(d)
 
     def _load_scene(self):
         path = self._p('scene_file')
@@ -337,7 +375,22 @@ class SimCamera(Node):
             pub.publish(msg)
 
     def _pattern_of(self, msg):
+        """The Pattern or FlatPattern of a request (ValueError naming what is wrong)."""
         fp = msg.pattern
+        direction = int(fp.direction)
+        if direction not in (fp.DIRECTION_COLUMNS, fp.DIRECTION_ROWS, fp.DIRECTION_FLAT):
+            raise ValueError(f'pattern direction {direction} is not columns (0), rows (1) or '
+                             f'flat (2)')
+        if direction != fp.DIRECTION_COLUMNS and not self._board_scene:
+            raise ValueError('the pipe scene renders column fringes only (a '
+                             f'{"row" if direction == fp.DIRECTION_ROWS else "flat"} pattern '
+                             'was asked; scene board renders the calibration sequence)')
+        if direction == fp.DIRECTION_FLAT:
+            if not (math.isfinite(fp.level) and 0.0 <= fp.level <= 1.0):
+                raise ValueError(f'flat pattern level {fp.level!r} is not in [0, 1] of full '
+                                 f'scale')
+            return FlatPattern('flat', float(fp.level))
+        rows = direction == fp.DIRECTION_ROWS
         if not (math.isfinite(fp.period_px) and fp.period_px > 0 and fp.steps >= 3
                 and fp.step < fp.steps):
             raise ValueError(f'pattern period {fp.period_px} px, step {fp.step} of '
@@ -349,8 +402,15 @@ class SimCamera(Node):
                 f'pattern requests are for a {fp.width_px} px wide projector but the rig '
                 f'projector has {self._rig.projector.width} columns; rendering the period '
                 f'in rig projector pixels')
+        if rows and fp.height_px and fp.height_px != self._rig.projector.height \
+                and 'height' not in self._warned:
+            self._warned.add('height')
+            self.get_logger().warning(
+                f'pattern requests are for a {fp.height_px} px high projector but the rig '
+                f'projector has {self._rig.projector.height} rows; rendering the period in '
+                f'rig projector pixels')
         return Pattern(int(msg.index), int(fp.group), float(fp.period_px), int(fp.steps),
-                       int(fp.step))
+                       int(fp.step), 'rows' if rows else 'columns')
 
     def _on_request(self, msg):
         try:
@@ -381,7 +441,8 @@ class SimCamera(Node):
             if len(self._queue) >= QUEUE_DEPTH:
                 self._queue.popleft()
                 self.get_logger().warning('render queue full: dropped the oldest request')
-            self._queue.append((msg.header.stamp, pattern, w_T_c, light, not_before))
+            self._queue.append((msg.header.stamp, pattern, int(msg.index), w_T_c, light,
+                                not_before))
             self._queue_cond.notify()
 
     def _geometry(self, w_T_c):
@@ -389,7 +450,11 @@ class SimCamera(Node):
         for k, g in self._geometry_cache:
             if k == key:
                 return g
-        g = self._renderer.geometry(ground_truth.camera_pipe_pose(w_T_c, self._scene.w_T_pipe))
+        if self._board_scene:
+            g = self._target.geometry(np.linalg.inv(w_T_c) @ self._w_T_board)
+        else:
+            g = self._renderer.geometry(ground_truth.camera_pipe_pose(w_T_c,
+                                                                      self._scene.w_T_pipe))
         self._geometry_cache.append((key, g))
         return g
 
@@ -400,10 +465,9 @@ class SimCamera(Node):
                     self._queue_cond.wait()
                 if self._stopping:
                     return
-                stamp, pattern, w_T_c, light, not_before = self._queue.popleft()
+                stamp, pattern, index, w_T_c, light, not_before = self._queue.popleft()
             try:
-                img = self._renderer.frame(self._geometry(w_T_c), pattern, self._rng,
-                                           stamp.sec + 1e-9 * stamp.nanosec, light_scale=light)
+                img = self._render(w_T_c, pattern, stamp, light)
             except ValueError as exc:
                 self.get_logger().warning(f'cannot render this pose: {exc}')
                 continue
@@ -411,7 +475,7 @@ class SimCamera(Node):
             msg.header.stamp = stamp
             msg.header.frame_id = self._rig.camera_frame
             array_to_image(img, header=msg.header, msg=msg)
-            if not self._pace(not_before, pattern.index):
+            if not self._pace(not_before, index):
                 return
             # under the publish lock: once destroy_node holds it, no publish starts (a
             # publisher destroyed under a publish in flight crashed the process, SIGSEGV)
@@ -422,6 +486,18 @@ class SimCamera(Node):
                     self._image_pub.publish(msg)
                 except Exception as exc:           # the context may be shutting down
                     self.get_logger().warning(f'image publish failed: {exc}')
+
+    def _render(self, w_T_c, pattern, stamp, light):
+        """One camera image of the scene at camera pose w_T_c under `pattern`."""
+        geom = self._geometry(w_T_c)
+        if not self._board_scene:
+            return self._renderer.frame(geom, pattern, self._rng,
+                                        stamp.sec + 1e-9 * stamp.nanosec, light_scale=light)
+        amplitudes = (self._p('amplitude_offset'), self._p('amplitude'))
+        signal = self._target.signal(geom, pattern, amplitudes)
+        if light != 1.0:
+            signal = signal * np.float32(light)
+        return expose(signal, self._radiometry, self._noise, self._rng)
 
     def _pace(self, not_before, index):
         """Hold a frame until its slot (monotonic time `not_before`); False when stopping.
