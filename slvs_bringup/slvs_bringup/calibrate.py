@@ -1,5 +1,10 @@
-"""The calibrate command: `ros2 run slvs_bringup calibrate rig|hand_eye|simulate ...`.
+"""The calibrate command: `ros2 run slvs_bringup calibrate rig|hand_eye|capture|simulate ...`.
 
+    calibrate capture rig|hand_eye --out DIR [--views N | --poses POSES.yaml]
+                      [--robot sim_egm|sim_camera|manual] [--rig RIG.yaml]
+                      [--board BOARD.yaml] [--board-pose X Y Z QX QY QZ QW]
+                      [--pose-topic TOPIC] [--seed S] [--timeout S]
+                      [--calibrate RIG.yaml [--nominal RIG.yaml] [--report DIR]]
     calibrate rig --capture DIR [--nominal RIG.yaml] --out RIG.yaml [--report DIR]
     calibrate hand_eye --capture DIR --rig RIG.yaml --out RIG.yaml [--report DIR]
                        [--method tsai|park|daniilidis]
@@ -8,6 +13,18 @@
     calibrate simulate rig|hand_eye --out DIR [--views N] [--truth RIG.yaml] [--seed S]
     calibrate simulate tcp --out TOUCHES.yaml [--truth RIG.yaml] [--world W] [--seed S]
 
+`capture` records a capture folder through the running graph
+(slvs_bringup.calibrate_live): for each view the robot moves to the view's flange pose
+(`--robot sim_egm`: sim/move_flange of sim_egm_robot; `sim_camera`: sim/set_camera_pose,
+no robot; `manual`: a real cell, the operator jogs the robot and presses Enter, the pose
+read on robot/pose), the trigger_driver's capture service captures one calibration view
+(Capture kind KIND_CALIBRATION: white, black, column and row fringes), the view is checked
+(corners, lit, blur: a line per view) and written with the flange pose b_T_e the robot
+reports; the folder appears complete or not at all (staged in DIR.partial). The poses:
+`--poses` (a YAML list of {translation, rotation}, any robot), or in simulation `--views N`
+(default 15 rig, 12 hand_eye) drawn around the board at `--board-pose` (default: where
+sim_camera's `scene: board` puts it) through the e_T_c of `--rig`. `--calibrate OUT` then
+runs `rig` (nominal: --nominal, else --rig) or `hand_eye` (with --rig) on the new folder.
 `rig` and `hand_eye` calibrate offline from a saved capture folder
 (slvs_phase.calibrate.capture); `tcp` the torch's TCP e_T_t from touch-up flange poses
 (slvs_phase.calibrate.tcp: >= 4 touches of a fixed tip, optionally the 'z' and 'x'
@@ -16,9 +33,11 @@ the controller shows while the TCP touches the tip). `simulate` writes such a fo
 touch file from the simulator (the board rendered with the rig's optics and noise; the
 touches with the world's robot errors), so the whole workflow runs without a cell. A
 line is printed per view, then the coverage message and the report paths.
-Live capture through the running graph is not implemented yet: the trigger_driver
-projects fringe sets in one direction only and FringeFrame carries no direction.
-Exit code 0 on success, 2 on bad input or a degenerate set (the message says what to add).
+Live capture needs the trigger_driver's sim backend for now (its window and LightCrafter
+projectors draw column fringe sets only): on a real cell capture with another tool into a
+capture folder and calibrate offline.
+Exit code 0 on success, 2 on bad input or a degenerate set (the message says what to add),
+1 when the graph did not do what a live capture asked, 130 on Ctrl-C.
 """
 
 import argparse
@@ -127,6 +146,53 @@ def _simulate(args):
                      lambda line: print(line, flush=True))
 
 
+def live_capture(args, say=print):
+    """`calibrate capture ...`: capture through the graph, then optionally calibrate."""
+    from slvs_bringup import calibrate_live as live
+    from slvs_bringup.rosutil import GraphPeer
+    from slvs_phase.calibrate.board import Board
+    import yaml
+
+    rig = load_rig(args.rig) if args.rig else default_rig(args.binning)
+    if args.board:
+        with open(args.board) as f:
+            d = yaml.safe_load(f)
+        board = Board.from_dict(d['board'] if isinstance(d, dict) and 'board' in d else d)
+    else:
+        board = Board()
+    live.staged_path_free(args.out)
+    if args.poses:
+        poses = live.load_pose_list(args.poses)
+    elif args.robot == 'manual':
+        poses = [None] * (args.views or 15)
+    else:
+        from slvs_sim.target import SIM_W_T_BOARD
+        w_T_board = live.pose_from_vector(args.board_pose or SIM_W_T_BOARD, '--board-pose')
+        n = args.views or (15 if args.what == 'rig' else 12)
+        if n < 1:
+            raise ValueError(f'--views must be >= 1, got {n}')
+        poses = live.sim_view_poses(board, n, w_T_board, rig.e_T_c, args.seed)
+    with GraphPeer('calibrate_capture', threads=3) as peer:
+        if args.robot == 'sim_egm':
+            placer = live.FlangePlacer(peer.node, args.timeout,
+                                       args.pose_topic or 'sim/flange_pose')
+        elif args.robot == 'sim_camera':
+            placer = live.CameraPlacer(peer.node, rig.e_T_c, args.timeout)
+        else:
+            placer = live.ManualPlacer(peer.node, args.timeout, args.pose_topic or 'robot/pose',
+                                       say=say)
+        cap = live.LiveCapture(peer.node, args.timeout)
+        cap.wait_ready()
+        live.capture_views(args.what, args.out, placer, cap, poses, board, progress=say)
+    if args.calibrate:
+        if args.what == 'rig':
+            nominal = load_rig(args.nominal) if args.nominal else rig
+            run_rig(args.out, nominal, args.calibrate, args.report, progress=say)
+        else:
+            run_hand_eye(args.out, rig, args.calibrate, args.report, progress=say)
+    return args.out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog='calibrate', description=__doc__.split('\n')[0])
     sub = ap.add_subparsers(dest='cmd', required=True)
@@ -149,6 +215,28 @@ def main(argv=None):
     t.add_argument('--report')
     t.add_argument('--position-only', action='store_true',
                    help='keep the rig tool rotation, calibrate only the TCP position')
+    c = sub.add_parser('capture', help='capture a rig or hand_eye folder through the '
+                       'running graph (trigger_driver, robot or simulator)')
+    c.add_argument('what', choices=('rig', 'hand_eye'))
+    c.add_argument('--out', required=True, help='new capture folder')
+    c.add_argument('--views', type=int, default=0,
+                   help='views drawn around the board (simulation; default 15 rig, 12 '
+                   'hand_eye) or operator views (manual)')
+    c.add_argument('--poses', help='YAML list of flange poses b_T_e {translation, rotation}')
+    c.add_argument('--robot', default='sim_egm', choices=('sim_egm', 'sim_camera', 'manual'))
+    c.add_argument('--rig', help='rig YAML whose e_T_c places the views (default: default_rig)')
+    c.add_argument('--binning', type=int, default=2, help='default rig binning')
+    c.add_argument('--board', help='board YAML (Board.to_dict or a capture manifest)')
+    c.add_argument('--board-pose', type=float, nargs=7, metavar='V',
+                   help="board in world/base [x y z qx qy qz qw] (m); default: sim_camera's")
+    c.add_argument('--pose-topic', help='where the robot reports its flange pose (default '
+                   'sim/flange_pose for sim_egm, robot/pose for manual)')
+    c.add_argument('--seed', type=int, default=0, help='seed of the simulated view poses')
+    c.add_argument('--timeout', type=float, default=120.0, help='bound on every wait, s')
+    c.add_argument('--calibrate', metavar='RIG_OUT.yaml',
+                   help='then calibrate from the new folder into this rig YAML')
+    c.add_argument('--nominal', help='rig: nominal rig YAML for --calibrate (default --rig)')
+    c.add_argument('--report', help='report folder for --calibrate')
     s = sub.add_parser('simulate', help='write a simulated capture folder or touch file')
     s.add_argument('what', choices=('rig', 'hand_eye', 'tcp'))
     s.add_argument('--out', required=True)
@@ -169,6 +257,8 @@ def main(argv=None):
         elif args.cmd == 'hand_eye':
             run_hand_eye(args.capture, load_rig(args.rig), args.out, args.report,
                          args.method, progress=say)
+        elif args.cmd == 'capture':
+            live_capture(args, say)
         elif args.cmd == 'tcp':
             run_tcp(args.touches, load_rig(args.rig), args.out, args.report,
                     orientation=not args.position_only, progress=say)
@@ -177,6 +267,12 @@ def main(argv=None):
     except (DegenerateSetError, ValueError, TypeError) as exc:
         print(f'calibrate: {exc}', file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print('calibrate: interrupted; no capture folder written', file=sys.stderr)
+        return 130
+    except RuntimeError as exc:            # LiveCaptureError: the graph did not answer
+        print(f'calibrate: {exc}', file=sys.stderr)
+        return 1
     return 0
 
 

@@ -28,6 +28,9 @@ ROS_TOOLS = {
     # simulated RAPID program with the pose tracker it shares with them
     'slvs_bringup.cells', 'slvs_bringup.servo_client',
     'slvs_sim.pose_tracker', 'slvs_sim.rapid_emulator',
+    # calibration capture through the running graph (issue 14): placers, frame collector,
+    # and the calibrate command that runs it
+    'slvs_bringup.calibrate', 'slvs_bringup.calibrate_live',
 }
 
 

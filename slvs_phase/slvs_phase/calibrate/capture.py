@@ -13,10 +13,14 @@ Layout::
 
 A rig capture holds the whole sequence per view; a hand-eye capture the white frame only
 (000_white.png). The manifest is written last and atomically: a folder without one is an
-unfinished capture.
+unfinished capture. A `staged` writer (the live capture through the graph) goes one step
+further: it writes into `<folder>.partial` and renames it to `<folder>` in `close()`, so
+`<folder>` appears complete or not at all; `abort()` (Ctrl-C, an error) removes the
+staging folder.
 """
 
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -45,15 +49,24 @@ def _frame_names(sequence, kind):
 class CaptureWriter:
     """Writes a capture folder view by view; `close()` writes the manifest."""
 
-    def __init__(self, folder, kind, board, sequence, fmt='png'):
+    def __init__(self, folder, kind, board, sequence, fmt='png', staged=False):
         if kind not in KINDS:
             raise ValueError(f'capture kind must be one of {", ".join(KINDS)}, got {kind!r}')
         if fmt not in FORMATS:
             raise ValueError(f'frame format must be png or npy, got {fmt!r}')
         self.folder, self.kind, self.board, self.sequence, self.fmt = (
             os.fspath(folder), kind, board, sequence, fmt)
+        self.final = self.folder
         if os.path.exists(os.path.join(self.folder, 'manifest.yaml')):
             raise ValueError(f'{self.folder} already holds a capture (manifest.yaml)')
+        if staged:
+            if os.path.isdir(self.final) and os.listdir(self.final):
+                raise ValueError(f'{self.final} exists and is not empty; a staged capture '
+                                 f'writes a new folder')
+            self.folder = self.final.rstrip(os.sep) + '.partial'
+            if os.path.exists(self.folder):
+                shutil.rmtree(self.folder)     # an interrupted earlier capture
+        self.staged = bool(staged)
         os.makedirs(self.folder, exist_ok=True)
         self.views, self.poses = [], {}
         self.shape = self.dtype = None
@@ -100,7 +113,17 @@ class CaptureWriter:
                'views': list(self.views)}
         atomic_write_text(os.path.join(self.folder, 'manifest.yaml'),
                           yaml.safe_dump(man, sort_keys=False))
+        if self.staged:
+            if os.path.isdir(self.final):
+                os.rmdir(self.final)           # empty (checked at the start)
+            os.rename(self.folder, self.final)
+            self.folder, self.staged = self.final, False
         return self.folder
+
+    def abort(self):
+        """Drop an unfinished staged capture (its staging folder); no-op otherwise."""
+        if self.staged and os.path.isdir(self.folder):
+            shutil.rmtree(self.folder, ignore_errors=True)
 
 
 class Capture:
