@@ -125,6 +125,89 @@ def test_live_hand_eye_capture_records_the_flange_poses(tmp_path, capsys):
     assert sum('corners' in ln for ln in printed.out.splitlines()) == 2
 
 
+def true_rig():
+    """A distorted rig with a tilted p_T_c (slvs_phase/test/test_calibrate_sim.py's truth)."""
+    from scipy.spatial.transform import Rotation
+    from slvs_phase.geometry import make_pose
+    r = default_rig(4)
+    r.camera.dist = np.array([-0.08, 0.05, 0.0005, -0.0003, 0.0])
+    r.projector.dist = np.array([0.02, -0.01, 0.0002, 0.0001, 0.0])
+    r.p_T_c = make_pose(Rotation.from_euler('xyz', [0.5, -3.0, 0.3], degrees=True).as_matrix(),
+                        (0.1, 0.002, -0.003))
+    return r
+
+
+@pytest.mark.process
+def test_live_rig_calibration_recovers_the_truth(tmp_path, capsys):
+    """Issue 14's tolerances from 15 views captured live (simulation, default noise).
+
+    sim_camera renders a distorted 640 x 512 truth with its default read and shot noise;
+    `calibrate capture rig --calibrate` starts from the nominal default_rig(4).
+    """
+    from scipy.spatial.transform import Rotation
+    from slvs_phase.calibration import load_rig
+    truth = true_rig()
+    truth_file = str(tmp_path / 'truth.yaml')
+    save_rig(truth, truth_file)
+    nominal_file = str(tmp_path / 'nominal.yaml')
+    save_rig(default_rig(4), nominal_file)
+    out, rig_out = str(tmp_path / 'live'), str(tmp_path / 'rig.yaml')
+    sim, drv = _graph(truth_file, noise=True)
+    with sim, drv:
+        code = calibrate.main(['capture', 'rig', '--out', out, '--views', '15',
+                               '--robot', 'sim_camera', '--rig', truth_file, '--seed', '1',
+                               '--timeout', '120', '--calibrate', rig_out,
+                               '--nominal', nominal_file, '--report', str(tmp_path / 'rep')])
+        printed = capsys.readouterr()
+        assert code == 0, printed.err + printed.out + sim.output() + drv.output()
+    res = load_rig(rig_out)
+    c, p = res.camera, res.projector
+    D = np.linalg.inv(truth.p_T_c) @ res.p_T_c
+    figures = {'camera_f': max(abs(c.fx / truth.camera.fx - 1), abs(c.fy / truth.camera.fy - 1)),
+               'camera_c_px': max(abs(c.cx - truth.camera.cx), abs(c.cy - truth.camera.cy)),
+               'projector_f': max(abs(p.fx / truth.projector.fx - 1),
+                                  abs(p.fy / truth.projector.fy - 1)),
+               'p_T_c_mm': 1000 * float(np.linalg.norm(res.p_T_c[:3, 3] - truth.p_T_c[:3, 3])),
+               'p_T_c_deg': float(np.degrees(np.linalg.norm(
+                   Rotation.from_matrix(D[:3, :3]).as_rotvec())))}
+    print('live calibration vs truth:', {k: f'{v:.3g}' for k, v in figures.items()})
+    assert figures['camera_f'] <= 5e-4 and figures['camera_c_px'] <= 0.5
+    assert figures['projector_f'] <= 1e-3
+    assert figures['p_T_c_mm'] <= 0.05 and figures['p_T_c_deg'] <= 0.01
+
+
+@pytest.mark.process
+def test_live_hand_eye_capture_through_the_egm_robot_emulator(tmp_path, capsys):
+    """--robot sim_egm: MoveL on sim/move_flange, the camera follows sim/flange_pose."""
+    rig = default_rig(4)
+    rig_file = str(tmp_path / 'rig.yaml')
+    save_rig(rig, rig_file)
+    board = Board()
+    w_T_board = calibrate_live_pose(target.SIM_W_T_BOARD)
+    want = target.flange_poses_for_views(target.random_board_poses(board, 2, seed=SEED),
+                                         w_T_board, rig.e_T_c)
+    from slvs_phase.ros.conversions import matrix_to_vector
+    start = list(matrix_to_vector(want[1]))
+    robot = NodeProcess('slvs_sim', 'sim_egm_robot', params={
+        'initial_pose_from': 'flange_pose', 'initial_flange_pose': start})
+    sim = NodeProcess('slvs_sim', 'sim_camera', params={
+        'rig_file': rig_file, 'scene': 'board', 'noise': True, 'seed': 1,
+        'motion_source': 'flange_pose'})
+    drv = NodeProcess('slvs_phase', 'trigger_driver', params={
+        'timing.frame_timeout': 30.0, 'timing.max_retries': 1})
+    out = str(tmp_path / 'he')
+    with robot, sim, drv:
+        code = calibrate.main(['capture', 'hand_eye', '--out', out, '--views', '2',
+                               '--robot', 'sim_egm', '--rig', rig_file,
+                               '--seed', str(SEED), '--timeout', '120'])
+        printed = capsys.readouterr()
+        assert code == 0, printed.err + robot.output() + sim.output() + drv.output()
+    cap = Capture(out)
+    for name, T in zip(cap.views, want):
+        np.testing.assert_allclose(cap.poses[name], T, atol=1e-6)
+    assert sum(' corners' in ln for ln in printed.out.splitlines()) == 2, printed.out
+
+
 def calibrate_live_pose(v):
     from slvs_bringup.calibrate_live import pose_from_vector
     return pose_from_vector(v)

@@ -505,8 +505,8 @@ def calibration_sequence_from_frames(frames, width, height):
         raise ValueError(f'a calibration sequence of these sets has {len(want)} frames, '
                          f'got {len(frames)}')
     for f, w in zip(frames, want):
-        if (f['direction'], int(f['group']), int(f['step'])) != (w.direction, w.group,
-                                                                  w.step):
+        got = (f['direction'], int(f['group']), int(f['step']))
+        if got != (w.direction, w.group, w.step):
             raise ValueError(f'frame {w.index} is {f["direction"]} group {f["group"]} step '
                              f'{f["step"]}; the sequence has {w.direction} group {w.group} '
                              f'step {w.step} there')

@@ -213,8 +213,8 @@ def test_calibration_capture_projects_both_directions_and_flat_frames(graph_fact
                      'group_periods_px': list(f.group_periods_px),
                      'group_steps': list(f.group_steps)})
     assert calibration_sequence_from_frames(desc, 64, 8) == CSEQ
-    assert [list(f.group_periods_px) for f in frames[2:3] + frames[8:9]] == [[64.0, 16.0],
-                                                                            [8.0, 2.0]]
+    periods = [list(f.group_periods_px) for f in (frames[2], frames[8])]
+    assert periods == [[64.0, 16.0], [8.0, 2.0]]      # the column set's, the row set's
     # the fringe capture is unchanged afterwards
     del g.camera.image
     r2 = g.capture()

@@ -266,7 +266,6 @@ class TriggerDriverParams:
         return build_pattern_set(self.pattern_frequencies, self.pattern_steps,
                                  self.pattern_fringes, self.pattern_width, self.pattern_height)
 
-
     def calibration_sequence(self):
         """The CalibrationSequence of the calibration.* parameters (ValueError if refused)."""
         return build_calibration_sequence(self.calibration_steps, self.calibration_fringes,
