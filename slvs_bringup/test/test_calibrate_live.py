@@ -238,3 +238,31 @@ def test_staged_writer_leaves_nothing_on_abort_and_renames_on_close(tmp_path):
     assert not os.path.exists(str(tmp_path / 'cap') + '.partial')
     with pytest.raises(ValueError, match='already holds a capture'):
         CaptureWriter(tmp_path / 'cap', 'rig', Board(), seq, staged=True)
+
+
+def test_ctrl_c_or_an_error_mid_capture_leaves_no_folder(tmp_path):
+    """capture_views with a fake placer and camera: interrupted at view 2, nothing left."""
+    from slvs_bringup.calibrate_live import capture_views, LiveCaptureError
+    seq = calibration_sequence(steps=3)
+
+    class Live:
+        def view(self):
+            return np.zeros((seq.count, 8, 10), np.uint8), seq
+
+    for exc in (KeyboardInterrupt, LiveCaptureError('the robot did not move')):
+        class Placer:
+            n = 0
+
+            def place(self, b_T_e, exc=exc):
+                Placer.n += 1
+                if Placer.n == 2:
+                    raise exc
+                return np.eye(4)
+
+        out = str(tmp_path / 'cap')
+        lines = []
+        with pytest.raises(exc if isinstance(exc, type) else type(exc)):
+            capture_views('rig', out, Placer(), Live(), [np.eye(4)] * 3, Board(),
+                          progress=lines.append)
+        assert len(lines) == 1 and lines[0].startswith('[1/3] view_000')
+        assert not os.path.exists(out) and not os.path.exists(out + '.partial')

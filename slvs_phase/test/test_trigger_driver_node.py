@@ -224,6 +224,23 @@ def test_calibration_capture_projects_both_directions_and_flat_frames(graph_fact
     assert {f.pattern.direction for f in fr} == {0}
 
 
+def test_calibration_capture_is_one_sequence_under_hdr(graph_factory):
+    g = graph_factory(dict(CALIBRATION, **{'exposure.hdr_exposures': 2}))
+    wait_subscribed(g)
+    g.camera.image = calibration_image
+    fut = g.client.call_async(Capture.Request(kind=Capture.Request.KIND_CALIBRATION))
+    done = threading.Event()
+    fut.add_done_callback(lambda _: done.set())
+    assert done.wait(30)
+    r = fut.result()
+    assert r.success and r.frames == CSEQ.count, r.message
+    frames = g.wait_frames(CSEQ.count)
+    assert {(f.sequence_id, f.exposure_count) for f in frames} == {(r.sequence_id, 1)}
+    del g.camera.image
+    r2 = g.capture()                       # the fringe capture still brackets
+    assert r2.success and r2.frames == 2 * PSET.count
+
+
 def test_unknown_capture_kind_and_files_backend_refuse_calibration(graph_factory, tmp_path):
     g = graph_factory()
     fut = g.client.call_async(Capture.Request(kind=7))
