@@ -175,7 +175,7 @@ def live_capture(args, say=print):
     with GraphPeer('calibrate_capture', threads=3) as peer:
         if args.robot == 'sim_egm':
             placer = live.FlangePlacer(peer.node, args.timeout,
-                                       args.pose_topic or 'sim/flange_pose')
+                                       args.pose_topic or 'sim/flange_pose', rig.e_T_c)
         elif args.robot == 'sim_camera':
             placer = live.CameraPlacer(peer.node, rig.e_T_c, args.timeout)
         else:

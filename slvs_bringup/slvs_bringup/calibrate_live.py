@@ -107,7 +107,13 @@ def _wait_subscribed(pub, timeout, topic):
 
 
 class _SettledCamera:
-    """Waits until sim/camera_pose moved away from a pose and holds still."""
+    """Waits until sim/camera_pose moved away from a pose and holds still.
+
+    Moved: away from the pose before the move (and, with `expected`, within 5 mm / 0.02
+    rad of it: a world with robot errors puts the camera near, not at, b_T_e e_T_c);
+    still: two consecutive poses within 0.1 mm / 1 mrad (the repeatability of such a
+    world moves it by micrometres from one flange pose message to the next).
+    """
 
     def __init__(self, node):
         self.tracker = PoseTracker(node, 'sim/camera_pose')
@@ -115,7 +121,7 @@ class _SettledCamera:
     def current(self, timeout):
         return self.tracker.wait_for(after=self.tracker.clock(), timeout=timeout)
 
-    def wait_moved(self, before, timeout):
+    def wait_moved(self, before, timeout, expected=None):
         end = time.monotonic() + timeout
         last = None
         while time.monotonic() < end:
@@ -123,8 +129,9 @@ class _SettledCamera:
                                       timeout=max(end - time.monotonic(), 1e-3))
             if T is None:
                 break
-            moved = before is None or not pose_close(T, before, 1e-9, 1e-9)
-            if moved and last is not None and pose_close(T, last, 1e-9, 1e-9):
+            moved = (before is None or not pose_close(T, before, 1e-9, 1e-9)) and (
+                expected is None or pose_close(T, expected, 5e-3, 2e-2))
+            if moved and last is not None and pose_close(T, last, 1e-4, 1e-3):
                 return T
             last = T if moved else None
         raise LiveCaptureError(f'the simulated camera did not follow the robot within '
@@ -142,9 +149,12 @@ class FlangePlacer:
     pose_topic : str
         Where the robot reports its flange pose: 'sim/flange_pose' (sim_egm_robot) or
         'robot/pose' (egm_bridge, what a real cell knows).
+    e_T_c : (4, 4), optional
+        The camera on the flange (the rig the simulator renders): the camera is taken to
+        have followed once it is near b_T_e e_T_c.
     """
 
-    def __init__(self, node, timeout=30.0, pose_topic='sim/flange_pose'):
+    def __init__(self, node, timeout=30.0, pose_topic='sim/flange_pose', e_T_c=None):
         from geometry_msgs.msg import PoseStamped
         self.node, self.timeout = node, float(timeout)
         self.pub = node.create_publisher(PoseStamped, 'sim/move_flange', 10)
@@ -152,6 +162,7 @@ class FlangePlacer:
         self.reported = self.flange if pose_topic == 'sim/flange_pose' \
             else PoseTracker(node, pose_topic)
         self.pose_topic = pose_topic
+        self.e_T_c = None if e_T_c is None else np.asarray(e_T_c, float)
         self.camera = _SettledCamera(node)
 
     def place(self, b_T_e):
@@ -167,7 +178,8 @@ class FlangePlacer:
             if self.flange.wait_close(b_T_e, sent, self.timeout) is None:
                 raise LiveCaptureError(f'the robot did not reach the view pose within '
                                        f'{self.timeout} s (sim/flange_pose)')
-            self.camera.wait_moved(before, self.timeout)
+            expected = None if self.e_T_c is None else np.asarray(b_T_e, float) @ self.e_T_c
+            self.camera.wait_moved(before, self.timeout, expected)
         T = self.reported.wait_for(after=self.reported.clock(), timeout=self.timeout)
         if T is None:
             raise LiveCaptureError(f'no flange pose on {self.pose_topic} within '

@@ -177,8 +177,13 @@ def test_live_rig_calibration_recovers_the_truth(tmp_path, capsys):
 
 
 @pytest.mark.process
-def test_live_hand_eye_capture_through_the_egm_robot_emulator(tmp_path, capsys):
-    """--robot sim_egm: MoveL on sim/move_flange, the camera follows sim/flange_pose."""
+@pytest.mark.parametrize('world', ['', 'realistic'])
+def test_live_hand_eye_capture_through_the_egm_robot_emulator(tmp_path, capsys, world):
+    """--robot sim_egm: MoveL on sim/move_flange, the camera follows sim/flange_pose.
+
+    In the realistic world the camera lands near the commanded pose (robot errors,
+    repeatability jitter); the capture records the pose the robot reports.
+    """
     rig = default_rig(4)
     rig_file = str(tmp_path / 'rig.yaml')
     save_rig(rig, rig_file)
@@ -192,7 +197,7 @@ def test_live_hand_eye_capture_through_the_egm_robot_emulator(tmp_path, capsys):
         'initial_pose_from': 'flange_pose', 'initial_flange_pose': start})
     sim = NodeProcess('slvs_sim', 'sim_camera', params={
         'rig_file': rig_file, 'scene': 'board', 'noise': True, 'seed': 1,
-        'motion_source': 'flange_pose'})
+        'motion_source': 'flange_pose', 'world': world})
     drv = NodeProcess('slvs_phase', 'trigger_driver', params={
         'timing.frame_timeout': 30.0, 'timing.max_retries': 1})
     out = str(tmp_path / 'he')
