@@ -280,11 +280,21 @@ class DecoderFrames(Target):
         def flood(rng, k):
             return [ff.frame(sid(rng), 0) for _ in range(20)]
 
+        def kind_direction(rng, k):
+            # calibration kind, row / flat / unknown directions, flat levels out of range:
+            # the decoder ignores what is not a column fringe set, and never crashes
+            out = ff.sequence(sid(rng))
+            for m in out:
+                m.kind = [1, 2, 255, 0][k % 4]
+                m.pattern.direction = int(rng.integers(0, 256)) if k % 3 else 1
+                m.pattern.level = BAD_FLOATS[k % len(BAD_FLOATS)] if k % 2 else 2.0
+            return out
+
         return {'wrong_encoding': wrong_encoding, 'data_length': data_length, 'sizes': sizes,
                 'huge_count': huge_count, 'index_ge_count': index_ge_count,
                 'bad_periods': bad_periods, 'stamps': stamps, 'duplicates': duplicates,
                 'out_of_order': out_of_order, 'missing': missing, 'mixed_sizes': mixed_sizes,
-                'random_bytes': random_bytes, 'flood': flood}
+                'random_bytes': random_bytes, 'flood': flood, 'kind_direction': kind_direction}
 
     def send(self, item):
         self.pub.publish(item)
