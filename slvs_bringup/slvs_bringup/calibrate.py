@@ -33,9 +33,9 @@ the controller shows while the TCP touches the tip). `simulate` writes such a fo
 touch file from the simulator (the board rendered with the rig's optics and noise; the
 touches with the world's robot errors), so the whole workflow runs without a cell. A
 line is printed per view, then the coverage message and the report paths.
-Live capture needs the trigger_driver's sim backend for now (its window and LightCrafter
-projectors draw column fringe sets only): on a real cell capture with another tool into a
-capture folder and calibrate offline.
+Live capture needs a projector the trigger_driver draws on: the sim backend, or genicam
+with the window or LightCrafter (video port) projector; a recording or `projector: none`
+refuses it.
 Exit code 0 on success, 2 on bad input or a degenerate set (the message says what to add),
 1 when the graph did not do what a live capture asked, 130 on Ctrl-C.
 """

@@ -28,6 +28,27 @@ def test_window_shows_each_pattern_pixel_exact(window):
         np.testing.assert_array_equal(window.shown_image(), PSET.image(p, np.uint8))
 
 
+def test_window_shows_calibration_views_and_a_changed_set(window):
+    from slvs_phase.patterns import calibration_sequence
+    window.open(PSET)
+    cal = calibration_sequence(steps=3, fringes=4, width=PSET.width, height=PSET.height)
+    window.use(cal)
+    seen = set()
+    for f in cal.patterns():           # white, black, column and row fringes
+        window.show(f)
+        np.testing.assert_array_equal(window.shown_image(), cal.image(f, np.uint8))
+        seen.add(f.direction)
+    assert seen == {'flat', 'columns', 'rows'}
+    other = dual_frequency(steps=3, fringes=4, width=PSET.width, height=PSET.height)
+    window.use(other)                  # pattern.* changed at run time: no stale frames
+    for p in other.patterns():
+        window.show(p)
+        np.testing.assert_array_equal(window.shown_image(), other.image(p, np.uint8))
+    with pytest.raises(DeviceError, match='the sequence is 48 x 40 px but the projector '
+                                          'window is 96 x 40 px'):
+        window.use(dual_frequency(steps=3, fringes=4, width=48, height=40))
+
+
 @pytest.mark.parametrize('kwargs, match', [
     ({'display': 3, 'fullscreen': False}, 'display 3 does not exist: SDL sees 1 display'),
     ({'display': 0, 'fullscreen': True}, r'is 1024 x 768 px but the patterns are 96 x 40 px'),

@@ -257,7 +257,8 @@ def test_unknown_capture_kind_and_files_backend_refuse_calibration(graph_factory
     fut.add_done_callback(lambda _: done.set())
     assert done.wait(30)
     assert not fut.result().success
-    assert 'calibration captures need the sim backend' in fut.result().message
+    assert 'calibration captures need a projector the driver draws on' in \
+        fut.result().message and 'a recording replays its own frames' in fut.result().message
 
 
 @pytest.mark.parametrize('behaviour, params, match', [

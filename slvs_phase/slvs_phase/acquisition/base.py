@@ -87,9 +87,18 @@ class Projector(abc.ABC):
     def begin(self, sequence_id, count):
         """A sequence of `count` frames with id `sequence_id` starts. Default: nothing."""
 
+    def use(self, pattern_set):
+        """Show the patterns of `pattern_set` from now on (called before every sequence).
+
+        The set given to `open`, a changed one (pattern.* parameters changed at run time)
+        or a calibration view (`slvs_phase.patterns.CalibrationSequence`: flat frames,
+        column and row sets). Default: nothing (a projector that draws from the pattern
+        itself). Raises DeviceError when the device cannot show it.
+        """
+
     @abc.abstractmethod
     def show(self, pattern):
-        """Display one `slvs_phase.patterns.Pattern` of the set given to `open`."""
+        """Display one pattern of the set given to `use` (or `open`)."""
 
     def close(self):
         """Release the device; safe to call twice or without `open`."""

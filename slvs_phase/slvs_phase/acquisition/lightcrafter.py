@@ -177,6 +177,9 @@ class LightCrafterProjector(Projector):
             self.lcr.close()
             raise
 
+    def use(self, pattern_set):
+        self.window.use(pattern_set)
+
     def show(self, pattern):
         self.window.show(pattern)
 

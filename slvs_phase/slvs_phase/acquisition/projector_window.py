@@ -91,13 +91,28 @@ class WindowProjector(Projector):
         self.pattern_set = pattern_set
         self._frames = {}
 
+    def use(self, pattern_set):
+        """Draw the frames of `pattern_set` from now on (same size as the opened set)."""
+        if pattern_set is self.pattern_set:
+            return
+        if self._surface is None:
+            raise DeviceError('the projector window is not open')
+        size = (int(pattern_set.width), int(pattern_set.height))
+        if size != (int(self.pattern_set.width), int(self.pattern_set.height)):
+            raise DeviceError(f'the sequence is {size[0]} x {size[1]} px but the projector '
+                              f'window is {self.pattern_set.width} x '
+                              f'{self.pattern_set.height} px')
+        self.pattern_set = pattern_set
+        self._frames = {}
+
     def _rgb(self, pattern):
-        # a (width, height, 3) array in pygame's column-major surface layout
+        # a (width, height, 3) array in pygame's column-major surface layout; the whole
+        # image, not one row: row fringes and flat frames vary along the columns too
         frame = self._frames.get(pattern.index)
         if frame is None:
-            row = self.pattern_set.image(pattern, np.uint8)[0]
+            image = self.pattern_set.image(pattern, np.uint8)
             frame = np.ascontiguousarray(np.broadcast_to(
-                row[:, None, None], (self.pattern_set.width, self.pattern_set.height, 3)))
+                image.T[:, :, None], (self.pattern_set.width, self.pattern_set.height, 3)))
             self._frames[pattern.index] = frame
         return frame
 

@@ -242,6 +242,12 @@ class CaptureWorker:
                                     'pattern set; it cannot capture another sequence')
             pattern_set = sequence
         projector, source = self._backends
+        try:
+            projector.use(pattern_set)
+        except AcquisitionError as exc:
+            self.aborted += 1
+            return self._failed(AbortReason.DEVICE, f'the projector cannot show the '
+                                f'sequence: {exc}')
         plan = (None,) if self.exposure is None or sequence is not None \
             else tuple(self.exposure.plan())
         deadline = timeout_s if timeout_s > 0 else (settings.sequence_timeout_s or None)

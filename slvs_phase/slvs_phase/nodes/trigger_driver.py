@@ -14,8 +14,9 @@ Interfaces (relative to the node's namespace, /slvs by default):
   (slvs_phase.patterns.CalibrationSequence of the calibration.* parameters: white, black,
   a column set, a row set), published with FringeFrame.kind KIND_CALIBRATION and every
   frame's FringePattern.direction (the phase_decoder ignores it); one sequence, the
-  exposure left as it is. Calibration captures need the sim backend for now (the window
-  and LightCrafter projectors draw column sets only).
+  exposure left as it is. Calibration captures need a projector the driver draws on (sim,
+  or genicam with the window or LightCrafter projector); a recording (files) or
+  `projector: none` refuses them.
 - 'fringe/frames' (slvs_msgs/FringeFrame, out).
 - 'trigger_driver/diagnostics' (diagnostic_msgs/DiagnosticArray): after every sequence,
   OK or ERROR with the abort message, counts of published / aborted sequences and retries.
@@ -546,12 +547,14 @@ class TriggerDriver(Node):
         kind = int(request.kind)
         sequence = None
         if kind == Capture.Request.KIND_CALIBRATION:
-            if self._backend != 'sim':
+            if self._backend == 'files' or (self._backend == 'genicam' and
+                                            p['projector'] == 'none'):
                 response.success = False
-                response.message = (f'calibration captures need the sim backend for now, not '
-                                    f'{self._backend}: the window and LightCrafter projectors '
-                                    f'draw column fringe sets only (capture on disk and run '
-                                    f'calibrate rig --capture)')
+                why = ('a recording replays its own frames' if self._backend == 'files' else
+                       'projector none: the driver does not draw the patterns')
+                response.message = (f'calibration captures need a projector the driver draws '
+                                    f'on (sim, or genicam with projector window or '
+                                    f'lightcrafter): {why}')
                 self.get_logger().warning(f'capture refused: {response.message}')
                 return response
             sequence = self._calibration_sequence(p)
