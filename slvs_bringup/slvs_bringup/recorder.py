@@ -282,6 +282,19 @@ class BagRecorder:
                 f'{topic}: subscription re-made for its publishers '
                 f'({want.reliability.name.lower()}, {want.durability.name.lower()})')
 
+    def settled(self, topic):
+        """True once `topic` (full name) is subscribed with the QoS its publishers need.
+
+        Until then a subscription may still be re-made (a recorder that starts before it
+        has discovered the publishers); a test that compares what the bag holds with what
+        a probe saw waits for this first.
+        """
+        from slvs_bringup import graph
+        if topic not in self._subs or not self.node.get_publishers_info_by_topic(topic):
+            return False
+        want = graph.qos_for_topic(self.node, topic, depth=self._DEPTH)
+        return (want.reliability, want.durability) == self._subs[topic][2]
+
     def _note_qos(self, topic, infos):
         """Make the topic's connection (with the offered QoS) or add new publishers' QoS."""
         profiles = [offered_qos(i) for i in infos]

@@ -61,6 +61,10 @@ def test_one_path_point_converges(twist_run, tmp_path):
     try:
         wait_until(lambda: len(rec_node.counts) == len(RECORDED), 20.0)
         wait_until(lambda: status.sub.get_publisher_count() > 0, 20.0)
+        # the recorder re-makes a subscription whose QoS its publishers refuse; the goal
+        # must not run while it does (the bag then misses or reorders statuses)
+        wait_until(lambda: rec_node.settled('/slvs/servo/status'), 20.0,
+                   what='the recorder matching the servo status publisher')
         rec = twist_run.optimizer(store, out=lambda *a, **k: None).run_point(0)
         assert rec['converged'], rec['message']     # first: a failed point says why
         # the goal's last status, then stop recording

@@ -193,9 +193,12 @@ class Composed:
         self.cond = threading.Condition()
         self.footprints = 0
         self.decoder = CountingDecoder(context=self.context)
+        # the fallback's full map is sent off the critical path: under load it can take
+        # longer than the default 0.5 s wait (seen in a suite), which the test does not time
         self.extractor = FeatureExtractor(
             context=self.context,
-            parameter_overrides=[Parameter('calibration_file', value=path)])
+            parameter_overrides=[Parameter('calibration_file', value=path),
+                                 Parameter('roi_fallback_wait', value=5.0)])
         self.peer = rclpy.create_node('roi_test_peer', namespace='slvs', context=self.context)
         self.features, self.maps, self.rois = [], [], []
 
