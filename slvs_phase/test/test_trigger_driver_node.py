@@ -103,8 +103,8 @@ class Graph:
                 f'{len(self.frames)} of {n} frames'
             return list(self.frames)
 
-    def capture(self, timeout=0.0, wait=30):
-        fut = self.client.call_async(Capture.Request(timeout=timeout))
+    def capture(self, timeout=0.0, wait=30, kind=Capture.Request.KIND_FRINGE):
+        fut = self.client.call_async(Capture.Request(timeout=timeout, kind=kind))
         done = threading.Event()
         fut.add_done_callback(lambda _: done.set())
         assert done.wait(wait), 'no capture response'
@@ -188,11 +188,7 @@ def test_calibration_capture_projects_both_directions_and_flat_frames(graph_fact
     g = graph_factory(CALIBRATION)
     wait_subscribed(g)
     g.camera.image = calibration_image
-    fut = g.client.call_async(Capture.Request(kind=Capture.Request.KIND_CALIBRATION))
-    done = threading.Event()
-    fut.add_done_callback(lambda _: done.set())
-    assert done.wait(30)
-    r = fut.result()
+    r = g.capture(kind=Capture.Request.KIND_CALIBRATION)
     assert r.success, r.message
     assert r.frames == CSEQ.count == 14
     frames = g.wait_frames(CSEQ.count)
@@ -228,11 +224,7 @@ def test_calibration_capture_is_one_sequence_under_hdr(graph_factory):
     g = graph_factory(dict(CALIBRATION, **{'exposure.hdr_exposures': 2}))
     wait_subscribed(g)
     g.camera.image = calibration_image
-    fut = g.client.call_async(Capture.Request(kind=Capture.Request.KIND_CALIBRATION))
-    done = threading.Event()
-    fut.add_done_callback(lambda _: done.set())
-    assert done.wait(30)
-    r = fut.result()
+    r = g.capture(kind=Capture.Request.KIND_CALIBRATION)
     assert r.success and r.frames == CSEQ.count, r.message
     frames = g.wait_frames(CSEQ.count)
     assert {(f.sequence_id, f.exposure_count) for f in frames} == {(r.sequence_id, 1)}
