@@ -252,7 +252,10 @@ class Supervisor:
         except ExternalShutdownException:
             pass
         except Exception as exc:  # a node raised out of a callback: that node is dead
-            self._spin_error = exc
+            # rclpy 7.1's Executor.shutdown destroys its guard condition without waiting for
+            # running callbacks, which then raise InvalidHandle here: not a node's failure
+            if not (self._stopping and type(exc).__name__ == 'InvalidHandle'):
+                self._spin_error = exc
 
     # -- watch ---------------------------------------------------------------------------
     def poll(self):

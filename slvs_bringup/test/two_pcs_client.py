@@ -14,6 +14,7 @@ import time
 import rclpy
 from rclpy.action import ActionClient
 from rclpy.executors import MultiThreadedExecutor
+from slvs_bringup.rosutil import spin_until_shutdown
 
 
 def main():
@@ -28,7 +29,7 @@ def main():
     node = rclpy.create_node('two_pcs_client', namespace='slvs', context=context)
     ex = MultiThreadedExecutor(context=context)
     ex.add_node(node)
-    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner = threading.Thread(target=spin_until_shutdown, args=(ex, context), daemon=True)
     spinner.start()
     twists, maps = [], []
 
@@ -101,7 +102,7 @@ def main():
     out['twists'] = twists
     out['maps'] = maps
     print(json.dumps(out), flush=True)
-    ex.shutdown()
+    ex.shutdown(timeout_sec=2.0)
     spinner.join(10.0)
     node.destroy_node()
     rclpy.try_shutdown(context=context)

@@ -25,6 +25,7 @@ rclpy = pytest.importorskip('rclpy')
 testing = pytest.importorskip('slvs_bringup.testing')
 sim = pytest.importorskip('slvs_sim.render')
 from slvs_sim.scene import PipeScene  # noqa: E402
+from slvs_bringup.rosutil import spin_until_shutdown  # noqa: E402
 
 RIG = default_rig(4)
 FRAME = 'camera_optical_frame'
@@ -76,7 +77,8 @@ class Graph:
         self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.peer)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread = threading.Thread(target=spin_until_shutdown,
+                                       args=(self.executor, self.context), daemon=True)
         self.thread.start()
 
     def wait(self, pred, timeout, what):
@@ -99,11 +101,11 @@ class Graph:
         return self.features_of(sec)
 
     def close(self):
-        self.executor.shutdown()
+        self.executor.shutdown(timeout_sec=2.0)
+        self.thread.join(10)
         self.node.destroy_node()
         self.peer.destroy_node()
         self.context.try_shutdown()
-        self.thread.join(10)
 
 
 @pytest.fixture

@@ -10,6 +10,7 @@ import threading
 import numpy as np
 import pytest
 
+from slvs_bringup.rosutil import spin_until_shutdown
 from slvs_phase import patterns as P
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.cylinder import axis_from_pose, render_phase_map
@@ -144,15 +145,16 @@ class Composed:
         self.published = []
         pub = self.decoder._map_pub.publish
         self.decoder._map_pub.publish = lambda m: (self.published.append(m), pub(m))
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread = threading.Thread(target=spin_until_shutdown,
+                                       args=(self.executor, self.context), daemon=True)
         self.thread.start()
 
     def close(self):
-        self.executor.shutdown()
+        self.executor.shutdown(timeout_sec=2.0)
+        self.thread.join(10)
         for n in (self.decoder, self.extractor):
             n.destroy_node()
         self.context.try_shutdown()
-        self.thread.join(10)
 
 
 @pytest.fixture

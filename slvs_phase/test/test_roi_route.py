@@ -14,6 +14,7 @@ import threading
 import numpy as np
 import pytest
 
+from slvs_bringup.rosutil import spin_until_shutdown
 from slvs_phase import patterns as P
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.cylinder import render_phase_map
@@ -217,7 +218,8 @@ class Composed:
         self.executor = MultiThreadedExecutor(num_threads=3, context=self.context)
         for n in (self.decoder, self.extractor, self.peer):
             self.executor.add_node(n)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread = threading.Thread(target=spin_until_shutdown,
+                                       args=(self.executor, self.context), daemon=True)
         self.thread.start()
 
     def until(self, pred, timeout, what):
@@ -245,11 +247,11 @@ class Composed:
         return None
 
     def close(self):
-        self.executor.shutdown()
+        self.executor.shutdown(timeout_sec=2.0)
+        self.thread.join(10)
         for n in (self.decoder, self.extractor, self.peer):
             n.destroy_node()
         self.context.try_shutdown()
-        self.thread.join(10)
 
 
 def _s(f):
@@ -360,7 +362,7 @@ def test_extractor_over_the_middleware_takes_the_crop_and_asks_for_the_full_map(
     ex = MultiThreadedExecutor(num_threads=2, context=context)
     ex.add_node(node)
     ex.add_node(peer)
-    th = threading.Thread(target=ex.spin, daemon=True)
+    th = threading.Thread(target=spin_until_shutdown, args=(ex, context), daemon=True)
     th.start()
 
     def until(pred, what, timeout=60):
@@ -405,8 +407,8 @@ def test_extractor_over_the_middleware_takes_the_crop_and_asks_for_the_full_map(
         f = next(f for f in feats if f.header.stamp.sec == 13)
         assert not f.valid and 'no full map came' in f.reason
     finally:
-        ex.shutdown()
+        ex.shutdown(timeout_sec=2.0)
+        th.join(10)
         node.destroy_node()
         peer.destroy_node()
         context.try_shutdown()
-        th.join(10)
