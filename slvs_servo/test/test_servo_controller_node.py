@@ -194,6 +194,21 @@ def _send(peer, goal, feedback=None, timeout=20.0, client=None):
     return client, handle
 
 
+def _stream_until_moving(rig, timeout=10.0):
+    """Publish feature sets, as a streaming camera does, until the rig gets a non-zero twist.
+
+    A continuous-mode goal iterates on sets newer than its start; the goal's acceptance
+    reaches the client before the node's execute callback starts it, so a few sets sent
+    right after the acceptance may all come before the goal (a loaded machine).
+    """
+    def moved():
+        if any(np.any(t) for t in rig.twists):
+            return True
+        rig.publish()
+        return False
+    wait_until(moved, timeout, interval=0.05, what='a non-zero twist')
+
+
 @pytest.mark.process
 def test_step_mode_converges_through_capture(peer):
     rig = FakeRig(peer, S_0)
@@ -354,9 +369,7 @@ def test_ctrl_c_during_a_goal_exits_cleanly(peer):
     params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
     with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
         _, handle = _send(peer, _goal())
-        for _ in range(3):
-            rig.publish()
-        wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0, what='a non-zero twist')
+        _stream_until_moving(rig)
         # the execute callback blocks a pool thread: shutdown must release it
         assert node.stop() == 0
 
@@ -435,9 +448,7 @@ def test_continuous_mode_holds_still_on_one_future_stamp_then_serves_the_next_go
         # a valid stream moves again
         rig.mutate = None
         client, handle = _send(peer, _goal(), timeout=60.0, client=client)
-        for _ in range(3):
-            rig.publish()
-        wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0, what='a non-zero twist')
+        _stream_until_moving(rig)
         peer.wait_future(handle.cancel_goal_async(), 10.0, 'the cancel response')
         assert node.stop() == 0
 
