@@ -233,7 +233,8 @@ def test_step_mode_converges_through_capture(peer):
         # + 1: the teach-free first capture; a capture whose set came after capture_timeout
         # is asked again without an iteration (seen after the other servo modules: 13 for
         # 11, not understood yet; issue 17)
-        assert result.iterations + 1 <= rig.captures <= result.iterations + 3
+        assert result.iterations + 1 <= rig.captures <= result.iterations + 3, (
+            rig.captures, result.iterations, node.output()[-4000:])
         s = rig.features()
         assert np.max(np.abs(s[:3] - S_STAR[:3])) < 2e-4
         np.testing.assert_allclose(result.final_error, np.asarray(
