@@ -14,6 +14,7 @@ import threading
 import numpy as np
 import pytest
 
+from slvs_bringup.rosutil import spin_until_shutdown
 from slvs_phase.calibration import default_rig, save_rig
 from slvs_phase.decode import decode
 from slvs_phase.extraction import extract
@@ -25,7 +26,6 @@ rclpy = pytest.importorskip('rclpy')
 testing = pytest.importorskip('slvs_bringup.testing')
 sim = pytest.importorskip('slvs_sim.render')
 from slvs_sim.scene import PipeScene  # noqa: E402
-from slvs_bringup.rosutil import spin_until_shutdown  # noqa: E402
 
 RIG = default_rig(4)
 FRAME = 'camera_optical_frame'
