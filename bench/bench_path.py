@@ -1,6 +1,7 @@
 """Cycle time of one path point (MoveL + servo to convergence + store), variant (b).
 
-    python bench/bench_path.py [--points 3] [--binning 2] [--composed] [--set NODE.PARAM=V]
+    python bench/bench_path.py [--points 3] [--binning 2] [--composed] [--world ideal]
+                               [--set NODE.PARAM=V] [--trace]
 
 Runs the simulated cell through EGM (slvs_bringup.simrun), every node in its own process,
 and reports per point: the cycle time (PathOptimizer record: move, servo, store), the
@@ -55,6 +56,9 @@ def main():
                     help='override a node parameter (YAML value), e.g. servo_controller.gain=5')
     ap.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     ap.add_argument('--trace', action='store_true', help='print the error of every iteration')
+    ap.add_argument('--world', choices=('ideal', 'realistic'), default='ideal',
+                    help="simulated world (slvs_sim/config/world_*.yaml); the demo's is "
+                         'realistic')
     ns = ap.parse_args()
     import yaml
     overrides = {}
@@ -75,7 +79,8 @@ def main():
 
     run_dir = tempfile.mkdtemp(prefix='slvs-bench-path-')
     sim = SimRun(ns.variant, run_dir, ns.points, ns.seed, camera_binning=ns.binning,
-                 composed=ns.composed, overrides=overrides or None, log=lambda *a, **k: None)
+                 composed=ns.composed, overrides=overrides or None, log=lambda *a, **k: None,
+                 world=ns.world)
     # compute baseline: decode + extract of one rendered sequence of this size, in-process
     rig = sim.scenario.rig_nominal
     ps = default_pattern_set()
@@ -115,9 +120,10 @@ def main():
     fixed = servo['step_time'] + servo['settle_time']
     at60 = 20 / 60 + compute
     w, h = rig.camera.width, rig.camera.height
-    print(f'{w} x {h}, {"composed" if ns.composed else "separate processes"}; baselines: '
-          f'capture -> features {capture:.2f} s (sim), decode + extract {1e3 * compute:.0f} '
-          f'ms, servo step + settle {fixed:.2f} s, 60 fps capture + compute {at60:.2f} s')
+    mode = 'composed' if ns.composed else 'separate processes'
+    print(f'world {ns.world}, {w} x {h}, {mode}; baselines: capture -> features '
+          f'{capture:.2f} s (sim), decode + extract {1e3 * compute:.0f} ms, servo step + '
+          f'settle {fixed:.2f} s, 60 fps capture + compute {at60:.2f} s')
     print('captures: measured in the run (servo/status \'capturing\' to the next move or '
           'end); at 60 fps: cycle - their sum + their count x (20 / 60 s + decode + extract)')
     print(f'{"point":>6} {"conv":>5} {"iter":>5} {"cycle s":>8} {"move":>6} {"servo":>6} '

@@ -176,6 +176,21 @@ class RosPeer(GraphPeer):
         return wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,
                           what=f'{count} publisher(s) on {topic}')
 
+    @staticmethod
+    def publish_until(publisher, msg, done, timeout=10.0, interval=0.05, what=None):
+        """Publish `msg` every `interval` s until `done()` is truthy (returned), bounded.
+
+        A publisher that counts a matched subscription does not mean that the subscription
+        has matched the publisher: a volatile subscription loses what is sent before
+        (discovery is per side). For a message whose repetition changes nothing (a pose, a
+        refused command) sending it again until its effect shows is the event to wait for.
+        """
+        def sent_and_done():
+            publisher.publish(msg)
+            return done()
+        return wait_until(sent_and_done, timeout, interval=interval,
+                          what=what or f'the effect of a message on {publisher.topic_name}')
+
     def call(self, client, request, timeout=10.0):
         """Call a service and wait for the response (raises WaitTimeout)."""
         if not client.wait_for_service(timeout_sec=timeout):

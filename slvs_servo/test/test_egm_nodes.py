@@ -85,7 +85,14 @@ def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
         xi = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])   # 10 mm/s along x, 3 deg/s about z
         twist = Twist()
         twist.linear.x, twist.angular.z = xi[0], xi[5]
-        t_end = time.monotonic() + 0.5
+        # the bridge's subscription may match the peer's publisher after the publisher
+        # matched it (Twists sent before are lost, RosPeer.publish_until): stream until the
+        # flange moves, then 0.4 s more; tau = the 0.4 s + the time to see the first move
+        # (0.02-0.1 s) + the stale-command stop (0.1 s)
+        peer.publish_until(pub, twist, lambda: flange.messages and not np.allclose(
+            _matrix(flange.messages[-1].pose), start, atol=1e-6), interval=0.02,
+            what='the flange moving under the Twists')
+        t_end = time.monotonic() + 0.4
         while time.monotonic() < t_end:
             pub.publish(twist)
             time.sleep(0.02)
@@ -105,7 +112,7 @@ def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
         c0_T_c1 = np.linalg.inv(start @ e_T_c) @ _matrix(last.pose) @ e_T_c
         log = _se3_log(c0_T_c1)
         tau = float(log @ xi / (xi @ xi))
-        assert 0.3 < tau < 0.75             # 0.5 s sent + 0.1 s timeout, less load stalls
+        assert 0.3 < tau < 0.75, tau       # 0.4 s + the first move seen + the stop
         expected = expm(np.array([[0, -xi[5], 0, xi[0]], [xi[5], 0, 0, 0], [0, 0, 0, 0],
                                   [0, 0, 0, 0]]) * tau)
         np.testing.assert_allclose(c0_T_c1[:3, 3], expected[:3, 3], atol=1e-4)   # 0.1 mm
@@ -148,7 +155,8 @@ def test_bridge_rejects_bad_limits_at_runtime_and_ignores_bad_twists():
         peer.wait_for_subscribers(pub)
         twist = Twist()
         twist.linear.x = math.nan
-        pub.publish(twist)
+        peer.publish_until(pub, twist, lambda: 'cmd_vel ignored' in bridge.output(),
+                           what='the bridge refusing a NaN Twist')
         probe = TopicProbe(EgmStatus, 'robot/egm_status', peer=peer)
         probe.wait_count(2, timeout=10.0)
         assert bridge.alive()

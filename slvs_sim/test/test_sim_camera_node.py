@@ -108,7 +108,11 @@ def test_twist_moves_the_camera_for_the_command_timeout(small_rig_file):
         start = len(poses.messages)
         nan_cmd = Twist()
         nan_cmd.linear.x = float('nan')
-        pub.publish(nan_cmd)                    # refused with a warning
+        # the node's subscription may match this publisher after the publisher matched it
+        # (what is sent before is lost to it): NaN Twists (refused with a warning, never
+        # moving) until the node says it ignored one, then the one real Twist
+        peer.publish_until(pub, nan_cmd, lambda: 'cmd_vel ignored' in node.output(),
+                           what='sim_camera refusing a NaN Twist')
         pub.publish(cmd)
         expect = integrate_twist(T0, xi, 0.1)
 
@@ -132,9 +136,9 @@ def test_twist_moves_the_camera_for_the_command_timeout(small_rig_file):
         pose_to_msg(target, place.pose)
         setp = peer.node.create_publisher(PoseStamped, 'sim/set_camera_pose', 10)
         peer.wait_for_subscribers(setp)
-        setp.publish(place)
-        poses.wait_for(lambda m: np.allclose(pose_of(m), target, atol=1e-9), timeout=10.0,
-                       what='the placed pose')
+        peer.publish_until(setp, place, lambda: any(
+            np.allclose(pose_of(m), target, atol=1e-9) for m in poses.messages[-5:]),
+            what='the placed pose')
         assert node.stop() == 0
 
 
@@ -149,9 +153,9 @@ def test_flange_pose_drives_the_camera(small_rig_file):
         w_T_e = gt.world_camera_pose(np.eye(4), pose_from_features(S0, 0.5))
         msg = PoseStamped()
         pose_to_msg(w_T_e, msg.pose)
-        pub.publish(msg)
-        poses.wait_for(lambda m: np.allclose(pose_of(m), w_T_e @ rig.e_T_c, atol=1e-9),
-                       timeout=10.0, what='camera = flange e_T_c')
+        peer.publish_until(pub, msg, lambda: any(
+            np.allclose(pose_of(m), w_T_e @ rig.e_T_c, atol=1e-9) for m in poses.messages[-5:]),
+            what='camera = flange e_T_c')
         assert node.stop() == 0
 
 

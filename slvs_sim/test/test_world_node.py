@@ -45,14 +45,15 @@ def test_sim_camera_renders_the_world_from_the_reached_flange(tmp_path):
         msg = PoseStamped()
         msg.header.frame_id = 'world'
         pose_to_msg(w_T_e, msg.pose)
-        flange.publish(msg)
         expect = robot.reached(w_T_e) @ rig.e_T_c          # the mean reached camera pose
 
         def close(m):
             T = pose_from_msg(m.pose, 'test')
             return np.linalg.norm(T[:3, 3] - expect[:3, 3]) < 2e-5
 
-        got = poses.wait_for(timeout=20.0, predicate=close)
+        # the same flange pose again until the camera is there (RosPeer.publish_until)
+        got = peer.publish_until(flange, msg, lambda: next(
+            (m for m in poses.messages[-5:] if close(m)), None), timeout=20.0)
         w_T_c = pose_from_msg(got.pose, 'test')
         # the camera is off the commanded pose by the absolute error (~0.4 mm), not by more
         # than the repeatability around the reached one
@@ -68,8 +69,8 @@ def test_sim_camera_renders_the_world_from_the_reached_flange(tmp_path):
         fp.group, fp.period_px, fp.steps, fp.step = p.group, p.period_px, p.steps, p.step
         fp.phase_shift, fp.width_px, fp.height_px = p.phase_shift, ps.width, ps.height
         peer.wait_for_subscribers(pub, timeout=20.0)
-        pub.publish(req)
-        m = images.wait_for(timeout=60.0)
+        m = peer.publish_until(pub, req, lambda: images.messages[0] if images.messages
+                               else None, timeout=60.0, interval=1.0)
         img = image_to_array(m.height, m.width, m.encoding, m.is_bigendian, m.step, m.data)
         ref = Renderer(rig, world.apply_to_scene(PipeScene()), ps, noise=None,
                        radiometry=world.radiometry, optics=world.optics)
