@@ -168,9 +168,59 @@ class RosPeer(GraphPeer):
         super().__init__(name, namespace, threads)
 
     def wait_for_subscribers(self, publisher, count=1, timeout=10.0):
-        """Wait until `publisher` has at least `count` matched subscriptions."""
-        return wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
-                          what=f'{count} subscriber(s) on {publisher.topic_name}')
+        """Wait until `publisher` has `count` matched subscriptions that have matched it too.
+
+        The publisher's count says that this side discovered the subscriptions; each
+        subscribing node may discover the publisher later, and a volatile subscription
+        loses what is sent before. So every subscribing node that offers parameter services
+        is then synchronised with (`sync_with`).
+        """
+        wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
+                   what=f'{count} subscriber(s) on {publisher.topic_name}')
+        me = (self.node.get_name(), self.node.get_namespace())
+        for info in self.node.get_subscriptions_info_by_topic(publisher.topic_name):
+            if (info.node_name, info.node_namespace) != me:
+                self.sync_with(info.node_name, info.node_namespace, timeout)
+        return True
+
+    def sync_with(self, node_name, node_namespace='/slvs', timeout=10.0):
+        """Return once node `node_namespace/node_name` has discovered this peer's endpoints.
+
+        Discovery is per side and this side cannot see the other's: the node answering a
+        call of its `get_parameters` service from a client made now proves it (its request
+        reader matched the client's writer, which this participant announced after every
+        endpoint it has, on one reliable, ordered discovery stream). A node without
+        parameter services (another test peer) is not waited for. Raises WaitTimeout.
+        """
+        from rcl_interfaces.srv import GetParameters
+        fqn = node_namespace.rstrip('/') + '/' + node_name
+        service = fqn + '/get_parameters'
+        client = self.node.create_client(GetParameters, service)
+        try:
+            deadline = time.monotonic() + timeout
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    raise WaitTimeout(f'{fqn} did not answer {service} within {timeout} s')
+                if not client.wait_for_service(timeout_sec=min(left, 1.0)):
+                    if not self._offers(node_name, node_namespace, service):
+                        return False          # no parameter services: nothing to sync on
+                    continue
+                future = client.call_async(GetParameters.Request())
+                done = threading.Event()
+                future.add_done_callback(lambda _: done.set())
+                if done.wait(min(left, 1.0)):
+                    return True
+                client.remove_pending_request(future)   # lost: ask again
+        finally:
+            self.node.destroy_client(client)
+
+    def _offers(self, node_name, node_namespace, service):
+        try:
+            names = self.node.get_service_names_and_types_by_node(node_name, node_namespace)
+        except Exception:  # noqa: B902 - rclpy's NodeNameNonExistentError: not in the graph
+            return False
+        return any(name == service for name, _ in names)
 
     def wait_for_publishers(self, topic, count=1, timeout=10.0):
         return wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,

@@ -185,9 +185,12 @@ class _LockedActionClient(ActionClient):
 
 def _send(peer, goal, feedback=None, timeout=20.0, client=None):
     """Send `goal` (through `client`, or a new client); returns (client, accepted handle)."""
-    if client is None:
+    new = client is None
+    if new:
         client = _LockedActionClient(peer.node, ServoTo, 'servo/servo_to')
     assert client.wait_for_server(timeout_sec=timeout), 'servo/servo_to not available'
+    if new:   # the node has discovered the rig's publishers too (RosPeer.sync_with)
+        assert peer.sync_with('servo_controller', '/slvs', timeout), 'no parameter services'
     handle = peer.wait_future(client.send_goal_async(goal, feedback_callback=feedback),
                               timeout, 'goal acceptance')
     assert handle.accepted
