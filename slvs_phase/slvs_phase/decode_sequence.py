@@ -246,7 +246,12 @@ class SequenceAssembler:
             self._seq.state == 'active' else None
 
     def expire(self, timeout_s):
-        """Drop the sequence in progress if no frame came for `timeout_s` s (events list)."""
+        """Drop the sequence in progress if no frame came for `timeout_s` s (events list).
+
+        Idle time counts from when the last frame was done with, not from its arrival: a
+        slow `add` (a first decode loading its kernels, a starved process) is not a gap
+        in the stream, and the frames behind it may not have been queued yet.
+        """
         if self.in_progress is None or self._last_frame_time is None:
             return []
         idle = self._clock() - self._last_frame_time
@@ -261,6 +266,16 @@ class SequenceAssembler:
     def add(self, meta, image, error=None):
         """Hand over one frame; returns a list of SequenceEvent (possibly empty).
 
+        See `_add`; the idle time of `expire` restarts when this returns.
+        """
+        try:
+            return self._add(meta, image, error)
+        finally:
+            self._last_frame_time = self._clock()
+
+    def _add(self, meta, image, error=None):
+        """Hand over one frame; returns a list of SequenceEvent (possibly empty).
+
         Parameters
         ----------
         meta : FrameMeta
@@ -269,7 +284,6 @@ class SequenceAssembler:
             Why the image could not be read (the sequence is then dropped with it).
         """
         t0 = self._clock()
-        self._last_frame_time = t0
         events = []
         seq = self._seq
         sid = int(meta.sequence_id)
@@ -495,6 +509,8 @@ class CaptureAssembler:
                 out.append(self._drop(f'sequence {ev.sequence_id} of it was dropped'))
             else:
                 out.append(ev)
+        if events:
+            self._last_time = self._clock()     # idle from when the fusion was done
         return out
 
     def expire(self, timeout_s):

@@ -125,6 +125,24 @@ def test_unreadable_image_and_timeout():
     assert asm.expire(1.0) == []
 
 
+def test_a_slow_frame_is_not_a_gap():
+    """The idle time of expire() starts when add() returns, not when it was called."""
+    clock = [0.0]
+    asm = SequenceAssembler(clock=lambda: clock[0])
+    f = frames()
+    real_add = asm._add
+
+    def slow_add(*a):
+        clock[0] += 1.5              # e.g. the first decode of a size loading its kernels
+        return real_add(*a)
+    asm._add = slow_add
+    assert asm.add(meta(1, 0), f[0]) == []
+    assert asm.expire(1.0) == []     # 1.5 s inside add, 0 s since
+    clock[0] += 1.2
+    ev = asm.expire(1.0)
+    assert ev[0].kind == 'dropped' and 'no frame for 1.2 s after frame 0' in ev[0].reason
+
+
 class Counting:
     """Wraps a callable and counts its calls (to show that no work was done)."""
 

@@ -400,18 +400,21 @@ def test_bad_stamps_never_move_never_crash_and_later_goals_work(peer):
     params = dict(FAST, max_lost_features=2, capture_timeout=3.0)
     with TopicProbe(ServoStatus, 'servo/status', peer=peer) as status, \
             NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
+        captures = []
         for mutate in (_far_future, _nanosec_overflow, _negative_sec):
             rig.mutate = mutate
-            n = len(rig.twists)
+            n, c = len(rig.twists), rig.captures
             client, handle = _send(peer, _goal(), timeout=60.0, client=client)
             result = peer.wait_future(handle.get_result_async(), 30.0, 'the result').result
+            captures.append(rig.captures - c)
             assert not result.converged and 'no features within capture_timeout' in \
                 result.message, (mutate.__name__, result.message)
             assert all(not np.any(t) for t in rig.twists[n:]), mutate.__name__
             assert node.alive(), node.output()[-3000:]
         # the rejections were counted and logged once per burst, with the reason
         out = node.output()
-        assert 'in the future' in out and 'nanosec = 4294967295' in out and 'negative' in out
+        for text in ('in the future', 'nanosec = 4294967295', 'negative'):
+            assert text in out, (text, 'captures served per goal', captures, out[-6000:])
         status.wait_for(lambda m: m.rejected_features >= 6, 10.0)
         # the controller still serves goals
         rig.mutate = None
