@@ -177,10 +177,8 @@ class RosPeer(GraphPeer):
         """
         wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
                    what=f'{count} subscriber(s) on {publisher.topic_name}')
-        me = (self.node.get_name(), self.node.get_namespace())
-        for info in self.node.get_subscriptions_info_by_topic(publisher.topic_name):
-            if (info.node_name, info.node_namespace) != me:
-                self.sync_with(info.node_name, info.node_namespace, timeout)
+        self._sync_endpoints(self.node.get_subscriptions_info_by_topic(publisher.topic_name),
+                             timeout)
         return True
 
     def sync_with(self, node_name, node_namespace='/slvs', timeout=10.0):
@@ -188,8 +186,9 @@ class RosPeer(GraphPeer):
 
         Discovery is per side and this side cannot see the other's: the node answering a
         call of its `get_parameters` service from a client made now proves it (its request
-        reader matched the client's writer, which this participant announced after every
-        endpoint it has, on one reliable, ordered discovery stream). A node without
+        reader matched the client's request writer and its response writer the client's
+        response reader, which this participant announced after every publisher and
+        subscription it has, on its reliable, ordered discovery streams). A node without
         parameter services (another test peer) is not waited for. Raises WaitTimeout.
         """
         from rcl_interfaces.srv import GetParameters
@@ -223,8 +222,20 @@ class RosPeer(GraphPeer):
         return any(name == service for name, _ in names)
 
     def wait_for_publishers(self, topic, count=1, timeout=10.0):
-        return wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,
-                          what=f'{count} publisher(s) on {topic}')
+        """Wait until `topic` has `count` publishers whose nodes know this peer too.
+
+        Each publishing node is synchronised with (`sync_with`): a node's publisher sends
+        nothing to a subscription it has not discovered.
+        """
+        wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,
+                   what=f'{count} publisher(s) on {topic}')
+        self._sync_endpoints(self.node.get_publishers_info_by_topic(topic), timeout)
+        return True
+
+    def _sync_endpoints(self, infos, timeout):
+        me = (self.node.get_name(), self.node.get_namespace())
+        for node in {(i.node_name, i.node_namespace) for i in infos} - {me}:
+            self.sync_with(*node, timeout=timeout)
 
     @staticmethod
     def publish_until(publisher, msg, done, timeout=10.0, interval=0.05, what=None):
