@@ -47,7 +47,7 @@ class Graph:
     def __init__(self, tmp_path, **params):
         from rclpy.executors import MultiThreadedExecutor
         from rclpy.parameter import Parameter
-        from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Image
         from slvs_msgs.msg import ServoFeatures
         from slvs_phase.nodes.feature_extractor import FeatureExtractor
@@ -62,8 +62,9 @@ class Graph:
                                       context=self.context)
         self.map_pub = self.peer.create_publisher(
             Image, 'phase/map', QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
-        self.mod_pub = self.peer.create_publisher(Image, 'phase/modulation',
-                                                  qos_profile_sensor_data)
+        self.mod_pub = self.peer.create_publisher(
+            Image, 'phase/modulation',
+            QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
         self.cond = threading.Condition()
         self.features = []
 
@@ -170,7 +171,6 @@ def test_in_process_map_brings_its_modulation(graph):
 def test_node_process_pairs_the_modulation_across_processes(tmp_path):
     """feature_extractor started as `ros2 run` would: map and modulation from another process."""
     from sensor_msgs.msg import Image
-    from rclpy.qos import qos_profile_sensor_data
     from slvs_msgs.msg import ServoFeatures
     up, mod = decoded()
     edges, binary = extract(up, RIG, modulation=mod), extract(up, RIG)
@@ -182,8 +182,7 @@ def test_node_process_pairs_the_modulation_across_processes(tmp_path):
             testing.RosPeer() as peer:
         feats = testing.TopicProbe(ServoFeatures, 'features', peer=peer)
         pub = peer.node.create_publisher(Image, 'phase/map', 2)
-        mod_pub = peer.node.create_publisher(Image, 'phase/modulation',
-                                             qos_profile_sensor_data)
+        mod_pub = peer.node.create_publisher(Image, 'phase/modulation', 2)
         peer.wait_for_subscribers(pub, timeout=60.0)
         peer.wait_for_subscribers(mod_pub, timeout=60.0)
         got = None

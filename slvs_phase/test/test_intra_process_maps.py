@@ -238,3 +238,40 @@ def test_extractor_threads_parameter_is_validated(composed):
     bad = ex.set_parameters([Parameter('threads', value=-1)])[0]
     assert not bad.successful
     assert ex._params.threads == 0
+
+
+@pytest.mark.process
+def test_separate_extractor_keeps_the_sub_pixel_seam_when_a_user_takes_phase_map(tmp_path):
+    """Decoder and extractor as `ros2 run` starts them, and a user (a recorder) on phase/map.
+
+    The ROI-fed extractor also gets the full map and takes whichever comes first; the
+    decoder must then publish the full map's modulation too, or the seam falls back to the
+    row-quantised binary one (seen: a servo hunting +-0.2 mm around it until it aborted).
+    """
+    from sensor_msgs.msg import Image
+    from slvs_bringup.testing import NodeProcess, TopicProbe
+    rig = default_rig(4)
+    path = str(tmp_path / 'rig.yaml')
+    save_rig(rig, path)
+    ps = P.default_pattern_set()
+    with NodeProcess('slvs_phase', 'phase_decoder') as decoder, \
+            NodeProcess('slvs_phase', 'feature_extractor',
+                        params={'calibration_file': path}) as extractor:
+        peer, feats, pub = _setup_peer(None)
+        try:
+            user = TopicProbe(Image, 'phase/map', 10, peer=peer)
+            peer.wait_for_publishers('/slvs/phase/map', timeout=30)
+            for k, sid in enumerate((5, 6, 7, 8)):
+                T = pose_from_features((0.05 + 0.001 * k, 0.0, 0.45, 0.01, 0.02))
+                for m in _frame_msgs(_frames(rig, T, ps), ps, sid, rig.camera_frame):
+                    pub.publish(m)
+                f = feats.wait_for(lambda m, s=sid: m.header.stamp.sec == s, timeout=60,
+                                   what=f'features of sequence {sid}')
+                _check(f, T)
+                user.wait_for(lambda m, s=sid: m.header.stamp.sec == s, timeout=30,
+                              what=f'the user map of sequence {sid}')
+            out = extractor.output()
+            assert 'binary seam' not in out, out[-3000:]
+        finally:
+            peer.close()
+        assert decoder.stop() == 0 and extractor.stop() == 0

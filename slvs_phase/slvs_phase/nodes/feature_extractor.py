@@ -8,7 +8,7 @@ Subscribes:
     camera/camera_info, projector/camera_info (sensor_msgs/CameraInfo; reliable, transient
     local) unless `calibration_file` is set; the projector convention is
     slvs_phase.calibration.rig_to_camera_info_fields.
-    phase/modulation (sensor_msgs/Image 32FC1, the decoder's B'; sensor data QoS), for the
+    phase/modulation (sensor_msgs/Image 32FC1, the decoder's B'; reliable), for the
     sub-pixel seam (`seam_modulation`); a composed decoder hands its modulation over with
     the map instead, and this subscription is registered in-process too
     (`intra_process`, also_middleware), so that the decoder builds no modulation Image for
@@ -61,7 +61,7 @@ import time
 from geometry_msgs.msg import Point
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import CylinderAxis, SeamCenter, ServoFeatures
 # (flake8 google order, slvs_phase counted as third party: one alphabetical block)
@@ -160,7 +160,8 @@ class FeatureExtractor(Node):
         self._mod_sub = self._mod_local = None
         if self._node_params.seam_modulation:
             self._mod_sub = self.create_subscription(
-                Image, 'phase/modulation', self._on_modulation, qos_profile_sensor_data)
+                Image, 'phase/modulation', self._on_modulation,
+                QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
             # the map's LocalImage carries the modulation: registered only to be counted
             self._mod_local = intra_process.subscribe(
                 self.context, self._mod_sub.topic_name, lambda item: None,

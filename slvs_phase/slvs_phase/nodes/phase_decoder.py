@@ -11,7 +11,7 @@ Interfaces (relative to the node's namespace, /slvs by default):
   A feature_extractor composed in the same process (same rclpy Context) gets the map
   in-process, without a copy (`slvs_phase.nodes.intra_process`); the middleware carries it
   only to subscribers elsewhere.
-- 'phase/modulation' (sensor_msgs/Image 32FC1, out; sensor data QoS): B' of the finest
+- 'phase/modulation' (sensor_msgs/Image 32FC1, out; reliable, depth 2): B' of the finest
   group, DN; same header. Converted and published only while someone subscribes (a
   composed feature_extractor gets it with the map, in-process, and is not counted).
 - 'phase/diagnostics' (diagnostic_msgs/DiagnosticArray, out; reliable): after every map
@@ -62,7 +62,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import (
-    DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+    DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from sensor_msgs.msg import CameraInfo, Image
 from slvs_msgs.msg import FringeFrame, FringePattern
 
@@ -141,8 +141,12 @@ class PhaseDecoder(Node):
         self._map_pub = self.create_publisher(
             Image, 'phase/map', QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
                                            reliability=ReliabilityPolicy.RELIABLE))
-        self._mod_pub = self.create_publisher(Image, 'phase/modulation',
-                                              qos_profile_sensor_data)
+        # reliable like the map: the extractor's sub-pixel seam needs the modulation of the
+        # same stamp, and a lost one (best effort, a 1.3 MB image over UDP under load) left
+        # it the row-quantised seam, around which the servo hunted
+        self._mod_pub = self.create_publisher(
+            Image, 'phase/modulation', QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                                                  reliability=ReliabilityPolicy.RELIABLE))
         self._diag_pub = self.create_publisher(
             DiagnosticArray, 'phase/diagnostics',
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
@@ -348,9 +352,16 @@ class PhaseDecoder(Node):
             intra_process.LocalImage(stamp_ns, ev.frame_id, r.up, r.modulation))
         for exc in errors:
             self.get_logger().error(f'in-process phase/map subscriber failed: {exc!r}')
-        if self._user_subscribers(self._map_pub) > 0:
+        map_out = self._user_subscribers(self._map_pub) > 0
+        if map_out:
             self._map_pub.publish(self._image_msg(ev, r.up))
-        if self._values['publish_modulation'] and self._user_subscribers(self._mod_pub) > 0:
+        # an ROI-fed extractor takes whichever of phase/roi/map and phase/map comes first:
+        # when the full map goes out (a user, a recorder subscribes) it needs the modulation
+        # too, or its seam falls back to the row-quantised binary one
+        if self._values['publish_modulation'] and (
+                self._user_subscribers(self._mod_pub) > 0 or (
+                    map_out and intra_process.middleware_subscribers(
+                        self._mod_pub, self.context) > 0)):
             self._mod_pub.publish(self._image_msg(ev, r.modulation))
         self._counts['published'] += 1
         self._publish_diagnostics(ev)
