@@ -253,14 +253,18 @@ def test_unknown_capture_kind_and_files_backend_refuse_calibration(graph_factory
         fut.result().message and 'a recording replays its own frames' in fut.result().message
 
 
+# the silent camera fails after the (short) frame timeout; the bad images fail on arrival,
+# and a 1 s timeout once expired before a loaded process delivered the rgb8 image
 @pytest.mark.parametrize('behaviour, params, match', [
-    ('silent', {}, 'no image from the simulated camera on camera/image_raw'),
-    ('wrong_size', {'camera.width': 64, 'camera.height': 6}, '50 x 6 px, expected 64 x 6 px'),
-    ('rgb', {}, "encoding 'rgb8' is not accepted"),
+    ('silent', {'timing.frame_timeout': 1.0},
+     'no image from the simulated camera on camera/image_raw'),
+    ('wrong_size', {'camera.width': 64, 'camera.height': 6, 'timing.frame_timeout': 10.0},
+     '50 x 6 px, expected 64 x 6 px'),
+    ('rgb', {'timing.frame_timeout': 10.0}, "encoding 'rgb8' is not accepted"),
 ])
 def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
         graph_factory, behaviour, params, match):
-    g = graph_factory(dict({'timing.frame_timeout': 1.0}, **params))
+    g = graph_factory(dict(params))
     wait_subscribed(g)
     g.camera.behaviour = behaviour
     r = g.capture()
