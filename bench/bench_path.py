@@ -56,7 +56,7 @@ def main():
                     help='override a node parameter (YAML value), e.g. servo_controller.gain=5')
     ap.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     ap.add_argument('--trace', action='store_true', help='print the error of every iteration')
-    ap.add_argument('--world', choices=('ideal', 'realistic'), default='ideal',
+    ap.add_argument('--world', choices=('ideal', 'pixel_area', 'realistic'), default='ideal',
                     help="simulated world (slvs_sim/config/world_*.yaml); the demo's is "
                          'realistic')
     ns = ap.parse_args()

@@ -330,7 +330,7 @@ def build_parser():
     p.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     p.add_argument('--composed', action='store_true', help='all nodes in one process')
     p.add_argument('--seed', type=int, default=2, help='seed of the injected errors')
-    p.add_argument('--world', choices=('ideal', 'realistic'), default='realistic',
+    p.add_argument('--world', choices=('ideal', 'pixel_area', 'realistic'), default='realistic',
                    help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
                    'has the effects of a real cell, ideal the perfect pipes and light')
     p.add_argument('--exposure', choices=tuple(EXPOSURE_MODES), default='fixed',

@@ -1,7 +1,10 @@
 """Integration, variant (a): every node in its own process, Twist straight to sim_camera.
 
 One path point converges; killing the feature extractor mid-servo stops the camera and the
-servo action aborts with a reason. A 640 x 512 camera keeps the captures quick.
+servo action aborts with a reason. A 640 x 512 camera keeps the captures quick; the world
+is `pixel_area` (the ideal one with pixel-area integration at edges): at pixel centres the
+seam moves in 0.57 mm steps at this size and the servo hunted across one for its 0.02 mm
+tolerance until its divergence stop (slvs_sim/config/world_pixel_area.yaml).
 """
 
 import threading
@@ -24,7 +27,7 @@ CAPTURE_TIMEOUT = 20.0
 def twist_run(tmp_path):
     """A fresh graph per test (the kill test leaves it without a feature extractor)."""
     run = SimRun('sim_twist', tmp_path / 'twist', n_points=1, seed=3, camera_binning=4,
-                 log=lambda *a, **k: None,
+                 log=lambda *a, **k: None, world='pixel_area',
                  overrides={'servo_controller': {'capture_timeout': CAPTURE_TIMEOUT,
                                                  'max_lost_features': 1,
                                                  # no idle heartbeat: the bag test counts

@@ -184,3 +184,36 @@ def test_seam_params_refuse_bad_edge_settings():
         SeamParams(min_contrast=0.0)
     with pytest.raises(ValueError, match='min_lines'):
         SeamParams(min_lines=1.5)
+
+
+@pytest.mark.parametrize('world_name, lo_um, hi_um', [('ideal', 150.0, None),
+                                                      ('pixel_area', None, 40.0)])
+def test_only_a_pixel_area_world_gives_a_continuous_seam_at_640_x_512(
+        world_name, lo_um, hi_um):
+    """Pixel centres quantise the seam at the servo tests' resolution; pixel area does not.
+
+    640 x 512 (0.57 mm per row at 0.45 m), a slanted seam (u, w of the integration test's
+    teach pose), 1.2 mm of axial shifts in 60 um steps: pixel centres give a staircase
+    (measured: errors over a 282 um range, dead zones of ~0.25 mm), the pixel-area world a
+    continuous seam (range 8 um). Either side failing means the world no longer shows what
+    slvs_sim/config/world_pixel_area.yaml says it is for.
+    """
+    from slvs_sim.world import load_world
+    world = load_world(world_name)
+    rig = default_rig(4)
+    ren = sim.Renderer(rig, world.apply_to_scene(PipeScene()), PS, noise=world.noise,
+                       radiometry=world.radiometry, optics=world.optics)
+    x, ys, z, u, w = (0.0533, 0.0019, 0.4479, -0.0095, -0.0013)
+    errors = []
+    for dy in np.arange(-0.6e-3, 0.6e-3 + 1e-9, 0.06e-3):
+        T = pose_from_features((x, ys + dy, z, u, w), 0.0)
+        d = decode(ren.frames(ren.geometry(T), np.random.default_rng(5)), PS)
+        res = extract(d.up, rig, modulation=d.modulation)
+        assert res.valid, res.reason
+        assert res.seam_method == 'edges', res.seam_fallback_reason
+        errors.append(res.s[1] - gt.features(T)[1])
+    spread_um = 1e6 * float(np.ptp(errors))
+    if lo_um is not None:
+        assert spread_um > lo_um, f'{world_name}: y_s errors over {spread_um:.1f} um'
+    if hi_um is not None:
+        assert spread_um < hi_um, f'{world_name}: y_s errors over {spread_um:.1f} um'

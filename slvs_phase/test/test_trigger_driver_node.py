@@ -27,9 +27,11 @@ from slvs_phase.ros.conversions import (
     array_to_image_fields, image_fields_to_array as image_to_array)
 
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+# frame_timeout 10 s: on a loaded CI machine a 64 x 8 image once missed 2 s twice in a row
+# (stop 21); only the silent-camera test wants a short one and sets it
 SMALL = {'pattern.width': 64, 'pattern.height': 8, 'pattern.frequencies': 2,
          'pattern.steps': [3],
-         'pattern.fringes': [4.0], 'timing.frame_timeout': 2.0, 'timing.max_retries': 1}
+         'pattern.fringes': [4.0], 'timing.frame_timeout': 10.0, 'timing.max_retries': 1}
 PSET = dual_frequency(steps=3, fringes=4.0, width=64, height=8)
 
 
@@ -278,7 +280,7 @@ def test_faults_fail_the_capture_clearly_and_the_node_keeps_serving(
     assert {kv.key: kv.value for kv in st.values}['aborted_total'] == '1'
     g.camera.behaviour = 'ok'
     # the short timeout served to fail fast; the recovery must not trip over a slow frame
-    assert g.driver.set_parameters([Parameter('timing.frame_timeout', value=2.0)])[0].successful
+    assert g.driver.set_parameters([Parameter('timing.frame_timeout', value=10.0)])[0].successful
     r = g.capture()
     assert r.success, r.message
     frames = g.wait_frames(PSET.count)

@@ -39,8 +39,9 @@ working volume (`WorkingVolume`), not degenerate, younger than `feature_max_age`
 step mode, stamped after the last stop. A feature set with an invalid stamp (sec < 0,
 nanosec >= 1e9) or stamped more than `max_future_stamp` ahead of `now` is rejected: never
 used, never the latest set, never a continuous-mode "newest stamp", counted in `rejected`,
-logged once per burst; in continuous mode it stops a motion at once. A normal stale stop
-still applies (nothing fresh came).
+logged once per burst (a burst ends at an accepted set, at the end of a goal and when a
+rejection comes under another goal than the burst began under); in continuous mode it
+stops a motion at once. A normal stale stop still applies (nothing fresh came).
 
 Memory: a goal holds O(1) state (the session keeps the last and the smallest normalised
 error, not a history); the sequencer keeps one goal, the latest accepted feature set and the
@@ -504,6 +505,7 @@ class Sequencer:
         self.rejected = 0
         self._burst = 0
         self._burst_reason = ''
+        self._burst_goal = None     # the goal (or None) the burst began under
         self._latest = None
         self._taught = None
         self._goal = None
@@ -773,14 +775,16 @@ class Sequencer:
 
     def _reject(self, now, problem):
         self.rejected += 1
+        g = self._goal
+        # a burst belongs to one goal (or to the time between goals): a late set of the
+        # last goal must not hide the first rejection of the next one from the log
+        out = self._end_burst() if self._burst and self._burst_goal is not g else []
         self._burst += 1
-        out = []
         if self._burst == 1:
-            self._burst_reason = problem
+            self._burst_reason, self._burst_goal = problem, g
             out.append(Log('warning', f'feature set rejected: {problem}; holding zero '
                            'velocity (further rejections are counted until a set is '
                            'accepted)'))
-        g = self._goal
         if g is not None and g.outcome is None and g.phase is _Phase.MOVING \
                 and not g.params.step_mode:
             out += self._stop(g)
@@ -790,7 +794,7 @@ class Sequencer:
         return out
 
     def _end_burst(self):
-        n, self._burst = self._burst, 0
+        n, self._burst, self._burst_goal = self._burst, 0, None
         if n > 1:
             return [Log('warning', f'{n} feature sets rejected in a row (first: '
                         f'{self._burst_reason})')]

@@ -461,6 +461,37 @@ def test_a_burst_of_rejections_is_logged_once_and_summarised():
                 if isinstance(a, Log)]
 
 
+def test_a_late_rejected_set_does_not_hide_the_next_goals_first_rejection():
+    """A burst ends with its goal.
+
+    The next goal's first rejection is logged with its own reason even when a late set of
+    the last goal (after its end) was rejected too.
+    """
+    from dataclasses import replace
+    rig = Rig(max_lost_features=1, capture_timeout=0.5, **FAST)
+
+    def warnings(out):
+        return [a.text for a in out if isinstance(a, Log) and a.level == 'warning']
+
+    def negative(fs):
+        return replace(fs, stamp=None, stamp_problem='header.stamp.sec = -1 (negative)')
+    rig.mutate = lambda fs: _fs(fs.s, fs.stamp + 3600 * NS)
+    rig.start()
+    rig.run()
+    assert 'no features within capture_timeout' in rig.finish.message
+    assert sum('in the future' in t for _, a in rig.actions if isinstance(a, Log)
+               for t in [a.text]) >= 1
+    rig.close()
+    late = warnings(rig.seq.on_features(rig.now, _fs(S_0, rig.now + 7200 * NS)))
+    assert len(late) == 1 and 'in the future' in late[0]     # a new burst, between goals
+    n = len(rig.actions)
+    rig.mutate = negative
+    rig.start()
+    rig.run()
+    logs = [a.text for _, a in rig.actions[n:] if isinstance(a, Log) and a.level == 'warning']
+    assert any('feature set rejected' in t and 'negative' in t for t in logs), logs
+
+
 def test_a_future_stamp_while_moving_stops_at_once():
     params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
     rig = Rig(stream_period=0.05, **params)

@@ -17,7 +17,7 @@ from rclpy.action import ActionClient
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.parameter import Parameter
 from scipy.linalg import expm
-from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until
+from slvs_bringup.testing import NodeProcess, RosPeer, TopicProbe, wait_until, WaitTimeout
 from slvs_msgs.action import ServoTo
 from slvs_msgs.msg import ServoFeatures, ServoStatus
 from slvs_msgs.srv import Capture, TeachFeatures
@@ -197,19 +197,39 @@ def _send(peer, goal, feedback=None, timeout=20.0, client=None):
     return client, handle
 
 
-def _stream_until_moving(rig, timeout=10.0):
-    """Publish feature sets, as a streaming camera does, until the rig gets a non-zero twist.
+class _Streaming:
+    """Publish the rig's feature sets every 50 ms, as a streaming camera does, meanwhile.
 
-    A continuous-mode goal iterates on sets newer than its start; the goal's acceptance
-    reaches the client before the node's execute callback starts it, so a few sets sent
-    right after the acceptance may all come before the goal (a loaded machine).
+    Started before the goal is sent: a continuous-mode goal iterates on sets newer than its
+    start and counts a lost set each `feature_max_age` without one, so the sets must be
+    flowing when the node's execute callback starts it (after the client has seen the
+    acceptance), however late that is on a loaded machine.
     """
-    def moved():
-        if any(np.any(t) for t in rig.twists):
-            return True
-        rig.publish()
-        return False
-    wait_until(moved, timeout, interval=0.05, what='a non-zero twist')
+
+    def __init__(self, rig):
+        self.rig, self.stop = rig, threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self.stop.is_set():
+            self.rig.publish()
+            self.stop.wait(0.05)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(5.0)
+
+    def wait_moving(self, node, timeout=10.0):
+        """Until the rig gets a non-zero twist; the node's log in the failure."""
+        try:
+            wait_until(lambda: any(np.any(t) for t in self.rig.twists), timeout,
+                       what='a non-zero twist')
+        except WaitTimeout as exc:
+            raise AssertionError(f'{exc}; node log: {node.output()[-4000:]}') from None
 
 
 @pytest.mark.process
@@ -372,10 +392,11 @@ def test_ctrl_c_during_a_goal_exits_cleanly(peer):
     rig = FakeRig(peer, S_0)
     params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
     with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
-        _, handle = _send(peer, _goal())
-        _stream_until_moving(rig)
-        # the execute callback blocks a pool thread: shutdown must release it
-        assert node.stop() == 0
+        with _Streaming(rig) as stream:
+            _, handle = _send(peer, _goal())
+            stream.wait_moving(node)
+            # the execute callback blocks a pool thread: shutdown must release it
+            assert node.stop() == 0
 
 
 # -- issue 17: bad stamps, bad goals, latched status, memory ---------------------------------
@@ -454,9 +475,10 @@ def test_continuous_mode_holds_still_on_one_future_stamp_then_serves_the_next_go
         assert not any(np.any(t) for t in rig.twists)
         # a valid stream moves again
         rig.mutate = None
-        client, handle = _send(peer, _goal(), timeout=60.0, client=client)
-        _stream_until_moving(rig)
-        peer.wait_future(handle.cancel_goal_async(), 10.0, 'the cancel response')
+        with _Streaming(rig) as stream:
+            client, handle = _send(peer, _goal(), timeout=60.0, client=client)
+            stream.wait_moving(node)
+            peer.wait_future(handle.cancel_goal_async(), 10.0, 'the cancel response')
         assert node.stop() == 0
 
 
@@ -523,9 +545,10 @@ def test_bad_goals_and_teach_say_why_status_is_latched_with_a_heartbeat(peer):
                                                        double_value=0.2))])
         assert peer.call(setp, req, 20.0).results[0].successful
         with TopicProbe(ServoStatus, 'servo/status', peer=peer) as beats:
+            # (a fourth beat may come before the probe is read)
             got = beats.wait_count(3, 10.0)
-            assert all(m.state == ServoStatus.IDLE for m in got)
-            assert len({(m.header.stamp.sec, m.header.stamp.nanosec) for m in got}) == 3
+            assert len(got) >= 3 and all(m.state == ServoStatus.IDLE for m in got)
+            assert len({(m.header.stamp.sec, m.header.stamp.nanosec) for m in got}) == len(got)
         assert node.stop() == 0
 
 

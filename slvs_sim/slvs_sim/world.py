@@ -13,7 +13,8 @@ the sections
 - `robot`: `slvs_sim.robot_model.RobotErrors` keys.
 
 Every key is optional; a missing one takes the neutral default, which reproduces the
-ideal world (`ideal`: today's renderer, bit for bit). The presets: `ideal` and
+ideal world (`ideal`: today's renderer, bit for bit). The presets: `ideal`, `pixel_area`
+(the ideal world with pixel-area integration at edges: a continuous sub-pixel seam) and
 `realistic` (the effects of a real cell, each documented in its file).
 """
 
@@ -25,7 +26,7 @@ from slvs_sim.render import Noise, Optics, Radiometry
 from slvs_sim.robot_model import RobotErrors
 from slvs_sim.scene import EFFECT_KEYS, PipeScene
 
-PRESETS = ('ideal', 'realistic')
+PRESETS = ('ideal', 'pixel_area', 'realistic')
 SECTIONS = ('scene', 'radiometry', 'noise', 'optics', 'robot')
 #: scene keys a world may set (the joint's imperfections and surface)
 WORLD_SCENE_KEYS = EFFECT_KEYS + ('roughness', 'roughness_length', 'roughness_seed')
