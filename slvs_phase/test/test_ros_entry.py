@@ -40,3 +40,51 @@ def test_a_signal_inside_rclpy_context_lock_shuts_down_without_deadlock():
     except subprocess.TimeoutExpired as exc:
         raise AssertionError('the signal handler deadlocked on the context lock') from exc
     assert out.returncode == 0 and 'shut down' in out.stdout, out.stdout + out.stderr
+
+
+# A node whose destroy_node never returns (as the trigger_driver once hung inside rclpy's
+# Node.destroy_node on Ctrl-C): run_node must still exit, with its status and the stacks.
+_STUCK = textwrap.dedent("""
+    import sys, threading
+    from rclpy.node import Node
+    import slvs_phase.ros.entry as entry
+    entry.TEARDOWN_TIMEOUT = 1.0
+
+    class Stuck(Node):
+        def __init__(self):
+            super().__init__('stuck_teardown', start_parameter_services=False)
+            self.ready = False
+            self.create_timer(0.05, self.tick)
+
+        def tick(self):
+            if not self.ready:
+                self.ready = True
+                print('ready', flush=True)
+
+        def destroy_node(self):
+            threading.Event().wait()
+
+    sys.exit(entry.run_node(Stuck, ['--ros-args', '--disable-rosout-logs']))
+""")
+
+
+def test_a_teardown_that_hangs_is_cut_short_with_the_stacks_and_status_0():
+    import queue
+    import signal
+    import threading
+    with subprocess.Popen([sys.executable, '-c', _STUCK], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True) as proc:
+        try:
+            lines = queue.Queue()
+            threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout],
+                             daemon=True).start()
+            assert lines.get(timeout=60).strip() == 'ready'
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait(timeout=30)
+            err = proc.stderr.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert code == 0, err
+    assert 'did not finish within 1 s' in err and 'destroy_node' in err, err

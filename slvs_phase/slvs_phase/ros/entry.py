@@ -21,13 +21,23 @@ with two guarantees:
 `kill -USR1 <pid>` prints every thread's stack on stderr (faulthandler), for a node that
 seems stuck; the node goes on.
 
+The teardown is bounded: the signal's shutdown thread is joined before the node is
+destroyed (rclpy's context shutdown and `destroy_node` never run at once), and when
+`destroy_node` + `try_shutdown` have not returned after `TEARDOWN_TIMEOUT` s (seen once in
+20 x 7 Ctrl-C's: the trigger_driver inside rclpy's `Node.destroy_node`, in the native node
+finalisation), every thread's stack and one line saying so go to stderr and the process
+exits with the status it had. The node's own work is done by then (results are written
+atomically as they come); only the middleware's teardown is cut short.
+
 Console scripts call `sys.exit(main())`, so the returned status is the exit code.
 """
 
 import faulthandler
+import os
 import signal
 import sys
 import threading
+import time
 
 import rclpy
 from rclpy.executors import (
@@ -35,6 +45,8 @@ from rclpy.executors import (
 
 #: exit status for a refused start-up parameter (as argparse uses for bad arguments)
 EXIT_BAD_PARAMETER = 2
+#: longest wait for destroy_node + try_shutdown before the process exits anyway, s
+TEARDOWN_TIMEOUT = 20.0
 
 
 def _try_shutdown():
@@ -50,6 +62,7 @@ class _Signals:
     def __init__(self):
         self.received = None
         self._old = {}
+        self._threads = []
 
     def install(self):
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -62,11 +75,40 @@ class _Signals:
         # inside rclpy code that holds the context's non-reentrant lock (Context.ok() in
         # the executor's spin): shutting down here deadlocked the node (seen in sim_camera:
         # spin -> Context.ok -> this handler -> try_shutdown). A thread waits its turn.
-        threading.Thread(target=_try_shutdown, name='signal_shutdown', daemon=True).start()
+        t = threading.Thread(target=_try_shutdown, name='signal_shutdown', daemon=True)
+        self._threads.append(t)
+        t.start()
+
+    def join(self, timeout):
+        """Wait (at most `timeout` s in all) for the shutdown threads the signals started."""
+        deadline = time.monotonic() + timeout
+        for t in list(self._threads):
+            t.join(max(0.0, deadline - time.monotonic()))
 
     def restore(self):
         for sig, old in self._old.items():
             signal.signal(sig, old)
+
+
+class _TeardownWatchdog:
+    """Exit the process if the teardown has not finished within `timeout` s."""
+
+    def __init__(self, label, timeout, status):
+        self._label, self._timeout, self._status = label, timeout, status
+        self._timer = threading.Timer(timeout, self._fire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _fire(self):
+        print(f'{self._label}: the middleware teardown (destroy_node, try_shutdown) did not '
+              f'finish within {self._timeout:g} s; exiting without it. Stacks:',
+              file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        os._exit(self._status())
+
+    def cancel(self):
+        self._timer.cancel()
 
 
 def run_node(node_factory, args=None, threads=None, name=None):
@@ -126,8 +168,13 @@ def run_node(node_factory, args=None, threads=None, name=None):
             except Exception:  # noqa: B902 - the context may be gone already
                 if context.ok():
                     raise
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        signals.join(5.0)
+        watchdog = _TeardownWatchdog(label, TEARDOWN_TIMEOUT, lambda: status)
+        try:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            watchdog.cancel()
         signals.restore()
     return status
