@@ -188,8 +188,10 @@ class RosPeer(GraphPeer):
         call of its `get_parameters` service from a client made now proves it (its request
         reader matched the client's request writer and its response writer the client's
         response reader, which this participant announced after every publisher and
-        subscription it has, on its reliable, ordered discovery streams). A node without
-        parameter services (another test peer) is not waited for. Raises WaitTimeout.
+        subscription it has, on its reliable, ordered discovery streams). A node built
+        without parameter services (another test peer) is not waited for: returns False
+        once the graph lists its `get_type_description` service, which rclpy creates after
+        the parameter services, without `get_parameters`. Raises WaitTimeout.
         """
         from rcl_interfaces.srv import GetParameters
         fqn = node_namespace.rstrip('/') + '/' + node_name
@@ -202,24 +204,32 @@ class RosPeer(GraphPeer):
                 if left <= 0.0:
                     raise WaitTimeout(f'{fqn} did not answer {service} within {timeout} s')
                 if not client.wait_for_service(timeout_sec=min(left, 1.0)):
-                    if not self._offers(node_name, node_namespace, service):
+                    offered = self._services_of(node_name, node_namespace)
+                    if fqn + '/get_type_description' in offered and service not in offered:
                         return False          # no parameter services: nothing to sync on
                     continue
-                future = client.call_async(GetParameters.Request())
-                done = threading.Event()
-                future.add_done_callback(lambda _: done.set())
-                if done.wait(min(left, 1.0)):
+                if self._request(client, GetParameters.Request(), min(left, 1.0)) is not None:
                     return True
-                client.remove_pending_request(future)   # lost: ask again
         finally:
             self.node.destroy_client(client)
 
-    def _offers(self, node_name, node_namespace, service):
+    def _services_of(self, node_name, node_namespace):
+        """The service names the graph lists for a node (empty when it is not in it)."""
         try:
             names = self.node.get_service_names_and_types_by_node(node_name, node_namespace)
         except Exception:  # noqa: B902 - rclpy's NodeNameNonExistentError: not in the graph
-            return False
-        return any(name == service for name, _ in names)
+            return set()
+        return {name for name, _ in names}
+
+    def _request(self, client, request, timeout):
+        """Call once: the response, or None after `timeout` s (the request withdrawn)."""
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if done.wait(timeout):
+            return future.result()
+        client.remove_pending_request(future)
+        return None
 
     def wait_for_publishers(self, topic, count=1, timeout=10.0):
         """Wait until `topic` has `count` publishers whose nodes know this peer too.
@@ -256,12 +266,10 @@ class RosPeer(GraphPeer):
         """Call a service and wait for the response (raises WaitTimeout)."""
         if not client.wait_for_service(timeout_sec=timeout):
             raise WaitTimeout(f'service {client.srv_name} not available after {timeout} s')
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        if not done.wait(timeout):
+        response = self._request(client, request, timeout)
+        if response is None:
             raise WaitTimeout(f'no response from {client.srv_name} within {timeout} s')
-        return future.result()
+        return response
 
     def wait_future(self, future, timeout=10.0, what='future'):
         done = threading.Event()
