@@ -24,6 +24,12 @@ from slvs_bringup.rosutil import GraphPeer
 import yaml
 
 
+#: the name rmw gives an endpoint whose node it does not know yet
+UNKNOWN_NODE_NAME = '_NODE_NAME_UNKNOWN_'
+#: longest wait for an unnamed endpoint's node name to arrive, s
+UNKNOWN_NAME_WAIT = 3.0
+
+
 class WaitTimeout(AssertionError):
     """A bounded wait ran out; the message says what was awaited."""
 
@@ -177,8 +183,8 @@ class RosPeer(GraphPeer):
         """
         wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
                    what=f'{count} subscriber(s) on {publisher.topic_name}')
-        self._sync_endpoints(self.node.get_subscriptions_info_by_topic(publisher.topic_name),
-                             timeout)
+        self._sync_endpoints(
+            lambda: self.node.get_subscriptions_info_by_topic(publisher.topic_name), timeout)
         return True
 
     def sync_with(self, node_name, node_namespace='/slvs', timeout=10.0):
@@ -239,13 +245,28 @@ class RosPeer(GraphPeer):
         """
         wait_until(lambda: self.node.count_publishers(topic) >= count, timeout,
                    what=f'{count} publisher(s) on {topic}')
-        self._sync_endpoints(self.node.get_publishers_info_by_topic(topic), timeout)
+        self._sync_endpoints(lambda: self.node.get_publishers_info_by_topic(topic), timeout)
         return True
 
     def _sync_endpoints(self, infos, timeout):
+        """Sync with the node of every endpoint `infos()` lists (not this peer's own).
+
+        An endpoint discovered through DDS before its participant's node list arrived is
+        listed under _NODE_NAME_UNKNOWN_; the list is read again until every name is known,
+        for at most UNKNOWN_NAME_WAIT s; an endpoint still unnamed then is left out (there
+        is no node to synchronise with by name).
+        """
+        deadline = time.monotonic() + timeout
+        names_by = time.monotonic() + min(timeout, UNKNOWN_NAME_WAIT)
         me = (self.node.get_name(), self.node.get_namespace())
-        for node in {(i.node_name, i.node_namespace) for i in infos} - {me}:
-            self.sync_with(*node, timeout=timeout)
+        while True:
+            nodes = {(i.node_name, i.node_namespace) for i in infos()} - {me}
+            unknown = {n for n in nodes if n[0] == UNKNOWN_NODE_NAME}
+            if not unknown or time.monotonic() >= names_by:
+                break
+            time.sleep(0.02)    # a bounded poll: the graph has no event for a name change
+        for node in nodes - unknown:
+            self.sync_with(*node, timeout=max(0.5, deadline - time.monotonic()))
 
     @staticmethod
     def publish_until(publisher, msg, done, timeout=10.0, interval=0.05, what=None):

@@ -4,6 +4,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 # A signal lands between two bytecodes of the main thread, possibly inside rclpy code that
 # holds the context's non-reentrant lock (Context.ok() in the executor's spin): the
 # handler must not take that lock itself (it deadlocked sim_camera on Ctrl-C).
@@ -45,10 +47,11 @@ def test_a_signal_inside_rclpy_context_lock_shuts_down_without_deadlock():
 # A node whose destroy_node never returns (as the trigger_driver once hung inside rclpy's
 # Node.destroy_node on Ctrl-C): run_node must still exit, with its status and the stacks.
 _STUCK = textwrap.dedent("""
-    import sys, threading
+    import ctypes, sys, threading
     from rclpy.node import Node
     import slvs_phase.ros.entry as entry
-    entry.TEARDOWN_TIMEOUT = 1.0
+    entry.TEARDOWN_TIMEOUT, entry.TEARDOWN_BACKSTOP = 1.0, 2.0
+    HOLD_GIL = sys.argv[1] == 'gil'
 
     class Stuck(Node):
         def __init__(self):
@@ -62,18 +65,23 @@ _STUCK = textwrap.dedent("""
                 print('ready', flush=True)
 
         def destroy_node(self):
+            if HOLD_GIL:    # a native call that keeps the GIL (ctypes.PyDLL does)
+                ctypes.PyDLL(None).sleep(3600)
             threading.Event().wait()
 
     sys.exit(entry.run_node(Stuck, ['--ros-args', '--disable-rosout-logs']))
 """)
 
 
-def test_a_teardown_that_hangs_is_cut_short_with_the_stacks_and_status_0():
+@pytest.mark.parametrize('hold_gil, status, text', [
+    (False, 0, 'did not finish within 1 s'),     # the Python watchdog: the node's status
+    (True, 1, 'Timeout (0:00:02)!')])            # faulthandler's C thread: status 1
+def test_a_teardown_that_hangs_is_cut_short_with_the_stacks(hold_gil, status, text):
     import queue
     import signal
     import threading
-    with subprocess.Popen([sys.executable, '-c', _STUCK], stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True) as proc:
+    with subprocess.Popen([sys.executable, '-c', _STUCK, 'gil' if hold_gil else 'free'],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
         try:
             lines = queue.Queue()
             threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout],
@@ -86,5 +94,5 @@ def test_a_teardown_that_hangs_is_cut_short_with_the_stacks_and_status_0():
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    assert code == 0, err
-    assert 'did not finish within 1 s' in err and 'destroy_node' in err, err
+    assert code == status, err
+    assert text in err and 'destroy_node' in err, err

@@ -23,11 +23,14 @@ seems stuck; the node goes on.
 
 The teardown is bounded: the signal's shutdown thread is joined before the node is
 destroyed (rclpy's context shutdown and `destroy_node` never run at once), and when
-`destroy_node` + `try_shutdown` have not returned after `TEARDOWN_TIMEOUT` s (seen once in
-20 x 7 Ctrl-C's: the trigger_driver inside rclpy's `Node.destroy_node`, in the native node
-finalisation), every thread's stack and one line saying so go to stderr and the process
-exits with the status it had. The node's own work is done by then (results are written
-atomically as they come); only the middleware's teardown is cut short.
+`destroy_node` + `try_shutdown` have not returned after `TEARDOWN_TIMEOUT` s (seen about
+once in 140 Ctrl-C's, trigger_driver and servo_controller, inside rclpy's
+`Node.destroy_node` in the native node finalisation), every thread's stack and one line
+saying so go to stderr and the process exits with the status it had. A native call that
+holds the GIL stops that Python watchdog too; faulthandler's C thread then dumps the
+stacks and exits with status 1 at `TEARDOWN_BACKSTOP` s. The node's own work is done by
+then (results are written atomically as they come); only the middleware's teardown is cut
+short.
 
 Console scripts call `sys.exit(main())`, so the returned status is the exit code.
 """
@@ -46,7 +49,9 @@ from rclpy.executors import (
 #: exit status for a refused start-up parameter (as argparse uses for bad arguments)
 EXIT_BAD_PARAMETER = 2
 #: longest wait for destroy_node + try_shutdown before the process exits anyway, s
-TEARDOWN_TIMEOUT = 20.0
+TEARDOWN_TIMEOUT = 10.0
+#: the same without the GIL (faulthandler's thread; exit status 1), s
+TEARDOWN_BACKSTOP = 15.0
 
 
 def _try_shutdown():
@@ -98,6 +103,7 @@ class _TeardownWatchdog:
         self._timer = threading.Timer(timeout, self._fire)
         self._timer.daemon = True
         self._timer.start()
+        faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP, exit=True)
 
     def _fire(self):
         print(f'{self._label}: the middleware teardown (destroy_node, try_shutdown) did not '
@@ -109,6 +115,7 @@ class _TeardownWatchdog:
 
     def cancel(self):
         self._timer.cancel()
+        faulthandler.cancel_dump_traceback_later()
 
 
 def run_node(node_factory, args=None, threads=None, name=None):
