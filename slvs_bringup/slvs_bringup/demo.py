@@ -332,7 +332,8 @@ def build_parser():
     p.add_argument('--seed', type=int, default=2, help='seed of the injected errors')
     p.add_argument('--world', choices=('ideal', 'pixel_area', 'realistic'), default='realistic',
                    help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
-                   'has the effects of a real cell, ideal the perfect pipes and light')
+                   'has the effects of a real cell, ideal the perfect pipes and light, '
+                   'pixel_area the ideal one seen by pixels that integrate their area')
     p.add_argument('--exposure', choices=tuple(EXPOSURE_MODES), default='fixed',
                    help='capture: fixed exposure (default), exposure control from the last '
                    'capture, an HDR bracket of 2 exposures (ratio 4) fused per pixel, or '

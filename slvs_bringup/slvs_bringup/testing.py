@@ -128,8 +128,12 @@ class NodeProcess:
                 pass              # no dump (not a run_node process): the output as it is
         return self.output()
 
-    def stop(self, timeout=10.0):
-        """Ctrl-C (SIGINT) the node; returns its exit code (SIGKILL after `timeout`)."""
+    def stop(self, timeout=25.0):
+        """Ctrl-C (SIGINT) the node; returns its exit code (SIGKILL after `timeout`).
+
+        The default outlasts run_node's bounded teardown (executor, signal thread, then
+        the 15 s backstop), so a hung teardown ends with the node's stacks, not -9.
+        """
         if self.proc is None:
             return None
         if self.proc.poll() is None:
@@ -265,6 +269,10 @@ class RosPeer(GraphPeer):
             if not unknown or time.monotonic() >= names_by:
                 break
             time.sleep(0.02)    # a bounded poll: the graph has no event for a name change
+        if unknown:
+            print(f'RosPeer {self.node.get_name()}: {len(unknown)} endpoint(s) still without '
+                  f'a node name after {UNKNOWN_NAME_WAIT:g} s, not synchronised with',
+                  file=sys.stderr, flush=True)
         for node in nodes - unknown:
             self.sync_with(*node, timeout=max(0.5, deadline - time.monotonic()))
 

@@ -2,9 +2,10 @@
 
 One path point converges; killing the feature extractor mid-servo stops the camera and the
 servo action aborts with a reason. A 640 x 512 camera keeps the captures quick; the world
-is `pixel_area` (the ideal one with pixel-area integration at edges): at pixel centres the
-seam moves in 0.57 mm steps at this size and the servo hunted across one for its 0.02 mm
-tolerance until its divergence stop (slvs_sim/config/world_pixel_area.yaml).
+is `pixel_area` (the ideal one with pixel-area integration at edges): at pixel centres
+(0.57 mm a row at this size) the seam is a staircase with ~0.25 mm dead zones, and the
+servo hunted across one of its steps for its 0.02 mm tolerance until its divergence stop
+(slvs_sim/config/world_pixel_area.yaml).
 """
 
 import threading

@@ -50,7 +50,7 @@ _STUCK = textwrap.dedent("""
     import ctypes, sys, threading
     from rclpy.node import Node
     import slvs_phase.ros.entry as entry
-    entry.TEARDOWN_TIMEOUT, entry.TEARDOWN_BACKSTOP = 1.0, 2.0
+    entry.TEARDOWN_TIMEOUT, entry.TEARDOWN_BACKSTOP = 1.0, 6.0
     HOLD_GIL = sys.argv[1] == 'gil'
 
     class Stuck(Node):
@@ -75,7 +75,7 @@ _STUCK = textwrap.dedent("""
 
 @pytest.mark.parametrize('hold_gil, status, text', [
     (False, 0, 'did not finish within 1 s'),     # the Python watchdog: the node's status
-    (True, 1, 'Timeout (0:00:02)!')])            # faulthandler's C thread: status 1
+    (True, 1, 'Timeout (0:00:06)!')])            # faulthandler's C thread: status 1
 def test_a_teardown_that_hangs_is_cut_short_with_the_stacks(hold_gil, status, text):
     import queue
     import signal

@@ -162,7 +162,7 @@ class World:
 
 
 def load_world(name_or_path):
-    """A preset ('ideal', 'realistic') or a world YAML file; ValueError when wrong."""
+    """A preset (PRESETS) or a world YAML file; ValueError when wrong."""
     if not isinstance(name_or_path, (str, os.PathLike)) or not str(name_or_path):
         raise ValueError(f'a world is a preset ({", ".join(PRESETS)}) or a YAML path, '
                          f'got {name_or_path!r}')

@@ -21,8 +21,9 @@ with two guarantees:
 `kill -USR1 <pid>` prints every thread's stack on stderr (faulthandler), for a node that
 seems stuck; the node goes on.
 
-The teardown is bounded: the signal's shutdown thread is joined before the node is
-destroyed (rclpy's context shutdown and `destroy_node` never run at once), and when
+The teardown is bounded: the signal's shutdown thread is joined (for up to 5 s) before the
+node is destroyed, so that rclpy's context shutdown and `destroy_node` do not run at once
+in the usual case, and when
 `destroy_node` + `try_shutdown` have not returned after `TEARDOWN_TIMEOUT` s (seen about
 once in 140 Ctrl-C's, trigger_driver and servo_controller, inside rclpy's
 `Node.destroy_node` in the native node finalisation), every thread's stack and one line
@@ -167,6 +168,7 @@ def run_node(node_factory, args=None, threads=None, name=None):
         pass
     except Exception:  # noqa: B902 - re-raised unless it is the shutdown race
         if context.ok():
+            status = 1          # what the watchdog exits with if the teardown hangs too
             raise
     finally:
         if executor is not None:

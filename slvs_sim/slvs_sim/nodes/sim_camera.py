@@ -95,9 +95,10 @@ class SimCameraNodeParams:
     board_pose: tuple = param(SIM_W_T_BOARD, 'scene board: board frame in world [x, y, z, qx, '
                               'qy, qz, qw] (origin at the first corner, z into the board)',
                               'm', length=7, read_only=True)
-    world: str = param('', "world preset ('ideal', 'realistic') or world YAML: its effects, "
-                       'radiometry, noise, optics and robot errors replace the radiometry and '
-                       'noise parameters (empty: those parameters)', read_only=True)
+    world: str = param('', "world preset ('ideal', 'pixel_area', 'realistic') or world YAML: "
+                       'its effects, radiometry, noise, optics and robot errors replace the '
+                       'radiometry and noise parameters (empty: those parameters)',
+                       read_only=True)
     pipe_pose: tuple = param(IDENTITY_POSE, 'pipe frame in world [x, y, z, qx, qy, qz, qw]; '
                              'origin at the seam centre, z along the axis', 'm', length=7,
                              read_only=True)
