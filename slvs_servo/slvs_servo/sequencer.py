@@ -32,7 +32,9 @@ status, `Feedback(...)` publish action feedback, `Log(level, text)`, and
 Step mode (the paper's): capture, wait for features stamped after the stop, move for
 `step_time` at the law's twist, stop, wait `settle_time`, capture again. Continuous mode: one
 iteration per new valid feature set, with a stop and a lost set counted when no fresh valid
-features came for `feature_max_age`.
+features came for `feature_max_age`; sets stamped before the goal's start that are already
+older than `feature_max_age` when they arrive (a backlog of a slow process) are skipped,
+neither used nor counted as lost.
 
 Safety: a non-zero twist only comes from a feature set flagged valid, finite, inside the
 working volume (`WorkingVolume`), not degenerate, younger than `feature_max_age` and, in
@@ -642,6 +644,9 @@ class Sequencer:
         else:
             if g.last_stamp is not None and fs.stamp <= g.last_stamp:
                 return out
+            if g.last_stamp is None and fs.stamp < g.stop_ns and \
+                    now - fs.stamp > round(g.params.feature_max_age * NS):
+                return out    # a backlog from before the goal: not used, not a lost set
             g.last_stamp = fs.stamp
         return out + self._iterate(now, g, fs)
 

@@ -492,6 +492,22 @@ def test_a_late_rejected_set_does_not_hide_the_next_goals_first_rejection():
     assert any('feature set rejected' in t and 'negative' in t for t in logs), logs
 
 
+def test_a_stale_backlog_from_before_a_continuous_goal_is_skipped_not_lost():
+    """Sets measured before the goal and stale on arrival neither move nor abort it."""
+    params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000,
+                  max_lost_features=2, feature_max_age=0.3)
+    rig = Rig(**params)
+    rig.start()
+    for age in (0.9, 0.6, 0.5):        # older than feature_max_age on arrival
+        out = rig.do(rig.seq.on_features(rig.now, _fs(S_0, rig.now - round(age * NS))))
+        assert not any(isinstance(a, Finish) for a in out)
+    assert rig.seq.goal_active and not rig.nonzero_commands()
+    rig.stream_period = round(0.05 * NS)
+    rig.next_stream = rig.now
+    rig.run(until=lambda: len(rig.nonzero_commands()) > 3)
+    assert rig.seq.goal_active and rig.finish is None
+
+
 def test_a_future_stamp_while_moving_stops_at_once():
     params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
     rig = Rig(stream_period=0.05, **params)
