@@ -112,10 +112,12 @@ def test_bridge_and_emulator_nodes_servo_and_report(tool, tmp_path):
         c0_T_c1 = np.linalg.inv(start @ e_T_c) @ _matrix(last.pose) @ e_T_c
         log = _se3_log(c0_T_c1)
         tau = float(log @ xi / (xi @ xi))
-        # 0.4 s + the first move seen + the stop; less when a starved test process sends
-        # the Twists with gaps longer than the bridge's 0.1 s stale-command stop (0.23 s
-        # once, no-rerun suite): the check of the physics is the shape exp(tau [xi]) below
-        assert 0.1 < tau < 0.75, tau
+        # 0.4 s + the first move seen + the stop, but the stream's length is wall-clock
+        # timing of a possibly starved test process: less when it sends the Twists with
+        # gaps longer than the bridge's 0.1 s stale-command stop (0.23 s once), more when
+        # it sees the first move late (0.89 s once, no-rerun suites). The bounds only
+        # say it moved and stopped; the check of the physics is the shape exp(tau [xi])
+        assert 0.1 < tau < 2.0, tau
         expected = expm(np.array([[0, -xi[5], 0, xi[0]], [xi[5], 0, 0, 0], [0, 0, 0, 0],
                                   [0, 0, 0, 0]]) * tau)
         np.testing.assert_allclose(c0_T_c1[:3, 3], expected[:3, 3], atol=1e-4)   # 0.1 mm
