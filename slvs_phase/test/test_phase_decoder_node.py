@@ -178,8 +178,10 @@ class Rig:
 
 
 @pytest.fixture
-def rig():
-    r = Rig(sequence_timeout=1.0)
+def rig(request):
+    # a sequence times out after 10 s of silence: a loaded CI machine delivered the frames
+    # of one in-process burst 1.7 s apart; the timeout test asks for a short one
+    r = Rig(sequence_timeout=getattr(request, 'param', 10.0))
     yield r
     r.close()
 
@@ -288,6 +290,7 @@ def test_calibration_views_and_row_sets_are_ignored_and_the_next_map_comes(rig):
     assert rig.node._counts['dropped'] == 0
 
 
+@pytest.mark.parametrize('rig', [1.0], indirect=True, ids=['timeout_1s'])
 def test_incomplete_sequence_times_out(rig):
     rig.send(sequence(30)[:12])
     diag = rig.wait_diag(30, DiagnosticStatus.ERROR, timeout=10.0)
