@@ -46,6 +46,7 @@ def capture_intervals(status, t0, t1):
 
 def main():
     print_machine()
+    from slvs_sim.world import PRESETS
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--points', type=int, default=3)
@@ -56,7 +57,7 @@ def main():
                     help='override a node parameter (YAML value), e.g. servo_controller.gain=5')
     ap.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     ap.add_argument('--trace', action='store_true', help='print the error of every iteration')
-    ap.add_argument('--world', choices=('ideal', 'pixel_area', 'realistic'), default='ideal',
+    ap.add_argument('--world', choices=PRESETS, default='ideal',
                     help="simulated world (slvs_sim/config/world_*.yaml); the demo's is "
                          'realistic')
     ns = ap.parse_args()

@@ -43,6 +43,7 @@ from slvs_phase import atomic
 from slvs_phase.calibrate.workflow import run_tcp
 from slvs_phase.calibration import load_rig, save_rig
 from slvs_phase.geometry import invert_pose, rotation_log
+from slvs_sim.world import PRESETS as WORLD_PRESETS
 
 
 def repo_root():
@@ -330,7 +331,7 @@ def build_parser():
     p.add_argument('--variant', choices=('sim_egm', 'sim_twist'), default='sim_egm')
     p.add_argument('--composed', action='store_true', help='all nodes in one process')
     p.add_argument('--seed', type=int, default=2, help='seed of the injected errors')
-    p.add_argument('--world', choices=('ideal', 'pixel_area', 'realistic'), default='realistic',
+    p.add_argument('--world', choices=WORLD_PRESETS, default='realistic',
                    help='simulated world (slvs_sim/config/world_*.yaml): realistic (default) '
                    'has the effects of a real cell, ideal the perfect pipes and light, '
                    'pixel_area the ideal one seen by pixels that integrate their area')

@@ -313,22 +313,13 @@ def test_invalid_or_stale_features_never_move(peer, case):
 @pytest.mark.process
 def test_continuous_mode_cancel_stops_at_once_and_teach(peer):
     rig = FakeRig(peer, S_0)
-    stop = threading.Event()
-
-    def stream():
-        while not stop.is_set():
-            rig.publish()
-            stop.wait(0.05)
-
     params = dict(FAST, mode='continuous', gain=0.05, max_iterations=100000)
     with NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
         teach = peer.node.create_client(TeachFeatures, 'servo/teach')
         # nothing received yet: teaching from the current features must fail
         req = TeachFeatures.Request(from_current=True)
         assert not peer.call(teach, req, 20.0).success
-        streamer = threading.Thread(target=stream, daemon=True)
-        streamer.start()
-        try:
+        with _Streaming(rig) as stream:
             resp = wait_until(lambda: (lambda r: r if r.success else None)(
                 peer.call(teach, req)), 10.0, what='teach from current features')
             np.testing.assert_allclose([resp.features.x_o, resp.features.z_o], [0.03, 0.5],
@@ -339,8 +330,7 @@ def test_continuous_mode_cancel_stops_at_once_and_teach(peer):
             assert not resp.success and 'camera y axis' in resp.message
 
             _, handle = _send(peer, _goal())
-            wait_until(lambda: any(np.any(t) for t in rig.twists), 10.0,
-                       what='a non-zero twist')
+            stream.wait_moving(node)
             n_before = len(rig.twists)
             cancel = handle.cancel_goal_async()
             t0 = time.monotonic()
@@ -355,9 +345,6 @@ def test_continuous_mode_cancel_stops_at_once_and_teach(peer):
             time_limit = time.monotonic() + 0.5
             wait_until(lambda: time.monotonic() > time_limit, 2.0)
             assert all(not np.any(t) for t in rig.twists[n_after:])
-        finally:
-            stop.set()
-            streamer.join(5.0)
         assert node.stop() == 0
 
 
