@@ -234,7 +234,12 @@ def test_timeout_stops_the_robot_within_the_bound(rig_factory):
     p_last = rig.ctl.base_T_flange[:3, 3].copy()
     rig.settle()
     timeout = rig.core.limits.command_timeout
-    late = [c for t, _, c in rig.log if t > t_last + timeout + 3 * 0.004]
+    # the robot can rest before the bound (its stop decelerates from the last twist's
+    # refresh, up to one period before t_last): wait for cycles past the bound
+    bound = t_last + timeout + 3 * 0.004
+    wait_until(lambda: sum(t > bound for t, _, _ in rig.log) >= 5, 5.0,
+               what='EGM cycles past the stale bound')
+    late = [c for t, _, c in rig.log if t > bound]
     assert late and all(c.stale and not np.any(c.linear_velocity) for c in late)
     first_stale = min(t for t, _, c in rig.log if t > t_last and c.stale)
     assert first_stale - t_last <= timeout + 3 * 0.004 + 0.005

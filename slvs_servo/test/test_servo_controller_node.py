@@ -128,8 +128,16 @@ class FakeRig:
 
     def _on_capture(self, request, response):
         self.captures += 1
+
+        def stopped():
+            # a zero Twist, or the rig's own command timeout (0.1 s after the last one)
+            # when the zero Twist is late or lost: re-checked every 20 ms, not only on
+            # a Twist's notify
+            return not np.any(self.twist) or time.time() >= self.t_twist + 0.1
+        deadline = time.monotonic() + 2.0
         with self.lock:
-            self.lock.wait_for(lambda: not np.any(self.twist), timeout=2.0)
+            while not stopped() and time.monotonic() < deadline:
+                self.lock.wait(0.02)
         self.publish(at_rest=True)
         response.success = True
         response.frames = 20
@@ -404,8 +412,9 @@ def _negative_sec(msg):
 def test_bad_stamps_never_move_never_crash_and_later_goals_work(peer):
     """One far-future / nanosec-overflow / sec = -1 stamp per goal: no motion, no exit."""
     rig, client = FakeRig(peer, S_0), None
-    # capture_timeout: the valid goal at the end must not time out under load
-    params = dict(FAST, max_lost_features=2, capture_timeout=3.0)
+    # capture_timeout: the valid goal at the end must not time out under load (3 s did
+    # twice in a row in a no-rerun suite)
+    params = dict(FAST, max_lost_features=2, capture_timeout=5.0)
     with TopicProbe(ServoStatus, 'servo/status', peer=peer) as status, \
             NodeProcess('slvs_servo', 'servo_controller', params=params) as node:
         captures = []
@@ -428,7 +437,7 @@ def test_bad_stamps_never_move_never_crash_and_later_goals_work(peer):
         rig.mutate = None
         client, handle = _send(peer, _goal(), timeout=60.0, client=client)
         result = peer.wait_future(handle.get_result_async(), 60.0, 'the good result').result
-        assert result.converged, result.message
+        assert result.converged, (result.message, rig.captures, node.output()[-4000:])
         assert node.stop() == 0
 
 
