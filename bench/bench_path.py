@@ -199,7 +199,8 @@ def watch(node):
 
 
 def _s(stamp):
-    return stamp.sec + 1e-9 * stamp.nanosec
+    from slvs_phase.ros.conversions import stamp_to_ns
+    return 1e-9 * stamp_to_ns(stamp)
 
 
 def _stages_text(groups):

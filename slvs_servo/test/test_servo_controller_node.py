@@ -130,10 +130,11 @@ class FakeRig:
         self.captures += 1
 
         def stopped():
-            # a zero Twist, or the rig's own command timeout (0.1 s after the last one)
-            # when the zero Twist is late or lost: re-checked every 20 ms, not only on
-            # a Twist's notify
-            return not np.any(self.twist) or time.time() >= self.t_twist + 0.1
+            # a zero Twist, or the rig's own command timeout (_advance: 0.1 s after the
+            # last one) when the zero Twist is late or lost: re-checked every 20 ms, not
+            # only on a Twist's notify
+            self._advance(time.time())
+            return not np.any(self.twist)
         deadline = time.monotonic() + 2.0
         with self.lock:
             while not stopped() and time.monotonic() < deadline:
