@@ -132,7 +132,7 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('variant', choices=sorted(VARIANTS))
     p.add_argument('--composed', action='store_true',
-                   help='all nodes in this process (one MultiThreadedExecutor)')
+                   help='all nodes in this process (each with its own executor and thread)')
     p.add_argument('--params-file', action='append', default=[],
                    help='extra ROS params file (repeatable; later wins)')
     p.add_argument('--run-dir', default=None, help='logs and generated params (default: a '

@@ -4,8 +4,13 @@
   install/<pkg>/lib/<pkg>/<exe> with `--ros-args --params-file <yaml>` (one generated
   params file per node in the run folder), its output prefixed with the node name on the
   terminal and kept in <run>/logs/<name>.log.
-- Composed: the node classes are imported and added to one MultiThreadedExecutor with
-  `parameter_overrides`, in this process (no inter-process copies of large images).
+- Composed: the node classes are imported and built with `parameter_overrides` in this
+  process (no inter-process copies of large images), each node with the executor its
+  `ros2 run` process has (`slvs_phase.ros.executor.node_executor`) spinning in a thread of
+  its own. One executor for all nodes was slower than the separate processes (issue 15:
+  rclpy's executor rebuilds the wait set of every entity it holds on each pass, and every
+  callback of any node woke it, so its thread held the GIL the decoder and the extractor
+  need).
 
 A node that exits while the graph should run is reported; the supervisor then stops the
 robot (a zero Twist on cmd_vel, repeated for `stop_time` s, on a private context) and, by
@@ -158,7 +163,8 @@ class Supervisor:
     run_dir : str
         Where params files and logs go.
     composed : bool
-        One process with a MultiThreadedExecutor instead of one process per node.
+        One process (each node's executor in a thread of its own) instead of one process
+        per node.
     echo : bool
         Print the children's output with a [name] prefix.
     on_death : {'shutdown', 'keep'}
@@ -188,10 +194,10 @@ class Supervisor:
         #: {name: the end of its log} for every node whose shutdown status was not 0 (one
         #: that needed SIGTERM / SIGKILL has its SIGUSR1 stacks there)
         self.forced_stops = {}
-        self._executor = None
+        self._executors = []
         self._nodes = []
         self._context = None
-        self._spin_thread = None
+        self._spin_threads = []
         self._spin_error = None
         self._stop_peer = None
         self._stop_pub = None
@@ -226,12 +232,10 @@ class Supervisor:
 
     def _start_composed(self):
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.parameter import Parameter
+        from slvs_phase.ros.executor import node_executor
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
-        self._executor = MultiThreadedExecutor(num_threads=max(4, len(self.specs) + 1),
-                                               context=self._context)
         for spec in self.specs:
             module, _, cls_name = spec.node_class.partition(':')
             cls = getattr(importlib.import_module(module), cls_name)
@@ -241,21 +245,26 @@ class Supervisor:
                 kwargs['cli_args'] = ['--ros-args', *spec.ros_args]
             node = cls(**kwargs)
             self._nodes.append(node)
-            self._executor.add_node(node)
-        self._spin_thread = threading.Thread(target=self._spin, daemon=True)
-        self._spin_thread.start()
+            executor = node_executor(cls, self._context)
+            executor.add_node(node)
+            self._executors.append(executor)
+        for spec, executor in zip(self.specs, self._executors):
+            t = threading.Thread(target=self._spin, args=(executor,), daemon=True,
+                                 name=f'spin-{spec.name}')
+            self._spin_threads.append(t)
+            t.start()
 
-    def _spin(self):
+    def _spin(self, executor):
         from rclpy.executors import ExternalShutdownException
         try:
-            self._executor.spin()
+            executor.spin()
         except ExternalShutdownException:
             pass
         except Exception as exc:  # a node raised out of a callback: that node is dead
             # rclpy 7.1's Executor.shutdown destroys its guard condition without waiting for
             # running callbacks, which then raise InvalidHandle here: not a node's failure
             if not (self._stopping and type(exc).__name__ == 'InvalidHandle'):
-                self._spin_error = exc
+                self._spin_error = self._spin_error or exc
 
     # -- watch ---------------------------------------------------------------------------
     def poll(self):
@@ -277,7 +286,7 @@ class Supervisor:
 
     def alive(self):
         if self.composed:
-            return self._spin_thread is not None and self._spin_thread.is_alive()
+            return bool(self._spin_threads) and all(t.is_alive() for t in self._spin_threads)
         return {n: ch.proc.poll() is None for n, ch in self.children.items()}
 
     def wait_for_nodes(self, timeout=30.0):
@@ -354,9 +363,10 @@ class Supervisor:
                 # executor first, then the nodes (their worker threads still publish), then
                 # the context: shutting the context down first left pending futures and
                 # workers publishing on an invalid context
-                self._executor.shutdown(timeout_sec=2.0)
-                if self._spin_thread is not None:
-                    self._spin_thread.join(timeout)
+                for executor in self._executors:
+                    executor.shutdown(timeout_sec=2.0)
+                for t in self._spin_threads:
+                    t.join(timeout)
                 for node in self._nodes:
                     node.destroy_node()
                 rclpy.try_shutdown(context=self._context)

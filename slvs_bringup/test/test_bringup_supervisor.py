@@ -82,12 +82,25 @@ def test_dead_node_is_reported_and_the_robot_stopped(tmp_path):
 
 @pytest.mark.process
 def test_composed_graph_starts_and_stops(tmp_path):
-    sup = Supervisor(_specs(), tmp_path / 'run', composed=True, echo=False)
+    servo = NodeSpec('slvs_servo', 'servo_controller',
+                     'slvs_servo.nodes.servo_controller:ServoController', 'servo_controller', {})
+    sup = Supervisor(_specs() + [servo], tmp_path / 'run', composed=True, echo=False)
     try:
         sup.start()
         sup.wait_for_nodes(60.0)
         assert sup.alive()
         assert sup.poll() == []
+        # each node on the executor its own process has, none shared (issue 15: one
+        # executor for all was slower than the separate processes)
+        from rclpy.executors import SingleThreadedExecutor
+        from slvs_phase.ros.executor import MultiThreadedExecutor
+        executors = [n.executor for n in sup._nodes]
+        assert len({id(e) for e in executors}) == len(executors)
+        for n, e in zip(sup._nodes, executors):
+            threads = getattr(type(n), 'executor_threads', None)
+            assert type(e) is (MultiThreadedExecutor if threads else SingleThreadedExecutor)
+            assert list(e.get_nodes()) == [n]
+        assert any(getattr(type(n), 'executor_threads', None) for n in sup._nodes)
     finally:
         codes = sup.shutdown()
     assert codes == {'composed': 0}

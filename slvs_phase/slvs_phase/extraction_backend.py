@@ -19,6 +19,9 @@ Both return the same arrays from the same arguments. The stages:
 - `fit_line`: the robust generatrix line fit;
 - `seam_band`, `seam_bins`: the seam band's axial coordinates and on/off codes, and their
   histogram along the axis;
+- `seam_lines`, `seam_line_sums`: the same histogram per line (band column) with each
+  line's runs of off bins, and its sums over chosen cells and lines (the per-line
+  consensus of `seam`);
 - `cylinder_residuals`, `cylinder_normal_equations`: the cylinder fit's radial residuals
   and Huber-weighted Gauss-Newton normal equations.
 
@@ -128,6 +131,14 @@ def _cylinder_residuals_jacobian(P, x_o, z_o, u, w, radius, with_radius):
     if with_radius:
         J[:, 4] = -1.0
     return r, J
+
+
+def _line_samples(a, code, lo, bin_w, n_bins):
+    """The counted samples of a seam band: (mask (n, n_col), their line, their bin)."""
+    sel = (code > 0) & np.isfinite(a)
+    jj = np.broadcast_to(np.arange(a.shape[1])[None, :], a.shape)[sel]
+    idx = np.clip(((a[sel] - lo) / bin_w).astype(np.intp), 0, n_bins - 1)
+    return sel, jj, idx
 
 
 class NumpyBackend:
@@ -306,6 +317,58 @@ class NumpyBackend:
                 np.bincount(idx, weights=x, minlength=n_bins),
                 np.bincount(idx, weights=x * off, minlength=n_bins))
 
+    def seam_lines(self, a, code, lo, bin_w, n_bins):
+        """Per line (band column j) and axial bin k: the counts, and the line's high runs.
+
+        Bin k holds lo + k bin_w <= a < lo + (k + 1) bin_w (clipped to 0 .. n_bins - 1);
+        code-0 and non-finite samples are left out. Returns (tot, off), each (n_bins,
+        n_col) int32: the samples and the off samples of each line's bins; and the runs of
+        high bins (more than half the samples off; a single unseen bin between two high
+        ones bridged) as int64 arrays (k0, k1, j, below, above): first bin, one past the
+        last, line, and the count of surface bins (seen, not high) among the 3 bins before
+        and the 3 after the run, in its line. The runs come in no particular order.
+        """
+        n_col = a.shape[1]
+        sel, jj, idx = _line_samples(a, code, lo, bin_w, n_bins)
+        flat = idx * n_col + jj
+        size = n_bins * n_col
+        tot = np.bincount(flat, minlength=size).reshape(n_bins, n_col).astype(np.int32)
+        off = np.bincount(flat[code[sel] == 2], minlength=size).reshape(
+            n_bins, n_col).astype(np.int32)
+        seen = tot > 0
+        hi = seen & (off > 0.5 * tot)
+        surf = seen & ~hi
+        hi[1:-1] |= ~seen[1:-1] & hi[:-2] & hi[2:]
+        pad = np.zeros((1, n_col), bool)
+        e = np.diff(np.vstack([pad, hi, pad]).astype(np.int8), axis=0)
+        starts_k, starts_j = np.nonzero(e == 1)
+        ends_k, ends_j = np.nonzero(e == -1)
+        o1, o2 = np.lexsort((starts_k, starts_j)), np.lexsort((ends_k, ends_j))
+        k0, j0, k1 = starts_k[o1], starts_j[o1], ends_k[o2]
+        cs = np.vstack([np.zeros((1, n_col), np.int64), np.cumsum(surf, axis=0)])
+        below = cs[k0, j0] - cs[np.clip(k0 - 3, 0, n_bins), j0]
+        above = cs[np.clip(k1 + 3, 0, n_bins), j0] - cs[k1, j0]
+        return (tot, off, k0.astype(np.int64), k1.astype(np.int64), j0.astype(np.int64),
+                below.astype(np.int64), above.astype(np.int64))
+
+    def seam_line_sums(self, a, code, lo, bin_w, tot, off, k_lo, k_hi, j, lines):
+        """Sums over chosen cells of the `seam_lines` grids, and per bin over lines.
+
+        The cells: the union over r of bins k_lo[r] .. k_hi[r] - 1 of line j[r]. Returns
+        (off, tot, sum of a over the off samples and sum of a over all samples of those
+        cells, the number of cells, and per bin (n_bins,) float64 the samples and the off
+        samples of the lines `lines`).
+        """
+        mask = np.zeros(tot.shape, bool)
+        for r_lo, r_hi, jr in zip(k_lo, k_hi, j):
+            mask[r_lo:r_hi, jr] = True
+        sel, jj, idx = _line_samples(a, code, lo, bin_w, tot.shape[0])
+        x = a[sel][mask[idx, jj]]
+        x_off = a[sel][mask[idx, jj] & (code[sel] == 2)]
+        return (float(off[mask].sum()), float(tot[mask].sum()), float(x_off.sum()),
+                float(x.sum()), int(mask.sum()), tot[:, lines].sum(1).astype(np.float64),
+                off[:, lines].sum(1).astype(np.float64))
+
     def cylinder_residuals(self, P, x_o, z_o, u, w, radius):
         """Radial residuals dist(P_i, axis) - radius (m) of points P (n, 3)."""
         return _cylinder_residuals_jacobian(P, x_o, z_o, u, w, radius, False)[0]
@@ -383,6 +446,18 @@ class NumbaBackend:
 
     def seam_bins(self, a, code, lo, bin_w, n_bins):
         return self._k.seam_bins(a, code, float(lo), float(bin_w), int(n_bins))
+
+    def seam_lines(self, a, code, lo, bin_w, n_bins):
+        return self._k.seam_lines(np.ascontiguousarray(a, np.float64),
+                                  np.ascontiguousarray(code, np.int8), float(lo),
+                                  float(bin_w), int(n_bins))
+
+    def seam_line_sums(self, a, code, lo, bin_w, tot, off, k_lo, k_hi, j, lines):
+        return self._k.seam_line_sums(
+            np.ascontiguousarray(a, np.float64), np.ascontiguousarray(code, np.int8),
+            float(lo), float(bin_w), tot, off, np.ascontiguousarray(k_lo, np.int64),
+            np.ascontiguousarray(k_hi, np.int64), np.ascontiguousarray(j, np.int64),
+            np.ascontiguousarray(lines, np.int64))
 
     def cylinder_residuals(self, P, x_o, z_o, u, w, radius):
         return self._k.cylinder_residuals(P, float(x_o), float(z_o), float(u), float(w),

@@ -643,6 +643,114 @@ def seam_bins(a, code, lo, bin_w, nb_):
     return tot, offc, tota, offa
 
 
+@nb.njit(**_NBI)
+def _surface_bin(tot, off, k, j):
+    """Bin k of line j is seen and not high (as in `seam_lines`)."""
+    return tot[k, j] > 0 and not off[k, j] > 0.5 * tot[k, j]
+
+
+@nb.njit(**_NB)
+def _line_bin(x, lo, bin_w, nb_):
+    return min(max(int((x - lo) / bin_w), 0), nb_ - 1)
+
+
+@nb.njit(**_NB)
+def seam_lines(a, code, lo, bin_w, nb_):
+    """Per line (band column) counts along the axis and the line's runs of high bins.
+
+    As `extraction_backend.NumpyBackend.seam_lines`: (tot, off) (nb_, n_col) int32 and the
+    runs (k0, k1, j, below, above), in one pass over the samples and one over the bins,
+    both in memory order (all lines' bin k at once: a walk line by line would stride
+    through the grid). No image-sized temporaries besides the two count grids.
+    """
+    n, n_col = a.shape
+    tot = np.zeros((nb_, n_col), np.int32)
+    off = np.zeros((nb_, n_col), np.int32)
+    for i in range(n):
+        for j in range(n_col):
+            cd = code[i, j]
+            x = a[i, j]
+            if cd == 0 or not np.isfinite(x):
+                continue
+            b = _line_bin(x, lo, bin_w, nb_)
+            tot[b, j] += 1
+            off[b, j] += cd == 2
+    cap = n_col * (nb_ // 2 + 1)
+    k0 = np.empty(cap, np.int64)
+    k1 = np.empty(cap, np.int64)
+    jj = np.empty(cap, np.int64)
+    start = np.full(n_col, -1, np.int64)
+    m = 0
+    for k in range(nb_ + 1):
+        for j in range(n_col):
+            if k == nb_:
+                h = False
+            else:
+                h = tot[k, j] > 0 and off[k, j] > 0.5 * tot[k, j]
+                if not h and tot[k, j] == 0 and 0 < k < nb_ - 1:    # a single unseen bin
+                    h = (off[k - 1, j] > 0.5 * tot[k - 1, j] and tot[k - 1, j] > 0
+                         and off[k + 1, j] > 0.5 * tot[k + 1, j] and tot[k + 1, j] > 0)
+            if h and start[j] < 0:
+                start[j] = k
+            elif not h and start[j] >= 0:
+                k0[m], k1[m], jj[m] = start[j], k, j
+                m += 1
+                start[j] = -1
+    below = np.zeros(m, np.int64)
+    above = np.zeros(m, np.int64)
+    for r in range(m):
+        s0, s1, j = k0[r], k1[r], jj[r]
+        for k in range(max(s0 - 3, 0), s0):
+            below[r] += _surface_bin(tot, off, k, j)
+        for k in range(s1, min(s1 + 3, nb_)):
+            above[r] += _surface_bin(tot, off, k, j)
+    return tot, off, k0[:m].copy(), k1[:m].copy(), jj[:m].copy(), below, above
+
+
+@nb.njit(**_NB)
+def seam_line_sums(a, code, lo, bin_w, tot, off, k_lo, k_hi, jv, lines):
+    """As `extraction_backend.NumpyBackend.seam_line_sums`."""
+    nb_, n_col = tot.shape
+    mask = np.zeros((nb_, n_col), np.bool_)
+    o_s = t_s = 0.0
+    cells = 0
+    for r in range(k_lo.size):
+        j = jv[r]
+        for k in range(k_lo[r], k_hi[r]):
+            if not mask[k, j]:
+                mask[k, j] = True
+                cells += 1
+                o_s += off[k, j]
+                t_s += tot[k, j]
+    oa_s = ta_s = 0.0
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n_col):
+            cd = code[i, j]
+            x = a[i, j]
+            if cd == 0 or not np.isfinite(x):
+                continue
+            if mask[_line_bin(x, lo, bin_w, nb_), j]:
+                ta_s += x
+                if cd == 2:
+                    oa_s += x
+    use = np.zeros(n_col, np.bool_)
+    for j in lines:
+        use[j] = True
+    t_lines = np.zeros(nb_)
+    o_lines = np.zeros(nb_)
+    for k in range(nb_):
+        t = 0
+        o = 0
+        for j in range(n_col):
+            if use[j]:
+                t += tot[k, j]
+                o += off[k, j]
+        t_lines[k] = t
+        o_lines[k] = o
+    return o_s, t_s, oa_s, ta_s, cells, t_lines, o_lines
+
+
 @nb.njit(**_NB)
 def _ls_line(Y, X, Z, inl):
     """Least squares x = u y + x_d, z = w y + z_d over the inlier rows (centred sums)."""
@@ -811,3 +919,5 @@ def warm_up(parallel=False):
                                         0.002, 400.0, 1000.0, R, t, 1000.0, 1000.0, 400.0,
                                         300.0, 800.0, 600.0)
             seam_bins(a, code, -1.0, 0.01, 400)
+            tot, off, k0, k1, jv, _, _ = seam_lines(a, code, -1.0, 0.01, 400)
+            seam_line_sums(a, code, -1.0, 0.01, tot, off, k0, k1, jv, np.unique(jv))

@@ -298,7 +298,7 @@ def find_seam(up, geom, axis, radius, half_width_px, params=SeamParams(), backen
     high = np.where(known, frac > 0.5, False)
     if not np.any(high):
         return _invalid('no seam in view: no band of invalid phase crosses the pipe', profile)
-    best = _line_consensus(a, code, lo, bin_w, nb, params)
+    best = _line_consensus(a, code, lo, bin_w, nb, params, be)
     if best is None:
         best = _widest_band(offc, tot, tota, offa, frac, known, high, base, bin_w, nb, params,
                             profile)
@@ -361,7 +361,7 @@ def _widest_band(offc, tot, tota, offa, frac, known, high, base, bin_w, nb, para
     return best
 
 
-def _line_consensus(a, code, lo, bin_w, nb, params):
+def _line_consensus(a, code, lo, bin_w, nb, params, be):
     """The per-line detector: the axial position where most lines have a gap-wide run.
 
     The butt joint's gap crosses every line (column) of the band at the same axial
@@ -378,28 +378,7 @@ def _line_consensus(a, code, lo, bin_w, nb, params):
     detector decides).
     """
     n_col = a.shape[1]
-    sel = (code > 0) & np.isfinite(a)
-    jj = np.broadcast_to(np.arange(n_col)[None, :], a.shape)[sel]
-    idx = np.clip(((a[sel] - lo) / bin_w).astype(np.intp), 0, nb - 1)
-    flat = idx * n_col + jj
-    tot2 = np.bincount(flat, minlength=nb * n_col).reshape(nb, n_col)
-    off2 = np.bincount(flat, weights=(code[sel] == 2).astype(np.float64),
-                       minlength=nb * n_col).reshape(nb, n_col)
-    offa2 = np.bincount(flat, weights=np.where(code[sel] == 2, a[sel], 0.0),
-                        minlength=nb * n_col).reshape(nb, n_col)
-    tota2 = np.bincount(flat, weights=a[sel], minlength=nb * n_col).reshape(nb, n_col)
-    seen = tot2 > 0
-    hi_ = seen & (off2 > 0.5 * tot2)
-    surf = seen & ~hi_
-    # bridge single unseen bins inside a run
-    hi_[1:-1] |= ~seen[1:-1] & hi_[:-2] & hi_[2:]
-    pad = np.zeros((1, n_col), bool)
-    e = np.diff(np.vstack([pad, hi_, pad]).astype(np.int8), axis=0)
-    starts_k, starts_j = np.nonzero(e == 1)
-    ends_k, ends_j = np.nonzero(e == -1)
-    o1, o2 = np.lexsort((starts_k, starts_j)), np.lexsort((ends_k, ends_j))
-    k0, j0 = starts_k[o1], starts_j[o1]
-    k1 = ends_k[o2]                                     # one past the run's last bin
+    tot2, off2, k0, k1, j0, below, above = be.seam_lines(a, code, lo, bin_w, nb)
     if k0.size == 0:
         return None
     w_run = (k1 - k0) * bin_w
@@ -409,9 +388,6 @@ def _line_consensus(a, code, lo, bin_w, nb, params):
     else:
         w_min, w_max = params.min_width, params.max_width
     # surface within 3 bins on both sides of the run, in the same line
-    cs = np.vstack([np.zeros((1, n_col), np.int64), np.cumsum(surf, axis=0)])
-    below = cs[k0, j0] - cs[np.clip(k0 - 3, 0, nb), j0]
-    above = cs[np.clip(k1 + 3, 0, nb), j0] - cs[k1, j0]
     ok = (w_run >= w_min - bin_w) & (w_run <= w_max) & (below > 0) & (above > 0)
     if not np.any(ok):
         return None
@@ -424,7 +400,7 @@ def _line_consensus(a, code, lo, bin_w, nb, params):
     k_best = int(np.argmax(smooth))
     agree = np.abs(kc - k_best) <= 2
     lines = np.unique(jv[agree])
-    crossing = int(np.sum(np.any(seen[max(0, k_best - 2):k_best + 3], axis=0)))
+    crossing = int(np.sum(np.any(tot2[max(0, k_best - 2):k_best + 3] > 0, axis=0)))
     if lines.size < max(3, params.min_support * max(crossing, 1)):
         return None
     # of those, the runs of the common width (not a gap merged with a blob beside it)
@@ -436,22 +412,20 @@ def _line_consensus(a, code, lo, bin_w, nb, params):
         return None
     # the agreeing runs' own cells and 2 bins beyond each end (the whole transition, so
     # that the result does not depend on where the bins fall): the excess off samples
-    # there over the background rate give the centre (centroid) and width (excess area)
-    mask = np.zeros((nb, n_col), bool)
-    for r_lo, r_hi, j in zip(k0[ok][agree], k1[ok][agree], jv[agree]):
-        mask[max(0, r_lo - 2):min(nb, r_hi + 2), j] = True
-    # background off rate of the agreeing lines: the median over the pipe's bins
-    t_all = tot2[:, lines].sum(1)
+    # there over the background rate give the centre (centroid) and width (excess area);
+    # the background off rate of the agreeing lines is the median over the pipe's bins
+    o_s, t_s, oa_s, ta_s, cells, t_all, o_all = be.seam_line_sums(
+        a, code, lo, bin_w, tot2, off2, np.maximum(k0[ok][agree] - 2, 0),
+        np.minimum(k1[ok][agree] + 2, nb), jv[agree], lines)
     with np.errstate(invalid='ignore', divide='ignore'):
-        f_all = off2[:, lines].sum(1) / t_all
+        f_all = o_all / t_all
     base = float(np.median(f_all[t_all >= max(3.0, 0.25 * np.median(t_all[t_all > 0]))]))
     base = min(base, 0.5) if np.isfinite(base) else 0.0
-    o_s, t_s = off2[mask].sum(), tot2[mask].sum()
     exs = float(o_s - base * t_s)
     if not (exs > 0 and t_s > 0):
         return None
-    centre = float((offa2[mask].sum() - base * tota2[mask].sum()) / exs)
-    width = float(exs / (t_s / mask.sum()) * bin_w / lines.size)
+    centre = float((oa_s - base * ta_s) / exs)
+    width = float(exs / (t_s / cells) * bin_w / lines.size)
     if not (params.min_width <= width <= params.max_width):
         return None
     return (float(lines.size), centre, width, int(round(o_s)))

@@ -73,3 +73,49 @@ def test_seam_params_refuse_bad_consensus_settings():
         SeamParams(expected_width=-1e-3)
     with pytest.raises(ValueError, match='min_support'):
         SeamParams(min_support=0.0)
+
+
+@pytest.mark.parametrize('roll', [30.0, 160.0])
+def test_per_line_stages_match_the_numpy_reference(roll, monkeypatch):
+    """The numba per-line kernels equal the numpy reference on realistic seam bands.
+
+    The bands of the realistic world (tacks, false bands) and the same with random blobs
+    of off, surface and unseen samples: the same runs, sums and consensus.
+    """
+    pytest.importorskip('numba')
+    from slvs_phase.extraction_backend import backend
+    seen = []
+    real = seam._line_consensus
+    monkeypatch.setattr(seam, '_line_consensus',
+                        lambda *args: seen.append(args[:6]) or real(*args))
+    d, _ = decoded(roll)
+    extract(d.up, RIG, ExtractionParams(), modulation=d.modulation)
+    assert seen
+    ref, fast = backend('numpy'), backend('numba')
+    rng = np.random.default_rng(int(roll))
+    a, code, lo, bin_w, nb, params = seen[0]
+    for trial in range(12):
+        c = code.copy()
+        if trial:
+            for _ in range(rng.integers(1, 6)):
+                i0, j0 = rng.integers(0, c.shape[0] - 20), rng.integers(0, c.shape[1] - 8)
+                c[i0:i0 + rng.integers(2, 20), j0:j0 + rng.integers(1, 8)] = rng.integers(0, 3)
+            c[rng.random(c.shape) < 0.02] = 2
+        lines = [be.seam_lines(a, c, lo, bin_w, nb) for be in (ref, fast)]
+        for g_ref, g_fast in zip(lines[0][:2], lines[1][:2]):
+            assert np.array_equal(g_ref, g_fast)
+        runs = [sorted(zip(*(x.tolist() for x in ln[2:]))) for ln in lines]
+        assert runs[0] == runs[1]
+        k0, k1, jv = lines[0][2:5]
+        pick = rng.random(k0.size) < 0.5
+        sums = [be.seam_line_sums(a, c, lo, bin_w, *lines[0][:2], np.maximum(k0[pick] - 2, 0),
+                                  np.minimum(k1[pick] + 2, nb), jv[pick], np.unique(jv[pick]))
+                for be in (ref, fast)]
+        np.testing.assert_allclose(sums[1][:4], sums[0][:4], rtol=1e-12, atol=1e-12)
+        assert sums[1][4] == sums[0][4]
+        for x_ref, x_fast in zip(sums[0][5:], sums[1][5:]):
+            np.testing.assert_array_equal(x_fast, x_ref)
+        got = [real(a, c, lo, bin_w, nb, params, be) for be in (ref, fast)]
+        assert (got[0] is None) == (got[1] is None)
+        if got[0] is not None:
+            np.testing.assert_allclose(got[1], got[0], rtol=1e-9, atol=1e-12)

@@ -437,9 +437,12 @@ class FeatureExtractor(Node):
         fp = None
         if res.valid:
             step = 4
-            runs = pipe_runs(np.ascontiguousarray(up), step, params.generatrix.close_px,
-                             min_run_px=max(3, crop.full_width // 50),
-                             backend=params.backend)
+            be = extraction_backend(params.backend)
+            # as many kernel threads as the extraction: a parallel launch outside
+            # extract's own setting waited for the decoder's (composed) and its cores
+            with be.threads(params.threads):
+                runs = pipe_runs(np.ascontiguousarray(up), step, params.generatrix.close_px,
+                                 min_run_px=max(3, crop.full_width // 50), backend=be)
             fp = around_principal_point(footprint_of_runs(runs, crop, step),
                                         rig.camera.cx, rig.camera.cy)
         msg = crop_to_camera_info(fp or Crop.full(crop.full_width, crop.full_height),

@@ -287,6 +287,9 @@ PARAMETER_CLASSES = (TriggerDriverParams,)
 class TriggerDriver(Node):
     """trigger_driver: see the module docstring and the package README."""
 
+    #: its executor's threads (`slvs_phase.ros.executor.node_executor`)
+    executor_threads = 3
+
     def __init__(self, **kwargs):
         super().__init__('trigger_driver', namespace='slvs', **kwargs)
         self._depth = None
@@ -591,7 +594,7 @@ class TriggerDriver(Node):
 
 def main(args=None):
     """Run the trigger_driver (exit status: 0, or 2 for a refused start-up parameter)."""
-    return run_node(TriggerDriver, args, threads=3, name='trigger_driver')
+    return run_node(TriggerDriver, args, name='trigger_driver')
 
 
 if __name__ == '__main__':

@@ -44,8 +44,9 @@ import threading
 import time
 
 import rclpy
-from rclpy.executors import (
-    ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor)
+from rclpy.executors import ExternalShutdownException
+
+from slvs_phase.ros.executor import node_executor
 
 #: exit status for a refused start-up parameter (as argparse uses for bad arguments)
 EXIT_BAD_PARAMETER = 2
@@ -119,17 +120,16 @@ class _TeardownWatchdog:
         faulthandler.cancel_dump_traceback_later()
 
 
-def run_node(node_factory, args=None, threads=None, name=None):
+def run_node(node_factory, args=None, name=None):
     """Run one node until SIGINT / SIGTERM or an external shutdown; returns the exit status.
 
     Parameters
     ----------
     node_factory : callable
-        Builds the node (usually the Node subclass), called after rclpy.init.
+        Builds the node (usually the Node subclass), called after rclpy.init; its
+        executor is `slvs_phase.ros.executor.node_executor(node_factory, ...)`.
     args : list of str, optional
         Command line (rclpy.init's args; None: sys.argv).
-    threads : int, optional
-        None: a SingleThreadedExecutor; n: a MultiThreadedExecutor with n threads.
     name : str, optional
         Name printed before a start-up error (default: the factory's name).
 
@@ -158,10 +158,7 @@ def run_node(node_factory, args=None, threads=None, name=None):
             return status
         if signals.received is not None or not context.ok():
             return 0
-        if threads:
-            executor = MultiThreadedExecutor(num_threads=threads, context=context)
-        else:
-            executor = SingleThreadedExecutor(context=context)
+        executor = node_executor(node_factory, context)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -98,6 +98,10 @@ ServoControllerNodeParams = SequencerParams
 class ServoController(Node):
     """servo_controller: see the module docstring and the package README."""
 
+    #: its executor's threads (`slvs_phase.ros.executor.node_executor`): >= 2, the action's
+    #: execute callback blocks one while a goal runs
+    executor_threads = 3
+
     def __init__(self, **kwargs):
         super().__init__('servo_controller', namespace='slvs', **kwargs)
         self.parameters = NodeParameters(self, *PARAMETER_CLASSES,
@@ -459,11 +463,8 @@ class _ActiveGoal:
 
 
 def main(args=None):
-    """Run the servo_controller (exit status: 0, or 2 for a refused start-up parameter).
-
-    >= 2 executor threads: the action's execute callback blocks one while a goal runs.
-    """
-    return run_node(ServoController, args, threads=3, name='servo_controller')
+    """Run the servo_controller (exit status: 0, or 2 for a refused start-up parameter)."""
+    return run_node(ServoController, args, name='servo_controller')
 
 
 if __name__ == '__main__':
