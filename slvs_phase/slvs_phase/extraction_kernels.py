@@ -649,8 +649,12 @@ def _surface_bin(tot, off, k, j):
     return tot[k, j] > 0 and not off[k, j] > 0.5 * tot[k, j]
 
 
-@nb.njit(**_NB)
-def _line_bin(x, lo, bin_w, nb_):
+@nb.njit(**_NBI)
+def _line_bin(a, code, i, j, lo, bin_w, nb_):
+    """Axial bin of sample (i, j) of a seam band, -1 for a sample not counted."""
+    x = a[i, j]
+    if code[i, j] == 0 or not np.isfinite(x):
+        return -1
     return min(max(int((x - lo) / bin_w), 0), nb_ - 1)
 
 
@@ -668,13 +672,10 @@ def seam_lines(a, code, lo, bin_w, nb_):
     off = np.zeros((nb_, n_col), np.int32)
     for i in range(n):
         for j in range(n_col):
-            cd = code[i, j]
-            x = a[i, j]
-            if cd == 0 or not np.isfinite(x):
-                continue
-            b = _line_bin(x, lo, bin_w, nb_)
-            tot[b, j] += 1
-            off[b, j] += cd == 2
+            b = _line_bin(a, code, i, j, lo, bin_w, nb_)
+            if b >= 0:
+                tot[b, j] += 1
+                off[b, j] += code[i, j] == 2
     cap = n_col * (nb_ // 2 + 1)
     k0 = np.empty(cap, np.int64)
     k1 = np.empty(cap, np.int64)
@@ -726,14 +727,11 @@ def seam_line_sums(a, code, lo, bin_w, tot, off, k_lo, k_hi, jv, lines):
     n = a.shape[0]
     for i in range(n):
         for j in range(n_col):
-            cd = code[i, j]
-            x = a[i, j]
-            if cd == 0 or not np.isfinite(x):
-                continue
-            if mask[_line_bin(x, lo, bin_w, nb_), j]:
-                ta_s += x
-                if cd == 2:
-                    oa_s += x
+            b = _line_bin(a, code, i, j, lo, bin_w, nb_)
+            if b >= 0 and mask[b, j]:
+                ta_s += a[i, j]
+                if code[i, j] == 2:
+                    oa_s += a[i, j]
     use = np.zeros(n_col, np.bool_)
     for j in lines:
         use[j] = True
