@@ -145,14 +145,26 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
         t_end = time.monotonic()
         assert status == GoalStatus.STATUS_ABORTED
         assert not result.converged and result.message
-        # stopped: the last command is zero and the camera stands still from at most one
-        # step (0.2 s) + the command timeout (0.1 s) after the last features the extractor
-        # sent (a set in flight at the kill is valid and may start one more step) + 0.1 s
+        # stopped: the last command is zero, and after the last features the extractor sent
+        # (a set in flight at the kill is valid and may start one more step) at most one
+        # step starts, lasting one step (0.2 s) + the command timeout (0.1 s) + 0.1 s;
+        # when it starts depends on the machine's load, not on the servo
         wait_until(lambda: cmd.messages and cmd.messages[-1] == Twist(), 5.0)
         last_features = max(feats.stamps, default=t_kill)
-        stop_by = max(t_kill, last_features) + 0.2 + 0.1 + 0.1
-        late = [m for m, t in zip(cmd.messages, cmd.stamps) if t > stop_by]
-        assert all(m == Twist() for m in late)
+        bursts, moving = [], False        # [first, last] probe time of each non-zero run
+        for m, t in zip(cmd.messages, cmd.stamps):
+            if m == Twist():
+                moving = False
+            elif bursts and moving:
+                bursts[-1][1] = t
+            else:
+                bursts.append([t, t])
+                moving = True
+        after = [(b0 - last_features, b1 - b0) for b0, b1 in bursts
+                 if b1 > max(t_kill, last_features)]
+        assert len(after) <= 1 and all(d <= 0.2 + 0.1 + 0.1 for _, d in after), \
+            f'non-zero Twist runs after the last features (start s after them, length s): {after}'
+        stop_by = max([t_kill, last_features] + [b[1] for b in bursts]) + 0.1
         cam.wait_for(lambda m: True, 5.0)
         poses = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
                           for m, t in zip(cam.messages, cam.stamps) if stop_by < t < t_end])

@@ -147,6 +147,56 @@ def test_sim_rig_matches_answers_by_stamp_and_drops_stale_ones():
     assert rig.dropped == len(sent)
 
 
+def test_sim_rig_in_sequence_mode_requests_the_sequence_at_once():
+    """sequence=True: every pattern requested at the first show, answers taken as they come.
+
+    The answers arrive late and out of order (all after the whole sequence was requested),
+    one frame is lost once (its retry is requested on its own), a stale answer is dropped;
+    every frame is its own pattern's image with its request's stamp.
+    """
+    pset = dual_frequency(steps=3, fringes=4, width=16, height=4)
+    sent, shown = [], []
+
+    def responder(stamp, sequence_id, index, count, pattern, ps):
+        sent.append((stamp, sequence_id, index, count, len(shown)))
+
+    rig = SimRig(responder, lambda: 5, sequence=True)
+    rig.open(pset)
+    real_show = rig.show
+
+    def show(pattern):
+        shown.append(pattern.index)
+        real_show(pattern)
+        if len(shown) == 1:          # the camera answers once everything was requested
+            for st, _, index, _, _ in reversed(sent):
+                rig.on_image(st - 10**6, np.zeros((4, 16), np.uint8))   # stale: dropped
+                if index != 2:
+                    rig.on_image(st, np.full((4, 16), index, np.uint8))
+        elif shown.count(2) == 2 and pattern.index == 2:     # the lost frame's retry
+            st = sent[-1][0]
+            rig.on_image(st, np.full((4, 16), 2, np.uint8))
+    rig.show = show
+    res = Sequencer(rig, rig, pset, SequencerConfig(frame_timeout_s=0.05, max_retries=1)).run(9)
+    assert res.success, res.message
+    assert [f.frame.image[0, 0] for f in res.frames] == list(range(pset.count))
+    assert res.frames[2].attempts == 2
+    # the first show requested all count patterns, the retry one more
+    assert [s[4] for s in sent] == [1] * pset.count + [sent[-1][4]]
+    assert [s[2] for s in sent[:pset.count]] == list(range(pset.count))
+    assert sent[-1][2] == 2 and len(sent) == pset.count + 1
+    by_index = {s[2]: s[0] for s in sent}          # the last request of each pattern
+    assert [f.frame.stamp_ns for f in res.frames] == [by_index[i] for i in range(pset.count)]
+    assert rig.dropped == pset.count
+    # a new sequence requests everything again; a changed exposure forgets what was ahead
+    n = len(sent)
+    rig.begin(10, pset.count)
+    rig.show(pset.patterns()[0])
+    assert len(sent) == n + pset.count
+    rig.set_exposure(0.002)
+    rig.show(pset.patterns()[1])
+    assert len(sent) == n + 2 * pset.count - 1
+
+
 def test_sim_rig_reports_decode_errors_and_silence():
     pset = dual_frequency(steps=3, fringes=4, width=16, height=4)
     rig = SimRig(lambda stamp, *a: rig.on_image(stamp, error='encoding rgb8 is not accepted'),

@@ -316,8 +316,9 @@ class TriggerDriver(Node):
             self._pattern_pub = self.create_publisher(
                 PatternRequest, 'projector/pattern', reliable,
                 event_callbacks=PublisherEventCallbacks(matched=self._on_pattern_matched))
+            # a sequence requested at once, as a hardware-triggered rig runs it
             self._sim = SimRig(self._send_pattern_request,
-                               lambda: self.get_clock().now().nanoseconds)
+                               lambda: self.get_clock().now().nanoseconds, sequence=True)
             self.create_subscription(Image, 'camera/image_raw', self._on_image, reliable,
                                      callback_group=MutuallyExclusiveCallbackGroup())
         self._worker = CaptureWorker(
