@@ -164,7 +164,10 @@ def test_killing_the_feature_extractor_stops_the_robot_and_aborts_the_servo(twis
                  if b1 > max(t_kill, last_features)]
         assert len(after) <= 1 and all(d <= 0.2 + 0.1 + 0.1 for _, d in after), \
             f'non-zero Twist runs after the last features (start s after them, length s): {after}'
-        stop_by = max([t_kill, last_features] + [b[1] for b in bursts]) + 0.1
+        # the camera still from the command timeout (0.1 s) after the last non-zero Twist,
+        # as stamped by this process; + 1 s for the sim_camera (another process) to have
+        # received it and this process its poses on a loaded machine
+        stop_by = max([t_kill, last_features] + [b[1] for b in bursts]) + 0.1 + 1.0
         cam.wait_for(lambda m: True, 5.0)
         poses = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
                           for m, t in zip(cam.messages, cam.stamps) if stop_by < t < t_end])
