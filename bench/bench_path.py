@@ -56,9 +56,12 @@ def capture_stages(start, end, events):
     events['features']: (arrival, stamp) of each feature set (its stamp is the last
     frame's camera stamp); events['trigger'] / events['decode']: header stamps of the
     trigger_driver's 'sequence published' and the decoder's 'map published' diagnostics.
-    shutter: request -> last frame; publish: -> the sequence's frames published by the
-    trigger_driver; decode: -> map published; extract: -> features arrive; react: -> the
-    servo's next status (its move or its end).
+    shutter: request -> last frame's stamp; publish: -> the sequence's frames published by
+    the trigger_driver; decode: -> map published; extract: -> features arrive; react: ->
+    the servo's next status (its move or its end). The simulated rig requests a sequence's
+    frames all at its first one (`slvs_phase.acquisition.sim_backend`, sequence mode) and
+    a frame's stamp is its request's, so shutter is ~0 there and publish holds the frames'
+    rendering, pacing and transport up to the published sequence.
     """
     feats = [f for f in events['features'] if start <= f[0] <= end]
     if not feats:
