@@ -46,6 +46,10 @@ class FakeSimCamera:
 
     def image(self, req):
         p = req.pattern
+        if p.direction != 0:
+            # a calibration frame (rows, flat) from another graph of the module's DDS domain
+            # (a driver being torn down): answered, never a crash in the callback
+            return calibration_image(req)
         pattern = Pattern(req.index, p.group, p.period_px, p.steps, p.step)
         row = PSET.image(pattern)[0]
         return np.broadcast_to(row, (6, row.size)).copy()
